@@ -4,15 +4,20 @@ For isotropic and anisotropic GGX (height-correlated Smith, Schlick RGB F0), flo
 float64, at N direction pairs (default 10^6), this times
 
 - ``value``: the BRDF values, three ways on the JAX side: the public ``Model.eval`` on
-  ``(N, 3)`` device arrays (returns ``(N, 3)``), and the structure-of-arrays path the fit
-  uses (``Model._eval_channels`` on component arrays, returning one 1-D array per channel);
-  numpy: ``NumpyBRDF.eval`` (half vector and cosines included, as in every JAX call).
+  ``(N, 3)`` device arrays (returns ``(N, 3)``), the structure-of-arrays path
+  (``Model._eval_channels`` on component arrays, returning one 1-D array per channel; half
+  vector and cosines included), and the fit's path, ``Model._eval_geometry`` on the
+  parameter-independent geometry (``microfit.model.geometry``) computed once beforehand;
+  numpy: ``NumpyBRDF.eval`` (half vector and cosines included) and ``eval_channels`` on its
+  geometry computed once.
 - ``value + Jacobian``: with respect to every free parameter of the model (P = 4 isotropic:
   alpha and F0 RGB; P = 6 anisotropic: alpha_x, alpha_y, rotation and F0 RGB), via
   ``jax.jacfwd`` over the parameter vector, and via the fit's own structured Jacobian
   (``microfit.fit.lsq._residual_fn`` + ``_jacobian``: log residual and its Jacobian in the
-  unconstrained variables, per channel); numpy: the hand-derived analytic Jacobian and the
-  forward finite differences scipy would use (P + 1 evaluations).
+  unconstrained variables, per channel) and its normal terms (``_normal_terms``), both on the
+  data of ``lsq._data_args`` (geometry and data terms precomputed once, not timed); numpy:
+  the hand-derived analytic Jacobian and the forward finite differences scipy would use
+  (P + 1 evaluations), geometry included.
 
 Every figure is the median over ``--repeats`` calls (compiled and warmed first); ratios are
 against numpy's value evaluation in the same process. Results go to ``results/eval.md``.
@@ -47,6 +52,7 @@ sys.path.insert(0, str(HERE.parent))
 
 import microfit  # noqa: E402
 from microfit.fit import lsq  # noqa: E402
+from microfit.model import geometry  # noqa: E402
 from numpy_model import NumpyBRDF  # noqa: E402
 
 RESULTS = HERE / "results"
@@ -206,10 +212,20 @@ def bench_case(label, dtype, n, repeats, quick, rng):
     np.testing.assert_allclose(np.asarray(out, np.float64), ref, rtol=tol, atol=1e-30)
     row("value", "microfit `Model.eval` ((N,3) in/out)", timed(ev, repeats))
 
-    # --- JAX value, structure of arrays (the fit's path)
+    # --- JAX value, structure of arrays (geometry included)
     soa = jax.jit(lambda p, a, b: model._eval_channels(p, a, b))
     row("value", "microfit SoA `_eval_channels`",
         timed(lambda: jax.block_until_ready(soa(params, comps_i, comps_o)), repeats))
+
+    # --- JAX value, geometry precomputed once (the fit's and the posterior's path)
+    geo = jax.block_until_ready(jax.jit(lambda a, b: geometry(a, b, jdt))(comps_i, comps_o))
+    soa_geo = jax.jit(lambda p, g: model._eval_geometry(p, g))
+    got = soa_geo(params, geo)
+    assert got[0].dtype == np_dtype, (got[0].dtype, dtype)
+    np.testing.assert_allclose(np.stack([np.asarray(c, np.float64) for c in got], axis=-1),
+                               ref, rtol=tol, atol=1e-30)
+    row("value", "microfit `_eval_geometry`, geometry precomputed (as in the fit)",
+        timed(lambda: jax.block_until_ready(soa_geo(params, geo)), repeats))
 
     # --- value + Jacobian
     vec, unvec = _param_vector(model, params)
@@ -244,7 +260,8 @@ def bench_case(label, dtype, n, repeats, quick, rng):
     row("value+J", "microfit `jax.jacfwd` (value + (N,C,P))",
         timed(lambda: jax.block_until_ready(val_jac(vec, wi_d, wo_d)), repeats), p_count)
 
-    # The fit's structured Jacobian: log residual + per-channel (N, P) Jacobians.
+    # The fit's structured Jacobian: log residual + per-channel (N, P) Jacobians, on the
+    # fit's data (geometry and log data precomputed by `_data_args`, outside the timing).
     layout = lsq.Layout(tuple(model.param_names),
                         tuple(3 if n == "f0" else 1 for n in model.param_names))
     y = ref.astype(np_dtype) * np.exp(0.01 * rng.standard_normal(ref.shape)).astype(np_dtype)
@@ -255,10 +272,12 @@ def bench_case(label, dtype, n, repeats, quick, rng):
                                        lsq._jacobian(model, layout, "log", z, args)))
     r, js = fit_jac(z, args)
     assert js[0].dtype == np_dtype and js[0].shape == (n, p_count)
-    row("value+J", "microfit fit `_residual_fn` + `_jacobian` (log residual)",
+    row("value+J", "microfit fit `_residual_fn` + `_jacobian` (log residual; geometry "
+        "precomputed)",
         timed(lambda: jax.block_until_ready(fit_jac(z, args)), repeats), p_count)
     normal = jax.jit(lambda z, args: lsq._normal_terms(model, layout, "log", z, args))
-    row("value+J", "microfit fit `_normal_terms` (r, J, J^T J, J^T r)",
+    row("value+J", "microfit fit `_normal_terms` (J^T J, J^T r, r^T r; geometry "
+        "precomputed)",
         timed(lambda: jax.block_until_ready(normal(z, args)), repeats), p_count)
     return rows, t_np
 

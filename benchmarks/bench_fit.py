@@ -3,7 +3,9 @@
 The problem: isotropic GGX (height-correlated Smith, Schlick RGB F0; 4 free parameters),
 copper-like truth ``alpha = 0.1225``, ``F0 = (0.95, 0.64, 0.54)``, direction pairs uniform
 over the hemisphere above 2 degrees, 1 % log-normal noise (``y = f exp(0.01 e)``; the
-default log loss is its maximum-likelihood estimator). For each N and solver:
+default log loss is its maximum-likelihood estimator). For each N and solver (``lm``,
+microfit's own Levenberg-Marquardt on the normal equations, next to ``optimistix-lm``,
+optimistix's; then gauss-newton, dogleg, bfgs):
 
 - microfit: ``microfit.fit(table, model, solver=...)`` as a user calls it (data-driven grid
   initialisation, multi-start and coarse-to-fine included), run once to compile (reported
@@ -43,7 +45,7 @@ import warnings
 
 import numpy as np
 
-import bench_eval  # noqa: F401  (sets jax_enable_x64, sys.path)
+# bench_eval sets jax_enable_x64 and sys.path on import.
 from bench_eval import hemisphere, markdown_table, write_result
 
 import jax  # noqa: E402
@@ -59,7 +61,8 @@ from numpy_model import LogResidualProblem, NumpyBRDF  # noqa: E402
 TRUTH = dict(alpha=0.1225, f0=np.array([0.95, 0.64, 0.54]))
 FAR_START = dict(alpha=0.4, f0=np.array([0.5, 0.5, 0.5]))
 NOISE = 0.01
-SOLVERS = ("lm", "gauss-newton", "dogleg", "bfgs")
+#: microfit's own Levenberg-Marquardt ("lm") next to optimistix's ("optimistix-lm").
+SOLVERS = ("lm", "optimistix-lm", "gauss-newton", "dogleg", "bfgs")
 MODEL = microfit.Model(ndf="ggx")
 BRDF = NumpyBRDF("ggx")
 
@@ -242,11 +245,14 @@ def random_truths(count, rng):
 
 
 def batch_grid_starts(tables, model=MODEL):
-    """Per-table grid starts, as ``fit_batch`` picks them."""
+    """Per-table grid starts, as ``fit_batch`` picks them (on its grid subsample of rows)."""
     with jax.enable_x64(True):
         layout = lsq.Layout(("alpha", "f0"), (1, 3))
-        per = [lsq._data_args(t, "log", {}, None, None, jnp.float64) for t in tables]
-        args = mf_batch._stack_args(per)
+        size = getattr(mf_batch, "GRID_SIZE", None)
+        rows = None if size is None else lsq._subsample_rows(tables[0].n_samples, size, 1)
+        if rows is not None:
+            tables = [lsq._subsample(t, size, 1, idx=rows) for t in tables]
+        args = lsq._data_args_stacked(tables, "log", {}, None, None, jnp.float64)
         rough = lsq._stack_candidates(model, {}, jnp.float64)
         zs, objs = mf_batch._grid_batch(rough, args, model=model, layout=layout, loss="log")
         best = np.argmin(np.nan_to_num(np.asarray(objs), nan=np.inf), axis=1)
@@ -402,7 +408,8 @@ def _call_key(args, kwargs):
                                                        "__name__", str(jitted))
     name = {"_solve_impl": "solve", "_grid_starts": "grid init",
             "_grid_batch_impl": "grid init (batched)",
-            "_solve_batch_impl": "solve (batched)"}.get(name, name)
+            "_solve_batch_impl": "solve (batched)",
+            "_pool_step_impl": "solve (batched, pool chunk)"}.get(name, name)
     dyn = [a for a in args[2:]]
     n = None
     for a in jax.tree_util.tree_leaves(dyn[-1]):
@@ -432,18 +439,19 @@ def _profile_with(fn, wrap_list):
     return prof, total, out
 
 
+#: ``refine_steps`` is not among them: with solver lm the refine is an lm solve that stops
+#: once the Gauss-Newton step is negligible (``refine_steps`` applies to the other solvers).
 WHAT_IF = {
-    "defaults (starts=3, rtol=1e-8, atol=1e-10, refine_steps=4, step_tol=0.01)": {},
+    "defaults (starts=3, rtol=1e-8, atol=1e-10, step_tol=0.01)": {},
     "starts=1": dict(starts=1),
     "rtol=1e-6, atol=1e-9": dict(rtol=1e-6, atol=1e-9),
     "coarse=1000": dict(coarse=1000),
-    "refine_steps=2": dict(refine_steps=2),
-    "refine_steps=2, step_tol=0.1": dict(refine_steps=2, step_tol=0.1),
-    "starts=1, rtol=1e-6, atol=1e-9, refine_steps=2, step_tol=0.1": dict(
-        starts=1, rtol=1e-6, atol=1e-9, refine_steps=2, step_tol=0.1),
+    "step_tol=0.1": dict(step_tol=0.1),
+    "starts=1, rtol=1e-6, atol=1e-9, step_tol=0.1": dict(
+        starts=1, rtol=1e-6, atol=1e-9, step_tol=0.1),
 }
-#: Those that need no new compilation (the quick run's subset).
-WHAT_IF_QUICK = ("defaults (starts=3, rtol=1e-8, atol=1e-10, refine_steps=4, step_tol=0.01)",
+#: Those that need no new compilation (the quick run's subset; step_tol is static for lm).
+WHAT_IF_QUICK = ("defaults (starts=3, rtol=1e-8, atol=1e-10, step_tol=0.01)",
                  "starts=1", "rtol=1e-6, atol=1e-9")
 
 
@@ -484,7 +492,7 @@ def profile_fit(n, repeats):
     wraps = [
         (lsq, "_call", None, _call_key),
         (lsq, "_subsample", "`_subsample` (numpy)", None),
-        (lsq, "_data_args", "`_data_args` (numpy -> device)", None),
+        (lsq, "_data_args", "`_data_args` (numpy -> device, geometry and data terms)", None),
         (lsq, "_assess", "`_assess` (numpy covariance + convergence check)", None),
         (mf_result.FitResult, "build", "`FitResult.build`", None),
         (lsq.Layout, "jacobian_diag", "`Layout.jacobian_diag` (op-by-op JAX)", None),
@@ -522,14 +530,12 @@ def _timed_both(fn, repeats):
 def step_costs(table, n_coarse=lsq.COARSE_SIZE, repeats=5, coarse=True):
     """Cost of the pieces of one solver step on the full table (and the coarse subsample).
 
-    Besides microfit's own functions, three alternatives that are *not* in microfit, as
-    measured suggestions: ``J^T J`` from fused per-column sums, optimistix Gauss-Newton with
-    the normal-equations Cholesky solve (microfit's LM uses it; its GN uses the default QR),
-    and a log residual whose parameter-independent geometry is computed once per fit.
+    microfit's own functions on the data of ``lsq._data_args`` (whose geometry and data
+    terms are computed once per table; its cost is a row too), and one solve per solver as
+    the fit compiles it, per step: microfit's ``lm`` (normal equations, one pass over the
+    data per step), optimistix's (``optimistix-lm``) and ``gauss-newton`` (the refine of the
+    other solvers on the full table).
     """
-    import lineax as lx
-    import optimistix as optx
-
     layout = lsq.Layout(("alpha", "f0"), (1, 3))
     out = []
     tabs = [("full", table)] + ([("coarse", lsq._subsample(table, n_coarse, 0))] if coarse else [])
@@ -537,160 +543,40 @@ def step_costs(table, n_coarse=lsq.COARSE_SIZE, repeats=5, coarse=True):
         for label, tab in tabs:
             args = lsq._data_args(tab, "log", {}, None, None, jnp.float64)
             z = layout.pack({"alpha": jnp.asarray(0.13), "f0": jnp.asarray([0.9, 0.6, 0.5])})
-            st = dict(model=MODEL, layout=layout, loss="log")
-            pre = _precompute_geometry(tab)
+            w, c = _timed_both(lambda: jax.block_until_ready(
+                lsq._data_args(tab, "log", {}, None, None, jnp.float64)), repeats)
+            out.append((label, tab.n_samples,
+                        "`_data_args` (geometry and data terms, once per table)", w, c))
             fns = {
                 "residual `_residual_fn`": jax.jit(lambda z, a: lsq._residual_fn(
                     MODEL, layout, "log", z, a)),
+                "sparse columns `_columns` (r and the nonzero dr_c/dz per channel)": jax.jit(
+                    lambda z, a: lsq._columns(MODEL, layout, "log", z, a)),
                 "Jacobian `_jacobian` (stacked (N, P) per channel)": jax.jit(
                     lambda z, a: lsq._jacobian(MODEL, layout, "log", z, a)),
-                "`_normal_terms` (r, J, J^T J, J^T r, r^T r)": jax.jit(
+                "`_normal_terms` (J^T J, J^T r, r^T r)": jax.jit(
                     lambda z, a: lsq._normal_terms(MODEL, layout, "log", z, a)),
-                "*alternative*: `_normal_terms` with J^T J from fused per-column sums": jax.jit(
-                    lambda z, a: _normal_terms_fused(z, a)),
-                "*alternative*: residual, geometry precomputed once per fit": jax.jit(
-                    lambda z, a: _residual_pre(z, pre)),
-                "*alternative*: normal terms (fused), geometry precomputed": jax.jit(
-                    lambda z, a: _normal_terms_pre(z, pre)),
             }
-            ref = fns["`_normal_terms` (r, J, J^T J, J^T r, r^T r)"](z, args)
             for name, fn in fns.items():
-                got = fn(z, args)
-                if "normal terms" in name:  # the alternatives compute the same numbers
-                    diff = max(float(np.max(np.abs(np.asarray(b) - np.asarray(a))
-                                            / (np.abs(np.asarray(a)) + 1e-12)))
-                               for a, b in zip(ref, got))
-                    if diff > 1e-9:
-                        name += f" (**differs from microfit's by {diff:.1e} relative**)"
                 w, c = _timed_both(lambda: jax.block_until_ready(fn(z, args)), repeats)
                 out.append((label, tab.n_samples, name, w, c))
-            # The executables the fit itself compiled: the refine on the full table, a
-            # chunk of the coarse solve on the subsample (tolerances 0: exactly `steps`).
-            solver, steps = ("gauss-newton", 4) if label == "full" else ("lm", lsq.CHUNK_STEPS)
-            static = dict(st, solver=solver, max_steps=steps)
+            # Solves as the fit compiles them, tolerances 0 (and step_tol 0 for lm): they
+            # run `steps` steps (lm may stop earlier once the step is negligible).
+            steps = 4 if label == "full" else lsq.CHUNK_STEPS
+            solvers = ("lm", "optimistix-lm") + (("gauss-newton",) if label == "full" else ())
             tol = (jnp.asarray(0.0), jnp.asarray(0.0))
-            call = lambda: jax.block_until_ready(lsq._call(lsq._solve, static, *tol, z, args))  # noqa: E731
-            k = int(call()[2])
-            w, c = _timed_both(call, repeats)
-            out.append((label, tab.n_samples,
-                        f"optimistix {solver} solve as in the fit ({k} steps + final normal "
-                        "terms), per step", w / k, c / k))
-            if label == "full":
-                fn_res = lsq._residual_with_jacobian(MODEL, layout, "log", args)
-                for lin_name, lin in (("default linear solver (QR)", None),
-                                      ("lx.Normal(lx.Cholesky())", lx.Normal(lx.Cholesky()))):
-                    kw = {} if lin is None else dict(linear_solver=lin)
-                    solver_obj = optx.GaussNewton(rtol=0.0, atol=0.0, **kw)
-
-                    @jax.jit
-                    def gn(z, solver_obj=solver_obj):
-                        sol = optx.least_squares(fn_res, solver_obj, z, max_steps=steps,
-                                                 throw=False)
-                        return sol.value, sol.stats["num_steps"]
-
-                    k = int(gn(z)[1])
-                    w, c = _timed_both(lambda: jax.block_until_ready(gn(z)), repeats)
-                    out.append((label, tab.n_samples,
-                                ("*alternative*: " if lin is not None else "")
-                                + f"optimistix GaussNewton alone, {lin_name}, per step",
-                                w / k, c / k))
+            for solver in solvers:
+                static = dict(model=MODEL, layout=layout, loss="log", solver=solver,
+                              max_steps=steps, step_tol=0.0, absolute=False)
+                call = lambda: jax.block_until_ready(  # noqa: E731
+                    lsq._call(lsq._solve, static, *tol, z, args))
+                k = max(int(call()[2]), 1)
+                w, c = _timed_both(call, repeats)
+                extra = "initial" if solver == "lm" else "final"
+                out.append((label, tab.n_samples,
+                            f"`_solve`, solver {solver} ({k} steps + {extra} normal terms), "
+                            "per step", w / k, c / k))
     return out
-
-
-def _precompute_geometry(table):
-    """Parameter-independent terms of the isotropic GGX log residual (float64 device arrays)."""
-    wi, wo, y = table.wi, table.wo, table.values
-    h = wi + wo
-    h = h / np.linalg.norm(h, axis=1, keepdims=True)
-    hz2 = h[:, 2] ** 2
-    cos_d = np.clip(np.sum(wi * h, axis=1), 0.0, 1.0)
-    w5 = (1.0 - cos_d) ** 5
-    ci, co = np.clip(wi[:, 2], 1e-7, 1.0), np.clip(wo[:, 2], 1e-7, 1.0)
-    eps = microfit_eps(table)
-    n, c = y.shape
-    return dict(
-        q0=jnp.asarray((h[:, 0] ** 2 + h[:, 1] ** 2) / hz2),  # tan^2(theta_h)
-        inv=jnp.asarray(1.0 / (math.pi * hz2 * hz2 * 4.0 * ci * co)),
-        ti=jnp.asarray((wi[:, 0] ** 2 + wi[:, 1] ** 2) / ci ** 2),  # tan^2(theta_i)
-        to=jnp.asarray((wo[:, 0] ** 2 + wo[:, 1] ** 2) / co ** 2),
-        w5=jnp.asarray(w5), eps=jnp.asarray(eps),
-        logy=tuple(jnp.asarray(np.log(y[:, k] + eps[k])) for k in range(c)),
-        norm=1.0 / math.sqrt(n * c),
-    )
-
-
-def _residual_pre_params(alpha, f0, pre):
-    a2 = alpha * alpha
-    one_q = a2 + pre["q0"]  # alpha^2 (1 + tan^2 / alpha^2)
-    d = a2 / (one_q * one_q)  # times 1 / (pi hz^4), in `inv`
-    g = 2.0 / (jnp.sqrt(1.0 + a2 * pre["ti"]) + jnp.sqrt(1.0 + a2 * pre["to"]))
-    spec = d * g * pre["inv"]
-    return tuple((jnp.log(spec * (f0[c] + (1.0 - f0[c]) * pre["w5"]) + pre["eps"][c])
-                  - pre["logy"][c]) * pre["norm"] for c in range(len(pre["logy"])))
-
-
-def _residual_pre(z, pre):
-    layout = lsq.Layout(("alpha", "f0"), (1, 3))
-    p = layout.unpack(z, {})
-    return _residual_pre_params(p["alpha"], p["f0"], pre)
-
-
-def _normal_terms_pre(z, pre):
-    """Fused normal terms of :func:`_residual_pre` (JVP per parameter, 1-D reductions)."""
-    layout = lsq.Layout(("alpha", "f0"), (1, 3))
-    p = layout.unpack(z, {})
-    dpdz = layout.jacobian_diag(z)
-    alpha, f0 = p["alpha"], p["f0"]
-    r = _residual_pre_params(alpha, f0, pre)
-    cols = [jax.jvp(lambda a: _residual_pre_params(a, f0, pre), (alpha,),
-                    (jnp.ones_like(alpha),))[1]]
-    for j in range(3):
-        cols.append(jax.jvp(lambda t, j=j: _residual_pre_params(alpha, f0.at[j].set(t), pre),
-                            (f0[j],), (jnp.ones_like(f0[j]),))[1])
-    n_p, n_c = len(cols), len(r)
-    jtj = jnp.stack([jnp.stack([sum(jnp.sum(cols[a][c] * cols[b][c]) for c in range(n_c))
-                                for b in range(n_p)]) for a in range(n_p)])
-    g = jnp.stack([sum(jnp.sum(cols[a][c] * r[c]) for c in range(n_c)) for a in range(n_p)])
-    rss = sum(jnp.sum(rc * rc) for rc in r)
-    return jtj * jnp.outer(dpdz, dpdz), g * dpdz, rss
-
-
-def _normal_terms_fused(z, args):
-    """``(J^T J, J^T r, r^T r)`` with every entry a fused 1-D reduction over samples.
-
-    The same math as ``lsq._normal_terms``, but the per-parameter JVP tangents are never
-    stacked into ``(N, P)`` matrices: ``J^T J[a, b] = sum_c sum_n t_a,c t_b,c``.
-    """
-    layout = lsq.Layout(("alpha", "f0"), (1, 3))
-    fixed, wi, wo, y, eps, cos_i, scale, cauchy_c, norm = args
-    params = layout.unpack(z, fixed)
-    dpdz = layout.jacobian_diag(z)
-
-    def res_of(p):
-        f = MODEL._eval_channels(p, wi, wo)
-        return tuple(lsq.residual("log", f[c], y[c], eps[c], cos_i, scale[c], cauchy_c) * norm
-                     for c in range(len(y)))
-
-    r = res_of(params)
-    cols = []
-    for name, size in zip(layout.names, layout.sizes):
-        for j in range(size):
-            colour = name == "f0"
-            value = params[name][j] if colour else params[name]
-
-            def single(t, name=name, j=j, colour=colour):
-                q = dict(params)
-                q[name] = params[name].at[j].set(t) if colour else t
-                return res_of(q)
-
-            _, col = jax.jvp(single, (value,), (jnp.ones_like(value),))
-            cols.append(col)
-    p = len(cols)
-    jtj = jnp.stack([jnp.stack([sum(jnp.sum(cols[a][c] * cols[b][c]) for c in range(len(y)))
-                                for b in range(p)]) for a in range(p)])
-    g = jnp.stack([sum(jnp.sum(cols[a][c] * r[c]) for c in range(len(y))) for a in range(p)])
-    rss = sum(jnp.sum(rc * rc) for rc in r)
-    return jtj * jnp.outer(dpdz, dpdz), g * dpdz, rss
 
 
 def profile_batch(tables, repeats):
@@ -702,9 +588,8 @@ def profile_batch(tables, repeats):
     run()
     wraps = [
         (lsq, "_call", None, _call_key),
-        (lsq, "_data_args", "`_data_args` per table (numpy -> device)", None),
-        (mf_batch, "_stack_args", "`_stack_args` (stack the tables)", None),
-        (mf_batch, "_take", "`_take` (gather active lanes)", None),
+        (lsq, "_data_args_stacked",
+         "`_data_args_stacked` (stack the tables, numpy -> device, geometry)", None),
         (lsq, "_assess", "`_assess` per lane (numpy)", None),
         (mf_result.FitResult, "build", "`FitResult.build` per lane", None),
         (lsq.Layout, "jacobian_diag", "`Layout.jacobian_diag` per lane (op-by-op JAX)", None),
@@ -721,40 +606,50 @@ def profile_batch(tables, repeats):
 def batch_step_costs(tables, repeats):
     """One pool chunk of ``fit_batch`` against the same work done lane by lane, unbatched.
 
-    ``lanes`` tables of 10^3 samples: one ``_pool_step`` chunk (``chunk_steps`` = 8 LM steps,
-    the final normal terms and the in-JAX convergence check, vmapped), the unbatched
-    ``lsq._solve`` of 8 steps on one table (times ``lanes``), and one vmapped
-    ``_normal_terms`` (the cost of one step's linearisation for every lane).
+    ``lanes`` tables of 10^3 samples: one ``_pool_step`` chunk (8 lm steps, the final normal
+    terms and the in-JAX convergence check, vmapped), the unbatched ``lsq._solve`` of 8
+    steps on one table (times ``lanes``), and one vmapped ``_normal_terms`` (the cost of one
+    step's linearisation for every lane).
     """
     layout = lsq.Layout(("alpha", "f0"), (1, 3))
     lanes = len(tables)
     rows = []
     with jax.enable_x64(True):
-        per = [lsq._data_args(t, "log", {}, None, None, jnp.float64) for t in tables]
-        args = mf_batch._stack_args(per)
+        args = lsq._data_args_stacked(tables, "log", {}, None, None, jnp.float64)
+        one_args = lsq._data_args(tables[0], "log", {}, None, None, jnp.float64)
         z = jnp.stack([layout.pack({"alpha": jnp.asarray(0.13), "f0": jnp.asarray([0.9, 0.6, 0.5])})
                        for _ in tables])
-        tol = (jnp.asarray(0.0), jnp.asarray(0.0))  # never stop early: exactly 8 steps
+        # Tolerances and step_tol 0: no lane stops early (8 steps, unless a step is negligible).
+        tol = (jnp.asarray(0.0), jnp.asarray(0.0))
         static = dict(model=MODEL, layout=layout, loss="log", solver="lm", max_steps=8,
                       n_res=tables[0].n_samples * tables[0].n_channels, absolute=False,
-                      step_tol=0.01, bounded=tuple(True for _ in layout.entry_names))
+                      step_tol=0.0, bounded=tuple(n != "rotation" for n in layout.entry_names))
         idx = jnp.arange(lanes)
-        w, c = _timed_both(lambda: jax.block_until_ready(
-            lsq._call(mf_batch._pool_step, static, *tol, z, idx, args)), repeats)
-        rows.append((f"`_pool_step`: one chunk, {lanes} lanes x 8 LM steps (vmapped)", w, c))
-        one = dict(model=MODEL, layout=layout, loss="log", solver="lm", max_steps=8)
-        w, c = _timed_both(lambda: jax.block_until_ready(
-            lsq._call(lsq._solve, one, *tol, z[0], per[0])), repeats * 3)
-        rows.append((f"`lsq._solve`: one table x 8 LM steps, unbatched, times {lanes}",
+        pool = lambda: jax.block_until_ready(  # noqa: E731
+            lsq._call(mf_batch._pool_step, static, *tol, z, idx, args))
+        k_pool = int(np.max(np.asarray(pool()[0][2])))
+        w, c = _timed_both(pool, repeats)
+        rows.append((f"`_pool_step`: one chunk, {lanes} lanes x {k_pool} lm steps (vmapped)",
+                     w, c))
+        one = dict(model=MODEL, layout=layout, loss="log", solver="lm", max_steps=8,
+                   step_tol=0.0, absolute=False)
+        solve = lambda: jax.block_until_ready(  # noqa: E731
+            lsq._call(lsq._solve, one, *tol, z[0], one_args))
+        k_one = int(solve()[2])
+        w, c = _timed_both(solve, repeats * 3)
+        rows.append((f"`lsq._solve`: one table x {k_one} lm steps, unbatched, times {lanes}",
                      w * lanes, c * lanes))
         nt = jax.jit(jax.vmap(lambda zz, a: lsq._normal_terms(MODEL, layout, "log", zz, a),
                               in_axes=(0, mf_batch._ARGS_AXES)))
         w, c = _timed_both(lambda: jax.block_until_ready(nt(z, args)), repeats)
         rows.append((f"vmapped `_normal_terms` over {lanes} lanes (one linearisation each)",
                      w, c))
-        w, c = _timed_both(lambda: lsq._data_args(tables[0], "log", {}, None, None,
-                                                  jnp.float64), repeats * 5)
+        w, c = _timed_both(lambda: jax.block_until_ready(lsq._data_args(
+            tables[0], "log", {}, None, None, jnp.float64)), repeats * 5)
         rows.append(("`_data_args` of one table (10^3 samples)", w, c))
+        w, c = _timed_both(lambda: jax.block_until_ready(lsq._data_args_stacked(
+            tables, "log", {}, None, None, jnp.float64)), repeats)
+        rows.append((f"`_data_args_stacked` of the {lanes} tables", w, c))
     return markdown_table(["piece", "median wall ms", "median CPU ms"],
                           [(n, f"{w * 1e3:.1f}", f"{c * 1e3:.1f}") for n, w, c in rows])
 
@@ -791,8 +686,8 @@ def _guarded(fn, *args, **kwargs):
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true",
-                        help="N = 10^3 and 10^5, solver lm only, fewer baselines, 100 "
-                        "batched fits: about two minutes")
+                        help="N = 10^3 and 10^5, solvers lm and optimistix-lm only, fewer "
+                        "baselines, 100 batched fits: a few minutes")
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--sizes", type=str, default=None, help="comma-separated N list")
     parser.add_argument("--solvers", type=str, default=None)
@@ -806,7 +701,8 @@ def main(argv=None):
     repeats = args.repeats or 3
     sizes = ([int(float(s)) for s in args.sizes.split(",")] if args.sizes else
              ([10**3, 10**5] if quick else [10**3, 10**4, 10**5, 10**6]))
-    solvers = tuple(args.solvers.split(",")) if args.solvers else (("lm",) if quick else SOLVERS)
+    solvers = (tuple(args.solvers.split(",")) if args.solvers else
+               (("lm", "optimistix-lm") if quick else SOLVERS))
     n_batch = args.batch or (100 if quick else 1000)
     n_scipy_batch = args.scipy_batch or (n_batch if not quick else 100)
     t_start = time.perf_counter()
@@ -832,8 +728,11 @@ def main(argv=None):
         ref = by.get("scipy lm (2-point J), grid start")
         ref_a = by.get("scipy lm (analytic J), grid start")
         mf = by.get("microfit lm")
+        ox = by.get("microfit optimistix-lm")
         if ref and mf:
-            ratio_rows.append((f"{n:,}", f"{mf['wall'] * 1e3:.1f}", f"{ref['wall'] * 1e3:.1f}",
+            ratio_rows.append((f"{n:,}", f"{mf['wall'] * 1e3:.1f}",
+                               f"{ox['wall'] * 1e3:.1f}" if ox else "",
+                               f"{ref['wall'] * 1e3:.1f}",
                                f"{ref['wall'] / mf['wall']:.1f}x",
                                f"{ref['cpu'] / mf['cpu']:.1f}x",
                                f"{ref_a['wall'] / mf['wall']:.1f}x" if ref_a else "",
@@ -849,7 +748,11 @@ def main(argv=None):
         "",
         "## Headline: microfit `fit` (lm, defaults) against scipy lm",
         "",
-        markdown_table(["N", "microfit wall ms", "scipy lm (2-point J) wall ms",
+        "microfit's `lm` is its own Levenberg-Marquardt on the normal equations; "
+        "`optimistix-lm` is optimistix's, as the fit used it before (same data, same start).",
+        "",
+        markdown_table(["N", "microfit lm wall ms", "microfit optimistix-lm wall ms",
+                        "scipy lm (2-point J) wall ms",
                         "speed-up (wall)", "speed-up (CPU time)",
                         "speed-up vs scipy lm, analytic J (wall)",
                         "max rel error microfit / scipy", "floor"], ratio_rows),
@@ -879,12 +782,15 @@ def main(argv=None):
         f"({prof['total'] * 1e3:.1f} ms with them; they block on every JAX result), "
         f"{prof['steps']} solver steps in all (the compile is in the table above). "
         "Each `_call` is one compiled executable (grid init; coarse solves on the 2,000-sample "
-        "subsample, in chunks of `CHUNK_STEPS`, per start; the Gauss-Newton refine on the "
-        "whole table).",
+        "subsample, in chunks of `CHUNK_STEPS`, per start; the refine on the whole table: "
+        "for lm an lm solve that stops once the Gauss-Newton step is negligible, for the "
+        "other solvers `refine_steps` Gauss-Newton steps). The geometry and data terms are "
+        "computed once per table, in `_data_args`.",
         "",
         profile_table(prof),
         "",
-        "Cost of the pieces of one step (median of warm calls, float64):",
+        "Cost of the pieces of one step (median of warm calls, float64; every piece works on "
+        "the data of `_data_args`, geometry precomputed):",
         "",
         markdown_table(["data", "N", "piece", "median wall ms", "median CPU ms"],
                        [(a, f"{b:,}", c, f"{d * 1e3:.2f}", f"{e * 1e3:.2f}")

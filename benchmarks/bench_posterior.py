@@ -12,9 +12,9 @@
 
 ``kernels``
     One half-ensemble call (16 walkers x 10^4 samples), best of interleaved rounds: the
-    machine's uncontended speed of microfit's log-probability (float64, float32), of a
-    prototype that hoists the parameter-independent geometry out of the BRDF (what a
-    geometry-precompute stage in the model would buy), and of numpy per walker.
+    machine's uncontended speed of microfit's log-probability (float64, float32; the
+    parameter-independent geometry is computed once per problem, in ``lsq._data_args``) and
+    of numpy per walker (its geometry computed once too).
 
 ``calibration``
     Over >= 50 synthetic tables with known truth (different noise seeds, the same geometry),
@@ -55,7 +55,6 @@ import jax
 jax.config.update("jax_enable_x64", True)
 
 import emcee  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
 import microfit  # noqa: E402
@@ -89,7 +88,9 @@ class NumpyLogProb:
             raise NotImplementedError("the numpy baseline covers the benchmarked configuration")
         self.brdf = numpy_model.NumpyBRDF("ggx", anisotropic=m.anisotropic)
         self.geom = self.brdf.geometry(table.wi, table.wo)
-        _, _, _, y, eps, _, scale, _, _ = problem.args
+        # (fixed, geometry, y, data term, eps, cos_i, scale, cauchy_c, norm); numpy takes
+        # y and eps and computes its own log data; scale may be a scalar per channel.
+        _, _, y, _, eps, _, scale, _, _ = problem.args
         self.eps = np.asarray(eps, np.float64)
         self.log_y = [np.log(np.asarray(yc, np.float64) + e) for yc, e in zip(y, self.eps)]
         self.scale = [np.asarray(s, np.float64) for s in scale]
@@ -239,50 +240,6 @@ def speed(args):
 
 
 # ---------------------------------------------------------------------- kernels
-def _hoisted_log_likelihood(table, problem):
-    """A PROTOTYPE, not microfit's code path: the same anisotropic GGX log-likelihood with the
-    parameter-independent geometry computed once (half vector, cos(theta_d), Schlick weight,
-    products of components), the rotation applied to quadratic forms instead of vectors.
-
-    It measures what a geometry-precompute stage in :class:`microfit.Model` would buy; its
-    values are checked against microfit's log-probability below.
-    """
-    _, wi, wo, y, eps, _, scale, _, _ = problem.args
-    ix, iy, iz = wi
-    ox, oy, oz = wo
-    hx, hy, hz = ix + ox, iy + oy, iz + oz
-    inv = 1.0 / jnp.sqrt(hx * hx + hy * hy + hz * hz)
-    hx, hy, hz = hx * inv, hy * inv, hz * inv
-    w = 1.0 - jnp.clip(ix * hx + iy * hy + iz * hz, 0.0, 1.0)
-    ci2, co2 = iz * iz, oz * oz
-    geo = dict(hxx=hx * hx, hxy=hx * hy, hyy=hy * hy, hzz=hz * hz, ixx=ix * ix / ci2,
-               ixy=ix * iy / ci2, iyy=iy * iy / ci2, oxx=ox * ox / co2, oxy=ox * oy / co2,
-               oyy=oy * oy / co2, w5=w * w * w * w * w, k=0.25 / (iz * oz),
-               log_y=tuple(jnp.log(yc + e) for yc, e in zip(y, eps)), scale=tuple(scale),
-               eps=eps)
-
-    def one(t, g):
-        ax, ay, c, s = t[0], t[1], jnp.cos(t[2]), jnp.sin(t[2])
-        iax2, iay2 = 1.0 / (ax * ax), 1.0 / (ay * ay)
-        q = ((c * c * iax2 + s * s * iay2) * g["hxx"] + 2 * c * s * (iax2 - iay2) * g["hxy"]
-             + (s * s * iax2 + c * c * iay2) * g["hyy"] + g["hzz"])
-        d = 1.0 / (math.pi * ax * ay * q * q)
-        a, b, e = c * c * ax * ax + s * s * ay * ay, 2 * c * s * (ax * ax - ay * ay), \
-            s * s * ax * ax + c * c * ay * ay
-        ti = a * g["ixx"] + b * g["ixy"] + e * g["iyy"]
-        to = a * g["oxx"] + b * g["oxy"] + e * g["oyy"]
-        spec = d * g["k"] / (1.0 + ti / (2.0 * (1.0 + jnp.sqrt(1.0 + ti)))
-                             + to / (2.0 * (1.0 + jnp.sqrt(1.0 + to))))
-        total = 0.0
-        for ch in range(len(g["log_y"])):
-            f = spec * (t[3 + ch] + (1.0 - t[3 + ch]) * g["w5"])
-            r = (jnp.log(f + g["eps"][ch]) - g["log_y"][ch]) * g["scale"][ch]
-            total = total + jnp.sum(r * r)
-        return -0.5 * total
-
-    return jax.jit(lambda theta, g: jax.vmap(lambda t: one(t, g))(theta)), geo
-
-
 def kernels(args):
     """Per-call time of one half-ensemble evaluation (16 walkers x 10^4 samples), best of
     interleaved rounds (the machine's uncontended speed), and numpy per walker x 16."""
@@ -298,11 +255,6 @@ def kernels(args):
     theta, _ = P._initial_positions(problems["float64"], result, batch, rng,
                                     P._batched(problems["float64"], batch), 1.0)
     calls = {f"microfit {dt}": P._batched(p, batch) for dt, p in problems.items()}
-    with jax.enable_x64(True):
-        proto, geo = _hoisted_log_likelihood(table, problems["float64"])
-        t64 = jnp.asarray(theta)
-        proto_c = proto.lower(t64, geo).compile()
-    calls["prototype, geometry hoisted, float64"] = lambda th: np.asarray(proto_c(t64, geo))
     np_lp = NumpyLogProb(problems["float64"], table)
     calls["numpy, 16 calls of one walker"] = lambda th: np.array([np_lp(t) for t in th])
     ref = calls["microfit float64"](theta)

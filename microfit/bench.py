@@ -4,7 +4,7 @@ The fit matrix
 --------------
 One-factor-at-a-time around the default configuration (``lm``, float64, log loss,
 isotropic GGX with RGB Schlick F0, ``starts=3``, ``coarse=2000``): each row changes one
-factor, solver (lm, gauss-newton, dogleg, bfgs), dtype (float32, float64), sample count
+factor, solver (lm, optimistix-lm, gauss-newton, dogleg, bfgs), dtype (float32, float64), sample count
 (10^3 ... 10^6), loss (log, relative, cosine, robust), model (anisotropic, diffuse,
 multiscatter), initialisation (``starts=1`` against the default multi-start) and
 coarse-to-fine (``coarse=None`` against the default). Each configuration is fitted once to
@@ -77,7 +77,7 @@ def _cfg(**changes):
 def default_matrix(max_n=1_000_000):
     """The full one-factor-at-a-time matrix (see the module docstring)."""
     rows = [_cfg()]
-    rows += [_cfg(solver=s) for s in ("gauss-newton", "dogleg", "bfgs")]
+    rows += [_cfg(solver=s) for s in ("optimistix-lm", "gauss-newton", "dogleg", "bfgs")]
     rows += [_cfg(dtype="float32")]
     for n in (1_000, 100_000, 1_000_000):
         if n <= max_n:

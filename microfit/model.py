@@ -324,43 +324,37 @@ class Model:
         return sizes.pop() if sizes else 1
 
     def _eval_channels(self, params, wi, wo):
-        """The BRDF as a tuple of ``C`` arrays of shape ``(...)`` (structure of arrays).
-
-        Directions are split into their components first: every intermediate is an array of
-        the batch shape, never an ``(..., 3)`` array, which XLA:CPU handles much better.
-        """
+        """The BRDF as a tuple of ``C`` arrays of shape ``(...)`` (structure of arrays)."""
         dtype = jnp.result_type(*jax.tree_util.tree_leaves((params, wi, wo)))
-        ix, iy, iz = (jnp.asarray(c, dtype) for c in components(wi))
-        ox, oy, oz = (jnp.asarray(c, dtype) for c in components(wo))
+        return self._eval_geometry(params, geometry(wi, wo, dtype))
+
+    def _eval_geometry(self, params, geo):
+        """The BRDF from precomputed :func:`geometry`, a tuple of ``C`` arrays.
+
+        Everything here depends on the parameters; what does not was computed once in
+        ``geo`` (a fit or a posterior evaluates the model thousands of times on one table).
+        Every intermediate is an array of the batch shape, never an ``(..., 3)`` array,
+        which XLA:CPU handles much better.
+        """
+        wi, wo, h = geo["wi"], geo["wo"], geo["h"]
         if self.anisotropic:
             ax, ay = params["alpha_x"], params["alpha_y"]
-            # Express both directions in the tangent frame rotated by `rotation`.
+            # Express the directions in the tangent frame rotated by `rotation` (the half
+            # vector of the rotated pair is the rotated half vector).
             c, s = jnp.cos(params["rotation"]), jnp.sin(params["rotation"])
-            ix, iy = c * ix + s * iy, c * iy - s * ix
-            ox, oy = c * ox + s * oy, c * oy - s * ox
+            wi, wo, h = ((c * x + s * y, c * y - s * x, z) for x, y, z in (wi, wo, h))
         else:
             ax, ay = params["alpha"], None
-
-        valid = (iz > 0) & (oz > 0)
-        # Double where: invalid pairs are replaced by the normal before any arithmetic.
-        ix, iy, ox, oy = (jnp.where(valid, v, 0.0) for v in (ix, iy, ox, oy))
-        iz, oz = (jnp.where(valid, v, 1.0) for v in (iz, oz))
-        wi_c, wo_c = (ix, iy, iz), (ox, oy, oz)
-        cos_i, cos_o = clamp_cos(iz), clamp_cos(oz)
-
-        hx, hy, hz = ix + ox, iy + oy, iz + oz  # hz > 0 for valid pairs
-        inv_len = 1.0 / jnp.sqrt(hx * hx + hy * hy + hz * hz)
-        h = (hx * inv_len, hy * inv_len, hz * inv_len)
+        valid, cos_d = geo["valid"], geo["cos_d"]
         d = _ndf.D(h, ax, ay, ndf=self.ndf)
-        g = self._G(wi_c, wo_c, ax, ay)
-        spec = d * g / (4.0 * cos_i * cos_o)
-        cos_d = ix * h[0] + iy * h[1] + iz * h[2]
+        g = self._G(wi, wo, ax, ay)
+        spec = d * g * geo["inv_4cc"]
         if self.multiscatter:
             # Kulla-Conty 2017; anisotropic: the isotropic table at sqrt(alpha_x alpha_y).
             alpha_ms = clamp_alpha(ax)
             if ay is not None:
                 alpha_ms = jnp.sqrt(alpha_ms * clamp_alpha(ay))
-            lobe_ms = _energy.f_ms(cos_i, cos_o, alpha_ms, ndf=self.ndf)
+            lobe_ms = _energy.f_ms(geo["cos_i"], geo["cos_o"], alpha_ms, ndf=self.ndf)
             e_avg = _energy.albedo_avg(alpha_ms, ndf=self.ndf)
         out = []
         for ch in range(self._channels(params)):
@@ -398,6 +392,39 @@ class Model:
         if self.fresnel == "conductor":
             return _fresnel.conductor(cos_d, params["eta"], params["k"])
         return _fresnel.dielectric(cos_d, params["eta"])
+
+
+def geometry(wi, wo, dtype=None):
+    """The parameter-independent part of the BRDF of direction pairs (structure of arrays).
+
+    Returns a dict: ``valid`` (both directions above the horizon), the components ``wi``,
+    ``wo`` and the unit half vector ``h`` (tuples of three arrays), ``cos_i``, ``cos_o``
+    (clamped), ``cos_d = wi.h`` and ``inv_4cc = 1 / (4 cos_i cos_o)``. Invalid pairs are
+    replaced by the normal pair before any arithmetic (the double where of
+    :mod:`microfit._numerics`), so every entry is finite. Rotating the tangent frame acts on
+    the x/y components only.
+    """
+    if dtype is None:
+        dtype = jnp.result_type(*jax.tree_util.tree_leaves((wi, wo)), float)
+    ix, iy, iz = (jnp.asarray(c, dtype) for c in components(wi))
+    ox, oy, oz = (jnp.asarray(c, dtype) for c in components(wo))
+    valid = (iz > 0) & (oz > 0)
+    ix, iy, ox, oy = (jnp.where(valid, v, 0.0) for v in (ix, iy, ox, oy))
+    iz, oz = (jnp.where(valid, v, 1.0) for v in (iz, oz))
+    cos_i, cos_o = clamp_cos(iz), clamp_cos(oz)
+    hx, hy, hz = ix + ox, iy + oy, iz + oz  # hz > 0 for valid pairs
+    inv_len = 1.0 / jnp.sqrt(hx * hx + hy * hy + hz * hz)
+    hx, hy, hz = hx * inv_len, hy * inv_len, hz * inv_len
+    return {
+        "valid": valid,
+        "wi": (ix, iy, iz),
+        "wo": (ox, oy, oz),
+        "h": (hx, hy, hz),
+        "cos_i": cos_i,
+        "cos_o": cos_o,
+        "cos_d": ix * hx + iy * hy + iz * hz,
+        "inv_4cc": 1.0 / (4.0 * cos_i * cos_o),
+    }
 
 
 @partial(jax.jit, static_argnums=0)

@@ -223,8 +223,11 @@ def test_parameter_at_bound():
     # "Quickly": no start runs into the step cap, each needs fewer than 100 steps (a
     # logistic transform, whose bound lies at infinity, walks towards it until max_steps;
     # the bounded transform reaches it at a finite point).
+    # A further start still worse than the best after its probe is abandoned, unconverged.
     for start in d["starts"]:
-        assert start["steps"] < 100 and start["result"] == 0, d["starts"]
+        assert start["steps"] < 100, d["starts"]
+        assert start["result"] == 0 or start["abandoned"], d["starts"]
+    assert d["starts"][0]["result"] == 0
     want = canonical_truth(truth)
     for label, value, err in free_entries(result):
         if label != "f0[0]":
@@ -273,3 +276,41 @@ def test_repeated_fits_do_not_recompile():
     assert result.diagnostics["compile_time_s"] == 0.0
     fit_quiet(other, truth.model)
     assert lsq.COMPILE_STATS["count"] == before
+
+
+# --------------------------------------------------------------------------- batches
+def test_fit_batch_matches_single_fits_and_does_not_recompile():
+    """``fit_batch`` reaches the single-table optimum of every table (to 0.05 standard
+    errors), all converged; a second batch of the same shape compiles nothing."""
+    import jax
+
+    from microfit.fit.batch import fit_batch
+
+    model = microfit.Model()
+    rng = np.random.default_rng(5)
+    tables = []
+    for i in range(6):
+        truth = model.params(alpha=float(rng.uniform(0.08, 0.4)),
+                             f0=rng.uniform(0.05, 0.95, 3).tolist(), dtype=jax.numpy.float64)
+        wi = _hemisphere(rng, 400)
+        wo = _hemisphere(rng, 400)
+        y = np.asarray(model.eval(truth, wi, wo)) * np.exp(0.01 * rng.standard_normal((400, 3)))
+        tables.append(microfit.MeasurementTable.from_arrays(wi, wo, y))
+    batch = fit_batch(tables, model, pool=4, chunk_steps=4)
+    assert batch.converged.all()
+    for table, item in zip(tables, batch.results()):
+        single = microfit.fit(table, model)
+        for name in ("alpha", "f0"):
+            diff = np.abs(np.asarray(item.params[name]) - np.asarray(single.params[name]))
+            assert np.all(diff < 0.05 * np.asarray(single.stderr[name])), name
+    before = lsq.COMPILE_STATS["count"]
+    fit_batch(tables[::-1], model, pool=4, chunk_steps=4)
+    assert lsq.COMPILE_STATS["count"] == before
+
+
+def _hemisphere(rng, n):
+    """Uniform directions over the hemisphere above 3 degrees of elevation."""
+    z = rng.uniform(math.sin(math.radians(3.0)), 1.0, n)
+    phi = rng.uniform(0.0, 2.0 * math.pi, n)
+    s = np.sqrt(1.0 - z * z)
+    return np.stack([s * np.cos(phi), s * np.sin(phi), z], axis=-1)

@@ -24,26 +24,13 @@ from .result import FitResult
 
 __all__ = ["fit_batch", "BatchFitResult"]
 
-#: vmap axes of the data arguments of lsq (fixed, wi, wo, y, eps, cos_i, scale, c, norm).
+#: vmap axes of the data arguments of lsq (fixed, geometry, y, term, eps, cos_i, scale, c,
+#: norm).
 _ARGS_AXES = (None, 0, 0, 0, 0, 0, 0, None, None)
 
 
-def _stack_args(per_table):
-    first = per_table[0]
-    out = []
-    for i, axis in enumerate(_ARGS_AXES):
-        if axis is None:
-            out.append(first[i])
-        else:
-            out.append(jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[a[i] for a in per_table]))
-    return tuple(out)
-
-
-def _take(args, idx):
-    return tuple(
-        a if axis is None else jax.tree_util.tree_map(lambda x: x[idx], a)
-        for a, axis in zip(args, _ARGS_AXES)
-    )
+#: Rows per table of the grid initialisation.
+GRID_SIZE = 256
 
 
 def _grid_batch_impl(rough, args, **static):
@@ -54,17 +41,8 @@ def _grid_batch_impl(rough, args, **static):
 def _converged(out, n_res, absolute, step_tol, bounded):
     """The statistical convergence check of :func:`lsq._assess`, in JAX, for one lane."""
     z, code, _, jtj, g, rss = out
-    p = z.shape[0]
-    bound = bounded & (jnp.abs(jnp.cos(z)) < 1e-3)
-    keep = ~bound
-    a = jnp.where(keep[:, None] & keep[None, :], jtj, jnp.eye(p, dtype=jtj.dtype))
-    inv = jnp.linalg.inv(a)
-    step = -inv @ jnp.where(keep, g, 0.0)
-    var = jnp.diag(inv) / n_res if absolute else jnp.diag(inv) * rss / max(n_res - p, 1)
-    sd = jnp.sqrt(jnp.maximum(var, 0.0))
-    in_sd = jnp.where(keep, jnp.abs(step) / jnp.maximum(sd, 1e-300), 0.0)
-    tiny = (jnp.abs(step) <= 1e-7 * (1.0 + jnp.abs(z))) | bound
-    ok = jnp.all((in_sd < step_tol) | tiny) & jnp.isfinite(rss) & jnp.all(jnp.isfinite(step))
+    ok, _ = lsq._gauss_newton_check(z, jtj, g, rss, n_res=n_res, absolute=absolute,
+                                    step_tol=step_tol, bounded=bounded)
     solver_ok = (code == 0) | jnp.isin(code, jnp.asarray(lsq._MAX_STEPS_CODES))
     return ok & solver_ok
 
@@ -76,17 +54,17 @@ def _pool_step_impl(rtol, atol, z, lanes, args, *, n_res, absolute, step_tol, bo
         a if axis is None else jax.tree_util.tree_map(lambda x: x[lanes], a)
         for a, axis in zip(args, _ARGS_AXES)
     )
-    fn = partial(lsq._solve_impl, **static)
+    fn = partial(lsq._solve_impl, step_tol=step_tol, absolute=absolute, **static)
     out = jax.vmap(fn, in_axes=(None, None, 0, _ARGS_AXES))(rtol, atol, z, sub)
     conv = jax.vmap(partial(_converged, n_res=n_res, absolute=absolute, step_tol=step_tol,
-                            bounded=jnp.asarray(bounded)))(out)
+                            bounded=bounded))(out)
     return out, conv
 
 
 _grid_batch = jax.jit(_grid_batch_impl, static_argnames=("model", "layout", "loss"))
 _pool_step = jax.jit(
     _pool_step_impl,
-    static_argnames=lsq._SOLVE_STATIC + ("n_res", "absolute", "step_tol", "bounded"),
+    static_argnames=lsq._SOLVE_STATIC + ("n_res", "bounded"),
 )
 
 
@@ -143,10 +121,15 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
     jdtype = jnp.float64 if x64 else jnp.float32
     n_tables = len(tables)
     with jax.enable_x64(x64):
-        per = [lsq._data_args(t, loss, fixed, log_floor, None, jdtype) for t in tables]
-        args = _stack_args(per)
+        args = lsq._data_args_stacked(tables, loss, fixed, log_floor, None, jdtype)
+        # The grid start of every table from the same subsample of rows (as in `fit`).
+        rows = lsq._subsample_rows(tables[0].n_samples, GRID_SIZE, 1)
+        grid_args = args if rows is None else lsq._data_args_stacked(
+            [lsq._subsample(t, GRID_SIZE, 1, idx=rows) for t in tables], loss, fixed,
+            log_floor, None, jdtype)
         rough = lsq._stack_candidates(model, fixed, jdtype)
-        zs, objs = lsq._call(_grid_batch, dict(model=model, layout=layout, loss=loss), rough, args)
+        zs, objs = lsq._call(_grid_batch, dict(model=model, layout=layout, loss=loss), rough,
+                             grid_args)
         best = np.argmin(np.nan_to_num(np.asarray(objs), nan=np.inf), axis=1)
         z = np.asarray(zs)[np.arange(n_tables), best]
 

@@ -48,22 +48,29 @@ LOSSES = ("log", "relative", "cosine", "sigma", "robust")
 CAUCHY_EFFICIENCY = 2.385
 
 
-def residual(loss, model_values, data, eps, cos_i, scale, cauchy_c=None):
-    """Per-sample residual of ``loss`` for one channel (all arguments 1-D or broadcastable).
+def data_term(loss, data, eps):
+    """The parameter-independent part of the residual of ``loss`` for one channel.
 
-    ``eps`` is the log floor, ``scale`` the per-sample factor (``1/sigma``-type or
-    ``sqrt(weight)``, 1 if none), ``cauchy_c`` the scale of the robust loss.
+    ``log(data + eps)`` for the log and robust losses, ``data`` otherwise: computed once
+    per table, not at every solver step.
     """
+    if loss in ("log", "robust"):
+        return jnp.log(data + eps)
+    return data
+
+
+def residual_from_term(loss, model_values, term, eps, cos_i, scale, cauchy_c=None):
+    """:func:`residual` with the data given as its :func:`data_term`."""
     if loss == "log":
-        r = jnp.log(model_values + eps) - jnp.log(data + eps)
+        r = jnp.log(model_values + eps) - term
     elif loss == "relative":
-        r = (model_values - data) / (data + eps)
+        r = (model_values - term) / (term + eps)
     elif loss == "cosine":
-        r = (model_values - data) * cos_i
+        r = (model_values - term) * cos_i
     elif loss == "sigma":
-        r = model_values - data
+        r = model_values - term
     elif loss == "robust":
-        r = jnp.log(model_values + eps) - jnp.log(data + eps)
+        r = jnp.log(model_values + eps) - term
         u = (r / cauchy_c) ** 2
         small = u < 1e-8
         u_safe = jnp.where(small, 1.0, u)
@@ -71,3 +78,13 @@ def residual(loss, model_values, data, eps, cos_i, scale, cauchy_c=None):
     else:  # pragma: no cover - validated at the API edge
         raise ValueError(f"unknown loss {loss!r}; valid: {', '.join(map(repr, LOSSES))}")
     return r * scale
+
+
+def residual(loss, model_values, data, eps, cos_i, scale, cauchy_c=None):
+    """Per-sample residual of ``loss`` for one channel (all arguments 1-D or broadcastable).
+
+    ``eps`` is the log floor, ``scale`` the per-sample factor (``1/sigma``-type or
+    ``sqrt(weight)``, 1 if none), ``cauchy_c`` the scale of the robust loss.
+    """
+    term = data_term(loss, data, eps)
+    return residual_from_term(loss, model_values, term, eps, cos_i, scale, cauchy_c)

@@ -1,10 +1,17 @@
 """Least-squares fitting of a :class:`microfit.Model` to a :class:`MeasurementTable`.
 
-The solver (optimistix Levenberg-Marquardt by default) works on the free parameters mapped to
-unconstrained reals (:mod:`microfit.params`); fixed parameters are data, not variables. The
-residual is returned per channel as 1-D arrays (XLA:CPU reduces three 1-D arrays much faster
-than one (N, 3) array) and scaled by ``1/sqrt(N C)``, so the objective is a mean square
-whatever the table size.
+The solver works on the free parameters mapped to unconstrained reals
+(:mod:`microfit.params`); fixed parameters are data, not variables. Everything that does not
+depend on the parameters (half vectors, cosines, the log of the data) is computed once per
+table (:func:`_data_args`). The residual is returned per channel as 1-D arrays (XLA:CPU
+reduces three 1-D arrays much faster than one (N, 3) array) and scaled by ``1/sqrt(N C)``,
+so the objective is a mean square whatever the table size.
+
+The default solver ``"lm"`` is Levenberg-Marquardt on the normal equations
+(:func:`_lm_impl`): one pass over the data per step, with ``J^T J`` built from the
+structurally nonzero Jacobian columns only. optimistix's Levenberg-Marquardt
+(``"optimistix-lm"``), Gauss-Newton, Dogleg and BFGS are selectable; at N = 10^5 they take
+2-3x as many passes (benchmarks/results/fit.md).
 
 The fit runs coarse to fine: a data-driven grid initialisation and a small multi-start on a
 subsample, then the best start refined on the whole table. Convergence is checked at the
@@ -14,7 +21,9 @@ starting point is caught here).
 
 References
 ----------
-K. Levenberg (1944), D. Marquardt (1963); optimistix (P. Kidger), ``optx.least_squares``.
+K. Levenberg (1944), D. Marquardt (1963); K. Madsen, H. B. Nielsen, O. Tingleff, "Methods
+for Non-Linear Least Squares Problems", 2nd ed., DTU 2004; optimistix (P. Kidger),
+``optx.least_squares``.
 """
 
 from __future__ import annotations
@@ -33,14 +42,14 @@ import optimistix as optx
 
 from .. import fresnel as _fresnel
 from ..data import MeasurementTable
-from ..model import Model
+from ..model import Model, geometry
 from ..params import SPECS, at_bound, d_from_unconstrained, from_unconstrained, to_unconstrained
-from .losses import CAUCHY_EFFICIENCY, LOSSES, residual
+from .losses import CAUCHY_EFFICIENCY, LOSSES, data_term, residual_from_term
 from .result import FitResult
 
 __all__ = ["fit", "SOLVERS", "ConvergenceWarning", "Layout"]
 
-SOLVERS = ("lm", "gauss-newton", "dogleg", "bfgs")
+SOLVERS = ("lm", "optimistix-lm", "gauss-newton", "dogleg", "bfgs")
 
 #: Default log floor, relative to each channel's largest value.
 LOG_FLOOR = 1e-6
@@ -80,7 +89,7 @@ TRUST_REGION = dict(high_cutoff=0.75, low_cutoff=0.25, high_constant=3.5, low_co
 
 
 def _solver(name, rtol, atol, dtype):
-    if name == "lm":
+    if name == "optimistix-lm":
         # Normal equations (Cholesky of J^T J + lambda I) in float64: P is small and the
         # system well conditioned; QR in float32, where squaring the condition number hurts.
         linear = lx.Normal(lx.Cholesky()) if dtype == jnp.float64 else lx.QR()
@@ -154,52 +163,66 @@ class Layout:
 
 # ---------------------------------------------------------------------- jitted core
 def _residual_fn(model, layout, loss, z, args):
-    fixed, wi, wo, y, eps, cos_i, scale, cauchy_c, norm = args
+    fixed, geo, y, term, eps, cos_i, scale, cauchy_c, norm = args
     params = layout.unpack(z, fixed)
-    f = model._eval_channels(params, wi, wo)
+    f = model._eval_geometry(params, geo)
     return tuple(
-        residual(loss, f[c], y[c], eps[c], cos_i, scale[c], cauchy_c) * norm
+        residual_from_term(loss, f[c], term[c], eps[c], cos_i, scale[c], cauchy_c) * norm
         for c in range(len(y))
     )
 
 
-def _jacobian(model, layout, loss, z, args):
-    """Per-channel Jacobians ``dr_c/dz``, each ``(N, P)``, from one JVP per free entry.
+def _columns(model, layout, loss, z, args):
+    """Per channel, the residual and its nonzero Jacobian columns ``[(entry, dr_c/dz_entry)]``.
 
-    Each JVP differentiates with respect to one constrained parameter entry, with every other
-    parameter a constant, so its tangent flows only through the terms that depend on it (a
-    channel's F0 touches only that channel's Fresnel term; the NDF and masking are shared).
-    This is several times faster on XLA:CPU than ``jax.jacfwd`` of the whole residual, whose
-    vmapped tangents of shape ``(P, N)`` defeat fusion. The chain rule through the bound
-    transforms is the diagonal ``dp/dz``.
+    One JVP per free entry and channel, with every other parameter a constant, so each
+    tangent flows only through the terms that depend on it. The sparsity is structural: the
+    entry ``k`` of a per-channel colour (``f0[k]``, ...) touches channel ``k`` only, so it is
+    never differentiated, stored or summed for the other channels (the shared roughness
+    touches all). This is several times faster on XLA:CPU than ``jax.jacfwd`` of the whole
+    residual, whose vmapped ``(P, N)`` tangents defeat fusion. The chain rule through the
+    bound transforms is the diagonal ``dp/dz``.
     """
-    fixed, wi, wo, y, eps, cos_i, scale, cauchy_c, norm = args
+    fixed, geo, y, term, eps, cos_i, scale, cauchy_c, norm = args
     params = layout.unpack(z, fixed)
     dpdz = layout.jacobian_diag(z)
 
-    def res_of(p):
-        f = model._eval_channels(p, wi, wo)
-        return tuple(
-            residual(loss, f[c], y[c], eps[c], cos_i, scale[c], cauchy_c) * norm
-            for c in range(len(y))
-        )
+    def res_of(p, c):
+        f = model._eval_geometry(p, geo)
+        return residual_from_term(loss, f[c], term[c], eps[c], cos_i, scale[c], cauchy_c) * norm
 
-    cols = []
-    for name, size in zip(layout.names, layout.sizes):
-        colour = SPECS[name].colour
-        for j in range(size):
-            value = params[name][j] if colour else params[name]
+    out = []
+    for c in range(len(y)):
+        cols, k = [], 0
+        for name, size in zip(layout.names, layout.sizes):
+            colour = SPECS[name].colour
+            for j in range(size):
+                if colour and size > 1 and j != c:
+                    k += 1
+                    continue
+                value = params[name][j] if colour else params[name]
 
-            def single(t, name=name, j=j, colour=colour):
-                q = dict(params)
-                q[name] = params[name].at[j].set(t) if colour else t
-                return res_of(q)
+                def single(t, name=name, j=j, colour=colour, c=c):
+                    q = dict(params)
+                    q[name] = params[name].at[j].set(t) if colour else t
+                    return res_of(q, c)
 
-            _, col = jax.jvp(single, (value,), (jnp.ones_like(value),))
-            cols.append(col)
-    return tuple(
-        jnp.stack([col[c] for col in cols], axis=-1) * dpdz for c in range(len(y))
-    )
+                _, col = jax.jvp(single, (value,), (jnp.ones_like(value),))
+                cols.append((k, col * dpdz[k]))
+                k += 1
+        out.append((res_of(params, c), cols))
+    return out
+
+
+def _jacobian(model, layout, loss, z, args):
+    """Per-channel Jacobians ``dr_c/dz``, each ``(N, P)`` (zeros where :func:`_columns` has none)."""
+    out = []
+    for r, cols in _columns(model, layout, loss, z, args):
+        dense = [jnp.zeros_like(r)] * layout.size
+        for k, col in cols:
+            dense[k] = col
+        out.append(jnp.stack(dense, axis=-1))
+    return tuple(out)
 
 
 def _residual_with_jacobian(model, layout, loss, args):
@@ -224,27 +247,122 @@ def _residual_with_jacobian(model, layout, loss, args):
 
 
 def _normal_terms(model, layout, loss, z, args):
-    """``(J^T J, J^T r, r^T r)`` of the scaled residual.
+    """``(J^T J, J^T r, r^T r)`` of the scaled residual, from :func:`_columns`.
 
-    Built from 1-D sums of products of the Jacobian's columns (channel by channel), which
-    XLA fuses with the computation of the columns; a stacked ``(N, P)`` matrix product was
-    ~1.4x slower here.
+    Built from 1-D sums of products of the nonzero columns, channel by channel, which XLA
+    fuses with the computation of the columns (a stacked ``(N, P)`` matrix product was
+    slower here, and the dense form sums products of columns known to be zero).
     """
-    r = _residual_fn(model, layout, loss, z, args)
-    jac = _jacobian(model, layout, loss, z, args)
     p = layout.size
-    cols = [[j[:, a] for a in range(p)] for j in jac]
-    jtj = jnp.stack([
-        jnp.stack([sum(jnp.sum(cc[a] * cc[b]) for cc in cols) for b in range(p)])
-        for a in range(p)
-    ])
-    g = jnp.stack([sum(jnp.sum(cc[a] * rc) for cc, rc in zip(cols, r)) for a in range(p)])
-    rss = sum(jnp.sum(rc * rc) for rc in r)
-    return jtj, g, rss
+    dtype = z.dtype
+    jtj = [[jnp.zeros((), dtype)] * p for _ in range(p)]
+    g = [jnp.zeros((), dtype)] * p
+    rss = jnp.zeros((), dtype)
+    for r, cols in _columns(model, layout, loss, z, args):
+        for a, (ia, ca) in enumerate(cols):
+            g[ia] = g[ia] + jnp.sum(ca * r)
+            for ib, cb in cols[a:]:
+                v = jnp.sum(ca * cb)
+                jtj[ia][ib] = jtj[ia][ib] + v
+                if ib != ia:
+                    jtj[ib][ia] = jtj[ib][ia] + v
+        rss = rss + jnp.sum(r * r)
+    return jnp.stack([jnp.stack(row) for row in jtj]), jnp.stack(g), rss
 
 
-def _solve_impl(rtol, atol, z0, args, *, model, layout, loss, solver, max_steps):
-    """One optimistix solve from ``z0``; returns ``(z, result code, steps, J^T J, J^T r, r^T r)``."""
+def _resolution(dtype):
+    """Relative size of a step too small to matter: ``1e-7``, or 16 ulps of ``dtype``
+    (float32 cannot represent a point closer to the optimum than that)."""
+    return max(1e-7, 16.0 * float(np.finfo(dtype).eps))
+
+
+def _gauss_newton_check(z, jtj, g, rss, *, n_res, absolute, step_tol, bounded):
+    """The statistical convergence check of :func:`_assess`, in JAX (one problem).
+
+    Returns ``(ok, step)``: whether the remaining Gauss-Newton step is below ``step_tol``
+    standard errors (or negligible) for every entry not held on a bound, and that step.
+    """
+    p = z.shape[0]
+    bound = jnp.asarray(bounded) & (jnp.abs(jnp.cos(z)) < 1e-3)
+    keep = ~bound
+    a = jnp.where(keep[:, None] & keep[None, :], jtj, jnp.eye(p, dtype=jtj.dtype))
+    inv = jnp.linalg.inv(a)
+    step = -inv @ jnp.where(keep, g, 0.0)
+    var = jnp.diag(inv) / n_res if absolute else jnp.diag(inv) * rss / max(n_res - p, 1)
+    sd = jnp.sqrt(jnp.maximum(var, 0.0))
+    in_sd = jnp.where(keep, jnp.abs(step) / jnp.maximum(sd, 1e-300), 0.0)
+    tiny = (jnp.abs(step) <= _resolution(z.dtype) * (1.0 + jnp.abs(z))) | bound
+    ok = jnp.all((in_sd < step_tol) | tiny) & jnp.isfinite(rss) & jnp.all(jnp.isfinite(step))
+    return ok, step
+
+
+def _lm_impl(rtol, atol, z0, args, *, model, layout, loss, max_steps, step_tol, absolute):
+    """Levenberg-Marquardt on the normal equations, one pass over the data per step.
+
+    Each step solves ``(J^T J + mu diag(J^T J)) h = -J^T r`` (Marquardt's scaling, so the
+    damping is invariant to the units of the parameters) and evaluates :func:`_normal_terms`
+    at the trial point, which are reused as the next linearisation when the step is
+    accepted. ``mu`` follows Nielsen's gain-ratio update (Madsen, Nielsen & Tingleff 2004,
+    algorithm 3.16). Stops when the remaining Gauss-Newton step is below ``step_tol``
+    standard errors (:func:`_gauss_newton_check`), when the relative reduction of ``r^T r``
+    and the step are below ``rtol``, when the gradient is below ``atol``, or at
+    ``max_steps``. Returns what :func:`_solve_impl` returns.
+    """
+    terms = partial(_normal_terms, model, layout, loss)
+    n_res = sum(int(np.prod(yc.shape)) for yc in args[2])
+    check = partial(_gauss_newton_check, n_res=n_res, absolute=absolute, step_tol=step_tol,
+                    bounded=tuple(n != "rotation" for n in layout.entry_names))
+    dtype = z0.dtype
+    p = z0.shape[0]
+    jtj0, g0, rss0 = terms(z0, args)
+    ok0, _ = check(z0, jtj0, g0, rss0)
+    tiny = jnp.asarray(jnp.finfo(dtype).tiny, dtype)
+
+    def cond(state):
+        return (state["k"] < max_steps) & ~state["done"]
+
+    def body(state):
+        z, jtj, g, rss, mu, nu = (state[k] for k in ("z", "jtj", "g", "rss", "mu", "nu"))
+        diag = jnp.diagonal(jtj)
+        scale = jnp.maximum(diag, DAMPING_FLOOR * jnp.max(diag) + tiny)
+        h = -jnp.linalg.solve(jtj + mu * jnp.diag(scale), g)
+        z_new = z + h
+        jtj_n, g_n, rss_n = terms(z_new, args)
+        predicted = -(2.0 * (h @ g) + h @ (jtj @ h))
+        actual = rss - rss_n
+        gain = actual / jnp.maximum(predicted, tiny)
+        accept = jnp.isfinite(rss_n) & (gain > 0)
+        mu_acc = mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
+        pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
+        z, jtj, g, rss = pick(z_new, z), pick(jtj_n, jtj), pick(g_n, g), pick(rss_n, rss)
+        ok, _ = check(z, jtj, g, rss)
+        small = (jnp.abs(actual) <= rtol * rss) & (predicted <= rtol * rss) & (
+            jnp.max(jnp.abs(h)) <= rtol * (1.0 + jnp.max(jnp.abs(z))))
+        stalled = jnp.max(jnp.abs(h)) <= 1e-15 * (1.0 + jnp.max(jnp.abs(z)))
+        done = (accept & (ok | small)) | (jnp.max(jnp.abs(g)) <= atol) | stalled
+        return dict(z=z, jtj=jtj, g=g, rss=rss, mu=jnp.where(accept, mu_acc, mu * nu),
+                    nu=jnp.where(accept, 2.0, 2.0 * nu).astype(dtype), k=state["k"] + 1,
+                    done=done)
+
+    state = dict(z=z0, jtj=jtj0, g=g0, rss=rss0, mu=jnp.asarray(1e-3, dtype),
+                 nu=jnp.asarray(2.0, dtype), k=jnp.asarray(0),
+                 done=ok0 | (jnp.max(jnp.abs(g0)) <= atol) | (p == 0))
+    state = jax.lax.while_loop(cond, body, state)
+    code = jnp.where(state["done"], 0, _MAX_STEPS_CODES[1])
+    code = jnp.where(jnp.isfinite(state["rss"]), code, _NONFINITE_CODE)
+    return state["z"], code, state["k"], state["jtj"], state["g"], state["rss"]
+
+
+def _solve_impl(rtol, atol, z0, args, *, model, layout, loss, solver, max_steps,
+                step_tol=0.0, absolute=False):
+    """One solve from ``z0``; returns ``(z, result code, steps, J^T J, J^T r, r^T r)``.
+
+    ``solver="lm"`` is :func:`_lm_impl`; the others are optimistix's. ``step_tol`` and
+    ``absolute`` configure the statistical stopping rule of ``"lm"``.
+    """
+    if solver == "lm":
+        return _lm_impl(rtol, atol, z0, args, model=model, layout=layout, loss=loss,
+                        max_steps=max_steps, step_tol=step_tol, absolute=absolute)
     fn = _residual_with_jacobian(model, layout, loss, args)
     sol = optx.least_squares(
         fn, _solver(solver, rtol, atol, z0.dtype), z0, args=None, max_steps=max_steps,
@@ -255,7 +373,7 @@ def _solve_impl(rtol, atol, z0, args, *, model, layout, loss, solver, max_steps)
     return z, sol.result._value, sol.stats["num_steps"], jtj, g, rss
 
 
-_SOLVE_STATIC = ("model", "layout", "loss", "solver", "max_steps")
+_SOLVE_STATIC = ("model", "layout", "loss", "solver", "max_steps", "step_tol", "absolute")
 _solve = jax.jit(_solve_impl, static_argnames=_SOLVE_STATIC)
 
 
@@ -323,15 +441,16 @@ def _as_fixed(model, fix, n_channels):
     return fixed
 
 
-def _data_args(table, loss, fixed, log_floor, cauchy_c, dtype):
+def _host_terms(table, loss, log_floor):
+    """The log floor ``eps`` (per channel) and the per-sample ``scale`` (or ``None``)."""
     y = table.values
-    n, c = y.shape
+    c = y.shape[1]
     if log_floor is None:
-        peak = np.array([np.max(y[:, k]) if np.any(y[:, k] > 0) else 1.0 for k in range(c)])
-        eps = LOG_FLOOR * peak
+        peak = y.max(axis=0)
+        eps = LOG_FLOOR * np.where(peak > 0, peak, 1.0)
     else:
         eps = np.broadcast_to(np.asarray(log_floor, np.float64), (c,)).copy()
-    scale = np.ones_like(y)
+    scale = None
     if table.sigma is not None:
         if loss == "sigma":
             scale = 1.0 / table.sigma
@@ -342,27 +461,80 @@ def _data_args(table, loss, fixed, log_floor, cauchy_c, dtype):
     elif loss == "sigma":
         raise ValueError("loss='sigma' needs per-sample sigma in the table")
     if table.weight is not None:
-        scale = scale * np.sqrt(table.weight)[:, None]
-    cos_i = table.wi[:, 2]
+        scale = (1.0 if scale is None else scale) * np.sqrt(table.weight)[:, None]
+    return eps, scale
+
+
+def _data_args(table, loss, fixed, log_floor, cauchy_c, dtype):
+    """The data of a fit as device arrays, everything parameter-independent precomputed:
+    ``(fixed, geometry, y, data term, eps, cos_i, scale, cauchy_c, norm)``.
+
+    ``y``, the :func:`~microfit.fit.losses.data_term` and ``scale`` are tuples of per-channel
+    1-D arrays; ``scale`` (and ``cos_i``, used by the cosine loss only) are scalars when the
+    table has no sigma and no weight.
+    """
+    return _data_args_stacked([table], loss, fixed, log_floor, cauchy_c, dtype, stacked=False)
+
+
+def _data_args_stacked(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked=True):
+    """:func:`_data_args` of equally sized tables with a leading batch axis (one device
+    transfer and one compiled preparation for all of them)."""
+    n, c = tables[0].values.shape
+    host = [_host_terms(t, loss, log_floor) for t in tables]
+    eps = np.stack([e for e, _ in host])
     to = partial(jnp.asarray, dtype=dtype)
-    cols = lambda a: tuple(to(np.ascontiguousarray(a[:, k])) for k in range(a.shape[1]))  # noqa: E731
+    stack = lambda xs: np.stack(xs) if stacked else xs[0]  # noqa: E731
+    wi, wo, y = (stack([getattr(t, k) for t in tables]) for k in ("wi", "wo", "values"))
+    prep = _prepare_batch_jit if stacked else _prepare_jit
+    geo, y_cols, term, cos_i = prep(to(wi), to(wo), to(y), to(stack(list(eps))), loss=loss)
+    batch = (len(tables),) if stacked else ()
+    if all(s is None for _, s in host):
+        scale_cols = tuple(jnp.ones(batch, dtype) for _ in range(c))
+    else:
+        scale = stack([np.ones((n, c)) if s is None else np.broadcast_to(s, (n, c))
+                       for _, s in host])
+        scale_cols = tuple(to(scale[..., k]) for k in range(c))
     return (
         {k: to(v) for k, v in fixed.items()},
-        cols(table.wi),
-        cols(table.wo),
-        cols(y),
-        to(eps),
-        to(cos_i),
-        cols(scale),
+        geo,
+        y_cols,
+        term,
+        to(stack(list(eps))),
+        cos_i if loss == "cosine" else jnp.ones(batch, dtype),
+        scale_cols,
         to(1.0 if cauchy_c is None else cauchy_c),
         to(1.0 / math.sqrt(n * c)),
     )
 
 
-def _subsample(table, n, seed):
-    if table.n_samples <= n:
+def _split(a):
+    return tuple(a[:, k] for k in range(a.shape[1]))
+
+
+def _prepare(wi, wo, y, eps, *, loss):
+    """Geometry (:func:`microfit.model.geometry`), per-channel data and data terms."""
+    y_cols = _split(y)
+    term = tuple(data_term(loss, yc, eps[k]) for k, yc in enumerate(y_cols))
+    return geometry(wi, wo), y_cols, term, wi[:, 2]
+
+
+_prepare_jit = jax.jit(_prepare, static_argnames="loss")
+@partial(jax.jit, static_argnames="loss")
+def _prepare_batch_jit(wi, wo, y, eps, *, loss):
+    return jax.vmap(partial(_prepare, loss=loss))(wi, wo, y, eps)
+
+
+def _subsample_rows(n_samples, n, seed):
+    """Sorted indices of a random subsample of ``n`` of ``n_samples`` rows (all if fewer)."""
+    if n_samples <= n:
+        return None
+    return np.sort(np.random.default_rng(seed).choice(n_samples, n, replace=False))
+
+
+def _subsample(table, n, seed, idx=None):
+    idx = _subsample_rows(table.n_samples, n, seed) if idx is None else idx
+    if idx is None:
         return table
-    idx = np.sort(np.random.default_rng(seed).choice(table.n_samples, n, replace=False))
     return MeasurementTable(
         wi=table.wi[idx],
         wo=table.wo[idx],
@@ -394,7 +566,7 @@ def _roughness_candidates(model, fixed):
     return out
 
 
-def _colour_init(model, rough, fixed, wi, wo, y):
+def _colour_init(model, rough, fixed, geo, y):
     """Closed-form colour parameters for one roughness candidate (relative linear LS).
 
     With Schlick Fresnel the BRDF is linear in F0 and in the diffuse albedo:
@@ -411,8 +583,8 @@ def _colour_init(model, rough, fixed, wi, wo, y):
                                   else ("alpha",))}
     if model.fresnel == "schlick" and "f90" in fixed:
         base["f90"] = fixed["f90"]
-    b0 = schlick._eval_channels(dict(base, f0=jnp.zeros(c_count, dtype)), wi, wo)
-    b1 = schlick._eval_channels(dict(base, f0=jnp.ones(c_count, dtype)), wi, wo)
+    b0 = schlick._eval_geometry(dict(base, f0=jnp.zeros(c_count, dtype)), geo)
+    b1 = schlick._eval_geometry(dict(base, f0=jnp.ones(c_count, dtype)), geo)
     fit_f0 = not (model.fresnel == "schlick" and "f0" in fixed)
     fit_rho = model.diffuse and "diffuse_albedo" not in fixed
     f0s, rhos = [], []
@@ -457,10 +629,10 @@ def _colour_init(model, rough, fixed, wi, wo, y):
 
 def _grid_starts(rough, args, *, model, layout, loss):
     """Unconstrained starts and their objectives for a stack of roughness candidates."""
-    fixed, wi, wo, y = args[:4]
+    fixed, geo, y = args[:3]
 
     def one(r):
-        params = dict(_colour_init(model, r, fixed, wi, wo, y))
+        params = dict(_colour_init(model, r, fixed, geo, y))
         params.update(fixed)
         z = layout.pack(params)
         res = _residual_fn(model, layout, loss, z, args)
@@ -520,13 +692,17 @@ def fit(
         See :mod:`microfit.fit.losses` for the noise model each one matches.
     fix : dict, optional
         Parameters held fixed, e.g. ``{"f0": 0.04, "rotation": 0.0}``.
-    solver : {"lm", "gauss-newton", "dogleg", "bfgs"}
-        optimistix solver.
+    solver : {"lm", "optimistix-lm", "gauss-newton", "dogleg", "bfgs"}
+        ``"lm"``: microfit's Levenberg-Marquardt on the normal equations (one data pass per
+        step); the others are optimistix's solvers.
     init : dict, optional
         A starting point (constrained values, as :meth:`Model.params` takes alpha/f0/...);
         default: a data-driven grid initialisation.
     starts : int
-        How many of the best grid starts are refined on the coarse subsample.
+        How many of the best grid starts are refined on the coarse subsample. The best grid
+        start is solved to convergence; each further one gets ``PROBE_STEPS`` steps and is
+        abandoned (``diagnostics["starts"][i]["abandoned"]``) if it is still worse than the
+        best so far.
     coarse : int or None
         Subsample size of the coarse stage (tables larger than this are fitted coarse to
         fine); ``None`` fits the whole table from the start.
@@ -601,6 +777,17 @@ _MAX_STEPS_CODES = tuple(
     for name in ("max_steps_reached", "nonlinear_max_steps_reached")
 )
 
+_NONFINITE_CODE = int(optx.RESULTS._name_to_item["nonfinite"]._value)
+
+#: Steps a further start (after the best grid start) gets before it is compared with the best.
+PROBE_STEPS = 16
+
+#: Floor of Marquardt's diagonal scaling in ``"lm"``, relative to the largest diagonal entry of
+#: ``J^T J``. Near a bound the transform's derivative vanishes, and without a floor that
+#: entry is undamped: measured on gold's red F0 = 1 (tests/test_fit.py), floors of 1e-12 /
+#: 1e-6 / 1e-3 / 1e-2 / 1e-1 took 560 (not converged) / 49 / 39 / 34 / 45 steps.
+DAMPING_FLOOR = 1e-2
+
 #: Solver steps between two convergence checks.
 CHUNK_STEPS = 48
 
@@ -632,6 +819,7 @@ def _chunked_solve(static, tol, z0, args, table, layout, step_tol, max_steps):
 
 def _assess(out, table, layout, step_tol, allow_max_steps=False):
     """Covariance and the convergence check of a solver output (outside jit, float64)."""
+    resolution = _resolution(np.asarray(out[0]).dtype)
     z, code, n_steps, jtj, g, rss = (np.asarray(x, dtype=np.float64) if i != 1 else int(x)
                                      for i, x in enumerate(out))
     n_res = table.n_samples * table.n_channels
@@ -658,7 +846,7 @@ def _assess(out, table, layout, step_tol, allow_max_steps=False):
     with np.errstate(invalid="ignore"):
         sd_z = np.sqrt(np.clip(np.diag(cov_z), 0, None))
         step_in_sd = np.where(keep, np.abs(step) / np.maximum(sd_z, 1e-300), 0.0)
-    tiny = (np.abs(step) <= 1e-7 * (1.0 + np.abs(z))) | bound
+    tiny = (np.abs(step) <= resolution * (1.0 + np.abs(z))) | bound
     step_ok = bool(np.all((step_in_sd < step_tol) | tiny))
     solver_ok = code == 0 or (allow_max_steps and code in _MAX_STEPS_CODES)
     converged = bool(solver_ok and ok_inv and step_ok and np.isfinite(rss))
@@ -704,28 +892,48 @@ def _fit_impl(table, model, loss, fixed, layout, solver, init, starts, coarse, j
         candidates = [np.asarray(zs[i]) for i in order[: max(1, starts)]]
 
     args = _data_args(stage_table, loss, fixed, log_floor, cauchy_c, jdtype)
-    static = dict(model=model, layout=layout, loss=loss, solver=solver, max_steps=max_steps)
+    static = dict(model=model, layout=layout, loss=loss, solver=solver, max_steps=max_steps,
+                  step_tol=float(step_tol), absolute=table.sigma is not None)
     tol = (jnp.asarray(rtol, jdtype), jnp.asarray(atol, jdtype))
     runs = []
-    for cand in candidates:
-        t0 = time.perf_counter()
-        out, n = _chunked_solve(static, tol, jnp.asarray(cand, jdtype), args, stage_table,
-                                layout, step_tol, max_steps)
-        runs.append((float(out[5]), out, n))
+    for i, cand in enumerate(candidates):
+        z0 = jnp.asarray(cand, jdtype)
+        if i == 0:
+            out, n = _chunked_solve(static, tol, z0, args, stage_table, layout, step_tol,
+                                    max_steps)
+            runs.append((float(out[5]), out, n, False))
+            continue
+        # Further starts get a short probe first: one still worse than the best converged
+        # start after it is abandoned (a start crawling along a bound towards a local
+        # minimum would otherwise take hundreds of steps).
+        probe = min(PROBE_STEPS, max_steps)
+        out = _call(_solve, dict(static, max_steps=probe), *tol, z0, args)
+        n = int(out[2])
+        best_obj = min(obj for obj, *_ in runs)
+        worse = not (float(out[5]) < best_obj)
+        if int(out[1]) != 0 and not worse and n < max_steps:
+            out, more = _chunked_solve(static, tol, out[0], args, stage_table, layout,
+                                       step_tol, max_steps - n)
+            n += more
+        runs.append((float(out[5]), out, n, int(out[1]) != 0 and worse))
     runs.sort(key=lambda item: item[0] if np.isfinite(item[0]) else np.inf)
     best = runs[0][1]
     diagnostics["starts"] = [
-        {"objective": float(obj), "steps": int(n), "result": int(o[1])} for obj, o, n in runs
+        {"objective": float(obj), "steps": int(n), "result": int(o[1]), "abandoned": ab}
+        for obj, o, n, ab in runs
     ]
-    steps = sum(int(n) for _, _, n in runs)
+    steps = sum(int(n) for _, _, n, _ in runs)
     if use_coarse:
         # Refine on the whole table: a few Gauss-Newton steps from the coarse solution,
         # which is already within its (larger) statistical error of the answer; the full
         # solver runs only if the convergence check is not met after them.
         args = _data_args(table, loss, fixed, log_floor, cauchy_c, jdtype)
         t0 = time.perf_counter()
-        refine = dict(static, solver="gauss-newton", max_steps=refine_steps)
-        best = _call(_solve, refine, *tol, best[0], args)
+        if solver == "lm":  # stops as soon as the Gauss-Newton step is negligible
+            best = _call(_solve, static, *tol, best[0], args)
+        else:
+            refine = dict(static, solver="gauss-newton", max_steps=refine_steps)
+            best = _call(_solve, refine, *tol, best[0], args)
         steps += int(best[2])
         if not _assess(best, table, layout, step_tol, allow_max_steps=True)["converged"]:
             best, n = _chunked_solve(static, tol, best[0], args, table, layout, step_tol,

@@ -1,0 +1,53 @@
+"""scipy's Levenberg-Marquardt on the plain-numpy model: a ``microfit bench --baseline``.
+
+``microfit bench --baseline benchmarks/scipy_baseline.py:scipy_lm`` puts
+``scipy.optimize.least_squares(method="lm")`` (2-point finite-difference Jacobian, its
+default) on the Pareto plot, fitted to the same tables as microfit's rows, with the same log
+loss and log floor, from microfit's own grid start (not timed: the row times the solve
+only, which favours scipy). Isotropic GGX with Schlick RGB F0 (the bench's ``iso`` model).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from scipy.optimize import least_squares
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from numpy_model import LogResidualProblem, NumpyBRDF  # noqa: E402
+
+from microfit import Model  # noqa: E402
+from microfit.fit import lsq  # noqa: E402
+
+_MODEL = Model()
+_LAYOUT = lsq.Layout(("alpha", "f0"), (1, 3))
+
+
+def grid_start(table):
+    """The start microfit's grid initialisation picks for ``table`` (as ``lsq._fit_impl``)."""
+    with jax.enable_x64(True):
+        stage = lsq._subsample(table, lsq.COARSE_SIZE, 0)
+        args = lsq._data_args(lsq._subsample(stage, 512, 1), "log", {}, None, None,
+                              jnp.float64)
+        rough = lsq._stack_candidates(_MODEL, {}, jnp.float64)
+        zs, objs = lsq._grid_starts_jit(rough, args, model=_MODEL, layout=_LAYOUT, loss="log")
+        p = _LAYOUT.unpack(zs[int(np.nanargmin(np.asarray(objs)))], {})
+    return {"alpha": float(p["alpha"]), "f0": np.asarray(p["f0"], float)}
+
+
+def scipy_lm(table, truth):
+    """``{"label", "params", "wall_s"}`` of scipy-lm on ``table`` (``truth`` is unused)."""
+    eps = lsq.LOG_FLOOR * table.values.max(axis=0)
+    problem = LogResidualProblem(NumpyBRDF("ggx"), table.wi, table.wo, table.values, eps=eps)
+    x0 = problem.to_x(grid_start(table))
+    t0 = time.perf_counter()
+    sol = least_squares(problem.residual, x0, method="lm")
+    wall = time.perf_counter() - t0
+    p = problem.params(sol.x)
+    return {"label": "scipy lm (numpy model)", "wall_s": wall,
+            "params": {"alpha": float(p["alpha"]), "f0": np.asarray(p["f0"], float)}}
