@@ -6,6 +6,7 @@ import json
 import pytest
 
 from microfit import bench
+from microfit.fit import SOLVERS
 
 TINY = [dict(bench.DEFAULT, n=256, coarse=2000), dict(bench.DEFAULT, n=256, starts=1)]
 
@@ -41,7 +42,7 @@ def test_import_table_reports_optional_packages():
 
 def test_matrices():
     full = bench.default_matrix()
-    assert {c["solver"] for c in full} == {"lm", "gauss-newton", "dogleg", "bfgs"}
+    assert {c["solver"] for c in full} == set(SOLVERS)
     assert {c["dtype"] for c in full} == {"float32", "float64"}
     assert {c["n"] for c in full} >= {1_000, 10_000, 100_000, 1_000_000}
     assert any(c["coarse"] is None for c in full) and any(c["starts"] == 1 for c in full)

@@ -314,3 +314,21 @@ def _hemisphere(rng, n):
     phi = rng.uniform(0.0, 2.0 * math.pi, n)
     s = np.sqrt(1.0 - z * z)
     return np.stack([s * np.cos(phi), s * np.sin(phi), z], axis=-1)
+
+
+def test_local_minimum_from_a_far_init_is_not_reported_converged():
+    """From a far ``init`` the solver stops in a local minimum (chi2/dof ~ 365, found by
+    ``microfit stress``); the grid start proves a better one exists, so the fit says it
+    did not converge, and a near init still converges."""
+    from microfit.stress import _truth_table
+
+    model = microfit.Model(diffuse=True)
+    truth = dict(alpha=0.36, f0=[0.04] * 3, diffuse_albedo=[0.05, 0.2, 0.5])
+    table = _truth_table(model, truth, "random", 1000, 272)
+    with pytest.warns(microfit.ConvergenceWarning, match="local minimum"):
+        far = microfit.fit(table, model, starts=1,
+                           init=dict(alpha=0.002, f0=[0.5] * 3, diffuse_albedo=[0.9] * 3))
+    assert not far.converged and far.diagnostics["residual_rms"] > 0.2
+    near = microfit.fit(table, model, starts=1,
+                        init=dict(alpha=0.3, f0=[0.05] * 3, diffuse_albedo=[0.1] * 3))
+    assert near.converged and abs(float(near.params["alpha"]) - 0.36) < 0.01

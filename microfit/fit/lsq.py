@@ -296,7 +296,8 @@ def _gauss_newton_check(z, jtj, g, rss, *, n_res, absolute, step_tol, bounded):
     return ok, step
 
 
-def _lm_impl(rtol, atol, z0, args, *, model, layout, loss, max_steps, step_tol, absolute):
+def _lm_impl(rtol, atol, z0, args, *, model, layout, loss, max_steps, step_tol, absolute,
+             damping=1e-3):
     """Levenberg-Marquardt on the normal equations, one pass over the data per step.
 
     Each step solves ``(J^T J + mu diag(J^T J)) h = -J^T r`` (Marquardt's scaling, so the
@@ -344,9 +345,14 @@ def _lm_impl(rtol, atol, z0, args, *, model, layout, loss, max_steps, step_tol, 
                     nu=jnp.where(accept, 2.0, 2.0 * nu).astype(dtype), k=state["k"] + 1,
                     done=done)
 
-    state = dict(z=z0, jtj=jtj0, g=g0, rss=rss0, mu=jnp.asarray(1e-3, dtype),
+    state = dict(z=z0, jtj=jtj0, g=g0, rss=rss0, mu=jnp.asarray(damping, dtype),
                  nu=jnp.asarray(2.0, dtype), k=jnp.asarray(0),
                  done=ok0 | (jnp.max(jnp.abs(g0)) <= atol) | (p == 0))
+    # The first steps unrolled (each skipped once done): XLA:CPU runs a pass over the data
+    # ~1.4x slower inside a while loop than at the top level (measured at N = 10^5), and a
+    # fit from a good start needs only a few steps.
+    for _ in range(min(LM_UNROLL, max_steps)):
+        state = jax.lax.cond(cond(state), body, lambda st: st, state)
     state = jax.lax.while_loop(cond, body, state)
     code = jnp.where(state["done"], 0, _MAX_STEPS_CODES[1])
     code = jnp.where(jnp.isfinite(state["rss"]), code, _NONFINITE_CODE)
@@ -354,15 +360,17 @@ def _lm_impl(rtol, atol, z0, args, *, model, layout, loss, max_steps, step_tol, 
 
 
 def _solve_impl(rtol, atol, z0, args, *, model, layout, loss, solver, max_steps,
-                step_tol=0.0, absolute=False):
+                step_tol=0.0, absolute=False, damping=1e-3):
     """One solve from ``z0``; returns ``(z, result code, steps, J^T J, J^T r, r^T r)``.
 
     ``solver="lm"`` is :func:`_lm_impl`; the others are optimistix's. ``step_tol`` and
-    ``absolute`` configure the statistical stopping rule of ``"lm"``.
+    ``absolute`` configure the statistical stopping rule of ``"lm"``, ``damping`` its
+    initial damping.
     """
     if solver == "lm":
         return _lm_impl(rtol, atol, z0, args, model=model, layout=layout, loss=loss,
-                        max_steps=max_steps, step_tol=step_tol, absolute=absolute)
+                        max_steps=max_steps, step_tol=step_tol, absolute=absolute,
+                        damping=damping)
     fn = _residual_with_jacobian(model, layout, loss, args)
     sol = optx.least_squares(
         fn, _solver(solver, rtol, atol, z0.dtype), z0, args=None, max_steps=max_steps,
@@ -373,7 +381,8 @@ def _solve_impl(rtol, atol, z0, args, *, model, layout, loss, solver, max_steps,
     return z, sol.result._value, sol.stats["num_steps"], jtj, g, rss
 
 
-_SOLVE_STATIC = ("model", "layout", "loss", "solver", "max_steps", "step_tol", "absolute")
+_SOLVE_STATIC = ("model", "layout", "loss", "solver", "max_steps", "step_tol", "absolute",
+                 "damping")
 _solve = jax.jit(_solve_impl, static_argnames=_SOLVE_STATIC)
 
 
@@ -446,7 +455,7 @@ def _host_terms(table, loss, log_floor):
     y = table.values
     c = y.shape[1]
     if log_floor is None:
-        peak = y.max(axis=0)
+        peak = np.array([y[:, k].max() for k in range(c)])  # 8x faster than axis=0
         eps = LOG_FLOOR * np.where(peak > 0, peak, 1.0)
     else:
         eps = np.broadcast_to(np.asarray(log_floor, np.float64), (c,)).copy()
@@ -482,7 +491,7 @@ def _data_args_stacked(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked=
     n, c = tables[0].values.shape
     host = [_host_terms(t, loss, log_floor) for t in tables]
     eps = np.stack([e for e, _ in host])
-    to = partial(jnp.asarray, dtype=dtype)
+    to = partial(_to_device, dtype=dtype)
     stack = lambda xs: np.stack(xs) if stacked else xs[0]  # noqa: E731
     wi, wo, y = (stack([getattr(t, k) for t in tables]) for k in ("wi", "wo", "values"))
     prep = _prepare_batch_jit if stacked else _prepare_jit
@@ -505,6 +514,14 @@ def _data_args_stacked(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked=
         to(1.0 if cauchy_c is None else cauchy_c),
         to(1.0 / math.sqrt(n * c)),
     )
+
+
+def _to_device(x, dtype):
+    """``x`` on the default device as ``dtype`` (``jax.device_put`` of a host array is ~4x
+    faster than ``jnp.asarray`` for large tables)."""
+    if isinstance(x, jax.Array):
+        return x.astype(dtype)
+    return jax.device_put(np.asarray(x, dtype=np.dtype(dtype)))
 
 
 def _split(a):
@@ -779,6 +796,17 @@ _MAX_STEPS_CODES = tuple(
 
 _NONFINITE_CODE = int(optx.RESULTS._name_to_item["nonfinite"]._value)
 
+#: A fit from a user's ``init`` is a local minimum when a grid start's objective is below this
+#: fraction of the solution's (on the grid's subsample; a factor 2 is far outside the noise of
+#: a 512-sample objective, and far inside the factor 365 of the case found by the stress).
+LOCAL_MINIMUM_RATIO = 0.5
+
+#: Steps of ``"lm"`` unrolled before its while loop (see :func:`_lm_impl`).
+LM_UNROLL = 2
+
+#: Initial damping of ``"lm"`` in the refine on the whole table.
+REFINE_DAMPING = 1e-8
+
 #: Steps a further start (after the best grid start) gets before it is compared with the best.
 PROBE_STEPS = 16
 
@@ -876,6 +904,13 @@ def _fit_impl(table, model, loss, fixed, layout, solver, init, starts, coarse, j
     stage_table = _subsample(table, coarse, seed) if use_coarse else table
 
     # Starting points: data-driven grid (or the user's init), best `starts` of them.
+    # The data-driven grid (also with a user's init: it is the local-minimum check below).
+    grid_table = _subsample(stage_table, 512, seed + 1)
+    grid_args = _data_args(grid_table, loss, fixed, log_floor, cauchy_c, jdtype)
+    rough = _stack_candidates(model, fixed, jdtype)
+    zs, objs = _call(_grid_starts_jit, dict(model=model, layout=layout, loss=loss),
+                     rough, grid_args)
+    objs = np.nan_to_num(np.asarray(objs), nan=np.inf)
     if init is not None:
         init = dict(init)
         for name in layout.names:
@@ -883,12 +918,7 @@ def _fit_impl(table, model, loss, fixed, layout, solver, init, starts, coarse, j
                 raise ValueError(f"init is missing {name!r} (free parameters: {layout.names})")
         candidates = [np.asarray(layout.pack(init))]
     else:
-        grid_table = _subsample(stage_table, 512, seed + 1)
-        grid_args = _data_args(grid_table, loss, fixed, log_floor, cauchy_c, jdtype)
-        rough = _stack_candidates(model, fixed, jdtype)
-        zs, objs = _call(_grid_starts_jit, dict(model=model, layout=layout, loss=loss),
-                         rough, grid_args)
-        order = np.argsort(np.nan_to_num(np.asarray(objs), nan=np.inf))
+        order = np.argsort(objs)
         candidates = [np.asarray(zs[i]) for i in order[: max(1, starts)]]
 
     args = _data_args(stage_table, loss, fixed, log_floor, cauchy_c, jdtype)
@@ -930,7 +960,8 @@ def _fit_impl(table, model, loss, fixed, layout, solver, init, starts, coarse, j
         args = _data_args(table, loss, fixed, log_floor, cauchy_c, jdtype)
         t0 = time.perf_counter()
         if solver == "lm":  # stops as soon as the Gauss-Newton step is negligible
-            best = _call(_solve, static, *tol, best[0], args)
+            # Nearly undamped: the coarse solution is already in the quadratic region.
+            best = _call(_solve, dict(static, damping=REFINE_DAMPING), *tol, best[0], args)
         else:
             refine = dict(static, solver="gauss-newton", max_steps=refine_steps)
             best = _call(_solve, refine, *tol, best[0], args)
@@ -948,6 +979,22 @@ def _fit_impl(table, model, loss, fixed, layout, solver, init, starts, coarse, j
     cov_z, converged, message = check["cov_z"], check["converged"], check["message"]
     tiny, step_in_sd, absolute = check["tiny"], check["step_in_sd"], check["absolute"]
     diagnostics["at_bound"] = check["at_bound"]
+    if converged and init is not None:
+        # A local minimum: from a user's start the solver converges to whatever minimum is
+        # nearest. A grid start that is already much better than the solution (on the
+        # grid's subsample) proves that a better minimum exists.
+        solution = float(_call(_objective, dict(model=model, layout=layout, loss=loss),
+                               jnp.asarray(z, jdtype), grid_args))
+        if objs.min() < LOCAL_MINIMUM_RATIO * solution:
+            converged = False
+            best_grid = layout.unpack(jnp.asarray(zs[int(np.argmin(objs))]), fixed)
+            where = ", ".join(f"{k}={float(np.asarray(best_grid[k]).ravel()[0]):.4g}"
+                              for k in ("alpha", "alpha_x") if k in best_grid)
+            message = (
+                f"a local minimum: the data-driven grid start ({where}) already has "
+                f"{solution / objs.min():.3g}x lower objective than the solution reached "
+                f"from init; fit without init (or with it as one of several starts)"
+            )
 
     # Delta method to the constrained parameters.
     dpdz = np.asarray(layout.jacobian_diag(jnp.asarray(z)))
