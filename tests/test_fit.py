@@ -332,3 +332,28 @@ def test_local_minimum_from_a_far_init_is_not_reported_converged():
     near = microfit.fit(table, model, starts=1,
                         init=dict(alpha=0.3, f0=[0.05] * 3, diffuse_albedo=[0.1] * 3))
     assert near.converged and abs(float(near.params["alpha"]) - 0.36) < 0.01
+
+
+@pytest.mark.parametrize("solver", lsq.SOLVERS)
+def test_every_solver_recovers_a_noise_free_table(solver):
+    """Each selectable solver reaches the truth of a noise-free table (float64) and its
+    result validates against the JSON Schema."""
+    import json
+    from pathlib import Path
+
+    import jax
+    import jsonschema
+
+    model = microfit.Model()
+    truth = model.params(alpha=0.2, f0=[0.9, 0.6, 0.3], dtype=jax.numpy.float64)
+    rng = np.random.default_rng(11)
+    wi, wo = _hemisphere(rng, 600), _hemisphere(rng, 600)
+    table = microfit.MeasurementTable.from_arrays(wi, wo, np.asarray(model.eval(truth, wi, wo)))
+    result = microfit.fit(table, model, solver=solver)
+    assert result.converged, result.diagnostics["message"]
+    assert result.diagnostics["solver"] == solver
+    assert abs(float(result.params["alpha"]) - 0.2) < 1e-6
+    assert np.max(np.abs(np.asarray(result.params["f0"]) - [0.9, 0.6, 0.3])) < 1e-6
+    schema = json.loads((Path(microfit.__file__).parent / "io" / "fit.schema.json").read_text())
+    doc = json.loads(json.dumps(microfit.io.fit_json.fit_to_dict(result)))
+    jsonschema.Draft202012Validator(schema).validate(doc)

@@ -54,6 +54,10 @@ SOLVERS = ("lm", "optimistix-lm", "gauss-newton", "dogleg", "bfgs")
 #: Default log floor, relative to each channel's largest value.
 LOG_FLOOR = 1e-6
 
+#: Roughness values of the grid initialisation (anisotropic candidates are also stretched
+#: and rotated, :func:`_grid_shapes`).
+GRID_ALPHAS = tuple(float(a) for a in np.geomspace(2e-3, 0.9, 14))
+
 #: Tables larger than this are fitted coarse to fine (a subsample first).
 COARSE_SIZE = 2000
 
@@ -215,7 +219,8 @@ def _columns(model, layout, loss, z, args):
 
 
 def _jacobian(model, layout, loss, z, args):
-    """Per-channel Jacobians ``dr_c/dz``, each ``(N, P)`` (zeros where :func:`_columns` has none)."""
+    """Per-channel Jacobians ``dr_c/dz``, each ``(N, P)``, zero where :func:`_columns` has
+    no column."""
     out = []
     for r, cols in _columns(model, layout, loss, z, args):
         dense = [jnp.zeros_like(r)] * layout.size
@@ -562,18 +567,29 @@ def _subsample(table, n, seed, idx=None):
     )
 
 
+def _grid_shapes(model):
+    """``(alpha index, shape)`` of every grid candidate, in the order of the grid.
+
+    The shape is ``(ratio, rotation)`` of an anisotropic candidate (``None`` isotropic).
+    """
+    shapes = [None]
+    if model.anisotropic:
+        shapes = [(1.0, 0.0)] + [(ratio, rot) for ratio in (2.5, 1 / 2.5)
+                                 for rot in (0.0, math.pi / 4, -math.pi / 4)]
+    return [(i, shape) for i in range(len(GRID_ALPHAS)) for shape in shapes]
+
+
 def _roughness_candidates(model, fixed):
     """A grid of starting roughness values (anisotropic: also stretched and rotated)."""
-    alphas = np.geomspace(2e-3, 0.9, 14)
     out = []
-    if model.anisotropic:
-        for a in alphas:
-            for ratio in (1.0, 2.5, 1 / 2.5):
-                for rot in ((0.0,) if ratio == 1.0 else (0.0, math.pi / 4, -math.pi / 4)):
-                    out.append({"alpha_x": a * math.sqrt(ratio), "alpha_y": a / math.sqrt(ratio),
-                                "rotation": rot})
-    else:
-        out = [{"alpha": a} for a in alphas]
+    for i, shape in _grid_shapes(model):
+        a = GRID_ALPHAS[i]
+        if shape is None:
+            out.append({"alpha": a})
+        else:
+            ratio, rot = shape
+            out.append({"alpha_x": a * math.sqrt(ratio), "alpha_y": a / math.sqrt(ratio),
+                        "rotation": rot})
     for cand in out:
         for name in list(cand):
             if name in fixed:
@@ -581,6 +597,29 @@ def _roughness_candidates(model, fixed):
             elif name != "rotation":
                 cand[name] = float(np.clip(cand[name], 1.2e-4, 0.99))
     return out
+
+
+def _grid_minima(model, objs):
+    """Indices of the local minima of the grid objective, best first.
+
+    Two candidates are neighbours when their roughness is one grid step apart (or equal) and
+    they have the same shape, or one of them is isotropic; a candidate is a local minimum
+    when no neighbour is better (ties broken by the order of the grid). Neighbouring
+    candidates lie in one basin of the objective, so only the distinct minima are worth a
+    start of their own.
+    """
+    cells = _grid_shapes(model)
+    minima = []
+    for i, (ai, si) in enumerate(cells):
+        better = any(
+            (objs[j], j) < (objs[i], i)
+            for j, (aj, sj) in enumerate(cells)
+            if j != i and abs(ai - aj) <= 1 and (si == sj or si in (None, (1.0, 0.0))
+                                                  or sj in (None, (1.0, 0.0)))
+        )
+        if not better:
+            minima.append(i)
+    return sorted(minima, key=lambda i: (objs[i], i))
 
 
 def _colour_init(model, rough, fixed, geo, y):
@@ -716,8 +755,9 @@ def fit(
         A starting point (constrained values, as :meth:`Model.params` takes alpha/f0/...);
         default: a data-driven grid initialisation.
     starts : int
-        How many of the best grid starts are refined on the coarse subsample. The best grid
-        start is solved to convergence; each further one gets ``PROBE_STEPS`` steps and is
+        How many distinct local minima of the grid objective (:func:`_grid_minima`; one start
+        per basin, so a unimodal problem gets one) are refined on the coarse subsample. The
+        best grid start is solved to convergence; each further one gets ``PROBE_STEPS`` steps and is
         abandoned (``diagnostics["starts"][i]["abandoned"]``) if it is still worse than the
         best so far.
     coarse : int or None
@@ -918,8 +958,10 @@ def _fit_impl(table, model, loss, fixed, layout, solver, init, starts, coarse, j
                 raise ValueError(f"init is missing {name!r} (free parameters: {layout.names})")
         candidates = [np.asarray(layout.pack(init))]
     else:
-        order = np.argsort(objs)
-        candidates = [np.asarray(zs[i]) for i in order[: max(1, starts)]]
+        # The best `starts` distinct minima of the grid (one per basin).
+        minima = _grid_minima(model, objs)
+        diagnostics["grid_minima"] = len(minima)
+        candidates = [np.asarray(zs[i]) for i in minima[: max(1, starts)]]
 
     args = _data_args(stage_table, loss, fixed, log_floor, cauchy_c, jdtype)
     static = dict(model=model, layout=layout, loss=loss, solver=solver, max_steps=max_steps,
