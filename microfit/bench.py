@@ -176,8 +176,9 @@ def _fit(table, model, c):
         return fit(table, model, **kw)
 
 
-def bench_config(c, seeds, log=lambda m: None):
-    """One row: warm (compile) on seed 0, then the timed fits on ``seeds``."""
+def bench_config(c, seeds, log=lambda m: None, repeats=3):
+    """One row: warm (compile) on seed 0, then the fits on ``seeds``, each timed as the
+    median of ``repeats`` runs (a single run of a 10 ms fit is too noisy to rank)."""
     model = _model(c["model"])
     table, truth = make_table(c["model"], c["n"], 0)
     t0 = time.perf_counter()
@@ -189,9 +190,12 @@ def bench_config(c, seeds, log=lambda m: None):
     walls, rels, ses, rms, conv, steps = [], [], [], [], 0, []
     for seed in seeds:
         table, truth = make_table(c["model"], c["n"], 1000 + seed)
-        t0 = time.perf_counter()
-        res = _fit(table, model, c)
-        walls.append(time.perf_counter() - t0)
+        times = []
+        for _ in range(max(1, repeats)):
+            t0 = time.perf_counter()
+            res = _fit(table, model, c)
+            times.append(time.perf_counter() - t0)
+        walls.append(statistics.median(times))
         rel, in_se = param_errors(res, model, truth)
         rels.append(rel)
         ses.append(in_se)
@@ -230,6 +234,23 @@ def bench_baseline(fn, model_name, n, seeds):
     return dict(DEFAULT, model=model_name, n=n, label=label, solver=label, seeds=len(seeds),
                 wall_s=statistics.median(walls), rel_err=statistics.median(rels),
                 baseline=True, error="")
+
+
+def problem_key(row):
+    """Rows with the same key fit the same tables (model and sample count): only they are
+    compared on the Pareto front."""
+    return (row.get("model"), row.get("n"))
+
+
+def pareto_by_problem(rows):
+    """Indices of the rows on the Pareto front of their problem (:func:`problem_key`)."""
+    keys = {}
+    for i, r in enumerate(rows):
+        keys.setdefault(problem_key(r), []).append(i)
+    front = set()
+    for idx in keys.values():
+        front |= {idx[k] for k in pareto_front([rows[i] for i in idx])}
+    return front
 
 
 def pareto_front(rows):
@@ -459,13 +480,15 @@ def run_bench(matrix=None, seeds=3, quick=False, skip=True, imports=True, baseli
         matrix = [c for c in matrix if c["model"] != "multiscatter"]
         notes.append("multiscatter not available: its rows skipped")
     seed_list = list(range(seeds))
-    rows = [bench_config(c, seed_list, log) for c in matrix]
+    repeats = 1 if quick else 3
+    rows = [bench_config(c, seed_list, log, repeats=repeats) for c in matrix]
     if baseline is not None:
         for n in sorted({c["n"] for c in matrix if c["model"] == "iso"}):
             rows.append(bench_baseline(baseline, "iso", n, seed_list))
     else:
         notes.append("no baseline (--baseline FILE.py:FUNCTION puts e.g. scipy on the plot)")
-    out = dict(rows=rows, notes=notes, quick=quick, seeds=seeds, jax=jax.__version__,
+    out = dict(rows=rows, notes=notes, quick=quick, seeds=seeds, repeats=repeats,
+               jax=jax.__version__,
                python=platform.python_version(), machine=platform.machine())
     if skip:
         t0 = time.perf_counter()
@@ -513,7 +536,8 @@ def format_markdown(out, command=None, plot_name="bench_pareto.png"):
     if command:
         lines += [f"Command: `{command}` (wall time {out['wall_s']:.0f} s; jax {out['jax']}, "
                   f"python {out['python']}, {out['machine']}).", ""]
-    lines += [f"Each row: compile once, then {out['seeds']} seeds; medians. Parameter error: max "
+    lines += [f"Each row: compile once, then {out['seeds']} seeds, each the median of "
+              f"{out.get('repeats', 1)} timed fits; medians over the seeds. Parameter error: max "
               "over the free entries of |p - t| / |t| (rotation: / pi); in SE: max |p - t| / "
               f"stderr. Tables: the model on uniform random pairs, log-normal noise sigma = "
               f"{NOISE_SIGMA}. Default: {config_label(DEFAULT)} = "
@@ -522,9 +546,16 @@ def format_markdown(out, command=None, plot_name="bench_pareto.png"):
     if out["notes"]:
         lines += ["Notes: " + "; ".join(out["notes"]), ""]
     rows = out["rows"]
+    default = [r for r in rows if r["label"] == "default" and not r.get("error")]
+    if default:
+        peers = [r["label"] for r in rows if problem_key(r) == problem_key(default[0])
+                 and r is not default[0] and not r.get("error")]
+        lines += [f"The default is {'on' if default[0].get('pareto') else '**not** on'} the "
+                  f"Pareto front of its problem (model {DEFAULT['model']}, N = {DEFAULT['n']}; "
+                  f"compared with: {', '.join(peers)}).", ""]
     lines.append(_table(
         ["configuration", "wall (ms)", "compile (s)", "rel. error", "max rel. error",
-         "error (SE)", "residual RMS", "steps", "converged", "Pareto"],
+         "error (SE)", "residual RMS", "steps", "converged", "Pareto (same model and N)"],
         [[r["label"], _g(r.get("wall_s", 0) * 1e3, ".1f") if not r.get("error") else "-",
           _g(r.get("compile_s"), ".1f"), _g(r.get("rel_err")), _g(r.get("rel_err_max")),
           _g(r.get("err_se"), ".2f"), _g(r.get("residual_rms"), ".4g"), _g(r.get("steps"), ".0f"),
@@ -581,7 +612,7 @@ def write_outputs(out, out_dir, command=None, force=False):
 
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    front = set(pareto_front(out["rows"]))
+    front = pareto_by_problem(out["rows"])
     for i, r in enumerate(out["rows"]):
         r["pareto"] = i in front
     paths = {k: out_dir / f"bench.{k}" for k in ("csv", "json", "md")}

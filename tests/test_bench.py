@@ -33,6 +33,17 @@ def test_pareto_front():
     assert sorted(bench.pareto_front(rows)) == [0, 1, 3]
 
 
+def test_pareto_front_is_per_problem():
+    """A fast fit of a small table must not knock a fit of a large table off its front."""
+    rows = [dict(model="iso", n=1000, wall_s=0.001, rel_err=1e-3),
+            dict(model="iso", n=1000, wall_s=0.002, rel_err=2e-3),
+            dict(model="iso", n=10**5, wall_s=0.05, rel_err=1e-4),
+            dict(model="iso", n=10**5, wall_s=0.04, rel_err=2e-4),
+            dict(model="iso", n=1000, wall_s=0.003, rel_err=1.5e-4)]
+    assert bench.pareto_by_problem(rows) == {0, 2, 3, 4}
+    assert sorted(bench.pareto_front(rows)) == [0, 2, 4]
+
+
 def test_import_table_reports_optional_packages():
     rows = bench.import_table(repeats=1, paths=["import microfit"])
     first = rows[0]

@@ -281,6 +281,14 @@ def _resolution(dtype):
     return max(1e-7, 16.0 * float(np.finfo(dtype).eps))
 
 
+def _equilibrated_inv(a):
+    """Inverse of a symmetric positive definite ``a`` via its unit-diagonal scaling
+    ``D^-1/2 a D^-1/2``: in float32 the plain inverse of ``J^T J`` (condition ~1e6 here) lost
+    the convergence check's step to rounding, the scaled one is a correlation matrix."""
+    d = jnp.sqrt(jnp.maximum(jnp.diagonal(a), jnp.finfo(a.dtype).tiny))
+    return jnp.linalg.inv(a / (d[:, None] * d[None, :])) / (d[:, None] * d[None, :])
+
+
 def _gauss_newton_check(z, jtj, g, rss, *, n_res, absolute, step_tol, bounded):
     """The statistical convergence check of :func:`_assess`, in JAX (one problem).
 
@@ -291,7 +299,7 @@ def _gauss_newton_check(z, jtj, g, rss, *, n_res, absolute, step_tol, bounded):
     bound = jnp.asarray(bounded) & (jnp.abs(jnp.cos(z)) < 1e-3)
     keep = ~bound
     a = jnp.where(keep[:, None] & keep[None, :], jtj, jnp.eye(p, dtype=jtj.dtype))
-    inv = jnp.linalg.inv(a)
+    inv = _equilibrated_inv(a)
     step = -inv @ jnp.where(keep, g, 0.0)
     var = jnp.diag(inv) / n_res if absolute else jnp.diag(inv) * rss / max(n_res - p, 1)
     sd = jnp.sqrt(jnp.maximum(var, 0.0))
@@ -331,7 +339,7 @@ def _lm_impl(rtol, atol, z0, args, *, model, layout, loss, max_steps, step_tol, 
         z, jtj, g, rss, mu, nu = (state[k] for k in ("z", "jtj", "g", "rss", "mu", "nu"))
         diag = jnp.diagonal(jtj)
         scale = jnp.maximum(diag, DAMPING_FLOOR * jnp.max(diag) + tiny)
-        h = -jnp.linalg.solve(jtj + mu * jnp.diag(scale), g)
+        h = -_equilibrated_inv(jtj + mu * jnp.diag(scale)) @ g
         z_new = z + h
         jtj_n, g_n, rss_n = terms(z_new, args)
         predicted = -(2.0 * (h @ g) + h @ (jtj @ h))
