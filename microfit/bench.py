@@ -6,8 +6,11 @@ One-factor-at-a-time around the default configuration (``lm``, float64, log loss
 isotropic GGX with RGB Schlick F0, ``starts=3``, ``coarse=2000``): each row changes one
 factor, solver (lm, optimistix-lm, gauss-newton, dogleg, bfgs), dtype (float32, float64), sample count
 (10^3 ... 10^6), loss (log, relative, cosine, robust), model (anisotropic, diffuse,
-multiscatter), initialisation (``starts=1`` against the default multi-start) and
-coarse-to-fine (``coarse=None`` against the default). Each configuration is fitted once to
+multiscatter), initialisation (``starts=1`` against the default multi-start),
+coarse-to-fine (``coarse=None`` against the default) and least squares against the posterior
+(``method="posterior"``: the fit, then ``POSTERIOR_STEPS`` emcee steps of 32 walkers; its
+parameters are the posterior medians, its errors in units of the posterior standard
+deviation, its wall time includes the fit; timed once per seed). Each configuration is fitted once to
 compile (its ``diagnostics["compile_time_s"]`` is the compile time), then on ``seeds``
 fresh synthetic tables (the model itself in float64 on uniform random direction pairs,
 log-normal noise of ``NOISE_SIGMA``); the row records the median wall time, the parameter
@@ -55,7 +58,7 @@ __all__ = ["run_bench", "default_matrix", "quick_matrix", "main", "add_arguments
 NOISE_SIGMA = 0.01
 RGB = [0.95, 0.64, 0.54]
 DEFAULT = dict(solver="lm", dtype="float64", n=10_000, loss="log", model="iso", starts=3,
-               coarse=2000)
+               coarse=2000, method="lsq")
 MODELS = {
     "iso": (dict(), dict(alpha=0.1225, f0=RGB)),
     "aniso": (dict(anisotropic=True),
@@ -86,6 +89,7 @@ def default_matrix(max_n=1_000_000):
     rows += [_cfg(loss=loss) for loss in ("relative", "cosine", "robust")]
     rows += [_cfg(model=m) for m in ("aniso", "diffuse", "multiscatter")]
     rows += [_cfg(starts=1), _cfg(coarse=None)]
+    rows += [_cfg(method="posterior"), _cfg(method="posterior", dtype="float32")]
     return _dedupe(rows)
 
 
@@ -108,8 +112,8 @@ def _dedupe(rows):
 
 def config_label(c):
     parts = []
-    for k in ("solver", "dtype", "n", "loss", "model", "starts", "coarse"):
-        if c.get(k) != DEFAULT[k]:
+    for k in ("solver", "dtype", "n", "loss", "model", "starts", "coarse", "method"):
+        if c.get(k, DEFAULT[k]) != DEFAULT[k]:
             parts.append(f"{k}={c.get(k)}")
     return ", ".join(parts) or "default"
 
@@ -166,6 +170,32 @@ def param_errors(result, model, truth):
 
 
 # ---------------------------------------------------------------------- the matrix
+#: emcee steps (32 walkers) of a ``method="posterior"`` row; its parameters are the
+#: posterior medians, its standard errors the posterior standard deviations.
+POSTERIOR_STEPS = 1000
+
+
+class _PosteriorRow:
+    """A posterior seen through the attributes the bench reads from a FitResult."""
+
+    def __init__(self, lsq_result, post):
+        self.covariance_names = lsq_result.covariance_names
+        self.params = dict(lsq_result.params)
+        sd = []
+        for label in self.covariance_names:
+            name, _, idx = label.partition("[")
+            k = int(idx[:-1]) if idx else 0
+            stats = post.summary[name]
+            self.params[name] = np.atleast_1d(np.asarray(stats["median"], float))
+            sd.append(float(np.atleast_1d(np.asarray(stats["std"], float))[k]))
+        for name in self.params:
+            if np.size(self.params[name]) == 1 and np.ndim(lsq_result.params[name]) == 0:
+                self.params[name] = float(np.atleast_1d(self.params[name])[0])
+        self.covariance = np.diag(np.square(sd))
+        self.diagnostics = dict(lsq_result.diagnostics, converged=bool(post.converged),
+                                steps=POSTERIOR_STEPS)
+
+
 def _fit(table, model, c):
     from .fit import fit
 
@@ -173,7 +203,15 @@ def _fit(table, model, c):
               coarse=c["coarse"])
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        return fit(table, model, **kw)
+        res = fit(table, model, **kw)
+        if c.get("method", "lsq") == "posterior":
+            from .fit import sample_posterior
+
+            post = sample_posterior(table, model, fit_result=res, walkers=32,
+                                    steps=POSTERIOR_STEPS, seed=0, progress=False,
+                                    dtype=c["dtype"])
+            return _PosteriorRow(res, post)
+        return res
 
 
 def bench_config(c, seeds, log=lambda m: None, repeats=3):
@@ -481,7 +519,9 @@ def run_bench(matrix=None, seeds=3, quick=False, skip=True, imports=True, baseli
         notes.append("multiscatter not available: its rows skipped")
     seed_list = list(range(seeds))
     repeats = 1 if quick else 3
-    rows = [bench_config(c, seed_list, log, repeats=repeats) for c in matrix]
+    rows = [bench_config(c, seed_list, log,
+                         repeats=1 if c.get("method") == "posterior" else repeats)
+            for c in matrix]
     if baseline is not None:
         for n in sorted({c["n"] for c in matrix if c["model"] == "iso"}):
             rows.append(bench_baseline(baseline, "iso", n, seed_list))
@@ -505,7 +545,8 @@ def run_bench(matrix=None, seeds=3, quick=False, skip=True, imports=True, baseli
     return out
 
 
-CSV_FIELDS = ("label", "solver", "dtype", "n", "loss", "model", "starts", "coarse", "seeds",
+CSV_FIELDS = ("label", "solver", "dtype", "n", "loss", "model", "starts", "coarse", "method",
+              "seeds",
               "compile_s", "cold_s", "wall_s", "wall_min_s", "rel_err", "rel_err_max",
               "err_se", "err_se_max", "residual_rms", "steps", "converged", "pareto", "error")
 
@@ -598,7 +639,7 @@ def _groups(rows):
     """Plot panels: solvers/initialisation at the default N, and the sample-count sweep."""
     by_n = [i for i, r in enumerate(rows) if not r.get("error")
             and all(r.get(k) == DEFAULT[k] for k in ("loss", "model"))]
-    at_default = [i for i in by_n if rows[i]["n"] == DEFAULT["n"] or rows[i].get("baseline")]
+    at_default = [i for i in by_n if rows[i]["n"] == DEFAULT["n"]]
     groups = [("all rows", list(range(len(rows))))]
     if len(set(rows[i]["n"] for i in by_n)) > 1:
         groups.append(("log loss, iso model: sample counts", by_n))

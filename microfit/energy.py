@@ -289,8 +289,8 @@ def albedo(mu, alpha, *, ndf="ggx"):
 
     Separable Catmull-Rom interpolation in ``(sqrt(mu), r = sqrt(alpha))``: exact at the
     grid points, C1, differentiable in ``mu`` and ``alpha`` (the gradients are finite down
-    to ``mu = COS_MIN`` and ``alpha = ALPHA_MIN``, below which the inputs are clamped).
-    Broadcasts.
+    to ``mu = COS_MIN`` and ``alpha = ALPHA_MIN``, below which the inputs are clamped), and
+    clamped to ``[0, 1]`` against the interpolation's overshoot. Broadcasts.
     """
     _ndf._check(ndf)
     table, _, n_mu, n_r = _padded(ndf)
@@ -306,19 +306,22 @@ def albedo(mu, alpha, *, ndf="ggx"):
     cols = i_mu[..., None, None] + taps[None, :]
     values = flat[rows * (n_mu + 2) + cols]  # (..., 4, 4)
     w_r, w_mu = _cr_weights(f_r), _cr_weights(f_mu)
-    return jnp.einsum("...ab,...a,...b->...", values, w_r, w_mu)
+    # Catmull-Rom overshoots the table by up to 3.4e-4 where E -> 1 (alpha -> 0, grazing
+    # mu; measured by `microfit stress`): an albedo is clamped to [0, 1].
+    return jnp.clip(jnp.einsum("...ab,...a,...b->...", values, w_r, w_mu), 0.0, 1.0)
 
 
 @functools.partial(jax.jit, static_argnames=("ndf",))
 def albedo_avg(alpha, *, ndf="ggx"):
-    """Interpolated ``E_avg(alpha)`` (Catmull-Rom in ``r = sqrt(alpha)``). Differentiable."""
+    """Interpolated ``E_avg(alpha)`` (Catmull-Rom in ``r = sqrt(alpha)``, clamped to
+    ``[0, 1]``). Differentiable."""
     _ndf._check(ndf)
     _, table, _, n_r = _padded(ndf)
     alpha = jnp.asarray(alpha)
     dtype = jnp.result_type(alpha, jnp.zeros(()).dtype)
     i_r, f_r = _locate(_r_of_alpha(alpha.astype(dtype)), n_r)
     values = jnp.asarray(table, dtype)[i_r[..., None] + jnp.arange(4)]
-    return jnp.sum(values * _cr_weights(f_r), axis=-1)
+    return jnp.clip(jnp.sum(values * _cr_weights(f_r), axis=-1), 0.0, 1.0)
 
 
 # ---------------------------------------------------------------------- compensation

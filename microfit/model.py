@@ -29,7 +29,7 @@ from ._numerics import clamp_alpha, clamp_cos
 from .frames import components
 from .params import SPECS
 
-__all__ = ["Model"]
+__all__ = ["Model", "geometry"]
 
 _INV_PI = 1.0 / math.pi
 

@@ -57,4 +57,5 @@ def test_matrices():
     assert {c["dtype"] for c in full} == {"float32", "float64"}
     assert {c["n"] for c in full} >= {1_000, 10_000, 100_000, 1_000_000}
     assert any(c["coarse"] is None for c in full) and any(c["starts"] == 1 for c in full)
+    assert {c["method"] for c in full} == {"lsq", "posterior"}
     assert len(bench.quick_matrix()) <= 5

@@ -336,3 +336,16 @@ def test_exr_round_trip(tmp_path):
     (tmp_path / "other.exr").write_bytes(b"not an exr")
     with pytest.raises(Exception):
         exr.load_lut_exr(tmp_path / "other.exr")
+
+
+@pytest.mark.parametrize("ndf", ["ggx", "beckmann"])
+def test_albedo_never_leaves_unit_interval(ndf):
+    """The interpolation overshot 1 by up to 3.4e-4 where E -> 1 (found by the full
+    ``microfit stress`` grid at mu = 0.01 and alpha -> 0); an albedo is clamped to [0, 1]."""
+    mu = jnp.asarray(np.geomspace(1e-7, 1.0, 64))[:, None]
+    alpha = jnp.asarray(np.concatenate([[0.0], np.geomspace(1e-6, 1.0, 63)]))[None, :]
+    e = np.asarray(energy.albedo(mu, alpha, ndf=ndf))
+    e_avg = np.asarray(energy.albedo_avg(alpha[0], ndf=ndf))
+    assert np.all((e >= 0) & (e <= 1)) and np.all((e_avg >= 0) & (e_avg <= 1))
+    assert np.asarray(energy.albedo(0.01, 1e-4, ndf=ndf)) <= 1.0
+    assert np.asarray(energy.albedo(0.01, 0.0, ndf=ndf)) <= 1.0

@@ -86,3 +86,10 @@ def test_main_writes_the_report(tmp_path):
     assert out.exists() and "microfit stress" in out.read_text()
     assert rc in (0, 1)
     assert stress.main(["--quick", "--sections", "lut", "-o", str(out), "-q"]) == 2  # no --force
+
+
+def test_no_other_failures(report):
+    """Values below the horizon, negative values, non-unit samples, albedos outside [0, 1]
+    (the Catmull-Rom overshoot the full grid found, now clamped) and fits that raised."""
+    assert report["other_failures"] == 0, {k: v for k, v in report["failed"].items()
+                                           if v} if "failed" in report else report
