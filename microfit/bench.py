@@ -254,7 +254,6 @@ def bench_config(c, seeds, log=lambda m: None, repeats=3):
 
 def bench_baseline(fn, model_name, n, seeds):
     """A baseline row from ``fn(table, truth)`` (see the module docstring)."""
-    model = _model(model_name)
     table, truth = make_table(model_name, n, 0)
     fn(table, truth)
     walls, rels, label = [], [], "baseline"
@@ -281,25 +280,39 @@ def problem_key(row):
 
 
 def pareto_by_problem(rows):
-    """Indices of the rows on the Pareto front of their problem (:func:`problem_key`)."""
+    """Indices of the rows on the Pareto front of their problem (:func:`problem_key`), with
+    differences below :data:`TIE` counted as ties."""
     keys = {}
     for i, r in enumerate(rows):
         keys.setdefault(problem_key(r), []).append(i)
     front = set()
     for idx in keys.values():
-        front |= {idx[k] for k in pareto_front([rows[i] for i in idx])}
+        front |= {idx[k] for k in pareto_front([rows[i] for i in idx], tie=TIE)}
     return front
 
 
-def pareto_front(rows):
-    """Indices of the rows not dominated in (wall time, relative error)."""
+#: Relative differences of wall time and of error below this are ties on the Pareto front:
+#: rows doing identical work (the default and ``starts=1`` when the grid has one basin)
+#: differed by 7-20 % between runs of the median-of-3 timing on the idle machine, and errors
+#: of solvers stopping at the same optimum differ in the fourth digit.
+TIE = 0.2
+
+
+def pareto_front(rows, tie=0.0):
+    """Indices of the rows not dominated in (wall time, relative error).
+
+    Row ``b`` dominates row ``a`` when it is no worse in both and better by more than the
+    relative ``tie`` in at least one (``tie=0``: the strict definition).
+    """
     ok = [i for i, r in enumerate(rows) if not r.get("error")]
     front = []
     for i in ok:
         a = rows[i]
         dominated = any(
-            rows[j]["wall_s"] <= a["wall_s"] and rows[j]["rel_err"] <= a["rel_err"]
-            and (rows[j]["wall_s"] < a["wall_s"] or rows[j]["rel_err"] < a["rel_err"])
+            rows[j]["wall_s"] <= a["wall_s"] * (1 + tie)
+            and rows[j]["rel_err"] <= a["rel_err"] * (1 + tie)
+            and (rows[j]["wall_s"] < a["wall_s"] * (1 - tie)
+                 or rows[j]["rel_err"] < a["rel_err"] * (1 - tie))
             for j in ok if j != i)
         if not dominated:
             front.append(i)
@@ -519,9 +532,14 @@ def run_bench(matrix=None, seeds=3, quick=False, skip=True, imports=True, baseli
         notes.append("multiscatter not available: its rows skipped")
     seed_list = list(range(seeds))
     repeats = 1 if quick else 3
+    # Warm the process (allocator, thread pool, lazily compiled helpers) so that the first
+    # row is not timed cold: untimed, on the first configuration.
+    warm = bench_config(matrix[0], seed_list[:1], repeats=1)
     rows = [bench_config(c, seed_list, log,
                          repeats=1 if c.get("method") == "posterior" else repeats)
             for c in matrix]
+    if rows and not warm.get("error"):
+        rows[0]["compile_s"] = warm["compile_s"]  # compiled by the warm-up
     if baseline is not None:
         for n in sorted({c["n"] for c in matrix if c["model"] == "iso"}):
             rows.append(bench_baseline(baseline, "iso", n, seed_list))
@@ -596,7 +614,8 @@ def format_markdown(out, command=None, plot_name="bench_pareto.png"):
                   f"compared with: {', '.join(peers)}).", ""]
     lines.append(_table(
         ["configuration", "wall (ms)", "compile (s)", "rel. error", "max rel. error",
-         "error (SE)", "residual RMS", "steps", "converged", "Pareto (same model and N)"],
+         "error (SE)", "residual RMS", "steps", "converged",
+         f"Pareto (same model and N; ties within {TIE:.0%})"],
         [[r["label"], _g(r.get("wall_s", 0) * 1e3, ".1f") if not r.get("error") else "-",
           _g(r.get("compile_s"), ".1f"), _g(r.get("rel_err")), _g(r.get("rel_err_max")),
           _g(r.get("err_se"), ".2f"), _g(r.get("residual_rms"), ".4g"), _g(r.get("steps"), ".0f"),

@@ -781,7 +781,9 @@ def fit(
         Cauchy scale ``c`` of the robust loss; default ``2.385`` times the MAD-based
         standard deviation of the log residuals of a preliminary log fit.
     refine_steps : int
-        Gauss-Newton steps on the whole table after the coarse stage (more only if needed).
+        For solvers other than ``"lm"``: Gauss-Newton steps on the whole table after the
+        coarse stage (more only if needed). ``"lm"`` refines with itself, nearly undamped,
+        and stops as soon as the convergence check holds.
     step_tol : float
         Convergence check: the remaining Gauss-Newton step must be below ``step_tol``
         standard errors for every free parameter.
