@@ -4,13 +4,14 @@ The fit matrix
 --------------
 One-factor-at-a-time around the default configuration (``lm``, float64, log loss,
 isotropic GGX with RGB Schlick F0, ``starts=3``, ``coarse=2000``): each row changes one
-factor, solver (lm, optimistix-lm, gauss-newton, dogleg, bfgs), dtype (float32, float64), sample count
-(10^3 ... 10^6), loss (log, relative, cosine, robust), model (anisotropic, diffuse,
-multiscatter), initialisation (``starts=1`` against the default multi-start),
-coarse-to-fine (``coarse=None`` against the default) and least squares against the posterior
-(``method="posterior"``: the fit, then ``POSTERIOR_STEPS`` emcee steps of 32 walkers; its
-parameters are the posterior medians, its errors in units of the posterior standard
-deviation, its wall time includes the fit; timed once per seed). Each configuration is fitted once to
+factor, solver (lm, optimistix-lm, gauss-newton, dogleg, bfgs), dtype (float32, float64),
+sample count (10^3 ... 10^6), loss (log, relative, cosine, robust), model (anisotropic,
+diffuse, multiscatter), initialisation (``starts=1`` against the default multi-start),
+coarse-to-fine (``coarse=None`` against the default) and least squares against the
+posterior (``method="posterior"``: the fit, then ``POSTERIOR_STEPS`` emcee steps of 32
+walkers; its parameters are the posterior medians, its errors in units of the posterior
+standard deviation, its wall time includes the fit; timed once per seed). Each
+configuration is fitted once to
 compile (its ``diagnostics["compile_time_s"]`` is the compile time), then on ``seeds``
 fresh synthetic tables (the model itself in float64 on uniform random direction pairs,
 log-normal noise of ``NOISE_SIGMA``); the row records the median wall time, the parameter

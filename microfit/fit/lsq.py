@@ -549,8 +549,11 @@ def _prepare(wi, wo, y, eps, *, loss):
 
 
 _prepare_jit = jax.jit(_prepare, static_argnames="loss")
+
+
 @partial(jax.jit, static_argnames="loss")
 def _prepare_batch_jit(wi, wo, y, eps, *, loss):
+    """:func:`_prepare` of a stack of tables."""
     return jax.vmap(partial(_prepare, loss=loss))(wi, wo, y, eps)
 
 
@@ -765,9 +768,9 @@ def fit(
     starts : int
         How many distinct local minima of the grid objective (:func:`_grid_minima`; one start
         per basin, so a unimodal problem gets one) are refined on the coarse subsample. The
-        best grid start is solved to convergence; each further one gets ``PROBE_STEPS`` steps and is
-        abandoned (``diagnostics["starts"][i]["abandoned"]``) if it is still worse than the
-        best so far.
+        best grid start is solved to convergence; each further one gets ``PROBE_STEPS``
+        steps and is abandoned (``diagnostics["starts"][i]["abandoned"]``) if it is still
+        worse than the best so far.
     coarse : int or None
         Subsample size of the coarse stage (tables larger than this are fitted coarse to
         fine); ``None`` fits the whole table from the start.
