@@ -30,7 +30,6 @@ from __future__ import annotations
 
 import argparse
 import datetime
-import math
 import os
 import pathlib
 import platform
@@ -53,6 +52,7 @@ sys.path.insert(0, str(HERE.parent))
 import microfit  # noqa: E402
 from microfit.fit import lsq  # noqa: E402
 from microfit.model import geometry  # noqa: E402
+from microfit.stress import uniform_hemisphere  # noqa: E402
 from numpy_model import NumpyBRDF  # noqa: E402
 
 RESULTS = HERE / "results"
@@ -143,15 +143,6 @@ def write_result(name, title, command, sections):
     return path
 
 
-def hemisphere(rng, n, min_elevation_deg=2.0):
-    """``n`` unit directions uniform in solid angle above ``min_elevation_deg``."""
-    zmin = math.sin(math.radians(min_elevation_deg))
-    z = zmin + (1.0 - zmin) * rng.random(n)
-    phi = 2.0 * math.pi * rng.random(n)
-    r = np.sqrt(1.0 - z * z)
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
-
-
 # ---------------------------------------------------------------------- the cases
 CASES = {
     "iso GGX": (dict(ndf="ggx"), dict(alpha=0.12, f0=[0.95, 0.64, 0.54])),
@@ -183,7 +174,7 @@ def bench_case(label, dtype, n, repeats, quick, rng):
     jdt = jnp.float32 if dtype == "float32" else jnp.float64
     params = model.params(**kw_params, dtype=jdt)
     np_params = {k: np.asarray(v, np.float64) for k, v in params.items()}
-    wi64, wo64 = hemisphere(rng, n), hemisphere(rng, n)
+    wi64, wo64 = uniform_hemisphere(n, rng), uniform_hemisphere(n, rng)
     wi, wo = wi64.astype(np_dtype), wo64.astype(np_dtype)
     wi_d, wo_d = jax.device_put(jnp.asarray(wi)), jax.device_put(jnp.asarray(wo))
     comps_i = tuple(jnp.asarray(np.ascontiguousarray(wi[:, k])) for k in range(3))

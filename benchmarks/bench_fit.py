@@ -46,7 +46,7 @@ import warnings
 import numpy as np
 
 # bench_eval sets jax_enable_x64 and sys.path on import.
-from bench_eval import hemisphere, markdown_table, write_result
+from bench_eval import markdown_table, write_result  # noqa: E402
 
 import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
@@ -54,6 +54,7 @@ from scipy.optimize import least_squares  # noqa: E402
 
 import microfit  # noqa: E402
 from microfit.fit import batch as mf_batch  # noqa: E402
+from microfit.stress import uniform_hemisphere  # noqa: E402
 from microfit.fit import lsq  # noqa: E402
 from microfit.fit import result as mf_result  # noqa: E402
 from numpy_model import LogResidualProblem, NumpyBRDF  # noqa: E402
@@ -71,7 +72,7 @@ BRDF = NumpyBRDF("ggx")
 def make_table(n, seed, truth=TRUTH):
     """``(MeasurementTable, wi, wo, y)`` with 1 % log-normal noise around ``truth``."""
     rng = np.random.default_rng(seed)
-    wi, wo = hemisphere(rng, n), hemisphere(rng, n)
+    wi, wo = uniform_hemisphere(n, rng), uniform_hemisphere(n, rng)
     f = BRDF.eval(truth, wi, wo)
     y = f * np.exp(NOISE * rng.standard_normal(f.shape))
     return microfit.MeasurementTable.from_arrays(wi, wo, y), wi, wo, y
@@ -426,6 +427,16 @@ def _call_key(args, kwargs):
     return f"`_call`: {name}{extra}{lanes}" + (f", data {tuple(n)}" if n is not None else "")
 
 
+def _median_profile(run, wraps, repeats):
+    """``(total, profile)`` of the median of ``repeats`` profiled runs of ``run``."""
+    runs = []
+    for _ in range(repeats):
+        prof, total, _ = _profile_with(run, wraps)
+        runs.append((total, prof))
+    runs.sort(key=lambda r: r[0])
+    return runs[len(runs) // 2]
+
+
 def _profile_with(fn, wrap_list):
     prof = Profiler()
     for owner, attr, label, key in wrap_list:
@@ -497,12 +508,7 @@ def profile_fit(n, repeats):
         (mf_result.FitResult, "build", "`FitResult.build`", None),
         (lsq.Layout, "jacobian_diag", "`Layout.jacobian_diag` (op-by-op JAX)", None),
     ]
-    runs = []
-    for _ in range(repeats):
-        prof, total, _ = _profile_with(fit, wraps)
-        runs.append((total, prof))
-    runs.sort(key=lambda r: r[0])
-    total, prof = runs[len(runs) // 2]
+    total, prof = _median_profile(fit, wraps, repeats)
     # Plain warm wall time without the wrappers (they block, which costs a little).
     plain = statistics.median([_timeit(fit) for _ in range(repeats)])
     return dict(total=total, plain=plain, agg=prof.summary(), cold_compile=cold["compile_s"],
@@ -594,12 +600,7 @@ def profile_batch(tables, repeats):
         (mf_result.FitResult, "build", "`FitResult.build` per lane", None),
         (lsq.Layout, "jacobian_diag", "`Layout.jacobian_diag` per lane (op-by-op JAX)", None),
     ]
-    runs = []
-    for _ in range(repeats):
-        prof, total, _ = _profile_with(run, wraps)
-        runs.append((total, prof))
-    runs.sort(key=lambda r: r[0])
-    total, prof = runs[len(runs) // 2]
+    total, prof = _median_profile(run, wraps, repeats)
     return dict(total=total, agg=prof.summary())
 
 

@@ -222,7 +222,7 @@ def main(argv=None):
     except OSError as exc:
         where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
         sys.stderr.write(f"data-synth: error:{where} {exc.strerror or exc}\n")
-    except (ValueError, TypeError, NotImplementedError) as exc:
+    except (ValueError, TypeError) as exc:
         msg = " ".join(str(exc).split())
         sys.stderr.write(f"data-synth: error: {msg}\n")
     return 2

@@ -310,10 +310,9 @@ def test_fit_batch_matches_single_fits_and_does_not_recompile():
 
 def _hemisphere(rng, n):
     """Uniform directions over the hemisphere above 3 degrees of elevation."""
-    z = rng.uniform(math.sin(math.radians(3.0)), 1.0, n)
-    phi = rng.uniform(0.0, 2.0 * math.pi, n)
-    s = np.sqrt(1.0 - z * z)
-    return np.stack([s * np.cos(phi), s * np.sin(phi), z], axis=-1)
+    from microfit.stress import uniform_hemisphere
+
+    return uniform_hemisphere(n, rng, min_elevation_deg=3.0)
 
 
 def test_local_minimum_from_a_far_init_is_not_reported_converged():
