@@ -294,7 +294,8 @@ def pareto_by_problem(rows):
 
 #: Relative differences of wall time and of error below this are ties on the Pareto front:
 #: rows doing identical work (the default and ``starts=1`` when the grid has one basin)
-#: differed by 7-20 % between runs of the median-of-3 timing on the idle machine, and errors
+#: differed by 7 % to 42 % between three runs of the median-of-3 timing on the idle machine
+#: (this 20 % is a chosen tolerance, not a measured bound), and errors
 #: of solvers stopping at the same optimum differ in the fourth digit.
 TIE = 0.2
 
