@@ -13,7 +13,7 @@ float64, at N direction pairs (default 10^6), this times
 - ``value + Jacobian``: with respect to every free parameter of the model (P = 4 isotropic:
   alpha and F0 RGB; P = 6 anisotropic: alpha_x, alpha_y, rotation and F0 RGB), via
   ``jax.jacfwd`` over the parameter vector, and via the fit's own structured Jacobian
-  (``microfit.fit.lsq._residual_fn`` + ``_jacobian``: log residual and its Jacobian in the
+  (``microfit.fitting.lsq._residual_fn`` + ``_jacobian``: log residual and its Jacobian in the
   unconstrained variables, per channel) and its normal terms (``_normal_terms``), both on the
   data of ``lsq._data_args`` (geometry and data terms precomputed once, not timed); numpy:
   the hand-derived analytic Jacobian and the forward finite differences scipy would use
@@ -50,7 +50,7 @@ sys.path.insert(0, str(HERE))
 sys.path.insert(0, str(HERE.parent))
 
 import microfit  # noqa: E402
-from microfit.fit import lsq  # noqa: E402
+from microfit.fitting import lsq  # noqa: E402
 from microfit.model import geometry  # noqa: E402
 from microfit.stress import uniform_hemisphere  # noqa: E402
 from numpy_model import NumpyBRDF  # noqa: E402

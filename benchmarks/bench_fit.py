@@ -22,7 +22,7 @@ optimistix's; then gauss-newton, dogleg, bfgs):
 Parameter error = max over the free parameters of ``|p - truth| / truth``; the statistical
 floor = max of microfit's reported ``stderr / truth`` (the error one should expect).
 
-Then 1,000 batched fits of 10^3 samples (random truths) with ``microfit.fit.fit_batch``
+Then 1,000 batched fits of 10^3 samples (random truths) with ``microfit.fitting.fit_batch``
 against a loop of scipy ``lm`` fits over the same tables from the same grid starts, and a
 profile of where one microfit fit at N = 10^5 (and ``fit_batch``) spends its time.
 
@@ -53,10 +53,10 @@ import jax.numpy as jnp  # noqa: E402
 from scipy.optimize import least_squares  # noqa: E402
 
 import microfit  # noqa: E402
-from microfit.fit import batch as mf_batch  # noqa: E402
+from microfit.fitting import batch as mf_batch  # noqa: E402
 from microfit.stress import uniform_hemisphere  # noqa: E402
-from microfit.fit import lsq  # noqa: E402
-from microfit.fit import result as mf_result  # noqa: E402
+from microfit.fitting import _compile, lsq  # noqa: E402
+from microfit.fitting import result as mf_result  # noqa: E402
 from numpy_model import LogResidualProblem, NumpyBRDF  # noqa: E402
 
 TRUTH = dict(alpha=0.1225, f0=np.array([0.95, 0.64, 0.54]))
@@ -373,7 +373,7 @@ class Profiler:
         prof = self
 
         def timed(*args, **kwargs):
-            c0 = lsq.COMPILE_STATS["seconds"]
+            c0 = _compile.COMPILE_STATS["seconds"]
             t0 = time.perf_counter()
             out = original(*args, **kwargs)
             leaves = jax.tree_util.tree_leaves(out)
@@ -382,7 +382,7 @@ class Profiler:
             jax.block_until_ready(out)
             dt = time.perf_counter() - t0
             name = key(args, kwargs) if key else label
-            prof.records.append((name, dt, lsq.COMPILE_STATS["seconds"] - c0))
+            prof.records.append((name, dt, _compile.COMPILE_STATS["seconds"] - c0))
             return out
 
         self._saved.append((owner, attr, original))
@@ -575,7 +575,7 @@ def step_costs(table, n_coarse=lsq.COARSE_SIZE, repeats=5, coarse=True):
                 static = dict(model=MODEL, layout=layout, loss="log", solver=solver,
                               max_steps=steps, step_tol=0.0, absolute=False)
                 call = lambda: jax.block_until_ready(  # noqa: E731
-                    lsq._call(lsq._solve, static, *tol, z, args))
+                    _compile.call(lsq._solve, static, *tol, z, args))
                 k = max(int(call()[2]), 1)
                 w, c = _timed_both(call, repeats)
                 extra = "initial" if solver == "lm" else "final"
@@ -627,7 +627,7 @@ def batch_step_costs(tables, repeats):
                       step_tol=0.0, bounded=tuple(n != "rotation" for n in layout.entry_names))
         idx = jnp.arange(lanes)
         pool = lambda: jax.block_until_ready(  # noqa: E731
-            lsq._call(mf_batch._pool_step, static, *tol, z, idx, args))
+            _compile.call(mf_batch._pool_step, static, *tol, z, idx, args))
         k_pool = int(np.max(np.asarray(pool()[0][2])))
         w, c = _timed_both(pool, repeats)
         rows.append((f"`_pool_step`: one chunk, {lanes} lanes x {k_pool} lm steps (vmapped)",
@@ -635,7 +635,7 @@ def batch_step_costs(tables, repeats):
         one = dict(model=MODEL, layout=layout, loss="log", solver="lm", max_steps=8,
                    step_tol=0.0, absolute=False)
         solve = lambda: jax.block_until_ready(  # noqa: E731
-            lsq._call(lsq._solve, one, *tol, z[0], one_args))
+            _compile.call(lsq._solve, one, *tol, z[0], one_args))
         k_one = int(solve()[2])
         w, c = _timed_both(solve, repeats * 3)
         rows.append((f"`lsq._solve`: one table x {k_one} lm steps, unbatched, times {lanes}",

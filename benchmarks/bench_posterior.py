@@ -2,7 +2,7 @@
 
 ``speed``
     emcee, 32 walkers x 5,000 steps on a 10^4-sample brushed-aluminium table: the jitted,
-    vmapped JAX log-probability of :mod:`microfit.fit.posterior` (``vectorize=True``: one call
+    vmapped JAX log-probability of :mod:`microfit.fitting.posterior` (``vectorize=True``: one call
     per half ensemble), in float64 and float32, against a numpy log-probability called per
     walker (``vectorize=False``), built on the benchmarks' plain-numpy BRDF
     (``benchmarks/numpy_model.py``, proven equal to microfit's by tests/test_numpy_model.py).
@@ -60,8 +60,8 @@ import numpy as np  # noqa: E402
 import microfit  # noqa: E402
 from data_synth.generate import synthesize  # noqa: E402
 from microfit import MeasurementTable, Model  # noqa: E402
-from microfit.fit import posterior as P  # noqa: E402
-from microfit.fit.lsq import ConvergenceWarning  # noqa: E402
+from microfit.fitting import posterior as P  # noqa: E402
+from microfit.fitting.lsq import ConvergenceWarning  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 RESULTS = HERE / "results" / "posterior.md"
@@ -73,7 +73,7 @@ _spec.loader.exec_module(numpy_model)
 
 # ---------------------------------------------------------------------- numpy baseline
 class NumpyLogProb:
-    """The posterior of :mod:`microfit.fit.posterior` in numpy, for one walker per call.
+    """The posterior of :mod:`microfit.fitting.posterior` in numpy, for one walker per call.
 
     The same BRDF (``numpy_model.NumpyBRDF``, geometry precomputed once), the same data
     (the residual scale, log floor and data of the JAX problem, as numpy arrays), the same

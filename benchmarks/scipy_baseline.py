@@ -22,7 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from numpy_model import LogResidualProblem, NumpyBRDF  # noqa: E402
 
 from microfit import Model  # noqa: E402
-from microfit.fit import lsq  # noqa: E402
+from microfit.fitting import lsq  # noqa: E402
 
 _MODEL = Model()
 _LAYOUT = lsq.Layout(("alpha", "f0"), (1, 3))

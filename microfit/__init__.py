@@ -12,12 +12,13 @@ from . import roughness as roughness
 from . import sampling as sampling
 from .data import MeasurementError as MeasurementError
 from .data import MeasurementTable as MeasurementTable
-from .fit import ConvergenceWarning as ConvergenceWarning
-from .fit import FitResult as FitResult
-from .fit import fit as fit
+from .fitting import ConvergenceWarning as ConvergenceWarning
+from .fitting import FitResult as FitResult
+from .fitting import fit as fit
+from .fitting import fit_batch as fit_batch
 from .io.fit_json import load_fit as load_fit
-from .fit.posterior import Posterior as Posterior
-from .fit.posterior import sample_posterior as sample_posterior
+from .fitting.posterior import Posterior as Posterior
+from .fitting.posterior import sample_posterior as sample_posterior
 from .model import Model as Model
 
 __version__ = "0.1.0"
@@ -32,6 +33,7 @@ __all__ = [
     "sample_posterior",
     "energy",
     "fit",
+    "fit_batch",
     "fresnel",
     "frames",
     "load_fit",

@@ -22,7 +22,7 @@ The skip table
 --------------
 Eval cost (``Model.eval``, jitted, median of interleaved repeats) and fit cost of: iso vs
 aniso, diffuse off/on, multiscatter off/on, free vs fixed F0, monochrome vs RGB; compile
-counts of repeated fits (:data:`microfit.fit.lsq.COMPILE_STATS`); ``import microfit`` and
+counts of repeated fits (:data:`microfit.fitting._compile.COMPILE_STATS`); ``import microfit`` and
 CLI start-up time, and which optional packages (emcee, OpenEXR, matplotlib, colour) each
 path imports (a fresh subprocess per path, ``sys.modules``).
 
@@ -198,7 +198,7 @@ class _PosteriorRow:
 
 
 def _fit(table, model, c):
-    from .fit import fit
+    from .fitting import fit
 
     kw = dict(loss=c["loss"], solver=c["solver"], dtype=c["dtype"], starts=c["starts"],
               coarse=c["coarse"])
@@ -206,7 +206,7 @@ def _fit(table, model, c):
         warnings.simplefilter("ignore")
         res = fit(table, model, **kw)
         if c.get("method", "lsq") == "posterior":
-            from .fit import sample_posterior
+            from .fitting import sample_posterior
 
             post = sample_posterior(table, model, fit_result=res, walkers=32,
                                     steps=POSTERIOR_STEPS, seed=0, progress=False,
@@ -410,8 +410,8 @@ def skip_table(n_eval=100_000, n_fit=2_000, repeats=7, fit_seeds=3, fit=True,
         row = dict(case=label, eval_ms=ev * 1e3, eval_ratio=ev / base_eval)
         rows.append(row)
     if fit:
-        from .fit import fit as _fit_fn
-        from .fit.lsq import COMPILE_STATS
+        from .fitting import fit as _fit_fn
+        from .fitting._compile import COMPILE_STATS
 
         fit_times = {}
         for label, cfg, truth, fix in cases:
@@ -449,7 +449,7 @@ def skip_table(n_eval=100_000, n_fit=2_000, repeats=7, fit_seeds=3, fit=True,
 
 def compile_counts(n=1_000, repeats=3):
     """COMPILE_STATS over repeated fits: the same configuration and shape, then a new shape."""
-    from .fit.lsq import COMPILE_STATS
+    from .fitting._compile import COMPILE_STATS
     from .model import Model
 
     model = Model()
@@ -457,7 +457,7 @@ def compile_counts(n=1_000, repeats=3):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         for k, size in enumerate([n] * repeats + [n + 1, n + 1]):
-            from .fit import fit as _fit_fn
+            from .fitting import fit as _fit_fn
 
             table, _ = make_table("iso", size, 50 + k)
             c0, s0 = COMPILE_STATS["count"], COMPILE_STATS["seconds"]
@@ -481,7 +481,7 @@ _IMPORT_PATHS = {
     "import microfit.stress": "import microfit.stress",
     "import microfit.bench": "import microfit.bench",
     "import microfit.plot": "import microfit.plot",
-    "import microfit.fit.posterior": "import microfit.fit.posterior",
+    "import microfit.fitting.posterior": "import microfit.fitting.posterior",
 }
 
 

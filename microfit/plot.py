@@ -231,7 +231,7 @@ def corner_plot(posterior, truth=None, *, labels=None, bins=30, level=0.9, max_p
     Parameters
     ----------
     posterior : Posterior or array (M, P)
-        A :class:`~microfit.fit.posterior.Posterior` or flat samples (give ``labels``).
+        A :class:`~microfit.fitting.posterior.Posterior` or flat samples (give ``labels``).
     truth : dict or array, optional
         Values to mark (lines), e.g. the ``params`` of a data_synth truth: ``{"alpha": 0.09,
         "f0": [...]}`` (colour parameters per channel); the rotation is moved by multiples

@@ -683,7 +683,7 @@ def _expand_f0(model, truth, n_channels=3):
 
 
 def stress_fit(quick, counter, fit_rows, seed=0):
-    from .fit import fit
+    from .fitting import fit
 
     for k, (label, model, truth, kind, n, init, kw) in enumerate(fit_cases(quick)):
         truth3 = _expand_f0(model, truth)

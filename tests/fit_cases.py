@@ -3,7 +3,7 @@
 Every table is drawn by :mod:`data_synth` (the truth is evaluated in float64 on the very
 directions the table holds, so a noise-free table is exact), cached per process so the
 tests that share a table also share the compiled fit (same configuration, same shapes:
-:data:`microfit.fit.lsq.COMPILE_STATS` does not grow).
+:data:`microfit.fitting._compile.COMPILE_STATS` does not grow).
 
 Sources
 -------

@@ -6,7 +6,7 @@ import json
 import pytest
 
 from microfit import bench
-from microfit.fit import SOLVERS
+from microfit.fitting import SOLVERS
 
 TINY = [dict(bench.DEFAULT, n=256, coarse=2000), dict(bench.DEFAULT, n=256, starts=1)]
 

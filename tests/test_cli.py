@@ -129,11 +129,12 @@ def test_fit_fixed_f0_and_dropped_rows(capsys, monkeypatch, tmp_path):
     assert quiet.returncode == 0 and quiet.stdout == "" and quiet.stderr == "", quiet
     # --fix roughness=R is perceptual (alpha = R^2 under the default convention, alpha = R
     # under the linear one); comma-separated values are per channel.
-    from microfit import Model, cli
+    from microfit import Model
+    from microfit.cli._common import parse_fix
 
-    assert cli._parse_fix(["roughness=0.6", "f0=0.9,0.6,0.5"], Model()) == {
+    assert parse_fix(["roughness=0.6", "f0=0.9,0.6,0.5"], Model()) == {
         "alpha": pytest.approx(0.36, rel=1e-12), "f0": [0.9, 0.6, 0.5]}
-    assert cli._parse_fix(["roughness_x=0.5"], Model(roughness_convention="linear")) == {
+    assert parse_fix(["roughness_x=0.5"], Model(roughness_convention="linear")) == {
         "alpha_x": pytest.approx(0.5, rel=1e-12)}
 
 
@@ -167,8 +168,9 @@ def _main(argv, capsys, monkeypatch):
     process's JAX configuration); no case below gets as far as compiling.
     """
     from microfit import cli
+    from microfit.cli import fit as cli_fit
 
-    monkeypatch.setattr(cli, "_enable_compilation_cache", lambda: None)
+    monkeypatch.setattr(cli_fit, "enable_compilation_cache", lambda: None)
     try:
         status = cli.main([str(a) for a in argv])
     except SystemExit as exc:  # argparse

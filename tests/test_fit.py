@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import microfit
-from microfit.fit import lsq
+from microfit.fitting import _compile, lsq
 from fit_cases import (
     RECOVERY_CASES,
     canonical_truth,
@@ -270,12 +270,12 @@ def test_repeated_fits_do_not_recompile():
     table, truth = recovery_case("ggx-iso", noise="lognormal:sigma=0.01", seed=3)
     other, _ = recovery_case("ggx-iso", noise="lognormal:sigma=0.01", seed=4)
     fit_quiet(table, truth.model)
-    before = lsq.COMPILE_STATS["count"]
+    before = _compile.COMPILE_STATS["count"]
     result, _ = fit_quiet(table, truth.model)
-    assert lsq.COMPILE_STATS["count"] == before
+    assert _compile.COMPILE_STATS["count"] == before
     assert result.diagnostics["compile_time_s"] == 0.0
     fit_quiet(other, truth.model)
-    assert lsq.COMPILE_STATS["count"] == before
+    assert _compile.COMPILE_STATS["count"] == before
 
 
 # --------------------------------------------------------------------------- batches
@@ -284,7 +284,7 @@ def test_fit_batch_matches_single_fits_and_does_not_recompile():
     errors), all converged; a second batch of the same shape compiles nothing."""
     import jax
 
-    from microfit.fit.batch import fit_batch
+    from microfit.fitting.batch import fit_batch
 
     model = microfit.Model()
     rng = np.random.default_rng(5)
@@ -303,9 +303,9 @@ def test_fit_batch_matches_single_fits_and_does_not_recompile():
         for name in ("alpha", "f0"):
             diff = np.abs(np.asarray(item.params[name]) - np.asarray(single.params[name]))
             assert np.all(diff < 0.05 * np.asarray(single.stderr[name])), name
-    before = lsq.COMPILE_STATS["count"]
+    before = _compile.COMPILE_STATS["count"]
     fit_batch(tables[::-1], model, pool=4, chunk_steps=4)
-    assert lsq.COMPILE_STATS["count"] == before
+    assert _compile.COMPILE_STATS["count"] == before
 
 
 def _hemisphere(rng, n):

@@ -17,8 +17,8 @@ import pytest
 
 import microfit
 from fit_cases import fit_quiet, recovery_case, synth
-from microfit.fit import lsq
-from microfit.fit.result import FitResult
+from microfit.fitting import lsq
+from microfit.fitting.result import FitResult
 from microfit.io import fit_json
 
 SCHEMA = json.loads(fit_json.SCHEMA_PATH.read_text())

@@ -1,4 +1,4 @@
-"""The least-squares losses (:mod:`microfit.fit.losses`): each under its own noise model.
+"""The least-squares losses (:mod:`microfit.fitting.losses`): each under its own noise model.
 
 The losses docstring claims which noise model each loss is the maximum-likelihood match for,
 and that the log loss is biased by about ``-sigma^2/2`` in ``log f`` under Gaussian
@@ -16,7 +16,7 @@ import pytest
 
 import microfit
 from fit_cases import canonical_truth, entry, fit_quiet, free_entries, near_normal_table, synth
-from microfit.fit import losses
+from microfit.fitting import losses
 
 # --------------------------------------------------------------------------- the bias claim
 

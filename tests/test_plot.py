@@ -13,8 +13,8 @@ pytest.importorskip("matplotlib")
 import microfit  # noqa: E402
 from data_synth.generate import synthesize  # noqa: E402
 from microfit import MeasurementTable, Model, plot  # noqa: E402
-from microfit.fit import posterior as P  # noqa: E402
-from microfit.fit.lsq import ConvergenceWarning  # noqa: E402
+from microfit.fitting import posterior as P  # noqa: E402
+from microfit.fitting.lsq import ConvergenceWarning  # noqa: E402
 
 MODEL = Model()
 

@@ -1,4 +1,4 @@
-"""Posterior sampling (microfit.fit.posterior): wiring, likelihood, convergence, resume,
+"""Posterior sampling (microfit.fitting.posterior): wiring, likelihood, convergence, resume,
 calibration against known truth, export.
 
 The tables come from data_synth with known truth (copper: alpha 0.1225, F0 away from the
@@ -24,10 +24,10 @@ import pytest
 import microfit
 from data_synth.generate import synthesize
 from microfit import MeasurementTable, Model
-from microfit.fit import lsq
-from microfit.fit import posterior as P
-from microfit.fit import FitResult
-from microfit.fit.lsq import ConvergenceWarning
+from microfit.fitting import _compile, lsq
+from microfit.fitting import posterior as P
+from microfit.fitting import FitResult
+from microfit.fitting.lsq import ConvergenceWarning
 
 MODEL = Model()
 SAMPLES = 400
@@ -123,7 +123,7 @@ def test_log_probability_is_the_fit_objective(copper):
     rows = np.array([[0.12, 0.95, 0.63, 0.54], [0.118, 0.94, 0.64, 0.53],
                      [0.2, 0.7, 0.5, 0.4]])
     logp = post.log_prob(rows)
-    obj = np.array([float(lsq._call(lsq._objective, static, layout.pack(
+    obj = np.array([float(_compile.call(lsq._objective, static, layout.pack(
         {"alpha": r[0], "f0": r[1:]}), args)) for r in rows])
     n_res = table.n_samples * table.n_channels
     np.testing.assert_allclose(logp - logp[0], -0.5 * n_res * (obj - obj[0]), rtol=1e-9,
@@ -414,7 +414,7 @@ def test_calibration_fast():
 
 # ---------------------------------------------------------------------- the package
 def test_posterior_and_plot_modules_import_emcee_and_matplotlib_lazily():
-    code = ("import sys, microfit, microfit.fit.posterior, microfit.plot\n"
+    code = ("import sys, microfit, microfit.fitting.posterior, microfit.plot\n"
             "print(','.join(sorted(m for m in sys.modules "
             "if m.split('.')[0] in ('emcee', 'matplotlib'))))\n")
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,

@@ -63,7 +63,7 @@ def test_report_formats(report, tmp_path):
 def test_judge_flags_a_wrong_converged_fit():
     """The false-convergence rule itself: a converged result 10 SE off is wrong."""
     import microfit
-    from microfit.fit.result import FitResult
+    from microfit.fitting.result import FitResult
 
     model = microfit.Model()
     res = FitResult(model=model, params={"alpha": 0.2, "f0": np.array([0.5])},

@@ -81,7 +81,7 @@ def _versions():
 
 
 def fit_to_dict(result):
-    """The JSON document of a :class:`~microfit.fit.FitResult` as a dict."""
+    """The JSON document of a :class:`~microfit.fitting.FitResult` as a dict."""
     model = result.model
     params = {}
     iso_derived = () if model.anisotropic else ("alpha_x", "alpha_y")
@@ -135,11 +135,11 @@ def write_fit(result, path, force=False):
 
 
 def load_fit(path):
-    """Read a fit JSON back into a :class:`~microfit.fit.FitResult` (model + parameters).
+    """Read a fit JSON back into a :class:`~microfit.fitting.FitResult` (model + parameters).
 
     Raises ``ValueError`` naming the file for a document that is not ``microfit.fit/1``.
     """
-    from ..fit.result import FitResult
+    from ..fitting.result import FitResult
     from ..model import Model
 
     path = Path(path)

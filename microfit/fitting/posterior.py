@@ -4,7 +4,7 @@ The affine-invariant ensemble sampler of Goodman & Weare (2010), as implemented 
 (Foreman-Mackey et al. 2013), explores the posterior of the free parameters. All walkers of
 one emcee call are evaluated by a single jitted, vmapped JAX log-probability
 (``vectorize=True``): the per-channel residuals come from the least-squares residual of
-:mod:`microfit.fit.lsq` (so the likelihood matches the fit's loss exactly) and are reduced per
+:mod:`microfit.fitting.lsq` (so the likelihood matches the fit's loss exactly) and are reduced per
 channel as 1-D sums. The executable is compiled once per configuration and table shape
 (:data:`COMPILE_STATS` counts compilations); emcee's half-ensemble batches are evaluated in
 blocks of a fixed size, so the whole run, the initial state included, uses one shape.
@@ -21,7 +21,7 @@ Parameter space
     select one copy of the otherwise periodic, label-switching posterior.
 
 Likelihood
-    With the per-sample, per-channel residual ``r`` of the loss (:mod:`microfit.fit.losses`;
+    With the per-sample, per-channel residual ``r`` of the loss (:mod:`microfit.fitting.losses`;
     for the default ``"log"`` loss the log residual, divided by the relative ``sigma / y`` of
     the table when it carries ``sigma``) and a residual scale ``s``:
 
@@ -40,7 +40,7 @@ Convergence
     chain is longer than ``tau_factor`` (50) times the largest ``tau``, or at the step cap;
     the burn-in is ``2 max(tau)`` and the thinning ``min(tau) / 2``, as emcee's documentation
     recommends. A chain that did not converge is never reported
-    silently: :class:`~microfit.fit.lsq.ConvergenceWarning` is raised as a warning and
+    silently: :class:`~microfit.fitting.lsq.ConvergenceWarning` is raised as a warning and
     ``diagnostics["converged"]`` is false.
 
 Precision
@@ -131,7 +131,7 @@ def _log_prob_one(t, args, bounds, prior, lik, *, model, layout, loss, likelihoo
                   ordered):
     """Log-posterior of one position ``t`` (constrained entries, then the nuisance scale).
 
-    ``args`` are the data of :func:`microfit.fit.lsq._data_args` (residual normalisation 1),
+    ``args`` are the data of :func:`microfit.fitting.lsq._data_args` (residual normalisation 1),
     ``bounds = (lo, hi)``, ``prior = (log_uniform_mask, normal_mask, mu, 1/sd)``,
     ``lik = (df, known scale, number of residuals)``. Outside the bounds, or where the value
     is not finite, ``-inf``.
@@ -172,12 +172,12 @@ def _compile(jitted, static, *dynamic):
     """The AOT executable of ``jitted`` for these static values and argument shapes (cached).
 
     Returning the executable (rather than calling through a cache on every call, as
-    :func:`microfit.fit.lsq._call` does) keeps the per-call cost of emcee's many small
+    :func:`microfit.fitting._compile.call` does) keeps the per-call cost of emcee's many small
     calls at the executable's own dispatch.
     """
-    from .lsq import _compiled
+    from ._compile import compiled
 
-    return _compiled(jitted, static, *dynamic, cache=_COMPILED, stats=COMPILE_STATS)
+    return compiled(jitted, static, *dynamic, cache=_COMPILED, stats=COMPILE_STATS)
 
 
 class _BatchedLogProb:
@@ -889,7 +889,7 @@ def sample_posterior(
     fix : dict, optional
         Fixed parameters (only without ``fit_result``; with it, the fit's are used).
     loss : str, optional
-        The residual (:mod:`microfit.fit.losses`); default the fit's, or ``"log"``.
+        The residual (:mod:`microfit.fitting.losses`); default the fit's, or ``"log"``.
     log_floor : float or array, optional
         ``eps`` of the log residual, as in :func:`microfit.fit`.
     dtype : {"float64", "float32"}

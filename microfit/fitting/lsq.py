@@ -44,6 +44,7 @@ from .. import fresnel as _fresnel
 from ..data import MeasurementTable
 from ..model import Model, geometry
 from ..params import SPECS, at_bound, d_from_unconstrained, from_unconstrained, to_unconstrained
+from . import _compile
 from .losses import CAUCHY_EFFICIENCY, LOSSES, data_term, residual_from_term
 from .result import FitResult
 
@@ -405,42 +406,6 @@ def _objective(z, args, *, model, layout, loss):
     return sum(jnp.sum(rc * rc) for rc in r)
 
 
-#: Ahead-of-time compiled executables, keyed by the static configuration and the shapes and
-#: dtypes of the dynamic arguments; ``COMPILE_STATS`` counts compilations and their time.
-_COMPILED = {}
-COMPILE_STATS = {"count": 0, "seconds": 0.0}
-
-
-def _compiled(jitted, static, *dynamic, cache=None, stats=None):
-    """The ahead-of-time executable of ``jitted`` for ``static`` and the argument shapes.
-
-    Cached per (function, static values, pytree structure, shapes, dtypes, x64 flag);
-    compilations are counted and timed in ``stats`` (default :data:`COMPILE_STATS`).
-    """
-    cache = _COMPILED if cache is None else cache
-    stats = COMPILE_STATS if stats is None else stats
-    leaves, treedef = jax.tree_util.tree_flatten(dynamic)
-    key = (
-        jitted,
-        tuple(sorted(static.items())),
-        treedef,
-        tuple((jnp.shape(x), jnp.result_type(x), jax.config.jax_enable_x64) for x in leaves),
-    )
-    compiled = cache.get(key)
-    if compiled is None:
-        t0 = time.perf_counter()
-        compiled = jitted.lower(*dynamic, **static).compile()
-        stats["count"] += 1
-        stats["seconds"] += time.perf_counter() - t0
-        cache[key] = compiled
-    return compiled
-
-
-def _call(jitted, static, *dynamic):
-    """Call ``jitted`` through the explicit compile cache, so compile time is measured."""
-    return _compiled(jitted, static, *dynamic)(*dynamic)
-
-
 # ---------------------------------------------------------------------- helpers
 def _as_fixed(model, fix, n_channels):
     fixed = {}
@@ -491,7 +456,7 @@ def _data_args(table, loss, fixed, log_floor, cauchy_c, dtype):
     """The data of a fit as device arrays, everything parameter-independent precomputed:
     ``(fixed, geometry, y, data term, eps, cos_i, scale, cauchy_c, norm)``.
 
-    ``y``, the :func:`~microfit.fit.losses.data_term` and ``scale`` are tuples of per-channel
+    ``y``, the :func:`~microfit.fitting.losses.data_term` and ``scale`` are tuples of per-channel
     1-D arrays; ``scale`` (and ``cos_i``, used by the cosine loss only) are scalars when the
     table has no sigma and no weight.
     """
@@ -756,7 +721,7 @@ def fit(
     table : MeasurementTable
     model : Model
     loss : {"log", "relative", "cosine", "sigma", "robust"}
-        See :mod:`microfit.fit.losses` for the noise model each one matches.
+        See :mod:`microfit.fitting.losses` for the noise model each one matches.
     fix : dict, optional
         Parameters held fixed, e.g. ``{"f0": 0.04, "rotation": 0.0}``.
     solver : {"lm", "optimistix-lm", "gauss-newton", "dogleg", "bfgs"}
@@ -885,7 +850,7 @@ def _chunked_solve(static, tol, z0, args, table, layout, step_tol, max_steps):
     total = 0
     z = z0
     while True:
-        out = _call(_solve, chunk, *tol, z, args)
+        out = _compile.call(_solve, chunk, *tol, z, args)
         total += int(out[2])
         code = int(out[1])
         if code == 0 or total >= max_steps:
@@ -952,7 +917,7 @@ def _fit_impl(table, model, loss, fixed, layout, solver, init, starts, coarse, j
               atol, max_steps, log_floor, cauchy_c, seed, step_tol, refine_steps):
     diagnostics = {"solver": solver, "loss": loss, "dtype": np.dtype(jdtype).name,
                    "n_free": layout.size}
-    compile_before = COMPILE_STATS["seconds"]
+    compile_before = _compile.COMPILE_STATS["seconds"]
     use_coarse = coarse is not None and table.n_samples > coarse
     stage_table = _subsample(table, coarse, seed) if use_coarse else table
 
@@ -961,7 +926,7 @@ def _fit_impl(table, model, loss, fixed, layout, solver, init, starts, coarse, j
     grid_table = _subsample(stage_table, 512, seed + 1)
     grid_args = _data_args(grid_table, loss, fixed, log_floor, cauchy_c, jdtype)
     rough = _stack_candidates(model, fixed, jdtype)
-    zs, objs = _call(_grid_starts_jit, dict(model=model, layout=layout, loss=loss),
+    zs, objs = _compile.call(_grid_starts_jit, dict(model=model, layout=layout, loss=loss),
                      rough, grid_args)
     objs = np.nan_to_num(np.asarray(objs), nan=np.inf)
     if init is not None:
@@ -992,7 +957,7 @@ def _fit_impl(table, model, loss, fixed, layout, solver, init, starts, coarse, j
         # start after it is abandoned (a start crawling along a bound towards a local
         # minimum would otherwise take hundreds of steps).
         probe = min(PROBE_STEPS, max_steps)
-        out = _call(_solve, dict(static, max_steps=probe), *tol, z0, args)
+        out = _compile.call(_solve, dict(static, max_steps=probe), *tol, z0, args)
         n = int(out[2])
         best_obj = min(obj for obj, *_ in runs)
         worse = not (float(out[5]) < best_obj)
@@ -1016,10 +981,10 @@ def _fit_impl(table, model, loss, fixed, layout, solver, init, starts, coarse, j
         t0 = time.perf_counter()
         if solver == "lm":  # stops as soon as the Gauss-Newton step is negligible
             # Nearly undamped: the coarse solution is already in the quadratic region.
-            best = _call(_solve, dict(static, damping=REFINE_DAMPING), *tol, best[0], args)
+            best = _compile.call(_solve, dict(static, damping=REFINE_DAMPING), *tol, best[0], args)
         else:
             refine = dict(static, solver="gauss-newton", max_steps=refine_steps)
-            best = _call(_solve, refine, *tol, best[0], args)
+            best = _compile.call(_solve, refine, *tol, best[0], args)
         steps += int(best[2])
         if not _assess(best, table, layout, step_tol, allow_max_steps=True)["converged"]:
             best, n = _chunked_solve(static, tol, best[0], args, table, layout, step_tol,
@@ -1028,7 +993,7 @@ def _fit_impl(table, model, loss, fixed, layout, solver, init, starts, coarse, j
         jax.block_until_ready(best)
         diagnostics["refine_s"] = time.perf_counter() - t0
     diagnostics["coarse_to_fine"] = bool(use_coarse)
-    compile_s = COMPILE_STATS["seconds"] - compile_before
+    compile_s = _compile.COMPILE_STATS["seconds"] - compile_before
     check = _assess(best, table, layout, step_tol, allow_max_steps=True)
     z, code, n_steps, rss = check["z"], check["code"], check["n_steps"], check["rss"]
     cov_z, converged, message = check["cov_z"], check["converged"], check["message"]
@@ -1038,7 +1003,7 @@ def _fit_impl(table, model, loss, fixed, layout, solver, init, starts, coarse, j
         # A local minimum: from a user's start the solver converges to whatever minimum is
         # nearest. A grid start that is already much better than the solution (on the
         # grid's subsample) proves that a better minimum exists.
-        solution = float(_call(_objective, dict(model=model, layout=layout, loss=loss),
+        solution = float(_compile.call(_objective, dict(model=model, layout=layout, loss=loss),
                                jnp.asarray(z, jdtype), grid_args))
         if objs.min() < LOCAL_MINIMUM_RATIO * solution:
             converged = False

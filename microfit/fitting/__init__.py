@@ -1,4 +1,4 @@
-"""Fitting: least squares (optimistix), posteriors (emcee), batches of fits."""
+"""Fitting: least squares, posteriors (emcee), batches of fits (``microfit.fitting``)."""
 
 from .batch import BatchFitResult as BatchFitResult
 from .batch import fit_batch as fit_batch

@@ -1,16 +1,15 @@
-"""The ``microfit`` command.
-
-``microfit fit DATA.csv -o FIT.json`` fits a microfacet model to a measurement table and
-writes the ``microfit.fit/1`` JSON. Bad input exits with status 2 and a one-line message.
+"""``microfit fit DATA.csv -o FIT.json``: fit a microfacet model to a measurement table and
+write the ``microfit.fit/1`` JSON. Bad input exits with status 2 and a one-line message.
 """
 
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 import time
 from pathlib import Path
+
+from ._common import CLIError, enable_compilation_cache, load_table, parse_fix
 
 EXAMPLES = """\
 examples:
@@ -22,68 +21,8 @@ examples:
 """
 
 
-class CLIError(Exception):
-    """A user-facing error: printed as one line, exit status 2."""
-
-
-class _Parser(argparse.ArgumentParser):
-    """argparse with one-line usage errors (no usage block), like every other CLI error."""
-
-    def error(self, message):
-        self.exit(2, f"microfit: error: {message} (see {self.prog} --help)\n")
-
-
-def _enable_compilation_cache():
-    """JAX's persistent compilation cache, so a repeated fit does not recompile."""
-    import jax
-
-    cache = os.environ.get("MICROFIT_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME", os.path.expanduser("~/.cache")), "microfit", "jax"
-    )
-    try:
-        os.makedirs(cache, exist_ok=True)
-    except OSError:
-        return None
-    jax.config.update("jax_compilation_cache_dir", cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    return cache
-
-
-def _parse_fix(items, model):
-    """``NAME=VALUE`` pairs; VALUE is a number or comma-separated numbers (one per channel)."""
-    from .roughness import roughness_to_alpha
-
-    fixed = {}
-    for item in items or ():
-        name, sep, text = item.partition("=")
-        name = name.strip()
-        if not sep or not name or not text.strip():
-            raise CLIError(f"--fix {item!r}: expected NAME=VALUE, e.g. --fix f0=0.04")
-        try:
-            values = [float(v) for v in text.split(",")]
-        except ValueError:
-            raise CLIError(f"--fix {item!r}: {text!r} is not a number (or comma-separated numbers)")
-        value = values[0] if len(values) == 1 else values
-        if name.startswith("roughness"):
-            target = name.replace("roughness", "alpha")
-            fixed[target] = float(roughness_to_alpha(value, model.roughness_convention))
-        else:
-            fixed[name] = value
-    return fixed
-
-
-def _load_table(path, drop_invalid):
-    from .data import MeasurementTable
-
-    if not Path(path).exists():
-        raise CLIError(f"{path}: no such file")
-    if str(path).endswith(".binary"):
-        return MeasurementTable.read_merl(path)
-    return MeasurementTable.read_csv(path, drop_invalid=drop_invalid)
-
-
-def _cmd_fit(args):
+def run(args):
+    """``microfit fit``: returns the exit status."""
     out = Path(args.output)
     if out.is_dir():
         raise CLIError(f"{out}: is a directory (give the output JSON file's path)")
@@ -94,14 +33,14 @@ def _cmd_fit(args):
     if args.plot and Path(args.plot).exists() and not args.force:
         raise CLIError(f"{args.plot}: already exists (use --force to overwrite)")
     t0 = time.perf_counter()
-    _enable_compilation_cache()
+    enable_compilation_cache()
     import jax
 
     jax.config.update("jax_enable_x64", True)
     import warnings
 
-    from . import Model, fit
-    from .data import MeasurementError
+    from .. import Model, fit
+    from ..data import MeasurementError
 
     try:
         model = Model(
@@ -115,13 +54,13 @@ def _cmd_fit(args):
         )
     except ValueError as err:
         raise CLIError(str(err))
-    fixed = _parse_fix(args.fix, model)
+    fixed = parse_fix(args.fix, model)
     # Reader warnings (rows dropped with --drop-invalid) are printed as one line each, not
     # in Python's two-line warning format, and not at all with --quiet.
     with warnings.catch_warnings(record=True) as load_warnings:
         warnings.simplefilter("always")
         try:
-            table = _load_table(args.data, args.drop_invalid)
+            table = load_table(args.data, args.drop_invalid)
         except MeasurementError as err:
             raise CLIError(str(err))
         except OSError as err:
@@ -140,7 +79,7 @@ def _cmd_fit(args):
             raise CLIError(str(err))
     post = None
     if args.posterior:
-        from .fit.posterior import sample_posterior
+        from ..fitting.posterior import sample_posterior
 
         with warnings.catch_warnings(record=True) as post_warnings:
             warnings.simplefilter("always")
@@ -161,7 +100,7 @@ def _cmd_fit(args):
     except OSError as err:
         raise CLIError(f"{out}: cannot write ({err.strerror or err})")
     if args.plot:
-        from .plot import fit_figure
+        from ..plot import fit_figure
 
         fit_figure(result, table, path=args.plot, force=args.force, posterior=post)
     if not args.quiet:
@@ -174,22 +113,14 @@ def _cmd_fit(args):
     return 0 if ok else 1
 
 
-def build_parser():
-    from .fit import LOSSES, SOLVERS
-    from .fresnel import FRESNELS
-    from .masking import MASKINGS
-    from .ndf import NDFS
-    from .roughness import CONVENTIONS
+def add_parser(sub):
+    """Register ``microfit fit`` on the subparsers ``sub``."""
+    from ..fitting import LOSSES, SOLVERS
+    from ..fresnel import FRESNELS
+    from ..masking import MASKINGS
+    from ..ndf import NDFS
+    from ..roughness import CONVENTIONS
 
-    parser = _Parser(
-        prog="microfit",
-        description="Fit microfacet BRDF models to measured reflectance, with uncertainty.",
-        epilog=EXAMPLES,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    sub = parser.add_subparsers(dest="command", required=True)
-    for name, (_module, text) in _DELEGATED.items():
-        sub.add_parser(name, help=f"{text} (microfit {name} --help)", add_help=False)
     p = sub.add_parser(
         "fit",
         help="fit a model to a measurement table and write the JSON result",
@@ -225,34 +156,4 @@ def build_parser():
     p.add_argument("--plot", metavar="FIG.png", help="write a figure of data and fit")
     p.add_argument("--force", action="store_true", help="overwrite existing outputs")
     p.add_argument("--quiet", action="store_true", help="print nothing but errors")
-    p.set_defaults(func=_cmd_fit)
-    return parser
-
-
-#: Subcommands implemented in their own modules (imported only when run): name -> (module, help).
-_DELEGATED = {
-    "stress": ("microfit.stress", "numerical stress test: NaN/Inf, false convergence, float32 error"),
-    "bench": ("microfit.bench", "run time against error over a matrix of fit configurations"),
-}
-
-
-def main(argv=None):
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv and argv[0] in _DELEGATED:
-        import importlib
-
-        return importlib.import_module(_DELEGATED[argv[0]][0]).main(argv[1:])
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        return args.func(args)
-    except CLIError as err:
-        print(f"microfit: error: {err}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("microfit: interrupted", file=sys.stderr)
-        return 130
-
-
-if __name__ == "__main__":
-    sys.exit(main())
+    p.set_defaults(func=run)

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..params import SPECS
-from . import lsq
+from . import _compile, lsq
 from .losses import LOSSES
 from .result import FitResult
 
@@ -112,7 +112,7 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
     if loss == "robust":
         raise ValueError("loss='robust' is not available in fit_batch (use microfit.fit)")
     t_start = time.perf_counter()
-    compile_before = lsq.COMPILE_STATS["seconds"]
+    compile_before = _compile.COMPILE_STATS["seconds"]
     fixed = lsq._as_fixed(model, fix, tables[0].n_channels)
     free = [n for n in model.param_names if n not in fixed]
     layout = lsq.Layout(tuple(free), tuple(tables[0].n_channels if SPECS[n].colour else 1
@@ -128,7 +128,7 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
             [lsq._subsample(t, GRID_SIZE, 1, idx=rows) for t in tables], loss, fixed,
             log_floor, None, jdtype)
         rough = lsq._stack_candidates(model, fixed, jdtype)
-        zs, objs = lsq._call(_grid_batch, dict(model=model, layout=layout, loss=loss), rough,
+        zs, objs = _compile.call(_grid_batch, dict(model=model, layout=layout, loss=loss), rough,
                              grid_args)
         best = np.argmin(np.nan_to_num(np.asarray(objs), nan=np.inf), axis=1)
         z = np.asarray(zs)[np.arange(n_tables), best]
@@ -150,7 +150,7 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
         chunks = 0
         while active.any():
             lanes = np.where(active, slots, slots[np.argmax(active)])
-            out, conv = lsq._call(_pool_step, static, *tol, jnp.asarray(z_slots, jdtype),
+            out, conv = _compile.call(_pool_step, static, *tol, jnp.asarray(z_slots, jdtype),
                                   jnp.asarray(lanes), args)
             out = [np.asarray(o) for o in out]
             conv = np.asarray(conv)
@@ -174,7 +174,7 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
         values = jax.vmap(lambda zz: layout.unpack(zz, {}))(z_final)
         dpdz_all = np.asarray(jax.vmap(layout.jacobian_diag)(z_final))
         values = {k: np.asarray(v) for k, v in values.items()}
-    compile_s = lsq.COMPILE_STATS["seconds"] - compile_before
+    compile_s = _compile.COMPILE_STATS["seconds"] - compile_before
 
     items = []
     for lane, table in enumerate(tables):
