@@ -24,6 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .errors import MeasurementError, MeasurementWarning
 from .io import csv_schema as schema
 
 __all__ = ["MeasurementTable", "MeasurementError", "MeasurementWarning"]
@@ -35,67 +36,6 @@ _TWO_PI = 2.0 * np.pi
 _UNIT_EXACT = 1e-12
 #: Slack of the "these angles look like radians / degrees" tests, in radians.
 _ANGLE_SLACK = 1e-6
-
-
-class MeasurementError(ValueError):
-    """Invalid measurement data, with its location.
-
-    Attributes
-    ----------
-    reason : str
-        What is wrong, including the offending value.
-    path : str or None
-        The file (None for arrays).
-    line : int or None
-        1-based line number in the file, as an editor shows it.
-    row : int or None
-        0-based row index (arrays, or a MERL cell count).
-    column : str or None
-        Column name.
-    value : object
-        The offending value (the cell's text for a CSV file), when there is one.
-    source : str or None
-        Where the data came from when there is no file (e.g. ``"from_arrays"``).
-    """
-
-    def __init__(self, reason, *, path=None, line=None, row=None, column=None, value=None,
-                 source=None):
-        self.reason = reason
-        self.path = None if path is None else str(path)
-        self.line = line
-        self.row = row
-        self.column = column
-        self.value = value
-        self.source = source
-        super().__init__(self._format())
-
-    def _format(self) -> str:
-        parts = []
-        if self.path is not None:
-            parts.append(self.path)
-        elif self.source is not None:
-            parts.append(self.source)
-        if self.line is not None:
-            parts.append(f"line {self.line}")
-        elif self.row is not None:
-            parts.append(f"row {self.row}")
-        if self.column is not None:
-            parts.append(f"column '{self.column}'")
-        where = ", ".join(parts)
-        return f"{where}: {self.reason}" if where else self.reason
-
-    def __reduce__(self):
-        kwargs = dict(path=self.path, line=self.line, row=self.row, column=self.column,
-                      value=self.value, source=self.source)
-        return (_rebuild_error, (self.reason, kwargs))
-
-
-def _rebuild_error(reason, kwargs):
-    return MeasurementError(reason, **kwargs)
-
-
-class MeasurementWarning(UserWarning):
-    """Emitted when invalid rows are dropped (``drop_invalid=True``)."""
 
 
 def _readonly(a):

@@ -37,6 +37,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import MeasurementError
+
 __all__ = [
     "MERL_SHAPE",
     "MERL_SCALE",
@@ -69,9 +71,6 @@ _INDEX_SLACK = 1e-9
 
 
 def _error(path, reason):
-    # Imported here: microfit.data imports this module lazily (no import cycle).
-    from ..data import MeasurementError
-
     return MeasurementError(reason, path=str(path))
 
 

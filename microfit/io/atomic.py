@@ -1,0 +1,269 @@
+"""The one writer of every file microfit writes: atomic, no clobbering, ordinary permissions.
+
+Every output (fit JSON, CSV, sidecars, chain files, PNG, EXR, MERL, benchmark results) goes
+through :func:`atomic_write`, :func:`atomic_output` or, for a library that insists on a file
+name of its own (OpenEXR), :func:`atomic_path`. Each of them
+
+* writes a temporary file in the target's own folder, flushes and ``fsync``\\ s it, then
+  renames it over the target (``os.replace``) and ``fsync``\\ s the folder: a reader sees the
+  old file or the complete new one, never a partial one, and a crash leaves the old one;
+* refuses an existing target unless ``force`` (``FileExistsError`` naming the path); without
+  ``force`` the final step is a hard link, which fails if a file appeared meanwhile, so a file
+  created by someone else between the check and the rename is not clobbered either (on a file
+  system without hard links it falls back to the check alone);
+* gives a new file the permissions an ordinary ``open(path, "w")`` would: ``0666`` less the
+  umask (0644 under umask 022; ``tempfile.mkstemp`` alone gives 0600), default ACLs applied by
+  the kernel; with ``force`` an existing file keeps its mode (owner and group are those of
+  the writing user, as after any rename);
+* refuses a target that exists and is not a regular file -- a FIFO, a character or block
+  device, a socket (:class:`SpecialFileError`) or a directory (``IsADirectoryError``) -- with
+  or without ``force``: renaming over ``/dev/null`` or a pipe would replace it;
+* writes *through* a symbolic link: the link stays and the file it points to is replaced
+  (or created, for a dangling link), as ``open`` would do; the temporary file is made beside
+  the link's final target, so the rename stays on one file system.
+
+On any error (including ``KeyboardInterrupt``) the temporary file is removed and the target
+is left as it was.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import errno
+import os
+import secrets
+import stat
+from pathlib import Path
+
+from ..errors import printable
+
+__all__ = ["SpecialFileError", "atomic_write", "atomic_output", "atomic_path"]
+
+#: Permission bits asked for a new file; the kernel takes the umask off, as for ``open``.
+_NEW_FILE_MODE = 0o666
+#: Attempts at a fresh temporary name before giving up (names are 64 random bits each).
+_TEMP_NAME_TRIES = 16
+
+
+class SpecialFileError(OSError):
+    """A target (or an input) that exists but is not a regular file: FIFO, device, socket."""
+
+
+def _error(cls, code, message):
+    """``cls(message)`` whose ``str`` is the message alone (no ``[Errno N]`` prefix)."""
+    err = cls(message)
+    err.errno = code
+    return err
+
+
+def file_kind(mode: int) -> str:
+    """A short description of a non-regular file type from ``os.stat(...).st_mode``.
+
+    Parameters
+    ----------
+    mode : int
+        ``st_mode`` of the file.
+
+    Returns
+    -------
+    str
+        ``"a FIFO (named pipe)"``, ``"a character device"``, ``"a block device"``,
+        ``"a socket"``, ``"a directory"`` or ``"not a regular file"``.
+    """
+    if stat.S_ISFIFO(mode):
+        return "a FIFO (named pipe)"
+    if stat.S_ISCHR(mode):
+        return "a character device"
+    if stat.S_ISBLK(mode):
+        return "a block device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    return "not a regular file"
+
+
+def _target(path, force):
+    """The file to replace (symlinks followed) and the mode to give it (None: from umask)."""
+    shown = printable(os.fspath(path))
+    real = Path(os.path.realpath(path))
+    try:
+        st = os.stat(real)
+    except FileNotFoundError:
+        st = None
+    if st is not None:
+        if stat.S_ISDIR(st.st_mode):
+            raise _error(IsADirectoryError, errno.EISDIR, f"{shown}: is a directory, not a file")
+        if not stat.S_ISREG(st.st_mode):
+            raise _error(SpecialFileError, errno.EINVAL, f"{shown}: is "
+                         f"{file_kind(st.st_mode)}, not a regular file; refusing to write to it")
+        if not force:
+            raise _error(FileExistsError, errno.EEXIST, f"{shown}: already exists (use "
+                         f"--force / force=True to overwrite)")
+    if not real.parent.is_dir():
+        raise _error(FileNotFoundError, errno.ENOENT,
+                     f"{shown}: folder {printable(real.parent)} does not exist")
+    return real, (None if st is None else stat.S_IMODE(st.st_mode))
+
+
+def _open_temp(real):
+    """Create a fresh temporary file beside ``real`` (mode 0666 less the umask)."""
+    for _ in range(_TEMP_NAME_TRIES):
+        tmp = real.parent / f".{real.name}.{secrets.token_hex(8)}.tmp"
+        try:
+            fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0),
+                         _NEW_FILE_MODE)
+        except FileExistsError:
+            continue
+        return fd, tmp
+    raise _error(FileExistsError, errno.EEXIST,
+                 f"{printable(real)}: no free temporary file name in {printable(real.parent)}")
+
+
+def _fsync_dir(folder):
+    try:
+        fd = os.open(folder, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass  # some file systems cannot sync a folder; the rename itself is already atomic
+    finally:
+        os.close(fd)
+
+
+def _commit(tmp, real, path, keep_mode, force):
+    """Move the finished temporary file into place (see the module notes)."""
+    if keep_mode is not None:
+        os.chmod(tmp, keep_mode)
+    if force:
+        os.replace(tmp, real)
+    else:
+        try:
+            os.link(tmp, real)
+        except FileExistsError:
+            raise _error(FileExistsError, errno.EEXIST, f"{printable(os.fspath(path))}: "
+                         f"already exists (use --force / force=True to overwrite)") from None
+        except OSError:  # no hard links here (e.g. FAT, some network file systems)
+            os.replace(tmp, real)
+        else:
+            os.unlink(tmp)
+    _fsync_dir(real.parent)
+
+
+@contextlib.contextmanager
+def atomic_path(path, *, force=False):
+    """A temporary file name to write to; on success it replaces ``path``.
+
+    For libraries that write to a file name and take no file object (OpenEXR). The file
+    exists (empty) when the block starts; the library may truncate or replace it.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The target.
+    force : bool
+        Replace an existing regular file (its mode is kept).
+
+    Yields
+    ------
+    pathlib.Path
+        The temporary file, in the target's folder.
+
+    Raises
+    ------
+    FileExistsError
+        ``path`` exists and ``force`` is false.
+    SpecialFileError, IsADirectoryError
+        ``path`` is a FIFO, device, socket or folder.
+    FileNotFoundError
+        The folder does not exist.
+    """
+    real, keep_mode = _target(path, force)
+    fd, tmp = _open_temp(real)
+    new_mode = stat.S_IMODE(os.fstat(fd).st_mode)
+    os.close(fd)
+    try:
+        yield tmp
+        # The library may have replaced the file (and its mode): give it open()'s mode.
+        os.chmod(tmp, new_mode if keep_mode is None else keep_mode)
+        fd = os.open(tmp, os.O_RDONLY)
+        try:
+            os.fsync(fd)
+        finally:
+            os.close(fd)
+        _commit(tmp, real, path, keep_mode, force)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
+@contextlib.contextmanager
+def atomic_output(path, mode="w", *, force=False):
+    """Open a file for writing that replaces ``path`` when the block ends without error.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The target (a symlink is written through, see the module notes).
+    mode : {"w", "wb"}
+        Text (UTF-8, ``\\n`` line ends whatever the platform) or binary.
+    force : bool
+        Replace an existing regular file (its mode is kept).
+
+    Yields
+    ------
+    file object
+        Writes go to a temporary file beside the target.
+
+    Raises
+    ------
+    FileExistsError
+        ``path`` exists and ``force`` is false (nothing is written).
+    SpecialFileError, IsADirectoryError
+        ``path`` is a FIFO, device, socket or folder (with or without ``force``).
+    FileNotFoundError
+        The folder does not exist.
+
+    Examples
+    --------
+    >>> with atomic_output("table.csv") as f:  # doctest: +SKIP
+    ...     f.write("theta_i,phi_i,theta_o,phi_o,value\\n")
+    """
+    if mode not in ("w", "wb"):
+        raise ValueError(f"atomic_output: mode must be 'w' or 'wb', got {mode!r}")
+    real, keep_mode = _target(path, force)
+    fd, tmp = _open_temp(real)
+    try:
+        kwargs = {} if mode == "wb" else {"encoding": "utf-8", "newline": "\n"}
+        with os.fdopen(fd, mode, **kwargs) as f:
+            yield f
+            f.flush()
+            os.fsync(f.fileno())
+        _commit(tmp, real, path, keep_mode, force)
+    finally:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+
+
+def atomic_write(path, data, *, force=False) -> None:
+    """Write ``data`` to ``path`` atomically (see :func:`atomic_output`).
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+        The target.
+    data : bytes or str
+        The whole content; ``str`` is written as UTF-8 with ``\\n`` line ends.
+    force : bool
+        Replace an existing regular file (its mode is kept).
+    """
+    if isinstance(data, (bytes, bytearray, memoryview)):
+        mode = "wb"
+    elif isinstance(data, str):
+        mode = "w"
+    else:
+        raise TypeError(f"atomic_write: data must be bytes or str, got {type(data).__name__}")
+    with atomic_output(path, mode, force=force) as f:
+        f.write(data)
