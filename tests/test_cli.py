@@ -68,15 +68,14 @@ def test_fit_gold_cold_then_warm(env, tmp_path):
     print(f"CLI gold fit end to end: cold {t_cold:.2f} s (compile "
           f"{doc_cold['fit']['compile_time_s']:.2f} s), warm {t_warm:.2f} s (compile "
           f"{doc_warm['fit']['compile_time_s']:.2f} s)")
-    # The summary table: parameters with standard errors, residuals and time.
+    # The fit report (microfit/fitting/report.py; its content is checked in test_report.py).
     lines = warm.stdout.splitlines()
-    assert lines[0].startswith("model: Model(ndf='ggx'")
-    assert lines[1].split() == ["parameter", "value", "stderr"]
-    rows = {line.split()[0]: line for line in lines[2:] if line.split()}
-    for name in ("alpha", "alpha_x", "alpha_y", "roughness", "f0"):
+    assert lines[0] == "[[Model]]" and "GGX" in lines[1]
+    rows = {line.split()[0]: line for line in lines if line.startswith("    ") and line.split()}
+    for name in ("alpha", "roughness", "f0"):
         assert name in rows, warm.stdout
-    assert "converged: True" in warm.stdout
-    assert "residual RMS" in warm.stdout and "wall" in warm.stdout
+    assert "= True (converged)" in warm.stdout
+    assert "reduced chi-square" in warm.stdout and "time" in warm.stdout
     assert lines[-1].startswith("wrote ")
     # The JSON: same data, same result; gold's alpha is 0.09 (roughness 0.3).
     assert doc_cold["data"]["path"].endswith("gold_goniometer.csv")
@@ -115,7 +114,7 @@ def test_fit_fixed_f0_and_dropped_rows(capsys, monkeypatch, tmp_path):
     argv = ["fit", data, "-o", out, "--diffuse", "--fix", "f0=0.04", "--drop-invalid"]
     proc = _main(argv, capsys, monkeypatch)
     assert proc.returncode == 0, proc.stderr
-    assert "(fixed)" in proc.stdout
+    assert "fixed: f0 = 0.04 (all channels)" in proc.stdout
     assert proc.stderr.splitlines() == [proc.stderr.strip()], proc.stderr
     assert proc.stderr.startswith("warning: ") and "dropped 1 of 2001 rows" in proc.stderr
     assert f"line {len(lines) + 1}" in proc.stderr

@@ -9,7 +9,7 @@ import numpy as np
 
 from ..model import Model
 from ..params import SPECS
-from ..roughness import alpha_to_roughness
+from ._derived import add_derived, derived_names, derived_source
 
 __all__ = ["FitResult"]
 
@@ -121,20 +121,7 @@ class FitResult:
             cov = cov[np.ix_(perm, perm)]
         if "rotation" in params:
             params["rotation"] = _wrap_rotation(params["rotation"])
-        conv = model.roughness_convention
-        if model.anisotropic:
-            axes = ("x", "y")
-        else:
-            params["alpha_x"] = params["alpha_y"] = params["alpha"]
-            stderr["alpha_x"] = stderr["alpha_y"] = stderr["alpha"]
-            axes = ("",)
-        for axis in axes:
-            a_name = "alpha" + (f"_{axis}" if axis else "")
-            r_name = "roughness" + (f"_{axis}" if axis else "")
-            a = params[a_name]
-            params[r_name] = float(alpha_to_roughness(a, conv))
-            drda = 0.5 / math.sqrt(a) if conv == "squared" else 1.0
-            stderr[r_name] = float(stderr[a_name] * drda)
+        add_derived(model, params, stderr)
         data = {
             "path": table.path,
             "sha256": table.sha256,
@@ -153,30 +140,9 @@ class FitResult:
         )
 
     def summary(self) -> str:
-        """A readable table: parameters with standard errors, residuals, time."""
-        lines = [f"model: {self.model}", f"{'parameter':<16}{'value':>30}  {'stderr':>30}"]
-        for name in _display_order(self):
-            value, err = self.params[name], self.stderr.get(name)
-            tag = " (fixed)" if name in self.fixed else ""
-            lines.append(f"{name:<16}{_fmt(value):>30}  {_fmt(err):>30}{tag}")
-        d = self.diagnostics
-        lines.append(
-            f"converged: {d.get('converged')} ({d.get('message')}); steps {d.get('steps')}; "
-            f"residual RMS {d.get('residual_rms', float('nan')):.4g}; "
-            f"wall {d.get('wall_time_s', float('nan')):.3f} s "
-            f"(compile {d.get('compile_time_s', float('nan')):.3f} s)"
-        )
-        return "\n".join(lines)
+        """The fit report (:func:`microfit.fitting.report.report`)."""
+        from .report import report
 
+        return report(self)
 
-def _display_order(result):
-    order = ["alpha", "alpha_x", "alpha_y", "roughness", "roughness_x", "roughness_y",
-             "rotation", "f0", "f90", "eta", "k", "diffuse_albedo"]
-    return [n for n in order if n in result.params]
-
-
-def _fmt(value):
-    if value is None:
-        return "-"
-    arr = np.atleast_1d(np.asarray(value, dtype=np.float64))
-    return ", ".join(f"{v:.6g}" for v in arr)
+    report = summary

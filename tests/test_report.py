@@ -1,0 +1,127 @@
+"""microfit.fitting.report: the fit report states what the fit says, with the right numbers.
+
+Properties, not copies: the chi-square is the sum of the squared sigma-scaled residuals
+recomputed from the fitted BRDF; a correctly specified fit has a reduced chi-square within
+its sampling spread of 1; AIC/BIC follow from n, k and the likelihood; rows, units and marks
+follow the model (isotropic alpha once, rotation in degrees in the text and radians in the
+dict, fixed values on one line, R/G/B).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import microfit
+from data_synth.generate import synthesize
+from microfit import MeasurementTable, Model
+from microfit.fitting.report import fit_statistics, report, report_dict
+
+
+@pytest.fixture(scope="module")
+def gold():
+    """An isotropic GGX table with sigmas (log-normal noise 3 %)."""
+    tb = synthesize("gold", geometry="goniometer", samples=400, noise="lognormal:sigma=0.03",
+                    seed=3)
+    table = MeasurementTable.from_arrays(tb.wi, tb.wo, tb.values, sigma=tb.sigma)
+    return table, microfit.fit(table, Model())
+
+
+@pytest.fixture(scope="module")
+def brushed():
+    """An anisotropic table without sigmas, F0 held fixed."""
+    tb = synthesize("brushed-aluminium", geometry="goniometer", samples=400,
+                    noise="lognormal:sigma=0.02", seed=4)
+    table = MeasurementTable.from_arrays(tb.wi, tb.wo, tb.values)
+    return table, microfit.fit(table, Model(anisotropic=True), fix={"f0": 0.9})
+
+
+def _rows(text, section):
+    lines = text.splitlines()
+    start = lines.index(section) + 1
+    end = next((i for i in range(start, len(lines)) if lines[i].startswith("[[")), len(lines))
+    return lines[start:end]
+
+
+def test_chi_square_is_the_sum_of_squared_scaled_residuals(gold):
+    table, result = gold
+    stats = fit_statistics(result)
+    f = np.asarray(result.eval(table.wi, table.wo))
+    eps = 1e-6 * table.values.max(axis=0)  # the fit's default log floor
+    r = (np.log(f + eps) - np.log(table.values + eps)) * (table.values + eps) / table.sigma
+    assert stats.absolute and stats.n == table.n_samples * 3 and stats.n_free == 4
+    assert stats.dof == stats.n - 4
+    assert stats.chi2 == pytest.approx(np.sum(r ** 2), rel=1e-6)
+    # Correctly specified noise: reduced chi-square within 4 of its sd sqrt(2 / dof) of 1.
+    assert abs(stats.reduced_chi2 - 1.0) < 4 * math.sqrt(2.0 / stats.dof)
+    assert stats.aic == pytest.approx(stats.chi2 + 2 * 4)
+    assert stats.bic == pytest.approx(stats.chi2 + 4 * math.log(stats.n))
+    assert np.isfinite(stats.log_evidence) and stats.log_evidence < -0.5 * stats.chi2
+
+
+def test_isotropic_report_shows_alpha_once_with_rgb_and_correlations(gold):
+    _, result = gold
+    text = report(result)
+    assert result.summary() == text == result.report()
+    assert not text.startswith("Model(") and "Model(" not in text
+    assert "GGX (Trowbridge-Reitz) microfacet, isotropic" in text
+    params = _rows(text, "[[Parameters]]")
+    names = [line.split()[0] + (" " + line.split()[1] if line.split()[0] == "f0" else "")
+             for line in params[1:] if not line.strip().startswith(("units", "fixed"))]
+    assert names == ["alpha", "roughness", "f0 R", "f0 G", "f0 B"]
+    assert "alpha_x" not in text and "alpha_y" not in text
+    alpha = next(line for line in params if line.split()[0] == "alpha").split()
+    assert float(alpha[1]) == pytest.approx(result.params["alpha"], rel=1e-5)
+    assert float(alpha[2]) == pytest.approx(result.stderr["alpha"], rel=1e-3)
+    assert "chi-square" in text and "reduced chi-square" in text and "BIC" in text
+    # Every correlation above 0.5 is listed, none below.
+    corr = np.abs(result.correlation[np.triu_indices(4, 1)])
+    assert len(_rows(text, "[[Correlations]] (|r| > 0.5)")) == max(int(np.sum(corr > 0.5)), 1)
+
+
+def test_anisotropic_report_degrees_fixed_line_and_dict_radians(brushed):
+    _, result = brushed
+    text = report(result)
+    rows = {line.split()[0]: line.split() for line in _rows(text, "[[Parameters]]")[1:]}
+    assert rows["rotation"][4] == "deg"
+    assert float(rows["rotation"][1]) == pytest.approx(math.degrees(result.params["rotation"]), rel=1e-5)
+    assert "fixed: f0 = 0.9 (all channels)" in text
+    assert "0.9, 0.9, 0.9" not in text and "f0 R" not in text  # fixed: not a row per channel
+    # Without sigmas: the residual RMS in the loss's units, explained; no chi-square.
+    assert "residual RMS" in text and "log(f_fit / y)" in text and "chi-square" not in text
+    doc = report_dict(result)
+    rot = next(p for p in doc["parameters"] if p["name"] == "rotation")
+    assert rot["unit"] == "rad" and rot["value"] == pytest.approx(result.params["rotation"])
+    assert doc["statistics"]["chi2"] is None and doc["statistics"]["n_free"] == 3
+    n, k = doc["statistics"]["n"], 3
+    neg2 = n * math.log(doc["statistics"]["rss"] / n)
+    assert doc["statistics"]["bic"] == pytest.approx(neg2 + k * math.log(n))
+    assert doc["model"]["words"].startswith("GGX")
+
+
+def test_posterior_and_assessment_sections(gold):
+    """A result carrying a posterior summary and assessment fields (made by hand: the
+    report's arithmetic, not the sampler, is under test)."""
+    _, result = gold
+    post = {name: {"median": np.asarray(result.params[name]) * 1.01,
+                   "q05": np.asarray(result.params[name]) * 0.99,
+                   "q95": np.asarray(result.params[name]) * 1.03}
+            for name in ("alpha", "f0")}
+    diagnostics = dict(result.diagnostics, posterior={
+        "converged": True, "walkers": 32, "n_steps": 1200, "burn_in": 200,
+        "tau": {"alpha": 20.0, "f0[0]": 25.0}, "tau_max": 25.0, "acceptance_fraction": 0.4,
+        "warnings": []}, identifiability={"rank": 4, "condition": 12.5})
+    other = microfit.FitResult(result.model, result.params, result.stderr, result.covariance,
+                               result.covariance_names, result.fixed, diagnostics, result.data,
+                               posterior=post)
+    text = report(other)
+    section = _rows(text, "[[Posterior]]")
+    assert any("independent samples ~ 1280" in line for line in section)  # 32 * 1000 / 25
+    assert any("f0 R 25" in line for line in section)
+    header = next(line for line in text.splitlines() if line.strip().startswith("name"))
+    assert header.split()[-4:] == ["median", "q05", "q95", "notes"]
+    alpha = next(line for line in text.splitlines() if line.strip().startswith("alpha "))
+    assert float(alpha.split()[5]) == pytest.approx(result.params["alpha"] * 1.01, rel=1e-5)
+    assert "identifiability    = rank 4; condition 12.5" in text
