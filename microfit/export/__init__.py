@@ -1,0 +1,249 @@
+"""From a fit to a renderer: glTF 2.0, OpenPBR (MaterialX), Mitsuba 3, Blender.
+
+``microfit.export(fit, to=...)`` converts a fit's parameters to a target's material, writes it
+(with the atomic writer, never over an existing file unless ``force``), writes the standard
+error of every exported value (delta method, :mod:`.uncertainty`) to ``OUT.uncertainty.json``
+and states the fidelity: the target's own BRDF (:mod:`.fidelity`) evaluated on the fitted
+table's directions against the fit and the data. ``refit=DATA`` fits the target's model
+itself, so that the renderer gets the best it can show.
+
+Nothing heavy is imported here: MaterialX, mitsuba and pygltflib are imported by the target
+modules only when they write or read.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import math
+import os
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+from .base import UnsupportedExport
+
+__all__ = ["TARGETS", "UnsupportedExport", "ExportResult", "export", "target_module"]
+
+#: Target name -> module (``microfit.export.<module>``).
+TARGETS = {"gltf": "gltf", "openpbr": "openpbr", "mitsuba": "mitsuba", "blender": "blender"}
+
+#: Conventions written into every sidecar, so a reader never has to guess.
+CONVENTIONS = {
+    "roughness": "alpha (GGX/Beckmann width); perceptual r with alpha = r^2 where a target says "
+                 "'roughness'",
+    "alpha_x": "along the tangent turned by 'rotation'",
+    "rotation": "radians, counter-clockwise from the tangent towards the bitangent (n x t)",
+    "colour": "linear Rec.709 RGB, never sRGB-encoded",
+    "brdf": "1/sr, not multiplied by cos(theta)",
+}
+
+
+class ExportResult(NamedTuple):
+    """What :func:`export` wrote and how faithful it is.
+
+    Attributes
+    ----------
+    target : str
+    files : list of pathlib.Path
+        The material (and what it needs), then the uncertainty sidecar.
+    values, stderr : dict
+        Exported values and their delta-method standard errors.
+    fidelity : Fidelity
+        The exported material's BRDF against the fit (and data).
+    refit : dict or None
+        With ``refit``: the refitted target parameters and the fidelity of the direct
+        conversion beside the refit's.
+    """
+
+    target: str
+    files: list
+    values: dict
+    stderr: dict
+    fidelity: object
+    refit: dict | None
+
+    def summary(self):
+        lines = [f"{self.target}: wrote " + ", ".join(str(p) for p in self.files)]
+        if self.refit is not None:
+            lines.append("direct conversion " + self.refit["direct"].line())
+            lines.append("refit " + self.fidelity.line())
+        else:
+            lines.append(self.fidelity.line())
+        lines += [f"caveat: {c}" for c in self.fidelity.caveats]
+        return "\n".join(lines)
+
+
+def target_module(to):
+    """The module of target ``to`` (imported on first use)."""
+    if to not in TARGETS:
+        raise ValueError(f"unknown export target {to!r}; valid: {', '.join(map(repr, TARGETS))}")
+    return importlib.import_module(f"{__name__}.{TARGETS[to]}")
+
+
+def sidecar_path(out) -> Path:
+    """``OUT.uncertainty.json`` beside the export ``OUT``."""
+    out = Path(out)
+    return out.with_name(out.name + ".uncertainty.json")
+
+
+def export(fit, to, output=None, *, refit=None, force=False, directions=None) -> ExportResult:
+    """Export a fit to a renderer's material, with uncertainty and a fidelity statement.
+
+    Parameters
+    ----------
+    fit : str, os.PathLike or microfit.FitResult
+        A ``microfit.fit/1`` JSON file (read with :func:`microfit.load_fit`) or a result.
+    to : {"gltf", "openpbr", "mitsuba", "blender"}
+    output : path, optional
+        Default: the fit's file name with the target's suffix (``.gltf``, ``.mtlx``,
+        ``.xml``, ``.py``) in the current folder.
+    refit : str, os.PathLike or microfit.MeasurementTable, optional
+        Fit the target's own model to these data (``microfit.fit`` with the target's
+        options and fixed parts) and export that instead; both fidelities are reported.
+    force : bool
+        Overwrite existing outputs.
+    directions : tuple (wi, wo, values or None), optional
+        Where to state the fidelity; default the fitted table (``data.path`` of the fit, if
+        its SHA-256 still matches), else a fixed hemisphere grid.
+
+    Returns
+    -------
+    ExportResult
+
+    Raises
+    ------
+    UnsupportedExport
+        The target cannot represent the fit (e.g. Beckmann to glTF without ``refit``).
+    FileExistsError, FileNotFoundError
+        An output exists (without ``force``) or its folder does not.
+    """
+    from .. import fit as _fit
+    from ..data import MeasurementTable
+    from ..io.atomic import atomic_write, check_target
+    from ..io.fit_json import load_fit
+    from .fidelity import fidelity as _fidelity
+    from .fidelity import hemisphere_grid
+    from .uncertainty import fit_vector, propagate
+
+    module = target_module(to)
+    source = fit
+    if not hasattr(fit, "model"):
+        fit = load_fit(fit)
+    stem = Path(source).stem if isinstance(source, (str, os.PathLike)) else "fit"
+    out = Path(output) if output is not None else Path(stem + module.SUFFIX)
+    table = None
+    if refit is not None:
+        table = refit if hasattr(refit, "wi") else MeasurementTable.read_csv(refit)
+    plan = module.plan(fit, refit=table is not None)
+    for path in (out, sidecar_path(out)):
+        check_target(path, force=force)
+    if directions is None:
+        directions = _directions(fit, table, source)
+    wi, wo, data, where = directions if len(directions) == 4 else (*directions, "given")
+    if wi is None:
+        wi, wo = hemisphere_grid()
+        data, where = None, "hemisphere-grid"
+
+    def converted(result, plan_):
+        prop = propagate(lambda p: module.convert(result.model, plan_, p), fit_vector(result))
+        tparams = module.target_params(plan_, prop.values)
+        return prop, tparams
+
+    refit_info = None
+    if table is not None:
+        direct = None
+        try:
+            direct_plan = module.plan(fit)
+            _, dparams = converted(fit, direct_plan)
+            direct = _fidelity(direct_plan.target, dparams, fit, wi, wo, data, where)
+        except UnsupportedExport as err:
+            direct = str(err)
+        target = plan.target
+        refitted = _fit(table, target.model, fix=dict(target.fixed) or None)
+        plan = module.plan(refitted)
+        prop, tparams = converted(refitted, plan)
+        fid = _fidelity(plan.target, tparams, fit, wi, wo, data, where)
+        refit_info = {"direct": direct, "result": refitted}
+    else:
+        prop, tparams = converted(fit, plan)
+        fid = _fidelity(plan.target, tparams, fit, wi, wo, data, where)
+
+    extras = {"microfit": {"fit": str(source) if refit_info is None else "refit",
+                           "fidelity": fid.as_dict()}}
+    files = module.write(out, prop.values, prop.stderr, plan, force=force, extras=extras)
+    side = _sidecar(to, fit, prop, fid, refit_info, plan)
+    atomic_write(sidecar_path(out), json.dumps(side, indent=2, allow_nan=False) + "\n",
+                 force=force)
+    files = list(files) + [sidecar_path(out)]
+    refit_out = None
+    if refit_info is not None:
+        d = refit_info["direct"]
+        refit_out = {"direct": d, "params": refit_info["result"].params}
+    return ExportResult(to, files, prop.values, prop.stderr, fid, refit_out)
+
+
+def _directions(fit, table, source):
+    """``(wi, wo, data, where)`` for the fidelity statement."""
+    from ..data import MeasurementTable
+
+    if table is not None:
+        return table.wi, table.wo, table.values, "refit-table"
+    path = (fit.data or {}).get("path")
+    if path:
+        candidates = [Path(path)]
+        if isinstance(source, (str, os.PathLike)):
+            candidates.append(Path(source).parent / path)
+        for cand in candidates:
+            if not cand.is_file():
+                continue
+            try:
+                t = MeasurementTable.read_csv(cand)
+            except (ValueError, OSError):
+                continue
+            if fit.data.get("sha256") in (None, t.sha256):
+                return t.wi, t.wo, t.values, "fitted-table"
+    return None, None, None, "hemisphere-grid"
+
+
+def _clean(value):
+    if isinstance(value, dict):
+        return {str(k): _clean(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_clean(v) for v in value]
+    if isinstance(value, np.ndarray):
+        return _clean(value.tolist())
+    if isinstance(value, (float, np.floating)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    return value
+
+
+def _sidecar(to, fit, prop, fid, refit_info, plan):
+    values = {k: {"value": prop.values[k], "stderr": prop.stderr[k]} for k in prop.values}
+    doc = {
+        "schema": "microfit.export-uncertainty/1",
+        "target": to,
+        "method": "delta method: covariance J C J^T of the exported values, J the Jacobian of "
+                  "the conversion at the fit (jax.jacfwd), C the fit's Laplace covariance",
+        "conventions": CONVENTIONS,
+        "values": values,
+        "choices": plan.choices,
+        "target_model": {"model": {k: getattr(plan.target.model, k) for k in (
+            "ndf", "anisotropic", "masking", "fresnel", "diffuse", "multiscatter")},
+            "diffuse_rule": plan.target.diffuse_rule},
+        "fidelity": fid.as_dict(),
+        "source_model": {k: getattr(fit.model, k) for k in (
+            "ndf", "anisotropic", "masking", "fresnel", "diffuse", "multiscatter")},
+    }
+    if refit_info is not None:
+        direct = refit_info["direct"]
+        doc["refit"] = {
+            "direct_conversion": direct if isinstance(direct, str) else direct.as_dict(),
+            "refit": fid.as_dict(),
+            "params": {k: v for k, v in refit_info["result"].params.items()},
+            "stderr": {k: v for k, v in refit_info["result"].stderr.items()},
+        }
+    return _clean(doc)

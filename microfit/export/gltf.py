@@ -1,0 +1,226 @@
+"""glTF 2.0 export: a UV sphere with normals, tangents and texture coordinates, and the material.
+
+Material (Khronos glTF 2.0 specification, Appendix B; extensions ``KHR_materials_ior``,
+``KHR_materials_specular``, ``KHR_materials_anisotropy``):
+
+* roughness: ``roughnessFactor = sqrt(alpha_b)`` (glTF's ``alpha = r^2``); anisotropic fits
+  add ``anisotropyStrength`` ``s`` and ``anisotropyRotation`` with
+  ``alpha_t = mix(r^2, 1, s^2)`` along the tangent turned counter-clockwise (towards the
+  bitangent) by the rotation in radians, ``alpha_b = r^2``. glTF stretches the lobe along
+  its tangent only, so where ``alpha_y > alpha_x`` the axes are swapped and ``pi/2`` added.
+* metals (no diffuse lobe, ``F90 = 1``): ``metallicFactor = 1``, ``baseColorFactor = F0``
+  (glTF's metal Fresnel is Schlick's with that F0).
+* dielectrics: ``metallicFactor = 0``, ``baseColorFactor`` = the diffuse albedo, and the
+  Fresnel term ``F0 = ((ior - 1)/(ior + 1))^2 specularColorFactor specularFactor``,
+  ``F90 = specularFactor``: the ``ior`` is chosen so that the largest channel of
+  ``specularColorFactor`` is 1 (a grey F0 needs no ``KHR_materials_specular``).
+
+glTF's BRDF is GGX with height-correlated Smith masking and Schlick's Fresnel; its diffuse
+lobe is weighted by ``1 - max(F)`` (``fresnel_mix``). The fidelity statement evaluates
+exactly that model; a Beckmann fit cannot be exported without ``--refit``.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+
+import jax.numpy as jnp
+import numpy as np
+
+from .. import fresnel as _fresnel
+from .. import roughness as _roughness
+from ..io.atomic import atomic_write
+from ..model import Model
+from .base import Plan, UnsupportedExport, axes, channels, f0_f90, rgb
+from .fidelity import TargetModel
+from .mesh import uv_sphere
+
+__all__ = ["NAME", "SUFFIX", "plan", "convert", "target_params", "document", "write", "read"]
+
+NAME = "gltf"
+SUFFIX = ".gltf"
+#: ``specularColorFactor`` within this of 1 everywhere (and ``specularFactor`` of 1) is left out.
+_EXACT = 1e-12
+
+
+def plan(result, refit=False) -> Plan:
+    """glTF's model for ``result`` (``refit``: the model a ``--refit`` fits, whatever the NDF)."""
+    model = result.model
+    if channels(result) not in (1, 3):
+        raise UnsupportedExport(f"glTF colours are RGB: a fit of {channels(result)} channels "
+                                "cannot be exported to glTF")
+    if model.ndf != "ggx" and not refit:
+        raise UnsupportedExport(f"glTF 2.0 has no {model.ndf} distribution (GGX only): export a "
+                                "GGX fit, or add --refit DATA.csv to fit glTF's own model")
+    params = result.params
+    f90 = np.atleast_1d(params.get("f90", 1.0)) if model.fresnel == "schlick" else np.ones(1)
+    metal = not model.diffuse and bool(np.all(f90 == 1.0))
+    caveats = []
+    if model.fresnel != "schlick":
+        caveats.append(f"glTF's Fresnel is Schlick's with the fitted F0: the fitted {model.fresnel} "
+                       "curve is not reproduced at grazing angles")
+    if model.masking != "smith-correlated":
+        caveats.append(f"glTF's masking is height-correlated Smith, the fit used {model.masking}")
+    if model.multiscatter:
+        caveats.append("glTF has no multiple-scattering compensation: the fit's is dropped")
+    if model.diffuse:
+        caveats.append("glTF weights the diffuse lobe by 1 - max(F) (fresnel_mix); the fit adds it")
+    if model.fresnel == "schlick" and np.ptp(f90) > 0:
+        caveats.append("glTF's F90 (specularFactor) is grey: the largest channel is used")
+    if metal and model.fresnel == "schlick" and np.any(f90 != 1.0):
+        caveats.append("glTF's metals have F90 = 1")
+    target = TargetModel(
+        Model(ndf="ggx", anisotropic=model.anisotropic, masking="smith-correlated",
+              fresnel="schlick", diffuse=model.diffuse, multiscatter=False),
+        diffuse_rule="gltf",
+        fixed={} if not metal else {},
+        caveats=tuple(caveats),
+    )
+    specular = False
+    if not metal:
+        f0, f90v = (np.asarray(v) for v in f0_f90(model, {k: jnp.asarray(v) for k, v in
+                                                          _model_params(result).items()}))
+        specular = bool(np.ptp(np.atleast_1d(f0)) > _EXACT or np.any(np.abs(f90v - 1) > _EXACT))
+    return Plan(target, {"metal": metal, "specular": specular,
+                         "anisotropic": model.anisotropic})
+
+
+def _model_params(result):
+    names = result.model.param_names + result.model.optional_param_names
+    return {k: np.asarray(v, float) for k, v in result.params.items() if k in names}
+
+
+def convert(model, plan_, p) -> dict:
+    """The glTF material values of the parameters ``p`` of ``model`` (``jax.numpy``)."""
+    ax, ay, rot = axes(model, p)
+    r, s, rotation = _roughness.alpha_to_gltf(ax, ay, rot)
+    out = {"roughnessFactor": r}
+    if plan_.choices["anisotropic"]:
+        out["anisotropyStrength"] = s
+        out["anisotropyRotation"] = rotation
+    f0, f90 = f0_f90(model, p)
+    f0, f90 = rgb(f0), rgb(f90)
+    if plan_.choices["metal"]:
+        out["baseColorFactor"] = f0
+        out["metallicFactor"] = jnp.asarray(1.0)
+        return out
+    diffuse = rgb(p["diffuse_albedo"]) if model.diffuse else jnp.zeros(3)
+    out["baseColorFactor"] = diffuse
+    out["metallicFactor"] = jnp.asarray(0.0)
+    specular = jnp.max(f90)
+    f0_ior = jnp.clip(jnp.max(f0) / specular, 0.0, 1.0 - 1e-12)
+    out["ior"] = _fresnel.ior_from_f0(f0_ior)
+    if plan_.choices["specular"]:
+        out["specularFactor"] = specular
+        out["specularColorFactor"] = f0 / (f0_ior * specular)
+    return out
+
+
+def target_params(plan_, values) -> dict:
+    """Parameters of ``plan_.target.model`` from glTF values (what a glTF viewer renders)."""
+    model = plan_.target.model
+    r = values["roughnessFactor"]
+    if model.anisotropic:
+        ax, ay, rot = _roughness.gltf_to_alpha(r, values.get("anisotropyStrength", 0.0),
+                                               values.get("anisotropyRotation", 0.0))
+        rough = {"alpha_x": float(ax), "alpha_y": float(ay), "rotation": float(rot)}
+    else:
+        rough = {"alpha": float(r) ** 2}
+    base = np.asarray(values["baseColorFactor"][:3], float)
+    if float(values["metallicFactor"]) == 1.0:
+        return model.params(**rough, f0=base, f90=1.0)
+    ior = float(values.get("ior", 1.5))
+    f0_ior = 1.0 if ior == 0.0 else float(_fresnel.f0_from_ior(ior))
+    spec = float(values.get("specularFactor", 1.0))
+    colour = np.asarray(values.get("specularColorFactor", [1.0, 1.0, 1.0]), float)
+    extra = {"diffuse_albedo": base} if model.diffuse else {}
+    return model.params(**rough, f0=f0_ior * colour * spec, f90=spec, **extra)
+
+
+def _accessor(doc, blob, array, kind, target=None, minmax=False):
+    """Append ``array`` to the buffer ``blob`` with its bufferView and accessor; its index."""
+    array = np.ascontiguousarray(array)
+    while len(blob) % 4:
+        blob.append(0)
+    offset = len(blob)
+    blob.extend(array.tobytes())
+    view = {"buffer": 0, "byteOffset": offset, "byteLength": array.nbytes}
+    if target is not None:
+        view["target"] = target
+    doc["bufferViews"].append(view)
+    component = 5126 if array.dtype == np.float32 else 5125
+    acc = {"bufferView": len(doc["bufferViews"]) - 1, "componentType": component,
+           "count": int(array.shape[0]), "type": kind}
+    if minmax:
+        acc["min"] = [float(v) for v in array.min(axis=0)]
+        acc["max"] = [float(v) for v in array.max(axis=0)]
+    doc["accessors"].append(acc)
+    return len(doc["accessors"]) - 1
+
+
+def document(values, name="microfit", extras=None) -> dict:
+    """The complete glTF 2.0 document (JSON dict, buffer embedded as a data URI)."""
+    sphere = uv_sphere()
+    doc = {"asset": {"version": "2.0", "generator": "microfit export"}, "scene": 0,
+           "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0, "name": name}],
+           "bufferViews": [], "accessors": []}
+    blob = bytearray()
+    attributes = {
+        "POSITION": _accessor(doc, blob, sphere.positions, "VEC3", 34962, minmax=True),
+        "NORMAL": _accessor(doc, blob, sphere.normals, "VEC3", 34962),
+        "TANGENT": _accessor(doc, blob, sphere.tangents, "VEC4", 34962),
+        "TEXCOORD_0": _accessor(doc, blob, sphere.uv, "VEC2", 34962),
+    }
+    indices = _accessor(doc, blob, sphere.indices, "SCALAR", 34963)
+    doc["meshes"] = [{"name": name, "primitives": [
+        {"attributes": attributes, "indices": indices, "material": 0, "mode": 4}]}]
+    while len(blob) % 4:
+        blob.append(0)
+    doc["buffers"] = [{"byteLength": len(blob), "uri": "data:application/octet-stream;base64,"
+                       + base64.b64encode(bytes(blob)).decode("ascii")}]
+    pbr = {"baseColorFactor": [float(v) for v in values["baseColorFactor"]] + [1.0],
+           "metallicFactor": float(values["metallicFactor"]),
+           "roughnessFactor": float(values["roughnessFactor"])}
+    material = {"name": name, "pbrMetallicRoughness": pbr}
+    ext = {}
+    if "ior" in values:
+        ext["KHR_materials_ior"] = {"ior": float(values["ior"])}
+    if "specularFactor" in values:
+        ext["KHR_materials_specular"] = {
+            "specularFactor": float(values["specularFactor"]),
+            "specularColorFactor": [float(v) for v in values["specularColorFactor"]]}
+    if "anisotropyStrength" in values:
+        ext["KHR_materials_anisotropy"] = {
+            "anisotropyStrength": float(values["anisotropyStrength"]),
+            "anisotropyRotation": float(values["anisotropyRotation"])}
+    if ext:
+        material["extensions"] = ext
+        doc["extensionsUsed"] = sorted(ext)
+    if extras:
+        material["extras"] = extras
+    doc["materials"] = [material]
+    return doc
+
+
+def write(out, values, stderr, plan_, *, force=False, extras=None):
+    """Write the ``.gltf`` (JSON; ``.glb`` is not offered) atomically; returns the paths."""
+    text = json.dumps(document(values, extras=extras), indent=1) + "\n"
+    atomic_write(out, text, force=force)
+    return [out]
+
+
+def read(path) -> dict:
+    """The material values of a ``.gltf`` file, read with ``pygltflib`` (for the tests)."""
+    import pygltflib
+
+    gltf = pygltflib.GLTF2().load(str(path))
+    material = gltf.materials[0]
+    pbr = material.pbrMetallicRoughness
+    values = {"baseColorFactor": list(pbr.baseColorFactor[:3]),
+              "metallicFactor": pbr.metallicFactor, "roughnessFactor": pbr.roughnessFactor}
+    ext = material.extensions or {}
+    values.update(ext.get("KHR_materials_ior", {}))
+    values.update(ext.get("KHR_materials_specular", {}))
+    values.update(ext.get("KHR_materials_anisotropy", {}))
+    return values
