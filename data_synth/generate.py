@@ -18,6 +18,8 @@ from pathlib import Path
 
 import numpy as np
 
+from microfit.io.atomic import atomic_write
+
 from . import geometries as _geometries
 from . import noise as _noise
 from . import presets as _presets
@@ -228,7 +230,7 @@ def write_table(table, output, *, force=False):
                                    table.sigma is not None)
     digest = _writers.write_csv(output, text, force)
     sidecar = _sidecar(table, "csv", output.name, digest, table.values.shape[0], columns)
-    _writers.atomic_write_bytes(side, _writers.dump_sidecar(sidecar), force)
+    atomic_write(side, _writers.dump_sidecar(sidecar), force=force)
     return sidecar
 
 
@@ -274,7 +276,7 @@ def write_merl(material=None, params=None, output="out.binary", *, noise=None, s
                   res, seed, "merl-cells", "rad", "brdf")
     sidecar = _sidecar(table, "merl", output.name, digest, wi.shape[0],
                        ["r", "g", "b"], {"merl_dims": [90, 90, 180]})
-    _writers.atomic_write_bytes(side, _writers.dump_sidecar(sidecar), force)
+    atomic_write(side, _writers.dump_sidecar(sidecar), force=force)
     return sidecar
 
 

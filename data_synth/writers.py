@@ -1,8 +1,8 @@
 """Writers: the measurement CSV (microfit's schema), the JSON truth sidecar, MERL ``.binary``.
 
-Nothing is lost: every file is written to a temporary file in the target folder and moved into
-place with :func:`os.replace` (atomic on POSIX and Windows); an existing output is refused
-unless ``force=True``. Outputs are byte-deterministic: no timestamps, no absolute paths, fixed
+Nothing is lost: every file is written by microfit's one atomic writer
+(:mod:`microfit.io.atomic`: a temporary file in the target folder renamed into place, the
+ordinary file mode); an existing output is refused unless ``force=True``. Outputs are byte-deterministic: no timestamps, no absolute paths, fixed
 number formats.
 
 The CSV follows :mod:`microfit.io.csv_schema`: comment lines (``#``), the directives
@@ -18,18 +18,16 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from microfit.io import csv_schema
+from microfit.io.atomic import atomic_write, check_target
 
 __all__ = [
     "DIRECTION_FORMATS",
     "check_outputs",
-    "atomic_write_bytes",
     "quantize_directions",
     "csv_columns",
     "format_csv",
@@ -48,38 +46,10 @@ SIGMA_DIGITS = 6
 
 
 def check_outputs(paths, force):
-    """Refuse to overwrite existing files unless ``force``; the folders must exist."""
-    for p in map(Path, paths):
-        if p.exists() and not force:
-            raise FileExistsError(f"{p} exists (use --force to overwrite)")
-        if p.exists() and p.is_dir():
-            raise IsADirectoryError(f"{p} is a directory")
-        if not p.parent.is_dir():
-            raise FileNotFoundError(f"folder {p.parent} does not exist")
-
-
-def _umask():
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
-def atomic_write_bytes(path, data: bytes, force=False):
-    """Write ``data`` to ``path`` via a temporary file in the same folder and ``os.replace``."""
-    path = Path(path)
-    check_outputs([path], force)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data)
-            fh.flush()
-            os.fsync(fh.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Refuse what the writes would refuse, before the first one: existing files (unless
+    ``force``), folders, FIFOs and devices, missing folders (see :mod:`microfit.io.atomic`)."""
+    for p in paths:
+        check_target(p, force=force)
 
 
 def _fixed(x, digits):
@@ -204,7 +174,7 @@ def format_csv(direction_columns, direction_text, values, sigma=None, units="deg
 def write_csv(path, text, force=False):
     """Write CSV text atomically; returns the SHA-256 of the bytes written."""
     data = text.encode("utf-8")
-    atomic_write_bytes(path, data, force)
+    atomic_write(path, data, force=force)
     return hashlib.sha256(data).hexdigest()
 
 
@@ -243,8 +213,6 @@ def write_merl_atomic(path, rgb, force=False):
     from microfit.io.merl import write_merl
 
     path = Path(path)
-    check_outputs([path], force)
-    write_merl(path, rgb, overwrite=force)
-    os.chmod(path, 0o666 & ~_umask())  # write_merl's temporary file is created 0600
+    write_merl(path, rgb, force=force)
     with open(path, "rb") as fh:
         return hashlib.sha256(fh.read()).hexdigest()

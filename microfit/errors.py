@@ -8,9 +8,11 @@ before it goes into a message: a file's ESC or BEL bytes must not reach the term
 
 from __future__ import annotations
 
+import stat
 import unicodedata
 
-__all__ = ["MeasurementError", "MeasurementWarning", "printable"]
+__all__ = ["MeasurementError", "MeasurementWarning", "SpecialFileError", "file_kind", "os_error",
+           "printable"]
 
 #: Escapes Python's ``repr`` uses for the common control characters.
 _NAMED_ESCAPES = {"\n": "\\n", "\r": "\\r", "\t": "\\t"}
@@ -122,3 +124,54 @@ def _rebuild_error(reason, kwargs):
 
 class MeasurementWarning(UserWarning):
     """Emitted when invalid rows are dropped (``drop_invalid=True``)."""
+
+
+class SpecialFileError(OSError):
+    """A target (or an input) that exists but is not a regular file: FIFO, device, socket."""
+
+
+def file_kind(mode: int) -> str:
+    """A short description of a non-regular file type from ``os.stat(...).st_mode``.
+
+    Parameters
+    ----------
+    mode : int
+        ``st_mode`` of the file.
+
+    Returns
+    -------
+    str
+        ``"a FIFO (named pipe)"``, ``"a character device"``, ``"a block device"``,
+        ``"a socket"``, ``"a directory"`` or ``"not a regular file"``.
+    """
+    if stat.S_ISFIFO(mode):
+        return "a FIFO (named pipe)"
+    if stat.S_ISCHR(mode):
+        return "a character device"
+    if stat.S_ISBLK(mode):
+        return "a block device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    if stat.S_ISDIR(mode):
+        return "a directory"
+    return "not a regular file"
+
+
+def os_error(cls, code, message):
+    """An ``OSError`` subclass instance whose ``str`` is ``message`` alone.
+
+    ``cls(errno, message)`` would print as ``[Errno 17] message``; this sets ``errno`` and
+    keeps the one-line message a command prints as it is.
+
+    Parameters
+    ----------
+    cls : type
+        ``FileExistsError``, ``FileNotFoundError``, :class:`SpecialFileError`, ...
+    code : int
+        An ``errno`` value.
+    message : str
+        The whole message (user-supplied parts already passed through :func:`printable`).
+    """
+    err = cls(message)
+    err.errno = code
+    return err

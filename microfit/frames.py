@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from ._numerics import safe_normalize, safe_sqrt
+from ._numerics import safe_normalize
 
 __all__ = [
     "components",
@@ -40,19 +40,31 @@ def components(w):
     return w[..., 0], w[..., 1], w[..., 2]
 
 
-def spherical_to_vector(theta, phi):
-    """Unit vector ``(sin t cos p, sin t sin p, cos t)``; shape ``broadcast(theta, phi) + (3,)``."""
-    theta, phi = jnp.broadcast_arrays(jnp.asarray(theta), jnp.asarray(phi))
-    sin_t = jnp.sin(theta)
-    return jnp.stack([sin_t * jnp.cos(phi), sin_t * jnp.sin(phi), jnp.cos(theta)], axis=-1)
+def spherical_to_vector(theta, phi, *, xp=jnp):
+    """Unit vector ``(sin t cos p, sin t sin p, cos t)``; shape ``broadcast(theta, phi) + (3,)``.
+
+    Parameters
+    ----------
+    theta, phi : array_like
+        Polar angle from the normal and azimuth from the tangent, radians.
+    xp : module
+        The array namespace: ``jax.numpy`` (default, traceable) or ``numpy`` for host code
+        (the CSV reader, data_synth), which then keeps numpy's dtype (float64).
+    """
+    theta, phi = xp.broadcast_arrays(xp.asarray(theta), xp.asarray(phi))
+    sin_t = xp.sin(theta)
+    return xp.stack([sin_t * xp.cos(phi), sin_t * xp.sin(phi), xp.cos(theta)], axis=-1)
 
 
-def vector_to_spherical(w):
-    """``(theta, phi)`` of a unit vector, ``theta`` in [0, pi], ``phi`` in (-pi, pi]."""
-    w = jnp.asarray(w)
+def vector_to_spherical(w, *, xp=jnp):
+    """``(theta, phi)`` of a unit vector, ``theta`` in [0, pi], ``phi`` in (-pi, pi].
+
+    ``xp`` is the array namespace, as in :func:`spherical_to_vector`.
+    """
+    w = xp.asarray(w)
     x, y, z = w[..., 0], w[..., 1], w[..., 2]
-    theta = jnp.arctan2(jnp.hypot(x, y), z)
-    phi = jnp.arctan2(y, x)
+    theta = xp.arctan2(xp.hypot(x, y), z)
+    phi = xp.arctan2(y, x)
     return theta, phi
 
 
@@ -108,14 +120,3 @@ def vectors_from_rusinkiewicz(theta_h, phi_h, theta_d, phi_d):
     wi = rotate_z(_rotate_y(d, theta_h), phi_h)
     wo = rotate_z(_rotate_y(d_mirror, theta_h), phi_h)
     return wi, wo
-
-
-def cos_theta(w):
-    """``cos(theta)`` of a direction: its z component."""
-    return jnp.asarray(w)[..., 2]
-
-
-def sin_theta(w):
-    """``sin(theta)`` of a unit direction, ``sqrt(x^2 + y^2)`` (safe at the pole)."""
-    w = jnp.asarray(w)
-    return safe_sqrt(w[..., 0] ** 2 + w[..., 1] ** 2)

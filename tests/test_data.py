@@ -383,14 +383,14 @@ def test_to_csv_round_trip_and_atomic(tmp_path):
         for units in ("deg", "rad"):
             for quantity in ("brdf", "brdf_cos"):
                 t.to_csv(path, directions=directions, units=units, quantity=quantity,
-                         overwrite=True)
+                         force=True)
                 back = MeasurementTable.read_csv(path)
                 np.testing.assert_allclose(back.wi, t.wi, rtol=0, atol=1e-14)
                 np.testing.assert_allclose(back.values, t.values, rtol=1e-14)
                 np.testing.assert_allclose(back.sigma, t.sigma, rtol=1e-14)
     assert sorted(os.listdir(tmp_path)) == ["out.csv"]  # no temp file left behind
     w = _random_table(channels=1, weight=True)
-    w.to_csv(path, overwrite=True)
+    w.to_csv(path, force=True)
     assert np.array_equal(MeasurementTable.read_csv(path).weight, w.weight)
 
 
@@ -404,7 +404,7 @@ def test_to_csv_failure_leaves_the_old_file(tmp_path, monkeypatch):
 
     monkeypatch.setattr(np, "savetxt", boom)
     with pytest.raises(RuntimeError):
-        t.to_csv(path, overwrite=True)
+        t.to_csv(path, force=True)
     assert path.read_text() == "old" and sorted(os.listdir(tmp_path)) == ["out.csv"]
 
 
@@ -435,7 +435,7 @@ def test_to_csv_file_mode_is_that_of_a_plain_open(tmp_path):
         _random_table().to_csv(path)
         assert path.stat().st_mode & 0o777 == 0o644
         path.chmod(0o640)  # an existing file keeps its mode
-        _random_table().to_csv(path, overwrite=True)
+        _random_table().to_csv(path, force=True)
         assert path.stat().st_mode & 0o777 == 0o640
     finally:
         os.umask(umask)

@@ -90,4 +90,16 @@ def test_rusinkiewicz_symmetries():
 def test_components_and_safe_poles(w):
     x, y, z = frames.components(np.array(w))
     assert (float(x), float(y), float(z)) == tuple(w)
-    assert np.isfinite(np.asarray(frames.sin_theta(np.array(w))))
+    theta, phi = frames.vector_to_spherical(np.array(w))
+    assert np.isfinite(float(theta)) and np.isfinite(float(phi))
+
+
+def test_numpy_namespace_gives_the_same_vectors_in_float64():
+    theta = np.linspace(0.1, 1.5, 7)  # not the pole, where phi is undefined
+    phi = np.linspace(-3.0, 3.0, 7)
+    w = frames.spherical_to_vector(theta, phi, xp=np)
+    assert isinstance(w, np.ndarray) and w.dtype == np.float64
+    np.testing.assert_allclose(np.linalg.norm(w, axis=-1), 1.0, rtol=0, atol=1e-15)
+    t2, p2 = frames.vector_to_spherical(w, xp=np)
+    np.testing.assert_allclose(t2, theta, atol=1e-14)
+    np.testing.assert_allclose(p2, phi, atol=1e-14)

@@ -200,7 +200,7 @@ def test_write_arbitrary_values_returns_what_reads_back(tmp_path):
     with pytest.raises(ValueError, match="no exact stored form"):
         merl.write_merl(tmp_path / "b.binary", rgb, strict=True)
     with pytest.raises(FileExistsError):
-        merl.write_merl(out, back, overwrite=False)
+        merl.write_merl(out, back, force=False)
     umask = os.umask(0)
     os.umask(umask)
     assert out.stat().st_mode & 0o777 == 0o666 & ~umask  # as open() would, not mkstemp's 0600

@@ -35,52 +35,14 @@ import secrets
 import stat
 from pathlib import Path
 
-from ..errors import printable
+from ..errors import SpecialFileError, file_kind, os_error, printable
 
-__all__ = ["SpecialFileError", "atomic_write", "atomic_output", "atomic_path"]
+__all__ = ["check_target", "atomic_write", "atomic_output", "atomic_path"]
 
 #: Permission bits asked for a new file; the kernel takes the umask off, as for ``open``.
 _NEW_FILE_MODE = 0o666
 #: Attempts at a fresh temporary name before giving up (names are 64 random bits each).
 _TEMP_NAME_TRIES = 16
-
-
-class SpecialFileError(OSError):
-    """A target (or an input) that exists but is not a regular file: FIFO, device, socket."""
-
-
-def _error(cls, code, message):
-    """``cls(message)`` whose ``str`` is the message alone (no ``[Errno N]`` prefix)."""
-    err = cls(message)
-    err.errno = code
-    return err
-
-
-def file_kind(mode: int) -> str:
-    """A short description of a non-regular file type from ``os.stat(...).st_mode``.
-
-    Parameters
-    ----------
-    mode : int
-        ``st_mode`` of the file.
-
-    Returns
-    -------
-    str
-        ``"a FIFO (named pipe)"``, ``"a character device"``, ``"a block device"``,
-        ``"a socket"``, ``"a directory"`` or ``"not a regular file"``.
-    """
-    if stat.S_ISFIFO(mode):
-        return "a FIFO (named pipe)"
-    if stat.S_ISCHR(mode):
-        return "a character device"
-    if stat.S_ISBLK(mode):
-        return "a block device"
-    if stat.S_ISSOCK(mode):
-        return "a socket"
-    if stat.S_ISDIR(mode):
-        return "a directory"
-    return "not a regular file"
 
 
 def _target(path, force):
@@ -93,17 +55,30 @@ def _target(path, force):
         st = None
     if st is not None:
         if stat.S_ISDIR(st.st_mode):
-            raise _error(IsADirectoryError, errno.EISDIR, f"{shown}: is a directory, not a file")
+            raise os_error(IsADirectoryError, errno.EISDIR, f"{shown}: is a directory, not a file")
         if not stat.S_ISREG(st.st_mode):
-            raise _error(SpecialFileError, errno.EINVAL, f"{shown}: is "
+            raise os_error(SpecialFileError, errno.EINVAL, f"{shown}: is "
                          f"{file_kind(st.st_mode)}, not a regular file; refusing to write to it")
         if not force:
-            raise _error(FileExistsError, errno.EEXIST, f"{shown}: already exists (use "
+            raise os_error(FileExistsError, errno.EEXIST, f"{shown}: already exists (use "
                          f"--force / force=True to overwrite)")
     if not real.parent.is_dir():
-        raise _error(FileNotFoundError, errno.ENOENT,
+        raise os_error(FileNotFoundError, errno.ENOENT,
                      f"{shown}: folder {printable(real.parent)} does not exist")
     return real, (None if st is None else stat.S_IMODE(st.st_mode))
+
+
+def check_target(path, *, force=False) -> None:
+    """Raise what :func:`atomic_write` would raise for ``path``, writing nothing.
+
+    For a command with several outputs: check them all before writing the first.
+
+    Raises
+    ------
+    FileExistsError, SpecialFileError, IsADirectoryError, FileNotFoundError
+        As :func:`atomic_output`.
+    """
+    _target(path, force)
 
 
 def _open_temp(real):
@@ -116,7 +91,7 @@ def _open_temp(real):
         except FileExistsError:
             continue
         return fd, tmp
-    raise _error(FileExistsError, errno.EEXIST,
+    raise os_error(FileExistsError, errno.EEXIST,
                  f"{printable(real)}: no free temporary file name in {printable(real.parent)}")
 
 
@@ -143,7 +118,7 @@ def _commit(tmp, real, path, keep_mode, force):
         try:
             os.link(tmp, real)
         except FileExistsError:
-            raise _error(FileExistsError, errno.EEXIST, f"{printable(os.fspath(path))}: "
+            raise os_error(FileExistsError, errno.EEXIST, f"{printable(os.fspath(path))}: "
                          f"already exists (use --force / force=True to overwrite)") from None
         except OSError:  # no hard links here (e.g. FAT, some network file systems)
             os.replace(tmp, real)

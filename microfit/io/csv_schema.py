@@ -19,6 +19,8 @@ weight                            optional per-sample weight (not with sigma)
 ================================  ========================================================
 """
 
+import numpy as np
+
 ANGLE_COLUMNS = ("theta_i", "phi_i", "theta_o", "phi_o")
 VECTOR_COLUMNS = ("wi_x", "wi_y", "wi_z", "wo_x", "wo_y", "wo_z")
 RGB_COLUMNS = ("r", "g", "b")
@@ -47,9 +49,18 @@ DIRECTIVES = {"units": UNITS, "quantity": QUANTITIES}
 #: it are renormalised on reading, others are rejected.
 UNIT_VECTOR_TOLERANCE = 1e-3
 
-#: Value columns for each channel set, and the sigma columns that go with them.
-CHANNEL_COLUMNS = {"rgb": RGB_COLUMNS, "mono": MONO_COLUMNS}
-SIGMA_COLUMNS = {"rgb": SIGMA_RGB_COLUMNS, "mono": SIGMA_MONO_COLUMNS}
+#: Vectors this close to unit length are kept bit for bit (a written unit vector reads back
+#: unchanged); vectors further off, within ``UNIT_VECTOR_TOLERANCE``, are renormalised.
+UNIT_EXACT = 1e-12
+
+#: Column names people write for the schema's columns; only used to suggest the right name in
+#: an "unknown column" error, never accepted silently.
+COLUMN_ALIASES = {
+    "red": "r", "green": "g", "blue": "b", "R": "r", "G": "g", "B": "b",
+    "theta_in": "theta_i", "phi_in": "phi_i", "theta_out": "theta_o", "phi_out": "phi_o",
+    "brdf": "value", "f": "value", "std": "sigma", "stddev": "sigma", "sd": "sigma",
+    "w": "weight", "weights": "weight",
+}
 
 
 def directive_line(key: str, value: str) -> str:
@@ -63,11 +74,17 @@ def directive_line(key: str, value: str) -> str:
         )
     return f"# {key}: {value}"
 
-#: Column names people write for the schema's columns; only used to suggest the right name in
-#: an "unknown column" error, never accepted silently.
-COLUMN_ALIASES = {
-    "red": "r", "green": "g", "blue": "b", "R": "r", "G": "g", "B": "b",
-    "theta_in": "theta_i", "phi_in": "phi_i", "theta_out": "theta_o", "phi_out": "phi_o",
-    "brdf": "value", "f": "value", "std": "sigma", "stddev": "sigma", "sd": "sigma",
-    "w": "weight", "weights": "weight",
-}
+
+def renormalize(w):
+    """Direction vectors scaled to unit length, those within ``UNIT_EXACT`` of it unchanged.
+
+    Parameters
+    ----------
+    w : ndarray, shape (N, 3)
+        Vectors already checked to be within ``UNIT_VECTOR_TOLERANCE`` of unit length.
+    """
+    norm = np.sqrt(np.sum(w * w, axis=-1, keepdims=True))
+    off = np.abs(norm - 1.0) > UNIT_EXACT
+    if off.any():
+        w = np.where(off, w / norm, w)
+    return w

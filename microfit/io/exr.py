@@ -25,8 +25,9 @@ Academy Software Foundation, OpenEXR 3 Python bindings (``OpenEXR.File``,
 
 from __future__ import annotations
 
+import errno
 import os
-import tempfile
+import stat
 from pathlib import Path
 
 import numpy as np
@@ -34,6 +35,8 @@ import numpy as np
 import OpenEXR
 
 from ..energy import AlbedoLUT, load_lut
+from ..errors import SpecialFileError, file_kind, os_error, printable
+from .atomic import atomic_path, check_target
 
 __all__ = ["export_lut", "load_lut_exr"]
 
@@ -44,12 +47,12 @@ _AXES = "pixel (x=i, y=j) = E(mu = s[i]^2, alpha = r[j]^2); s, r uniform on [0, 
 def export_lut(path, lut: AlbedoLUT | None = None, *, force: bool = False) -> Path:
     """Write the albedo table (default: the shipped one) to the OpenEXR file ``path``.
 
-    The file is written atomically (a temporary file in the same folder, then renamed).
-    Raises ``FileExistsError`` if ``path`` exists and ``force`` is false.
+    The file is written atomically by :func:`microfit.io.atomic.atomic_path` (missing folders
+    are created first). Raises ``FileExistsError`` if ``path`` exists and ``force`` is false.
     """
     path = Path(path)
-    if path.exists() and not force:
-        raise FileExistsError(f"{path} exists; pass force=True to overwrite it")
+    if path.parent.is_dir():  # refuse an existing output before the work
+        check_target(path, force=force)
     lut = load_lut() if lut is None else lut
     ndfs = tuple(lut.E)
     n_r, n_mu = lut.E[ndfs[0]].shape
@@ -73,26 +76,29 @@ def export_lut(path, lut: AlbedoLUT | None = None, *, force: bool = False) -> Pa
         if key in lut.meta:
             header[_PREFIX + key] = str(lut.meta[key])
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".exr", dir=path.parent)
-    os.close(fd)
-    try:
+    with atomic_path(path, force=force) as tmp:
         with OpenEXR.File(header, channels) as exr_file:
             exr_file.write(str(tmp))
-        os.chmod(tmp, 0o644)  # mkstemp makes it private
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
     return path
 
 
 def load_lut_exr(path) -> AlbedoLUT:
     """Read a table written by :func:`export_lut` (values as float64 from the 32-bit pixels).
 
-    Raises ``ValueError`` naming the file if it lacks the microfit metadata or a channel.
+    Raises ``ValueError`` naming the file if it lacks the microfit metadata or a channel,
+    ``OSError`` naming it if it is no OpenEXR file (or a FIFO, a device: nothing is read).
     """
     path = Path(path)
-    with OpenEXR.File(str(path)) as exr_file:
+    mode = os.stat(path).st_mode
+    if not stat.S_ISREG(mode):
+        raise os_error(SpecialFileError, errno.EINVAL, f"{printable(path)}: is "
+                       f"{file_kind(mode)}, not a regular file; refusing to read it")
+    try:
+        exr_file = OpenEXR.File(str(path))
+    except RuntimeError as exc:  # OpenEXR reports a bad file as RuntimeError
+        raise os_error(OSError, errno.EINVAL, f"{printable(path)}: not an OpenEXR file "
+                       f"({printable(exc)})") from None
+    with exr_file:
         header = exr_file.header()
         channels = exr_file.channels()
         missing = [k for k in ("ndfs", "n_mu", "n_r") if _PREFIX + k not in header]

@@ -38,12 +38,16 @@ from __future__ import annotations
 import numpy as np
 
 from ..errors import MeasurementError
+from .atomic import atomic_write
+from .inputs import read_input
 
 __all__ = [
     "MERL_SHAPE",
     "MERL_SCALE",
+    "decode_merl",
     "read_merl",
     "write_merl",
+    "merl_directions",
     "merl_cell_angles",
     "merl_cell_directions",
     "merl_index",
@@ -74,7 +78,18 @@ def _error(path, reason):
     return MeasurementError(reason, path=str(path))
 
 
-def _decode(raw: bytes, path, invalid: str) -> np.ndarray:
+def decode_merl(raw: bytes, path, invalid: str = "nan") -> np.ndarray:
+    """The BRDF array of a MERL file's bytes, checked (see :func:`read_merl`).
+
+    Parameters
+    ----------
+    raw : bytes
+        The whole file.
+    path : str or os.PathLike
+        Named in error messages.
+    invalid : {"nan", "keep"}
+        As in :func:`read_merl`.
+    """
     if invalid not in ("nan", "keep"):
         raise ValueError(f"read_merl: invalid must be 'nan' or 'keep', got {invalid!r}")
     if len(raw) < _HEADER_BYTES:
@@ -122,9 +137,7 @@ def read_merl(path, *, invalid: str = "nan") -> np.ndarray:
     MeasurementError
         When the file is not an isotropic MERL file (wrong dimensions or size).
     """
-    with open(path, "rb") as f:
-        raw = f.read()
-    return _decode(raw, path, invalid)
+    return decode_merl(read_input(path), path, invalid)
 
 
 def _stored_from_brdf(rgb: np.ndarray) -> np.ndarray:
@@ -154,8 +167,8 @@ def _stored_from_brdf(rgb: np.ndarray) -> np.ndarray:
     return q
 
 
-def write_merl(path, rgb, *, strict: bool = False, overwrite: bool = False) -> np.ndarray:
-    """Write a MERL ``.binary`` BRDF file, atomically (temp file + ``os.replace``).
+def write_merl(path, rgb, *, strict: bool = False, force: bool = False) -> np.ndarray:
+    """Write a MERL ``.binary`` BRDF file with :func:`microfit.io.atomic.atomic_write`.
 
     The stored numbers are chosen so that :func:`read_merl` gives back exactly (bit for bit)
     what was passed wherever float64 allows it: every array that came from :func:`read_merl`
@@ -173,7 +186,7 @@ def write_merl(path, rgb, *, strict: bool = False, overwrite: bool = False) -> n
         own invalid marks) and round-trip with ``read_merl(..., invalid="keep")``.
     strict : bool
         Raise ``ValueError`` instead of writing when some value is not exactly representable.
-    overwrite : bool
+    force : bool
         Replace an existing file; when False (default) an existing file raises
         ``FileExistsError``.
 
@@ -207,17 +220,10 @@ def write_merl(path, rgb, *, strict: bool = False, overwrite: bool = False) -> n
         )
     stored = np.where(invalid, INVALID_STORED, stored)
     payload = np.asarray(MERL_SHAPE, dtype="<i4").tobytes() + stored.astype("<f8").tobytes()
-    _atomic_write_bytes(path, payload, overwrite=overwrite)
+    atomic_write(path, payload, force=force)
     back = stored * MERL_SCALE[:, None, None, None]
     back[~(back >= 0.0)] = np.nan
     return back
-
-
-def _atomic_write_bytes(path, payload: bytes, *, overwrite: bool) -> None:
-    from ..data import _atomic_output
-
-    with _atomic_output(path, "wb", overwrite=overwrite) as f:
-        f.write(payload)
 
 
 def merl_cell_angles(*, offset: float = 0.0):
@@ -268,14 +274,24 @@ def merl_cell_directions(*, offset: float = 0.0):
     -------
     wi, wo : ndarray, shape (90, 90, 180, 3), float64
     """
-    return _directions(*merl_cell_angles(offset=offset))
+    return merl_directions(*merl_cell_angles(offset=offset))
 
 
 _vectors_jit = None
 
 
-def _directions(theta_h, theta_d, phi_d):
-    """``(wi, wo)`` of Rusinkiewicz angles with ``phi_h = 0``, float64 whatever JAX's x64 flag."""
+def merl_directions(theta_h, theta_d, phi_d):
+    """``(wi, wo)`` of Rusinkiewicz angles with ``phi_h = 0``, float64 whatever JAX's x64 flag.
+
+    Parameters
+    ----------
+    theta_h, theta_d, phi_d : array_like
+        Angles in radians (e.g. from :func:`merl_cell_angles`), broadcast together.
+
+    Returns
+    -------
+    wi, wo : ndarray, shape (..., 3), float64
+    """
     import jax
 
     from ..frames import vectors_from_rusinkiewicz
