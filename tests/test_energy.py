@@ -15,6 +15,8 @@ from microfit import energy
 from microfit.frames import spherical_to_vector
 
 import chi2
+from helpers import directional_albedo, sph
+from test_fresnel import fresnel_complex
 
 NDFS = ("ggx", "beckmann")
 
@@ -36,17 +38,26 @@ def test_shipped_table_shape_axes_and_metadata():
         assert np.all((lut.E[name] > 0) & (lut.E[name] <= 1.0 + 1e-12))
         np.testing.assert_array_equal(lut.E[name][0], 1.0)  # r = 0: the mirror
         assert lut.E_avg[name].shape == lut.r.shape
-        # The accuracy statement of scripts/make_albedo_lut.py --check travels with the table.
-        assert float(np.max(lut.meta[f"err_quad_{name}"])) < 2e-4
+        # The error estimates of scripts/make_albedo_lut.py --check travel with the table
+        # (provenance only: the accuracy is tested against independent quadratures below).
+        assert lut.meta[f"err_quad_{name}"].shape == lut.E[name].shape
         assert lut.meta[f"err_interp_{name}"].shape == (lut.r.size - 1, lut.mu.size - 1)
     np.testing.assert_allclose(np.sqrt(lut.mu), np.linspace(0, 1, lut.mu.size), atol=1e-15)
     np.testing.assert_allclose(lut.r, np.linspace(0, 1, lut.r.size), atol=1e-15)
     assert "height-correlated" in lut.meta["masking"]
 
 
+#: Documented accuracy of the table (benchmarks/results/energy.md, "The albedo table"):
+#: quadrature error at the nodes (max; 256 vs 1024 points per axis) and interpolation error
+#: at the cell centres with mu >= 0.1 and alpha >= 0.05 (max).
+LUT_QUAD_ERR = {"ggx": 1.2e-4, "beckmann": 1.2e-5}
+LUT_INTERP_ERR = {"ggx": 2.0e-4, "beckmann": 2.8e-4}
+
+
 @pytest.mark.parametrize("ndf", NDFS)
 def test_table_reproduces_from_its_quadrature(ndf):
-    """The shipped numbers are the deterministic quadrature of the script (a few cells)."""
+    """The shipped numbers are the deterministic quadrature of the script (a few cells), and
+    that quadrature agrees with twice its resolution within the documented error."""
     lut = energy.load_lut()
     order = int(lut.meta["order"])
     cells = [(1, 0), (5, 3), (12, 20), (31, 31), (20, 7), (31, 1)]
@@ -54,6 +65,32 @@ def test_table_reproduces_from_its_quadrature(ndf):
     values = energy.albedo_quadrature(lut.mu[i], lut.r[j] ** 2, ndf=ndf, n=order)
     np.testing.assert_allclose(values, lut.E[ndf][j, i], rtol=0, atol=1e-12)
     np.testing.assert_allclose(energy.average_albedo(lut.E[ndf]), lut.E_avg[ndf], atol=1e-14)
+    j, i = j[1:4], i[1:4]  # three interior cells at twice the order (the costly part)
+    finer = energy.albedo_quadrature(lut.mu[i], lut.r[j] ** 2, ndf=ndf, n=2 * order)
+    assert np.max(np.abs(finer - lut.E[ndf][j, i])) < LUT_QUAD_ERR[ndf]
+
+
+@pytest.mark.parametrize("ndf", NDFS)
+def test_interpolated_table_against_an_independent_quadrature(ndf):
+    """At cell centres (mu >= 0.1, alpha >= 0.05, every third), the interpolated table equals
+    a slope-space Gauss-Legendre integral of Model.eval (tests/helpers.py: a different rule
+    from the table's visible-normal warp) within the documented interpolation error plus
+    that rule's own error, estimated per cell as |E(128 nodes) - E(64 nodes)|."""
+    lut = energy.load_lut()
+    s = 0.5 * (np.sqrt(lut.mu[1:]) + np.sqrt(lut.mu[:-1]))
+    r = 0.5 * (lut.r[1:] + lut.r[:-1])
+    mus, alphas = (s * s)[s * s >= 0.1][::3], (r * r)[r * r >= 0.05][::3]
+    model = microfit.Model(ndf=ndf)
+    wos = sph(np.arccos(mus), 0.0)
+    worst = 0.0
+    for alpha in alphas:
+        params = model.params(alpha=alpha, f0=1.0)
+        fine = directional_albedo(model, params, wos, alpha, n=128)[:, 0]
+        coarse = directional_albedo(model, params, wos, alpha, n=64)[:, 0]
+        table = np.asarray(energy.albedo(mus, alpha, ndf=ndf))
+        excess = np.abs(table - fine) - (LUT_INTERP_ERR[ndf] + np.abs(fine - coarse))
+        worst = max(worst, float(excess.max()))
+    assert worst <= 0.0, f"{ndf}: interpolation error exceeds its bound by {worst:.2e}"
 
 
 def test_albedo_agrees_with_brute_force_hemisphere_integral():
@@ -129,13 +166,13 @@ FURNACE_ALPHAS = (0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0)
 FURNACE_MUS = (0.1, 0.2, 0.35, 0.5, 0.75, 1.0)
 
 
-def _furnace(mus, alphas, f0, *, ndf):
+def _furnace(mus, alphas, f0, *, ndf, order=64):
     """``(total, single scattering)`` directional reflectance with compensation on a grid."""
     model = microfit.Model(ndf=ndf, multiscatter=True)
 
     def one(mu, alpha):
         return energy.directional_reflectance(
-            model, {"alpha": alpha, "f0": f0}, mu, order=64, split=True
+            model, {"alpha": alpha, "f0": f0}, mu, order=order, split=True
         )
 
     mus, alphas = np.broadcast_arrays(np.asarray(mus, float), np.asarray(alphas, float))
@@ -144,16 +181,40 @@ def _furnace(mus, alphas, f0, *, ndf):
     return np.asarray(spec + rest).reshape(shape), np.asarray(spec).reshape(shape)
 
 
+#: Order of the furnace quadrature on the grid: at 64 points its own error reached 3.5e-4
+#: (single scattering at 64 vs 128 points), at 128 the furnace is within 1.8e-4 (GGX) and
+#: 4e-5 (Beckmann) of 1 on this grid (measured).
+FURNACE_ORDER = 128
+
+
 @pytest.mark.parametrize("ndf", NDFS)
 def test_white_furnace_with_compensation(ndf):
-    """F0 = 1: integral of (f_spec + f_ms) cos(theta_i) is within 1 % of 1."""
+    """F0 = 1: integral of (f_spec + f_ms) cos(theta_i) is 1 within 2e-4 on a 7 x 6 grid."""
     mus, alphas = np.meshgrid(FURNACE_MUS, FURNACE_ALPHAS)
-    total, single = (v[..., 0] for v in _furnace(mus, alphas, jnp.ones(1), ndf=ndf))
-    assert np.max(np.abs(total - 1.0)) < 0.01, np.round(total, 4)
+    total, single = (v[..., 0] for v in _furnace(mus, alphas, jnp.ones(1), ndf=ndf,
+                                                 order=FURNACE_ORDER))
+    assert np.max(np.abs(total - 1.0)) < 2e-4, np.round(total, 5)
     # ... and the compensation matters: without it, rough surfaces lose far more than 1 %.
     assert single.min() < 0.5
-    # The single-scattering part is the albedo of the table.
-    np.testing.assert_allclose(single, energy.albedo(mus, alphas, ndf=ndf), atol=2e-3)
+    # The single-scattering part is the albedo of the table, within its documented
+    # interpolation error (2.8e-4).
+    np.testing.assert_allclose(single, energy.albedo(mus, alphas, ndf=ndf), atol=2.8e-4)
+
+
+#: The tabulated furnace cases of benchmarks/results/energy.md: (ndf, alpha, mu_o).
+TABULATED_FURNACE = [(n, a, m) for n in NDFS for a, m in
+                     [(1.0, 0.5), (1.0, 1.0), (0.25, 0.5), (0.25, 1.0), (0.05, 0.1), (1.0, 0.1),
+                      (0.5, 0.3)]]
+
+
+@pytest.mark.parametrize("ndf", NDFS)
+def test_tabulated_furnace_is_one_to_four_decimals(ndf):
+    """BENCHMARKS.md: "with Kulla-Conty compensation the furnace is 1.0000 +- 1e-4 on the
+    tabulated cases" (energy.md, directional_reflectance at its default order)."""
+    cases = [(a, m) for n, a, m in TABULATED_FURNACE if n == ndf]
+    alphas, mus = (np.asarray(v) for v in zip(*cases))
+    total, _ = _furnace(mus, alphas, jnp.ones(1), ndf=ndf, order=96)
+    assert np.max(np.abs(total[:, 0] - 1.0)) <= 1.5e-4, np.round(total[:, 0], 5)
 
 
 def test_directional_reflectance_matches_brute_force():
@@ -185,12 +246,41 @@ def test_fresnel_averages():
     numeric = energy.fresnel_avg(lambda mu: microfit.fresnel.schlick(mu[:, None], f0))
     np.testing.assert_allclose(numeric, closed, rtol=1e-13)
     np.testing.assert_allclose(energy.fresnel_ms(1.0, jnp.asarray([0.3, 0.9])), 1.0, rtol=1e-15)
-    # Conductor and dielectric models take F_avg by quadrature of their own Fresnel.
-    for fresnel, kw in [("conductor", dict(eta=0.2, k=3.0)), ("dielectric", dict(eta=1.5))]:
-        model = microfit.Model(fresnel=fresnel, multiscatter=True)
-        params = model.params(alpha=0.5, **kw)
-        w = spherical_to_vector(jnp.asarray([0.3, 1.2]), jnp.asarray([0.0, 2.0]))
-        assert bool(jnp.all(jnp.isfinite(model.eval(params, w, w[::-1]))))
+
+
+def _f_avg_reference(n_complex):
+    """``2 integral_0^1 R(mu) mu dmu`` of the complex-arithmetic Fresnel equations
+    (tests/test_fresnel.py), by scipy's adaptive quadrature."""
+    from scipy.integrate import quad
+
+    value, err = quad(lambda mu: 2.0 * mu * float(fresnel_complex(mu, n_complex)), 0.0, 1.0,
+                      epsabs=1e-13, epsrel=1e-12)
+    assert err < 1e-10
+    return value
+
+
+@pytest.mark.parametrize("fresnel, kw, n_complex", [
+    ("conductor", dict(eta=0.2, k=3.0), 0.2 + 3.0j),
+    ("conductor", dict(eta=1.1, k=1.3), 1.1 + 1.3j),
+    ("dielectric", dict(eta=1.5), 1.5),
+])
+def test_conductor_and_dielectric_F_avg_against_a_reference(fresnel, kw, n_complex):
+    """Conductor and dielectric models take F_avg by quadrature of their own Fresnel term: the
+    compensation lobe of the model (multiscatter on minus off) is f_ms F_ms(F_avg, E_avg)
+    with F_avg of an independent reference (scipy quad of the complex Fresnel equations)."""
+    f_avg = _f_avg_reference(n_complex)
+    if fresnel == "dielectric":
+        assert f_avg == pytest.approx(0.0918, abs=1e-4)  # the textbook figure for n = 1.5
+    alpha = 0.5
+    on = microfit.Model(fresnel=fresnel, multiscatter=True)
+    off = microfit.Model(fresnel=fresnel)
+    wi, wo = _random_pairs(16, key=5)
+    lobe = np.asarray(on.eval(on.params(alpha=alpha, **kw), wi, wo)
+                      - off.eval(off.params(alpha=alpha, **kw), wi, wo))[:, 0]
+    e_avg = energy.albedo_avg(alpha, ndf="ggx")
+    expected = np.asarray(energy.f_ms(wi[:, 2], wo[:, 2], alpha, ndf="ggx")
+                          * energy.fresnel_ms(f_avg, e_avg))
+    np.testing.assert_allclose(lobe, expected, rtol=1e-10)
 
 
 # ----------------------------------------------------------------------------- model properties
@@ -334,7 +424,7 @@ def test_exr_round_trip(tmp_path):
         exr.export_lut(path)
     exr.export_lut(path, force=True)
     (tmp_path / "other.exr").write_bytes(b"not an exr")
-    with pytest.raises(Exception):
+    with pytest.raises(OSError):
         exr.load_lut_exr(tmp_path / "other.exr")
 
 

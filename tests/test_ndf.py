@@ -18,9 +18,11 @@ from helpers import (
 )
 from microfit import ndf
 
-TOL = 1e-4
-#: Gauss-Legendre nodes per interval of the slope-space rule: converged to ~1e-7 (see
-#: tests/helpers.py), so a 1e-4 failure is the NDF's, not the quadrature's.
+#: Normalisation tolerance. The slope-space rule with ``N_NODES`` nodes per interval is
+#: converged to ~1e-8 for D and ~1e-7 for the visible normals (measured worst over these
+#: cases: GGX 1e-15 / 3e-11, Beckmann 7e-9 / 1e-7), so 1e-6 fails on an NDF error of
+#: 1e-6, not on the quadrature.
+TOL = 1e-6
 N_NODES = 32
 
 ISO_ANISO = ("iso", "aniso")

@@ -35,10 +35,28 @@ THETAS_O = (20.0, 60.0, 85.0)
 #: Anisotropic cases use (alpha_x, alpha_y) = (alpha, ANISO_RATIO * alpha).
 ANISO_RATIO = 0.4
 
-CASES = list(itertools.product(SAMPLERS, (False, True), ALPHAS, THETAS_O))
-#: Sidak-corrected level of each chi-square test, family-wise p = 0.01 over all cases.
+#: The full matrix (90 cases): run by ``python benchmarks/bench_chi2.py``.
+ALL_CASES = list(itertools.product(SAMPLERS, (False, True), ALPHAS, THETAS_O))
+#: The suite's covering subset: every sampler isotropic and anisotropic, every alpha and every
+#: theta_o met by every NDF (10 cases; the other 80 are the benchmark's).
+CASES = [
+    (SAMPLERS[0], False, 0.05, 20.0), (SAMPLERS[0], True, 1.0, 85.0),
+    (SAMPLERS[1], False, 0.3, 85.0), (SAMPLERS[1], True, 0.05, 60.0),
+    (SAMPLERS[2], False, 1.0, 60.0), (SAMPLERS[2], True, 0.3, 20.0),
+    (SAMPLERS[3], False, 0.3, 60.0), (SAMPLERS[3], True, 0.05, 85.0),
+    (SAMPLERS[4], False, 1.0, 20.0), (SAMPLERS[4], True, 0.3, 85.0),
+]
+#: Sidak-corrected level of each chi-square test, family-wise p = 0.01 over the suite's cases
+#: (the benchmark uses its own family size).
 LEVEL = chi2.sidak(0.01, len(CASES))
 N_SAMPLES = 100_000
+#: Bound of the adaptive cell quadrature on a total probability: every one of the
+#: ``n_theta x n_phi`` cells is refined until two levels agree within ``tol``.
+N_CELLS = 40 * 80
+#: ``tol`` of :func:`chi2.run`'s quadrature (0.01 expected samples per cell).
+RUN_TOL = 0.01 / N_SAMPLES
+#: ``tol`` of :func:`chi2.cell_probabilities` by default.
+CELL_TOL = 1e-9
 
 
 def case_id(case):
@@ -64,7 +82,8 @@ def _pdf_full(w, wo, ax, ay, *, ndf, smp, aniso):
     return sampling.pdf_full(w, wo, ax, ay if aniso else None, ndf=ndf, sampling=smp)
 
 
-def _run_chi2(case, pdf=None, key=0, sampler=None):
+def run_chi2(case, pdf=None, key=0, sampler=None, level=LEVEL):
+    """The chi-square test of one case (shared with ``benchmarks/bench_chi2.py``)."""
     (ndf, smp), aniso, alpha, theta = case
     ax, ay = _alphas(alpha, aniso)
     ay = ax if ay is None else ay
@@ -76,8 +95,9 @@ def _run_chi2(case, pdf=None, key=0, sampler=None):
     if pdf is None:
         def pdf(w):
             return _pdf_full(w, wo, ax, ay, **kw)
-    k = jax.random.fold_in(jax.random.key(20240), CASES.index(case) if case in CASES else key)
-    return chi2.run(sampler, pdf, N_SAMPLES, k, LEVEL)
+    k = jax.random.fold_in(jax.random.key(20240),
+                           ALL_CASES.index(case) if case in ALL_CASES else key)
+    return chi2.run(sampler, pdf, N_SAMPLES, k, level)
 
 
 # ----------------------------------------------------------------------------- chi-square
@@ -86,10 +106,11 @@ def _run_chi2(case, pdf=None, key=0, sampler=None):
 @pytest.mark.parametrize("case", CASES, ids=case_id)
 def test_chi2_every_sampler(case):
     """Histogram of reflected directions over the whole sphere against the integrated pdf."""
-    result = _run_chi2(case)
+    result = run_chi2(case)
     assert result.passed, result.report(case_id(case))
-    # The pdf is a density over the whole sphere (below-horizon directions included).
-    assert abs(result.total_probability - 1.0) < 5e-4, result.report(case_id(case))
+    # The pdf is a density over the whole sphere (below-horizon directions included), to the
+    # quadrature's own bound.
+    assert abs(result.total_probability - 1.0) < N_CELLS * RUN_TOL, result.report(case_id(case))
 
 
 def _pdf_missing_cos(wo, alpha):
@@ -104,27 +125,11 @@ def _pdf_missing_cos(wo, alpha):
 
 
 def test_chi2_rejects_pdf_missing_cos_theta_m():
+    """The harness has power: the classic wrong pdf is rejected (the other power checks, a
+    pdf of another sampler and alpha 5 % off, are in ``benchmarks/bench_chi2.py``)."""
     case = (("ggx", "ndf"), False, 0.3, 60.0)
-    result = _run_chi2(case, pdf=_pdf_missing_cos(_wo(60.0), 0.3))
+    result = run_chi2(case, pdf=_pdf_missing_cos(_wo(60.0), 0.3))
     assert not result.passed, result.report("wrong pdf accepted")
-
-
-def test_chi2_rejects_pdf_of_another_sampler():
-    """VNDF samples against the (normalised, but differently shaped) NDF-sampling pdf."""
-    case = (("ggx", "vndf"), False, 0.3, 60.0)
-    wo = _wo(60.0)
-    result = _run_chi2(case, pdf=lambda w: sampling.pdf_full(w, wo, 0.3, sampling="ndf"))
-    assert not result.passed, result.report("NDF pdf accepted for VNDF samples")
-
-
-def test_chi2_rejects_slightly_wrong_roughness():
-    """A pdf for alpha 5 % off is rejected: the harness has power, not only normalisation."""
-    case = (("beckmann", "vndf"), True, 0.3, 20.0)
-    wo = _wo(20.0)
-    result = _run_chi2(
-        case, pdf=lambda w: sampling.pdf_full(w, wo, 0.315, 0.126, ndf="beckmann")
-    )
-    assert not result.passed, result.report("alpha * 1.05 accepted")
 
 
 def test_chi2_through_model_api_with_rotation():
@@ -164,8 +169,10 @@ def test_microfacet_densities_integrate_to_one(ndf, aniso):
         wo = _wo(theta)
         total_ndf = chi2.cell_probabilities(lambda m: pdf_ndf(m, ax, ay)).sum()
         total_vis = chi2.cell_probabilities(lambda m: d_vis(m, wo, ax, ay)).sum()
-        assert abs(total_ndf - 1.0) < 1e-4, (alpha, theta, total_ndf)
-        assert abs(total_vis - 1.0) < 1e-4, (alpha, theta, total_vis)
+        # To the quadrature's own bound, N_CELLS * CELL_TOL = 3.2e-6 (measured worst: 3e-12
+        # for D cos, 1.1e-6 for Beckmann's visible normals).
+        assert abs(total_ndf - 1.0) < N_CELLS * CELL_TOL, (alpha, theta, total_ndf)
+        assert abs(total_vis - 1.0) < N_CELLS * CELL_TOL, (alpha, theta, total_vis)
 
 
 @pytest.mark.parametrize("smp", ["vndf", "ndf"])
