@@ -351,26 +351,38 @@ def test_white_furnace_normal_incidence_closed_form():
         assert float(albedo[0, 0]) == pytest.approx(1.0 - math.log(2.0), abs=2e-4)
 
 
-def test_print_furnace_energy_loss(capsys):
-    """The figures of benchmarks/results/core_furnace.md (printed; asserted only E <= 1).
+#: The figures of benchmarks/results/core_furnace.md (and BENCHMARKS.md: 0.4507 / 0.3069 /
+#: 0.8573): (ndf, masking, alpha, mu_o) -> E(mu_o), single scattering, F = 1.
+FURNACE_FIGURES = {
+    ("ggx", "smith-correlated", 1.0, 0.5): 0.4507,
+    ("ggx", "smith-correlated", 1.0, 1.0): 0.3069,
+    ("ggx", "smith-correlated", 0.25, 0.5): 0.8573,
+    ("ggx", "smith-correlated", 0.25, 1.0): 0.9158,
+    ("ggx", "smith-separable", 1.0, 0.5): 0.4091,
+    ("ggx", "smith-separable", 1.0, 1.0): 0.3069,
+    ("beckmann", "smith-correlated", 1.0, 0.5): 0.7666,
+    ("beckmann", "smith-correlated", 1.0, 1.0): 0.4616,
+    ("beckmann", "smith-correlated", 0.25, 0.5): 0.9466,
+    ("beckmann", "smith-correlated", 0.25, 1.0): 1.0000,
+    ("beckmann", "smith-separable", 1.0, 0.5): 0.7563,
+    ("beckmann", "smith-separable", 1.0, 1.0): 0.4616,
+}
 
-    Run with ``python -m pytest -q -s tests/test_model.py -k furnace_energy_loss``.
-    """
-    lines = ["| ndf | masking | alpha (r = sqrt(alpha)) | mu_o | E(mu_o) | energy lost 1 - E |",
-             "|---|---|---|---|---|---|"]
+
+@pytest.mark.parametrize("ndf", ["ggx", "beckmann"])
+def test_furnace_figures_of_the_docs(ndf):
+    """The documented single-scattering albedos, to their 4 decimals: |E - figure| <= 5e-5
+    (rounding) + 2e-5 (the 256-node quadrature's error: 1.5e-5 against 1 - ln 2 at GGX,
+    alpha = 1, normal incidence). The table itself: ``python benchmarks/bench_furnace.py``."""
     mus = np.array([0.5, 1.0])
     wos = sph(np.arccos(mus), 0.0)
-    for ndf in ("ggx", "beckmann"):
-        for masking in ("smith-correlated", "smith-separable"):
-            model = microfit.Model(ndf=ndf, masking=masking)
-            for alpha in (1.0, 0.25):
-                if alpha != 1.0 and masking != "smith-correlated":
-                    continue
-                albedo = directional_albedo(model, model.params(alpha=alpha, f0=1.0), wos, alpha,
-                                            n=256)[:, 0]
-                assert np.all(albedo <= 1.0)
-                for mu, e in zip(mus, albedo):
-                    lines.append(f"| {ndf} | {masking} | {alpha:g} ({math.sqrt(alpha):g}) | "
-                                 f"{mu:g} | {e:.4f} | {1 - e:.4f} |")
-    with capsys.disabled():
-        print("\n" + "\n".join(lines))
+    for masking in ("smith-correlated", "smith-separable"):
+        model = microfit.Model(ndf=ndf, masking=masking)
+        for alpha in (1.0, 0.25):
+            if (ndf, masking, alpha, 1.0) not in FURNACE_FIGURES:
+                continue
+            albedo = directional_albedo(model, model.params(alpha=alpha, f0=1.0), wos, alpha,
+                                        n=256)[:, 0]
+            for mu, e in zip(mus, albedo):
+                figure = FURNACE_FIGURES[(ndf, masking, alpha, mu)]
+                assert abs(e - figure) <= 7e-5, (ndf, masking, alpha, mu, e, figure)
