@@ -26,6 +26,7 @@ import hashlib
 import json
 import os
 import platform
+import re
 import sys
 import time
 from pathlib import Path
@@ -50,6 +51,9 @@ _MAGIC = (ENTRY_FORMAT + "\n").encode()
 _HEADER_LEN_BYTES = 8
 #: A header larger than this is not a header of ours.
 _HEADER_MAX = 1 << 22
+
+#: A custom call of an HLO module's text (LAPACK kernels are custom calls on CPU).
+_CUSTOM_CALL = re.compile(r'custom_call_target="([^"]+)"')
 
 #: Folder of the persistent cache (None: in memory only).
 _STORE = {"dir": None}
@@ -273,7 +277,10 @@ def _describe(executable):
                     and sharding._device == device and sharding.memory_kind == "device"):
                 return None
         tree = _tree_spec(executable.out_tree)
-        payload = unloaded.xla_executable.client.serialize_executable(unloaded.xla_executable)
+        xla = unloaded.xla_executable
+        targets = sorted({t for m in xla.hlo_modules()
+                          for t in _CUSTOM_CALL.findall(m.to_string())})
+        payload = xla.client.serialize_executable(xla)
     except (AttributeError, TypeError, ValueError, NotImplementedError, RuntimeError):
         return None
     if tree is None:
@@ -284,6 +291,7 @@ def _describe(executable):
         "out_tree": tree,
         "out_tree_str": str(executable.out_tree),
         "out_avals": [_aval_spec(a) for a in unloaded.output_avals],
+        "custom_calls": targets,
     }
 
 
@@ -351,9 +359,10 @@ def _rebuild(header, payload, dynamic, avals):
     device = jax.devices()[0]
     backend = device.client
     devices = xc.DeviceList((device,))
-    if backend.platform == "cpu":
+    if backend.platform == "cpu" and any("lapack" in t for t in header["custom_calls"]):
         # LAPACK kernels (linalg custom calls) resolve their routines at the first linalg
-        # lowering; a loaded program that calls them before any lowering would jump to null.
+        # lowering (importing scipy, ~0.3 s); a loaded program that calls them before any
+        # lowering would jump to a null routine.
         from jax._src.lax import linalg
 
         linalg.initialize_lapack()
