@@ -228,6 +228,20 @@ def _scan_cells(csv, data_lines, linenos, names):
     return out
 
 
+def _loadtxt(lines, ncols):
+    """``lines`` parsed by numpy's C reader, or None unless every line is one row of ``ncols``
+    numbers (the cell-by-cell :func:`_scan_cells` then finds and reports the problem)."""
+    if not lines:
+        return None
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            data = np.loadtxt(lines, delimiter=",", dtype=np.float64, ndmin=2, comments=None)
+    except (ValueError, TypeError):
+        return None
+    return data if data.shape == (len(lines), ncols) else None
+
+
 def parse_table_csv(raw: bytes, path, *, drop_invalid: bool = False,
                     units: str | None = None) -> CsvContent:
     """Validate and parse the bytes of a measurement CSV file (see :func:`read_table_csv`)."""
@@ -268,34 +282,31 @@ def parse_table_csv(raw: bytes, path, *, drop_invalid: bool = False,
 
     # Data lines; comment and blank lines among them are skipped (line numbers kept).
     body = lines[header_idx + 1:]
-    special = [i for i, s in enumerate(body) if not s or s[0] in "# \t"]
-    skip = []
-    for i in special:
-        st = body[i].strip()
-        if not st:
-            skip.append(i)
-        elif st.startswith("#"):
-            csv.directive(st, header_idx + 2 + i)
-            skip.append(i)
-    linenos = np.arange(header_idx + 2, header_idx + 2 + len(body))
-    if skip:
-        keep = np.ones(len(body), dtype=bool)
-        keep[skip] = False
-        linenos = linenos[keep]
-        body = [body[i] for i in np.flatnonzero(keep)]
-    if not body:
-        raise csv.error("no data rows after the header", line=header_line)
-
     ncols = len(names)
-    data = None
-    try:
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            data = np.loadtxt(body, delimiter=",", dtype=np.float64, ndmin=2, comments=None)
-    except (ValueError, TypeError):
-        data = None
-    if data is None or data.shape != (len(body), ncols):
-        data = _scan_cells(csv, body, linenos, names)
+    linenos = np.arange(header_idx + 2, header_idx + 2 + len(body))
+    # Fast path: loadtxt on every line. It returns one row per line only when no line is
+    # blank (loadtxt skips those) or a comment (a parse error), so then there are none.
+    data = _loadtxt(body, ncols)
+    if data is None:
+        special = [i for i, s in enumerate(body) if not s or s[0] in "# \t"]
+        skip = []
+        for i in special:
+            st = body[i].strip()
+            if not st:
+                skip.append(i)
+            elif st.startswith("#"):
+                csv.directive(st, header_idx + 2 + i)
+                skip.append(i)
+        if skip:
+            keep = np.ones(len(body), dtype=bool)
+            keep[skip] = False
+            linenos = linenos[keep]
+            body = [body[i] for i in np.flatnonzero(keep)]
+        if not body:
+            raise csv.error("no data rows after the header", line=header_line)
+        data = _loadtxt(body, ncols) if skip else None
+        if data is None:
+            data = _scan_cells(csv, body, linenos, names)
 
     # Directives.
     file_units, units_line = csv.directives.get("units", (None, None))
