@@ -439,3 +439,58 @@ def test_to_csv_file_mode_is_that_of_a_plain_open(tmp_path):
         assert path.stat().st_mode & 0o777 == 0o640
     finally:
         os.umask(umask)
+
+
+# ------------------------------------------------------------- hostile input ([trust] 6, 9, 10)
+
+_GOOD_ROW = "10,0,20,180,0.1,0.2,0.3\n"
+
+
+@pytest.mark.parametrize("cell", ["３０", "٣٠", "1_0", "١٠.٥"])
+def test_non_ascii_digits_are_not_numbers(tmp_path, cell):
+    path = tmp_path / "digits.csv"
+    path.write_text(f"theta_i,phi_i,theta_o,phi_o,r,g,b\n{_GOOD_ROW}{cell},0,20,180,0.1,0.2,0.3\n",
+                    encoding="utf-8")
+    with pytest.raises(MeasurementError, match=r"line 3, column 'theta_i': not a number") as e:
+        MeasurementTable.read_csv(path)
+    assert e.value.value == cell
+
+
+@pytest.mark.parametrize("name", ["r\x1b[31m", "g\x07", "x\x00y", "b\u202e"])
+def test_header_names_in_messages_are_escaped(tmp_path, name):
+    path = tmp_path / "esc.csv"
+    path.write_text(f"theta_i,phi_i,theta_o,phi_o,{name}\n{_GOOD_ROW}", encoding="utf-8")
+    with pytest.raises(MeasurementError) as e:
+        MeasurementTable.read_csv(path)
+    message = str(e.value)
+    assert message.isprintable(), repr(message)
+    assert "unknown column" in message
+
+
+def test_control_characters_in_the_file_name_are_escaped(tmp_path):
+    path = tmp_path / "bad\x1bname.csv"
+    path.write_text("theta_i,phi_i,theta_o,phi_o,r,g,b\n10,0,20,180,-1,0.2,0.3\n")
+    with pytest.raises(MeasurementError, match="negative BRDF value") as e:
+        MeasurementTable.read_csv(path)
+    assert "bad\\x1bname.csv" in str(e.value) and str(e.value).isprintable()
+
+
+@pytest.mark.parametrize("reader", ["read_csv", "read_merl"])
+def test_special_files_are_refused_before_any_read(tmp_path, reader):
+    """/dev/zero would be read until memory runs out, a FIFO would block: one line each."""
+    fifo = tmp_path / "pipe.csv"
+    os.mkfifo(fifo)
+    for path, kind in ((fifo, r"a FIFO \(named pipe\)"), ("/dev/zero", "a character device")):
+        with pytest.raises(OSError, match=f"is {kind}, not a regular file") as e:
+            getattr(MeasurementTable, reader)(path)
+        assert "\n" not in str(e.value)
+    with pytest.raises(IsADirectoryError, match="is a directory"):
+        getattr(MeasurementTable, reader)(tmp_path)
+
+
+def test_symlinked_input_is_read(tmp_path):
+    target = tmp_path / "real.csv"
+    target.write_text(f"theta_i,phi_i,theta_o,phi_o,r,g,b\n{_GOOD_ROW}")
+    link = tmp_path / "link.csv"
+    link.symlink_to(target)
+    assert MeasurementTable.read_csv(link).n_samples == 1
