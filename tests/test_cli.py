@@ -3,9 +3,9 @@
 The fits, ``--quiet``, ``--help`` and one bad input run as a user runs them, in a
 subprocess, with ``MICROFIT_CACHE_DIR`` set to one temporary directory for this module (the
 persistent compilation cache is isolated from the user's and from other test runs). The
-many bad-input cases, which never reach the solver, and the ``--fix`` fit, whose compiled
-solve this process already holds, call ``microfit.cli.main`` in-process (each subprocess
-costs a JAX import).
+``--fix`` fits and the many-table run, whose compiled solves this process already holds, call
+``microfit.cli.main`` in-process (each subprocess costs a JAX import); the corpus of bad
+invocations is ``test_cli_corpus.py``.
 """
 
 from __future__ import annotations
@@ -14,7 +14,6 @@ import json
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -34,10 +33,8 @@ def env(tmp_path_factory):
 
 
 def _run(args, env, cwd=None):
-    t0 = time.perf_counter()
-    proc = subprocess.run(CMD + [str(a) for a in args], capture_output=True, text=True,
+    return subprocess.run(CMD + [str(a) for a in args], capture_output=True, text=True,
                           env=env, cwd=cwd, timeout=300)
-    return proc, time.perf_counter() - t0
 
 
 def _assert_one_line_error(proc, *fragments):
@@ -56,42 +53,47 @@ def _assert_one_line_error(proc, *fragments):
 
 def test_fit_gold_cold_then_warm(env, tmp_path):
     """Fit the bundled gold table twice: the summary is printed, the JSON is written, and
-    the second run (persistent compilation cache) is faster and compiles less."""
+    the second process compiles nothing (every program comes from the persistent cache)."""
     runs = []
     for name in ("cold.json", "warm.json"):
         out = tmp_path / name
-        proc, wall = _run(["fit", GOLD, "-o", out], env)
+        proc = _run(["fit", GOLD, "-o", out], env)
         assert proc.returncode == 0, proc.stderr
         assert "Traceback" not in proc.stderr
-        runs.append((proc, wall, json.loads(out.read_text())))
-    (cold, t_cold, doc_cold), (warm, t_warm, doc_warm) = runs
-    print(f"CLI gold fit end to end: cold {t_cold:.2f} s (compile "
-          f"{doc_cold['fit']['compile_time_s']:.2f} s), warm {t_warm:.2f} s (compile "
-          f"{doc_warm['fit']['compile_time_s']:.2f} s)")
-    # The fit report (microfit/fitting/report.py; its content is checked in test_report.py).
+        runs.append((proc, json.loads(out.read_text())))
+    (cold, doc_cold), (warm, doc_warm) = runs
+    # The summary table: parameters with standard errors, residuals and time.
     lines = warm.stdout.splitlines()
-    assert lines[0] == "[[Model]]" and "GGX" in lines[1]
-    rows = {line.split()[0]: line for line in lines if line.startswith("    ") and line.split()}
-    for name in ("alpha", "roughness", "f0"):
+    assert lines[0].startswith("model: Model(ndf='ggx'")
+    assert lines[1].split() == ["parameter", "value", "stderr"]
+    rows = {line.split()[0]: line for line in lines[2:] if line.split()}
+    for name in ("alpha", "alpha_x", "alpha_y", "roughness", "f0"):
         assert name in rows, warm.stdout
-    assert "= True (converged)" in warm.stdout
-    assert "reduced chi-square" in warm.stdout and "time" in warm.stdout
-    assert lines[-1].startswith("wrote ")
+    assert "converged: True" in warm.stdout
+    assert "residual RMS" in warm.stdout and "wall" in warm.stdout
+    assert lines[-1].startswith("wrote ") and "end to end, from process start" in lines[-1]
     # The JSON: same data, same result; gold's alpha is 0.09 (roughness 0.3).
     assert doc_cold["data"]["path"].endswith("gold_goniometer.csv")
     assert doc_cold["data"]["n_samples"] == doc_warm["data"]["n_samples"] == 1950
     assert doc_cold["parameters"]["alpha"] == doc_warm["parameters"]["alpha"]
     alpha = doc_warm["parameters"]["alpha"]
     assert abs(alpha["value"] - 0.09) < 5 * alpha["stderr"]
-    # Warm: the executables come from the persistent cache.
-    assert doc_warm["fit"]["compile_time_s"] < 0.5 * doc_cold["fit"]["compile_time_s"]
-    assert t_warm < t_cold
+    # Timings are recorded separately, end to end from the process start (covers them all).
+    for doc in (doc_cold, doc_warm):
+        fit = doc["fit"]
+        assert fit["end_to_end_from"] == "process start"
+        parts = fit["load_time_s"] + fit["compile_time_s"] + fit["fit_time_s"]
+        assert 0 <= fit["load_time_s"] and 0 <= fit["fit_time_s"] and parts <= fit["end_to_end_s"]
+    # Cold: programs compiled; warm: none, each one loaded from the cache instead.
+    assert doc_cold["fit"]["compiles"] > 0
+    assert doc_warm["fit"]["compiles"] == 0
+    assert doc_warm["fit"]["executables_loaded"] > 0
 
 
 def test_fit_quiet(env, tmp_path):
     """``--quiet`` prints nothing at all (run after the cold fit: the cache is warm)."""
     out = tmp_path / "quiet.json"
-    proc, _ = _run(["fit", GOLD, "-o", out, "--quiet"], env)
+    proc = _run(["fit", GOLD, "-o", out, "--quiet"], env)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout == "" and proc.stderr == ""
     assert json.loads(out.read_text())["fit"]["converged"] is True
@@ -155,7 +157,7 @@ def _malformed_csv(tmp_path):
 def test_bad_input_in_a_subprocess(env, tmp_path):
     """The real exit path (``sys.exit(main())``): status 2, one line, no traceback."""
     malformed, line = _malformed_csv(tmp_path)
-    proc, _ = _run(["fit", malformed, "-o", tmp_path / "out.json"], env)
+    proc = _run(["fit", malformed, "-o", tmp_path / "out.json"], env)
     _assert_one_line_error(proc, "malformed.csv", f"line {line}", "column 'r'", "abc")
     assert not (tmp_path / "out.json").exists()
 
@@ -178,52 +180,77 @@ def _main(argv, capsys, monkeypatch):
     return subprocess.CompletedProcess(argv, status, out, err)
 
 
-def test_bad_input_exits_2_with_one_line(capsys, monkeypatch, tmp_path):
-    """Each kind of bad input: exit status 2, one line naming the problem, no traceback."""
-    existing = tmp_path / "existing.json"
-    existing.write_text("keep me")
+def test_many_tables_one_bad(capsys, monkeypatch, tmp_path):
+    """``fit DIR --out-dir OUT``: each table fitted and written, the bad one reported in one
+    line and skipped, a summary table, exit status 2 (not every table fitted); the second
+    table of the same configuration and shape compiles nothing. Then ``-o`` through a
+    symbolic link (with ``-f``) writes the file it points to and keeps the link.
+
+    Same configuration and shapes as test_fit_fixed_f0_and_dropped_rows (nothing new to
+    compile when the whole module runs).
+    """
+    tables = tmp_path / "tables"
+    tables.mkdir()
+    lines = PLASTIC.read_text().splitlines()
+    first = next(i for i, line in enumerate(lines) if not line.startswith("#"))
+    body = "\n".join(lines[: first + 2001]) + "\n"  # 2000 rows, as after --drop-invalid
+    (tables / "a.csv").write_text(body)
+    (tables / "b.csv").write_text(body)
     malformed, line = _malformed_csv(tmp_path)
-    out = tmp_path / "out.json"
-    cases = {
-        "missing file": (["fit", tmp_path / "nope.csv", "-o", out], ["nope.csv", "no such file"]),
-        "malformed csv": (["fit", malformed, "-o", out],
-                          ["malformed.csv", f"line {line}", "column 'r'"]),
-        "unknown --fix": (["fit", GOLD, "-o", out, "--fix", "alpha_x=0.1"],
-                          ["cannot fix 'alpha_x'", "alpha, f0"]),
-        "existing output": (["fit", GOLD, "-o", existing], ["existing.json", "--force"]),
-        "bad --fix syntax": (["fit", GOLD, "-o", out, "--fix", "f0"], ["NAME=VALUE"]),
-        "bad --fix value": (["fit", GOLD, "-o", out, "--fix", "f0=abc"], ["'abc'"]),
-        "fix out of range": (["fit", GOLD, "-o", out, "--fix", "f0=2"], ["f0", "outside"]),
-        "missing directory": (["fit", GOLD, "-o", tmp_path / "no" / "dir.json"],
-                              ["does not exist"]),
-        "output is a directory": (["fit", GOLD, "-o", tmp_path, "--force"],
-                                  ["is a directory"]),
-        "unknown choice": (["fit", GOLD, "-o", out, "--ndf", "phong"], ["'phong'"]),
-        "no output": (["fit", GOLD], ["-o/--output"]),
-        "no command": ([], ["command"]),
-    }
-    failures = []
-    for name, (argv, fragments) in cases.items():
-        try:
-            _assert_one_line_error(_main(argv, capsys, monkeypatch), *fragments)
-        except AssertionError as err:
-            failures.append(f"{name}: {err}")
-    assert not failures, "\n".join(failures)
-    assert existing.read_text() == "keep me"
-    assert not out.exists()
+    (tables / "bad.csv").write_text(malformed.read_text())
+    out = tmp_path / "fits"
+    flags = ["--diffuse", "--fix", "f0=0.04"]
+    proc = _main(["fit", tables, "--out-dir", out] + flags, capsys, monkeypatch)
+    assert proc.returncode == 2, proc
+    assert sorted(p.name for p in out.iterdir()) == ["a.json", "b.json"]
+    errors = proc.stderr.splitlines()
+    assert len(errors) == 1 and errors[0].startswith("microfit: error: "), proc.stderr
+    assert "bad.csv" in errors[0] and f"line {line}" in errors[0] and "(skipped)" in errors[0]
+    summary = proc.stdout.splitlines()
+    assert summary[0].split()[:3] == ["table", "rows", "converged"], proc.stdout
+    assert [row.split()[0] for row in summary[1:4]] == [str(tables / n) for n in
+                                                         ("a.csv", "b.csv", "bad.csv")]
+    assert summary[-1].startswith("fitted 2 of 3 tables")
+    docs = [json.loads((out / n).read_text()) for n in ("a.json", "b.json")]
+    assert docs[0]["parameters"] == docs[1]["parameters"]
+    assert all(doc["fit"]["converged"] is True for doc in docs)
+    assert docs[1]["fit"]["compiles"] == 0
+    # All good: exit 0, and -q prints nothing (the results exist: -f to overwrite them).
+    (tables / "bad.csv").unlink()
+    quiet = _main(["fit", tables, "--out-dir", out, "-q", "-f"] + flags, capsys, monkeypatch)
+    assert (quiet.returncode, quiet.stdout, quiet.stderr) == (0, "", "")
+    # A symlink as -o is written through: the link stays, its target gets the JSON.
+    target = tmp_path / "target.json"
+    target.write_text("old")
+    link = tmp_path / "link.json"
+    link.symlink_to(target)
+    proc = _main(["fit", tables / "a.csv", "-o", link, "-f", "-q"] + flags, capsys, monkeypatch)
+    assert proc.returncode == 0, proc
+    assert link.is_symlink() and os.readlink(link) == str(target)
+    assert json.loads(target.read_text())["parameters"] == docs[0]["parameters"]
+
+
+def test_version(capsys, monkeypatch):
+    import microfit
+
+    proc = _main(["--version"], capsys, monkeypatch)
+    assert proc.returncode == 0 and proc.stdout.strip() == f"microfit {microfit.__version__}"
 
 
 # --------------------------------------------------------------------------- help
 
 
 def test_help_shows_examples(env, capsys, monkeypatch):
-    proc, _ = _run(["fit", "--help"], env)
+    proc = _run(["fit", "--help"], env)
     assert proc.returncode == 0
     assert "examples:" in proc.stdout
     assert "microfit fit examples/data/gold_goniometer.csv -o gold.json" in proc.stdout
     assert "--fix f0=0.04" in proc.stdout
     for flag in ("--ndf", "--anisotropic", "--masking", "--fresnel", "--diffuse", "--loss",
-                 "--fix", "--force", "--quiet"):
+                 "--fix", "-f, --force", "-q, --quiet", "--out-dir"):
         assert flag in proc.stdout, flag
+    # The documented exit status and path rules (symlinks written through).
+    assert "exit status: 0 every table fitted and converged; 1" in proc.stdout
+    assert "symbolic link as an output is written through" in proc.stdout
     top = _main(["--help"], capsys, monkeypatch)
     assert top.returncode == 0 and "examples:" in top.stdout

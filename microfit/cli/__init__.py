@@ -10,12 +10,14 @@ import argparse
 import importlib
 import sys
 
-from ._common import CLIError, Parser
+from .. import __version__
+from ._common import CLIError, Parser, printable
 from .fit import EXAMPLES
 
 #: Subcommands with their own parser module: name -> module.
 COMMANDS = {
     "fit": "microfit.cli.fit",
+    "warmup": "microfit.cli.warmup",
 }
 
 #: Subcommands that parse their own arguments (imported only when run): name -> (module, help).
@@ -33,6 +35,7 @@ def build_parser():
         epilog=EXAMPLES,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
+    parser.add_argument("--version", action="version", version=f"microfit {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     for name, (_module, text) in _DELEGATED.items():
         sub.add_parser(name, help=f"{text} (microfit {name} --help)", add_help=False)
@@ -42,6 +45,10 @@ def build_parser():
 
 
 def main(argv=None):
+    """Run the ``microfit`` command on ``argv`` (default ``sys.argv[1:]``); the exit status.
+
+    Every user-facing failure is one line on stderr, escaped for the terminal (exit 2).
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in _DELEGATED:
         return importlib.import_module(_DELEGATED[argv[0]][0]).main(argv[1:])
@@ -50,7 +57,7 @@ def main(argv=None):
     try:
         return args.func(args)
     except CLIError as err:
-        print(f"microfit: error: {err}", file=sys.stderr)
+        print(f"microfit: error: {printable(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("microfit: interrupted", file=sys.stderr)

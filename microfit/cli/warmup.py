@@ -1,0 +1,167 @@
+"""``microfit warmup [model flags | --all]``: fill the compilation cache before the first fit.
+
+For installs, CI images and cluster nodes: each configuration is fitted once to a small
+synthetic table of each row count asked for (noise-free values of the model at typical
+parameters on random directions), which leaves its compiled programs in the persistent cache
+(``$MICROFIT_CACHE_DIR``), so the first real ``microfit fit`` of that configuration does not
+compile them.
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import sys
+import time
+from typing import NamedTuple
+
+from ._common import CLIError, enable_compilation_cache, integer_option
+
+#: Row counts warmed by default: the sizes of typical goniometer tables.
+DEFAULT_ROWS = (1000, 10000)
+
+#: Typical values of every parameter a configuration may have (linear RGB, radians).
+_TYPICAL = {
+    "alpha": 0.1,
+    "alpha_x": 0.2,
+    "alpha_y": 0.05,
+    "rotation": 0.3,
+    "f0": [0.9, 0.6, 0.5],
+    "diffuse_albedo": [0.3, 0.2, 0.1],
+}
+#: Typical complex index of refraction per Fresnel model (gold, and a glass).
+_IOR = {"conductor": {"eta": [0.18, 0.42, 1.37], "k": [3.42, 2.35, 1.77]},
+        "dielectric": {"eta": [1.5, 1.5, 1.5]}}
+
+
+class Configuration(NamedTuple):
+    """One model configuration to warm, with the fit options that select its programs."""
+
+    ndf: str
+    anisotropic: bool
+    masking: str
+    fresnel: str
+    diffuse: bool
+    multiscatter: bool
+
+    def label(self):
+        flags = [self.ndf, "aniso" if self.anisotropic else "iso", self.masking, self.fresnel]
+        flags += ["diffuse"] * self.diffuse + ["multiscatter"] * self.multiscatter
+        return " ".join(flags)
+
+
+def configurations(args):
+    """The configurations ``args`` asks for: the flags given, or with ``--all`` every
+    NDF x (isotropic, anisotropic) x (specular, + diffuse) with the other flags as given."""
+    from ..ndf import NDFS
+
+    if args.all and (args.ndf is not None or args.anisotropic or args.diffuse):
+        raise CLIError("--all warms every NDF, isotropic and anisotropic, with and without "
+                       "--diffuse: give it without --ndf/--anisotropic/--diffuse")
+    if args.all:
+        return [Configuration(ndf, aniso, args.masking, args.fresnel, diffuse,
+                              args.multiscatter)
+                for ndf, aniso, diffuse in itertools.product(NDFS, (False, True),
+                                                             (False, True))]
+    return [Configuration(args.ndf or "ggx", args.anisotropic, args.masking, args.fresnel, args.diffuse,
+                          args.multiscatter)]
+
+
+def synthetic_table(model, rows, seed=0):
+    """A noise-free table of ``model`` at typical parameters on ``rows`` random directions."""
+    import numpy as np
+
+    from ..data import MeasurementTable
+
+    rng = np.random.default_rng(seed)
+
+    def hemisphere(n):  # cosine-weighted, kept away from the horizon
+        u1, u2 = rng.uniform(0.0, 0.98, n), rng.uniform(0.0, 2 * np.pi, n)
+        r = np.sqrt(u1)
+        return np.stack([r * np.cos(u2), r * np.sin(u2), np.sqrt(1.0 - u1)], axis=1)
+
+    wi, wo = hemisphere(rows), hemisphere(rows)
+    values = {**_TYPICAL, **_IOR.get(model.fresnel, {})}
+    params = model.params(**{n: values[n] for n in model.param_names})
+    brdf = np.asarray(model.eval(params, wi, wo))
+    return MeasurementTable.from_arrays(wi, wo, np.maximum(brdf, 1e-12))
+
+
+def run(args):
+    """``microfit warmup``: returns the exit status (0, or 2 for bad options)."""
+    from .. import Model
+
+    configs = configurations(args)
+    models = []
+    for config in configs:
+        try:
+            models.append(Model(**config._asdict()))
+        except ValueError as err:
+            raise CLIError(str(err)) from None
+    cache = enable_compilation_cache()
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    import warnings
+
+    from tqdm import tqdm
+
+    from .. import fit
+    from ..fitting._compile import COMPILE_STATS
+
+    rows = args.rows or DEFAULT_ROWS
+    work = list(itertools.product(zip(configs, models), rows))
+    t0 = time.perf_counter()
+    before = COMPILE_STATS["count"]
+    bar = tqdm(work, unit="fit", file=sys.stderr, dynamic_ncols=True,
+               disable=args.quiet or not sys.stderr.isatty())
+    for (config, model), rows in bar:
+        bar.set_description(f"{config.label()}, {rows} rows")
+        table = synthetic_table(model, rows)
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            fit(table, model, loss=args.loss, solver=args.solver, dtype=args.dtype)
+    bar.close()
+    if not args.quiet:
+        print(f"warmed {len(configs)} configuration{'s' * (len(configs) != 1)} x "
+              f"{len(rows)} row count{'s' * (len(rows) != 1)}: "
+              f"{COMPILE_STATS['count'] - before} programs compiled in "
+              f"{time.perf_counter() - t0:.1f} s; cache {cache or '(none: not writable)'}")
+    return 0
+
+
+def add_parser(sub):
+    """Register ``microfit warmup`` on the subparsers ``sub``."""
+    from ..fitting import LOSSES, SOLVERS
+    from ..fresnel import FRESNELS
+    from ..masking import MASKINGS
+    from ..ndf import NDFS
+
+    p = sub.add_parser(
+        "warmup",
+        help="fill the compilation cache for common model configurations",
+        description="Fit each asked-for configuration once to a synthetic table of each row "
+        "count, so that its compiled programs are in the persistent cache "
+        "($MICROFIT_CACHE_DIR) before the first real fit. Exit status 0, 2 bad options.",
+        epilog="examples:\n  microfit warmup                      (the default model)\n"
+        "  microfit warmup --anisotropic --diffuse\n"
+        "  microfit warmup --all --rows 1000 --rows 10000\n",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--all", action="store_true",
+                   help="every NDF x (isotropic, anisotropic) x (specular, + diffuse)")
+    p.add_argument("--ndf", choices=NDFS, help="default ggx")
+    p.add_argument("--anisotropic", action="store_true")
+    p.add_argument("--masking", choices=MASKINGS, default="smith-correlated")
+    p.add_argument("--fresnel", choices=FRESNELS, default="schlick")
+    p.add_argument("--diffuse", action="store_true")
+    p.add_argument("--multiscatter", action="store_true")
+    p.add_argument("--loss", choices=LOSSES, default="log")
+    p.add_argument("--solver", choices=SOLVERS, default="lm")
+    p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
+    p.add_argument("--rows", type=integer_option(16, 10**7), action="append",
+                   help="row count to warm (repeatable; default "
+                   + ", ".join(map(str, DEFAULT_ROWS)) + ")")
+    p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
+    p.set_defaults(func=run, rows=None)
+    return p
