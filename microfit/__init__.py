@@ -12,16 +12,38 @@ from . import roughness as roughness
 from . import sampling as sampling
 from .data import MeasurementError as MeasurementError
 from .data import MeasurementTable as MeasurementTable
-from .fitting import ConvergenceWarning as ConvergenceWarning
-from .fitting import FitResult as FitResult
-from .fitting import fit as fit
-from .fitting import fit_batch as fit_batch
-from .io.fit_json import load_fit as load_fit
-from .fitting.posterior import Posterior as Posterior
-from .fitting.posterior import sample_posterior as sample_posterior
+from .export import export as export  # the function; targets import their tools on use
 from .model import Model as Model
 
 __version__ = "0.1.0"
+
+#: The fitting API, imported on first use (PEP 562) so that a module of the core --
+#: ``microfit.io.atomic``, ``microfit.frames`` (what data_synth uses) -- does not load the
+#: solvers (optimistix, lineax): public name -> (module, attribute).
+_LAZY = {
+    "ConvergenceWarning": (".fitting", "ConvergenceWarning"),
+    "FitResult": (".fitting", "FitResult"),
+    "fit": (".fitting", "fit"),
+    "fit_batch": (".fitting", "fit_batch"),
+    "load_fit": (".io.fit_json", "load_fit"),
+    "Posterior": (".fitting.posterior", "Posterior"),
+    "sample_posterior": (".fitting.posterior", "sample_posterior"),
+}
+
+
+def __getattr__(name):
+    if name not in _LAZY:
+        raise AttributeError(f"module 'microfit' has no attribute {name!r}")
+    import importlib
+
+    module, attribute = _LAZY[name]
+    value = getattr(importlib.import_module(module, __name__), attribute)
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(_LAZY))
 
 __all__ = [
     "ConvergenceWarning",
@@ -32,6 +54,7 @@ __all__ = [
     "Posterior",
     "sample_posterior",
     "energy",
+    "export",
     "fit",
     "fit_batch",
     "fresnel",

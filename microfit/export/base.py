@@ -12,7 +12,7 @@ import numpy as np
 
 from .. import fresnel as _fresnel
 
-__all__ = ["Plan", "UnsupportedExport", "axes", "reflectance", "f0_f90", "edge_tint", "rgb", "channels"]
+__all__ = ["Plan", "UnsupportedExport", "axes", "reflectance", "f0_f90", "edge_tint", "rgb", "channels", "target_dict"]
 
 #: The angle of Hoffman's F82-tint model (OpenPBR, Blender's Principled metals): 82 degrees.
 F82_COS = math.cos(math.radians(82.0))
@@ -85,3 +85,17 @@ class Plan(NamedTuple):
 
     target: object
     choices: dict
+
+
+def target_dict(**values) -> dict:
+    """A parameter dict for :meth:`microfit.Model.eval` without :meth:`Model.params`' range
+    check (a target may hold values outside microfit's fitting bounds, e.g. ``eta = 78`` for
+    a Schlick F0 of 0.95); colours as 1-d float64 arrays, scalars 0-d."""
+    out = {}
+    for name, value in values.items():
+        arr = jnp.asarray(np.asarray(value, dtype=np.float64))
+        out[name] = jnp.atleast_1d(arr) if name in _COLOURS else arr
+    return out
+
+
+_COLOURS = ("f0", "f90", "eta", "k", "diffuse_albedo")

@@ -32,7 +32,7 @@ from .. import fresnel as _fresnel
 from .. import roughness as _roughness
 from ..io.atomic import atomic_write
 from ..model import Model
-from .base import Plan, UnsupportedExport, axes, channels, f0_f90, rgb
+from .base import Plan, UnsupportedExport, axes, channels, f0_f90, rgb, target_dict
 from .fidelity import TargetModel
 from .mesh import uv_sphere
 
@@ -129,13 +129,13 @@ def target_params(plan_, values) -> dict:
         rough = {"alpha": float(r) ** 2}
     base = np.asarray(values["baseColorFactor"][:3], float)
     if float(values["metallicFactor"]) == 1.0:
-        return model.params(**rough, f0=base, f90=1.0)
+        return target_dict(**rough, f0=base, f90=1.0)
     ior = float(values.get("ior", 1.5))
     f0_ior = 1.0 if ior == 0.0 else float(_fresnel.f0_from_ior(ior))
     spec = float(values.get("specularFactor", 1.0))
     colour = np.asarray(values.get("specularColorFactor", [1.0, 1.0, 1.0]), float)
     extra = {"diffuse_albedo": base} if model.diffuse else {}
-    return model.params(**rough, f0=f0_ior * colour * spec, f90=spec, **extra)
+    return target_dict(**rough, f0=f0_ior * colour * spec, f90=spec, **extra)
 
 
 def _accessor(doc, blob, array, kind, target=None, minmax=False):

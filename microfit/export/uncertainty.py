@@ -113,17 +113,20 @@ def propagate(convert, vector: FitVector) -> Propagated:
         gives standard errors 0.
     """
     theta = jnp.asarray(vector.theta)
-    values = convert(vector.params(theta))
-    flat, unravel = jax.flatten_util.ravel_pytree(values)
+
+    def flat(t):
+        return jax.flatten_util.ravel_pytree(convert(vector.params(t)))[0]
+
+    # One compiled program for the values and one for the Jacobian (eagerly, every jnp
+    # operation of the conversion would be compiled on its own).
+    values = jax.jit(lambda t: convert(vector.params(t)))(theta)
+    _, unravel = jax.flatten_util.ravel_pytree(values)
     if theta.size:
-        jac = jax.jacfwd(lambda t: jax.flatten_util.ravel_pytree(convert(vector.params(t)))[0])(
-            theta
-        )
-        jac = np.asarray(jac, dtype=np.float64)
+        jac = np.asarray(jax.jit(jax.jacfwd(flat))(theta), dtype=np.float64)
         var = np.einsum("ij,jk,ik->i", jac, vector.covariance, jac)
         err = np.sqrt(np.clip(var, 0.0, None))
     else:
-        err = np.zeros(flat.shape)
+        err = np.zeros(flat(theta).shape)
     return Propagated(_host(values), _host(unravel(jnp.asarray(err))))
 
 
