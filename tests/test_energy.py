@@ -18,6 +18,8 @@ import chi2
 from helpers import directional_albedo, sph
 from test_fresnel import fresnel_complex
 
+pytestmark = pytest.mark.precision("float64")
+
 NDFS = ("ggx", "beckmann")
 
 

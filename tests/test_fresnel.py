@@ -8,6 +8,8 @@ import pytest
 
 from microfit import fresnel
 
+pytestmark = pytest.mark.precision("float64")
+
 COS = np.linspace(0.0, 1.0, 201)
 
 

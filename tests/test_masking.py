@@ -11,6 +11,8 @@ import microfit
 from helpers import NDFS, random_direction_pairs, random_upper_directions, sph
 from microfit import masking, ndf
 
+pytestmark = pytest.mark.precision("float64")
+
 
 @pytest.mark.parametrize("name", NDFS)
 def test_separable_le_correlated_le_min_G1_le_one(name):

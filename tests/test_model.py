@@ -20,6 +20,8 @@ from helpers import (
     sph,
 )
 
+pytestmark = pytest.mark.precision("float64")
+
 # ============================================================================ API edge
 
 

@@ -18,6 +18,8 @@ from helpers import (
 )
 from microfit import ndf
 
+pytestmark = pytest.mark.precision("float64")
+
 #: Normalisation tolerance. The slope-space rule with ``N_NODES`` nodes per interval is
 #: converged to ~1e-8 for D and ~1e-7 for the visible normals (measured worst over these
 #: cases: GGX 1e-15 / 3e-11, Beckmann 7e-9 / 1e-7), so 1e-6 fails on an NDF error of

@@ -9,11 +9,14 @@ import math
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import microfit
 from microfit import frames
+
+pytestmark = pytest.mark.precision("float64")
 
 SETTINGS = settings(max_examples=60, deadline=None, derandomize=True)
 

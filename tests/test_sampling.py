@@ -19,6 +19,8 @@ from microfit.frames import spherical_to_vector
 
 import chi2
 
+pytestmark = pytest.mark.precision("float64")
+
 # ----------------------------------------------------------------------------- cases
 
 #: Every sampler: (ndf, sampling).

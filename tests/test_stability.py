@@ -15,6 +15,8 @@ import pytest
 import microfit
 from helpers import config_id, stress_direction_pairs, stress_roughness
 
+pytestmark = pytest.mark.precision("float64")
+
 #: A covering set of configurations (running all 96 in two dtypes would take minutes): every
 #: ndf x anisotropic pair meets a Smith and a Schlick-k masking, every masking appears twice,
 #: every Fresnel at least twice, diffuse on and off. The ~50 other combinations reuse the
