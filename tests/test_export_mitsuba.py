@@ -1,0 +1,90 @@
+"""Mitsuba 3 export, checked by Mitsuba itself (pip ``mitsuba``, variant ``scalar_rgb``): the
+exported scene loads and its BSDF, evaluated at the table's directions, equals microfit's
+evaluation of the same target model."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+import microfit
+from microfit.export import mitsuba as mts
+from microfit.export.fidelity import hemisphere_grid
+from test_export_cases import make_fit
+
+mi = pytest.importorskip("mitsuba", reason="pip install mitsuba (README install command)")
+
+#: float32 inside Mitsuba; Beckmann: Mitsuba's G1 is Walter's rational approximation.
+RTOL = {"beckmann": 1e-2}
+
+CASES = ["iso-schlick", "aniso-swapped", "conductor", "plastic-coloured-f0", "beckmann",
+         "separable"]
+
+
+def mitsuba_eval(bsdf, wi, wo, rotation):
+    """``f(wi, wo)`` (1/sr) of a Mitsuba BSDF whose tangent is turned by ``rotation``.
+
+    The exported sphere carries the rotation in its UVs (Mitsuba's tangent is ``dp/du``);
+    here the shading frame is turned instead, which is what those UVs do.
+    """
+    mi.set_variant(mts.VARIANT)
+    c, s = np.cos(rotation), np.sin(rotation)
+
+    def local(w):
+        return mi.Vector3f(c * w[0] + s * w[1], -s * w[0] + c * w[1], w[2])
+
+    ctx = mi.BSDFContext()
+    out = []
+    for a, b in zip(wi, wo):
+        si = mi.SurfaceInteraction3f()
+        si.wi = local(b)
+        value = bsdf.eval(ctx, si, local(a))  # Mitsuba returns f cos(theta) of its wo
+        out.append([value[0] / a[2], value[1] / a[2], value[2] / a[2]])
+    return np.asarray(out)
+
+
+@pytest.mark.parametrize("label", CASES)
+def test_loaded_bsdf_matches_microfit(tmp_path, label):
+    fit = make_fit(label)
+    result = microfit.export(fit, "mitsuba", tmp_path / "m.xml")
+    plan = mts.plan(fit)
+    wi, wo = hemisphere_grid(4, 6)
+    want = plan.target.eval(mts.target_params(plan, result.values), wi, wo)
+    got = mitsuba_eval(mts.read(result.files[0]), wi, wo, result.values.get("rotation", 0.0))
+    scale = np.maximum(want, 1e-3 * want.max(axis=0))
+    assert np.max(np.abs(got - want) / scale) < RTOL.get(label, 1e-4)
+    # The load_dict dict is the same scene.
+    shape = json.loads((tmp_path / "m.json").read_text())["shape"]
+    if shape["type"] == "obj":
+        shape["filename"] = str(tmp_path / shape["filename"])
+    loaded = mi.load_dict(shape)
+    got2 = mitsuba_eval(loaded.bsdf(), wi[:5], wo[:5], result.values.get("rotation", 0.0))
+    np.testing.assert_allclose(got2, got[:5], rtol=1e-6)
+
+
+def test_exact_for_separable_conductor_fit(tmp_path):
+    # Mitsuba's own model (separable Smith, conductor Fresnel): nothing lost.
+    result = microfit.export(make_fit("separable"), "mitsuba", tmp_path / "s.xml")
+    assert result.fidelity.to_fit.worst < 1e-12
+    assert result.fidelity.caveats == ()
+
+
+def test_uv_frame_carries_the_rotation(tmp_path):
+    # Mitsuba's shading tangent on the exported OBJ is the fitted tangent turned by the rotation.
+    fit = make_fit("aniso-schlick")
+    result = microfit.export(fit, "mitsuba", tmp_path / "a.xml")
+    mi.set_variant(mts.VARIANT)
+    scene = mi.load_file(str(result.files[0]))
+    rot = fit.params["rotation"]
+    for x, y in [(0.0, 0.0), (0.3, -0.2), (-0.4, 0.35)]:
+        ray = mi.Ray3f(mi.Point3f(x, y, 5.0), mi.Vector3f(0, 0, -1))
+        si = scene.ray_intersect(ray)
+        n = np.array(si.sh_frame.n)
+        # microfit's frame on the sphere: t = dp/dphi, b = n x t.
+        phi = np.arctan2(n[0], n[2])
+        t = np.array([np.cos(phi), 0.0, -np.sin(phi)])
+        b = np.cross(n, t)
+        want = np.cos(rot) * t + np.sin(rot) * b
+        assert np.dot(np.array(si.sh_frame.s), want) > 0.995
