@@ -1,0 +1,146 @@
+"""The many-small-problems solver of microfit.maps: recovery, calibration, structure, masks."""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import microfit
+from microfit.maps import SolverConfig, fit_texels
+from microfit.maps import _solver as solver
+
+
+def _hemisphere(rng, n, min_z=0.15):
+    v = rng.normal(size=(n, 3))
+    v[:, 2] = np.abs(v[:, 2]) + min_z
+    return v / np.linalg.norm(v, axis=-1, keepdims=True)
+
+
+def _texels(model, truth, wi, wo):
+    with jax.enable_x64(True):
+        return np.array(jax.vmap(lambda p, a, b: model.eval(p, a, b))(truth, wi, wo))
+
+
+@pytest.fixture(scope="module")
+def iso_fit():
+    """256 isotropic texels of 48 random light/view pairs, 5 % log-normal noise, float64."""
+    rng = np.random.default_rng(1)
+    t, m = 256, 48
+    model = microfit.Model()
+    wi = _hemisphere(rng, t * m).reshape(t, m, 3)
+    wo = _hemisphere(rng, t * m).reshape(t, m, 3)
+    truth = {"alpha": np.exp(rng.uniform(math.log(0.04), math.log(0.5), t)),
+             "f0": rng.uniform(0.1, 0.9, (t, 3))}
+    y = _texels(model, truth, wi, wo) * np.exp(0.05 * rng.standard_normal((t, m, 3)))
+    out = jax.device_get(fit_texels(y, wi, wo, config=SolverConfig(model, dtype="float64")))
+    return truth, out
+
+
+def test_isotropic_recovery_and_calibration(iso_fit):
+    truth, out = iso_fit
+    assert out.converged.mean() > 0.98 and out.identifiable.all()
+    rel = np.abs(out.params["alpha"] / truth["alpha"] - 1)
+    assert np.median(rel) < 0.02
+    for name in ("alpha", "f0"):
+        z = (out.params[name] - truth[name]) / out.stderr[name]
+        assert np.mean(np.abs(z) < 2) >= 0.9, name
+        assert 0.75 < np.std(z) < 1.3, name
+    # The objective is the sum of squared log residuals: about dof * sigma^2.
+    assert np.median(out.objective / out.dof) == pytest.approx(0.05**2, rel=0.2)
+
+
+def _random_arrow(rng, s, k, c):
+    """A random SPD arrow matrix (s shared, c blocks of k) as a Normal and as a dense array."""
+    n = s + k * c
+    dense_j = rng.normal(size=(3 * n, n))
+    mask = np.ones((n, n), bool)
+    for a in range(c):
+        for b in range(c):
+            if a != b:
+                mask[s + a * k:s + (a + 1) * k, s + b * k:s + (b + 1) * k] = False
+    dense = dense_j.T @ dense_j * mask + n * np.eye(n)
+    g = rng.normal(size=n)
+    blk = lambda i, j: jnp.asarray(dense[i, j])  # noqa: E731
+    nrm = solver.Normal(
+        [[blk(i, j) for j in range(s)] for i in range(s)],
+        [[[blk(i, s + ch * k + m) for m in range(k)] for i in range(s)] for ch in range(c)],
+        [[[blk(s + ch * k + i, s + ch * k + j) for j in range(k)] for i in range(k)]
+         for ch in range(c)],
+        [jnp.asarray(g[i]) for i in range(s)],
+        [[jnp.asarray(g[s + ch * k + m]) for m in range(k)] for ch in range(c)],
+    )
+    return nrm, dense, g
+
+
+@pytest.mark.parametrize("s,k", [(1, 1), (3, 1), (1, 2), (3, 2)])
+def test_arrow_solve_matches_dense(s, k):
+    rng = np.random.default_rng(s * 10 + k)
+    with jax.enable_x64(True):
+        nrm, dense, g = _random_arrow(rng, s, k, 3)
+        lam = 0.25
+        st_s, st_c = solver.solve_arrow(nrm, jnp.asarray(lam))
+        step = np.array([float(v) for v in st_s] + [float(v) for vc in st_c for v in vc])
+        damped = dense + lam * np.diag(np.diag(dense))
+        np.testing.assert_allclose(step, -np.linalg.solve(damped, g), rtol=1e-10)
+        var_s, var_c = solver.inverse_diag(nrm)
+        diag = np.array([float(v) for v in var_s] + [float(v) for vc in var_c for v in vc])
+        np.testing.assert_allclose(diag, np.diag(np.linalg.inv(dense)), rtol=1e-10)
+
+
+@pytest.mark.parametrize("model", [microfit.Model(diffuse=True),
+                                   microfit.Model(anisotropic=True, diffuse=True)],
+                         ids=["iso+diffuse", "aniso+diffuse"])
+def test_channel_structure_of_the_jacobian(model):
+    """Each colour parameter acts on its own channel: the one-tangent column equals jacfwd."""
+    rng = np.random.default_rng(3)
+    wi, wo = _hemisphere(rng, 16), _hemisphere(rng, 16)
+    shared_names, colour_names = solver.free_names(model)
+    with jax.enable_x64(True):
+        shared = jnp.asarray([math.log(0.2), math.log(0.1), 0.3][:len(shared_names)])
+        colour = {"f0": jnp.asarray([0.2, 0.5, 0.8]),
+                  "diffuse_albedo": jnp.asarray([0.3, 0.1, 0.6])}
+        _, jac = solver.linearise(model, shared, colour, (wi, wo))
+        full = jax.jacfwd(lambda sh, col: model.eval(solver._to_params(model, sh, col),
+                                                     wi, wo), argnums=(0, 1))(shared, colour)
+        for i in range(len(shared_names)):
+            np.testing.assert_allclose(jac[i], full[0][:, :, i], rtol=1e-12, atol=1e-14)
+        for m, name in enumerate(colour_names):
+            block = np.asarray(full[1][name])  # (M, C, C): off-diagonal channels are zero
+            np.testing.assert_allclose(block, np.einsum("mc,cd->mcd", np.diagonal(
+                block, axis1=1, axis2=2), np.eye(3)), atol=1e-14)
+            np.testing.assert_allclose(jac[len(shared_names) + m],
+                                       np.diagonal(block, axis1=1, axis2=2), rtol=1e-12)
+
+
+def test_masks_flag_texels_without_a_specular_lobe():
+    """A sharp lobe (alpha 0.02) under a diffuse one: random light/view pairs identify it;
+    pairs whose half vectors are all > 50 deg from the normal see only the lobe's tail and
+    leave alpha unidentified (and the fit unconverged)."""
+    rng = np.random.default_rng(5)
+    model = microfit.Model(diffuse=True)
+    m = 48
+    wi, wo = _hemisphere(rng, 80 * m), _hemisphere(rng, 80 * m)
+    h = wi + wo
+    far = h[:, 2] / np.linalg.norm(h, axis=1) < math.cos(math.radians(50))
+    wis, wos = np.stack([wi[:m], wi[far][:m]]), np.stack([wo[:m], wo[far][:m]])
+    truth = {"alpha": np.array([0.02, 0.02]), "f0": np.full((2, 3), 0.5),
+             "diffuse_albedo": np.full((2, 3), 0.3)}
+    y = _texels(model, truth, wis, wos) * np.exp(0.02 * rng.standard_normal((2, m, 3)))
+    out = jax.device_get(fit_texels(y, wis, wos, config=SolverConfig(model, dtype="float64")))
+    assert out.identifiable[0] and out.converged[0]
+    assert abs(out.params["alpha"][0] - 0.02) < 3 * out.stderr["alpha"][0]
+    assert not out.identifiable[1] and not out.converged[1]
+
+
+def test_non_finite_samples_are_dropped():
+    rng = np.random.default_rng(7)
+    model = microfit.Model()
+    wi, wo = _hemisphere(rng, 40), _hemisphere(rng, 40)
+    truth = {"alpha": np.array([0.2]), "f0": np.array([[0.5, 0.6, 0.7]])}
+    y = _texels(model, truth, wi[None], wo[None])
+    y[0, :5, 1] = np.nan
+    out = jax.device_get(fit_texels(y, wi, wo, config=SolverConfig(model, dtype="float64")))
+    assert out.dof[0] == 40 * 3 - 5 - 4
+    np.testing.assert_allclose(out.params["alpha"], 0.2, rtol=1e-5)
