@@ -36,6 +36,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from microfit.frames import hemisphere_directions, spherical_to_vector, vector_to_spherical
+
 __all__ = [
     "GEOMETRIES",
     "Geometry",
@@ -80,18 +82,18 @@ class Geometry:
 
 # ---------------------------------------------------------------------------- helpers
 def vectors(theta, phi):
-    """Unit vectors ``(sin t cos p, sin t sin p, cos t)`` (radians), shape ``(..., 3)``."""
-    theta, phi = np.broadcast_arrays(np.asarray(theta, np.float64), np.asarray(phi, np.float64))
-    s = np.sin(theta)
-    return np.stack([s * np.cos(phi), s * np.sin(phi), np.cos(theta)], axis=-1)
+    """Unit vectors ``(sin t cos p, sin t sin p, cos t)`` (radians), shape ``(..., 3)``.
+
+    :func:`microfit.frames.spherical_to_vector` on float64 host arrays.
+    """
+    return spherical_to_vector(np.asarray(theta, np.float64), np.asarray(phi, np.float64),
+                               xp=np)
 
 
 def angles(w):
     """``(theta, phi)`` in radians of unit vectors, ``phi`` in ``[0, 2 pi)``."""
-    w = np.asarray(w, np.float64)
-    theta = np.arctan2(np.hypot(w[..., 0], w[..., 1]), w[..., 2])
-    phi = np.mod(np.arctan2(w[..., 1], w[..., 0]), 2.0 * math.pi)
-    return theta, phi
+    theta, phi = vector_to_spherical(np.asarray(w, np.float64), xp=np)
+    return theta, np.mod(phi, 2.0 * math.pi)
 
 
 def _theta_max(min_elevation):
@@ -221,26 +223,6 @@ def in_plane(
     return Geometry("in-plane", wi, wo, params)
 
 
-def _hemisphere(rng, n, sampling, zmin):
-    """``n`` directions with ``z >= zmin``: uniform in solid angle or cosine-weighted.
-
-    Uniform: ``z ~ U[zmin, 1]`` (Archimedes); cosine-weighted: ``z^2 ~ U[zmin^2, 1]`` (the
-    density ``cos(theta) / pi`` restricted to the cap). ``phi ~ U[0, 2 pi)``.
-    """
-    u1 = rng.random(n)
-    u2 = rng.random(n)
-    if sampling == "uniform":
-        z = zmin + (1.0 - zmin) * u1
-    elif sampling == "cosine":
-        z = np.sqrt(zmin * zmin + (1.0 - zmin * zmin) * u1)
-    else:
-        raise ValueError(f"unknown sampling {sampling!r}; valid: 'uniform', 'cosine'")
-    z = np.minimum(z, 1.0)
-    r = np.sqrt(np.maximum(1.0 - z * z, 0.0))
-    phi = 2.0 * math.pi * u2
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
-
-
 def random_pairs(samples=2000, *, sampling="uniform", min_elevation=MIN_ELEVATION_DEG, rng=None):
     """Independent ``(wi, wo)`` pairs over the hemisphere above ``min_elevation``.
 
@@ -259,8 +241,8 @@ def random_pairs(samples=2000, *, sampling="uniform", min_elevation=MIN_ELEVATIO
         raise ValueError("random_pairs needs rng (a numpy.random.Generator)")
     _theta_max(min_elevation)
     zmin = math.sin(math.radians(min_elevation))
-    wi = _hemisphere(rng, samples, sampling, zmin)
-    wo = _hemisphere(rng, samples, sampling, zmin)
+    wi = hemisphere_directions(samples, rng, zmin=zmin, sampling=sampling)
+    wo = hemisphere_directions(samples, rng, zmin=zmin, sampling=sampling)
     return Geometry("random", wi, wo,
                     dict(sampling=sampling, min_elevation=float(min_elevation)))
 
@@ -372,7 +354,7 @@ def specular(
         if kept >= n_spec:
             break
         m = 2 * (n_spec - kept) + 16
-        wi = _hemisphere(rng, m, sampling, zmin)
+        wi = hemisphere_directions(m, rng, zmin=zmin, sampling=sampling)
         slopes = rng.normal(0.0, spread, size=(m, 2))
         h = np.concatenate([-slopes, np.ones((m, 1))], axis=1)
         h /= np.linalg.norm(h, axis=1, keepdims=True)
@@ -387,8 +369,8 @@ def specular(
     wi = np.concatenate(wis)[:n_spec]
     wo = np.concatenate(wos)[:n_spec]
     if n_bg:
-        wi = np.concatenate([wi, _hemisphere(rng, n_bg, "uniform", zmin)])
-        wo = np.concatenate([wo, _hemisphere(rng, n_bg, "uniform", zmin)])
+        wi = np.concatenate([wi, hemisphere_directions(n_bg, rng, zmin=zmin, sampling="uniform")])
+        wo = np.concatenate([wo, hemisphere_directions(n_bg, rng, zmin=zmin, sampling="uniform")])
     params = dict(spread=float(spread), background=float(background), sampling=sampling,
                   min_elevation=float(min_elevation))
     return Geometry("specular", wi, wo, params)

@@ -200,20 +200,21 @@ def fresnel_rgb(symbol: str, cos_theta) -> np.ndarray:
     return reflectance_to_rgb(spectra)
 
 
-def _conductor_np(c, n, k):
-    # The same formula as microfit.fresnel.conductor, in numpy for the small fit below.
-    c2 = c * c
-    s2 = 1.0 - c2
-    t0 = n * n - k * k - s2
-    a2b2 = np.sqrt(t0 * t0 + 4.0 * n * n * k * k)
-    a = np.sqrt(np.maximum(0.5 * (a2b2 + t0), 0.0))
-    t1 = a2b2 + c2
-    t2 = 2.0 * a * c
-    rs = (t1 - t2) / (t1 + t2)
-    t3 = c2 * a2b2 + s2 * s2
-    t4 = t2 * s2
-    rp = rs * (t3 - t4) / (t3 + t4)
-    return 0.5 * (rs + rp)
+_conductor_jit = None
+
+
+def _conductor(c, n, k):
+    """:func:`microfit.fresnel.conductor` in float64 on host arrays (compiled once per shape)."""
+    import jax
+
+    from microfit.fresnel import conductor
+
+    global _conductor_jit
+    if _conductor_jit is None:
+        _conductor_jit = jax.jit(conductor)
+    with jax.enable_x64(True):
+        return np.asarray(_conductor_jit(np.asarray(c, np.float64), np.asarray(n, np.float64),
+                                         np.asarray(k, np.float64)))
 
 
 #: Bounds of the per-channel (n, k) fit: microfit's parameter ranges (microfit.params.SPECS).
@@ -248,14 +249,14 @@ def conductor_ior_rgb(symbol: str) -> tuple[tuple[float, ...], tuple[float, ...]
         grid_ln_n = np.linspace(math.log(_N_BOUNDS[0]), math.log(_N_BOUNDS[1]), 81)
         grid_k = np.linspace(*_K_BOUNDS, 81)
         gn, gk = np.meshgrid(grid_ln_n, grid_k, indexing="ij")
-        err = ((_conductor_np(cos_t, np.exp(gn)[..., None], gk[..., None]) - y) ** 2).sum(-1)
+        err = ((_conductor(cos_t, np.exp(gn)[..., None], gk[..., None]) - y) ** 2).sum(-1)
         i, j = np.unravel_index(np.argmin(err), err.shape)
         p = np.array([gn[i, j], gk[i, j]])
         lower = np.array([math.log(_N_BOUNDS[0]), _K_BOUNDS[0]])
         upper = np.array([math.log(_N_BOUNDS[1]), _K_BOUNDS[1]])
 
         def residual(q):
-            return _conductor_np(cos_t, math.exp(q[0]), q[1]) - y
+            return _conductor(cos_t, math.exp(q[0]), q[1]) - y
 
         lam = 1e-3
         r = residual(p)

@@ -12,7 +12,10 @@ Eurographics Workshop on Rendering, 1998.
 
 from __future__ import annotations
 
+import math
+
 import jax.numpy as jnp
+import numpy as np
 
 from ._numerics import safe_normalize
 
@@ -25,6 +28,8 @@ __all__ = [
     "rotate_z",
     "rusinkiewicz_from_vectors",
     "vectors_from_rusinkiewicz",
+    "hemisphere_directions",
+    "uniform_hemisphere",
 ]
 
 
@@ -120,3 +125,46 @@ def vectors_from_rusinkiewicz(theta_h, phi_h, theta_d, phi_d):
     wi = rotate_z(_rotate_y(d, theta_h), phi_h)
     wo = rotate_z(_rotate_y(d_mirror, theta_h), phi_h)
     return wi, wo
+
+
+def hemisphere_directions(n, rng, *, zmin=0.0, sampling="uniform"):
+    """``n`` random unit directions with ``z >= zmin`` (host-side numpy, float64).
+
+    Uniform in solid angle: ``z ~ U[zmin, 1]`` (Archimedes' hat-box theorem); cosine-weighted:
+    ``z^2 ~ U[zmin^2, 1]`` (the density ``cos(theta) / pi`` restricted to the cap);
+    ``phi ~ U[0, 2 pi)``. Draws ``rng.random(n)`` for ``z``, then ``rng.random(n)`` for ``phi``.
+
+    Parameters
+    ----------
+    n : int
+        Number of directions.
+    rng : numpy.random.Generator
+    zmin : float
+        Lowest ``cos(theta)``, in [0, 1).
+    sampling : {"uniform", "cosine"}
+
+    Returns
+    -------
+    ndarray, shape (n, 3)
+    """
+    u1 = rng.random(n)
+    u2 = rng.random(n)
+    if sampling == "uniform":
+        z = zmin + (1.0 - zmin) * u1
+    elif sampling == "cosine":
+        z = np.sqrt(zmin * zmin + (1.0 - zmin * zmin) * u1)
+    else:
+        raise ValueError(f"unknown sampling {sampling!r}; valid: 'uniform', 'cosine'")
+    z = np.minimum(z, 1.0)
+    r = np.sqrt(np.maximum(1.0 - z * z, 0.0))
+    phi = 2.0 * math.pi * u2
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
+
+
+def uniform_hemisphere(n, rng, min_elevation_deg=2.0):
+    """``n`` directions uniform in solid angle above ``min_elevation_deg`` degrees, (n, 3).
+
+    :func:`hemisphere_directions` with ``zmin = sin(min_elevation)``: the benchmarks' and the
+    stress harness's table geometry.
+    """
+    return hemisphere_directions(n, rng, zmin=math.sin(math.radians(min_elevation_deg)))
