@@ -55,6 +55,11 @@ def _doc(result, tmp_path, name="fit.json"):
     return json.loads(text, parse_constant=_no_constant), text, path
 
 
+#: The diagnostics every document carries (the schema requires them), for hand-built results.
+_DIAGNOSTICS = {"converged": True, "message": "built by hand", "steps": 0, "residual_rms": 0.0,
+                "loss": "log", "solver": "lm"}
+
+
 def _no_constant(name):
     raise AssertionError(f"non-standard JSON constant {name} written")
 
@@ -174,7 +179,7 @@ def test_roughness_convention_linear():
     layout = lsq.Layout(("alpha", "f0"), (1, 3))
     z = np.asarray(layout.pack({"alpha": 0.25, "f0": np.array([0.9, 0.6, 0.5])}))
     cov = np.diag([1e-6, 1e-4, 1e-4, 1e-4])
-    result = FitResult.build(model, layout, z, cov, {}, table, {"converged": True})
+    result = FitResult.build(model, layout, z, cov, {}, table, _DIAGNOSTICS)
     assert result.params["alpha"] == pytest.approx(0.25, rel=1e-12)
     assert result.params["roughness"] == pytest.approx(0.25, rel=1e-12)
     assert result.stderr["roughness"] == pytest.approx(result.stderr["alpha"], rel=1e-12)
@@ -190,7 +195,7 @@ def test_derived_entries_of_a_fixed_alpha_are_fixed(tmp_path):
     layout = lsq.Layout(("f0",), (3,))
     z = np.asarray(layout.pack({"f0": np.array([0.9, 0.6, 0.5])}))
     result = FitResult.build(truth.model, layout, z, np.diag([1e-4] * 3),
-                             {"alpha": np.asarray(0.09)}, table, {"converged": True})
+                             {"alpha": np.asarray(0.09)}, table, _DIAGNOSTICS)
     doc = fit_json.fit_to_dict(result)
     p = doc["parameters"]
     for name in ("alpha", "alpha_x", "alpha_y", "roughness"):
@@ -236,7 +241,7 @@ def test_load_fit_errors(tmp_path):
         microfit.load_fit(other)
     broken = tmp_path / "broken.json"
     broken.write_text(json.dumps({"schema": "microfit.fit/1", "model": {"ndf": "phong"}}))
-    with pytest.raises(ValueError, match="broken.json: malformed"):
+    with pytest.raises(ValueError, match="broken.json: 'parameters' is a required property"):
         microfit.load_fit(broken)
 
 
@@ -249,7 +254,7 @@ def test_nan_written_as_null(fits, tmp_path):
     odd = dataclasses.replace(
         result,
         params=dict(result.params, alpha=float("nan"), alpha_x=float("nan"),
-                    alpha_y=float("nan")),
+                    alpha_y=float("nan"), roughness=float("nan")),
         stderr=dict(result.stderr, f0=np.array([np.nan, 0.1, np.inf])),
         covariance=np.full_like(result.covariance, np.nan),
         diagnostics=dict(result.diagnostics, objective=float("inf"),

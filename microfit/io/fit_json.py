@@ -1,9 +1,13 @@
-"""The ``microfit.fit/1`` JSON export of a fit, its JSON Schema, and the reader.
+"""The ``microfit.fit/1`` JSON document of a fit: its JSON Schema, a validated reader, a writer.
 
-Layout (all values in the model's units: alpha, radians, linear RGB)::
+This module maps a document to a ``dict`` and back, nothing more; it never imports
+:mod:`microfit.fitting` (the :class:`~microfit.fitting.FitResult` <-> dict conversion lives
+there). Layout (all values in the model's units: alpha, radians, linear RGB)::
 
     {
       "schema": "microfit.fit/1",
+      "conventions": {"frame", "alpha_x_axis", "rotation_unit", "rotation_sense",
+                      "colour_space", "colour_parameters", "brdf_unit"},
       "model": {"ndf", "anisotropic", "masking", "fresnel", "diffuse", "multiscatter",
                 "roughness_convention"},
       "parameters": {NAME: {"value", "stderr", "fixed", "derived", "lower", "upper",
@@ -19,29 +23,108 @@ isotropic models), ``roughness`` (perceptual, isotropic) or ``roughness_x``/``ro
 (anisotropic), ``rotation``, ``f0``/``f90``/``eta``/``k``/``diffuse_albedo`` (lists, one entry
 per channel). Non-finite numbers are written as ``null``. The schema file ships beside this
 module as ``fit.schema.json``.
+
+Conventions (written into every document as ``conventions``, and fixed by the schema): the
+local frame has z = the surface normal, x = the tangent, y = the bitangent, and ``wi``, ``wo``
+point away from the surface; ``alpha_x`` is the width along the tangent x *after* the
+rotation; ``rotation`` is in radians, counter-clockwise from the tangent x about the normal z
+(the BRDF is pi-periodic in it; written in (-pi/2, pi/2]); ``f0``, ``f90`` and
+``diffuse_albedo`` are linear Rec.709 (sRGB primaries, no transfer curve); BRDF values are
+in 1/sr, not multiplied by cos theta. Documents of ``microfit.fit/1`` written before the
+``conventions`` field existed follow the same conventions and are read as well.
+
+:func:`read_fit_document` trusts nothing it reads: a size limit on the file, on every array
+and on the nesting depth, strict JSON (no ``NaN``/``Infinity``, no duplicate keys), the schema,
+then the values (bounds, shapes, finite numbers, the model's parameter names, derived entries
+consistent with their source, a square covariance over free entries). Every error is a
+:class:`FitDocumentError` naming the file and the JSON path, e.g.
+``fit.json: parameters.f0.value[1]: 5.0 outside [0, 1]``.
 """
 
 from __future__ import annotations
 
 import json
 import math
+import os
 import platform
 from importlib import metadata
 from pathlib import Path
 
 import numpy as np
 
+from ..errors import printable
 from ..params import SPECS
-from ._atomic import atomic_write
+from .atomic import atomic_write
 
-__all__ = ["SCHEMA", "SCHEMA_PATH", "fit_to_dict", "write_fit", "load_fit"]
+__all__ = [
+    "CONVENTIONS",
+    "FitDocumentError",
+    "MAX_ARRAY_LENGTH",
+    "MAX_DEPTH",
+    "MAX_DOCUMENT_BYTES",
+    "READABLE_SCHEMAS",
+    "SCHEMA",
+    "SCHEMA_PATH",
+    "fit_document_text",
+    "fit_to_dict",
+    "load_fit",
+    "read_fit_document",
+    "validate_fit_document",
+    "write_fit",
+    "write_fit_document",
+]
 
 SCHEMA = "microfit.fit/1"
+#: Schema tags the reader accepts.
+READABLE_SCHEMAS = ("microfit.fit/1",)
 SCHEMA_PATH = Path(__file__).with_name("fit.schema.json")
 
-_DERIVED = ("alpha_x", "alpha_y", "roughness", "roughness_x", "roughness_y")
+#: The conventions every document states (the schema fixes each value).
+CONVENTIONS = {
+    "frame": "z = surface normal, x = tangent, y = bitangent; wi and wo point away from the "
+             "surface",
+    "alpha_x_axis": "tangent x after rotation",
+    "rotation_unit": "radians",
+    "rotation_sense": "counter-clockwise from the tangent x about the normal z",
+    "colour_space": "linear Rec.709",
+    "colour_parameters": ["f0", "f90", "diffuse_albedo"],
+    "brdf_unit": "1/sr",
+}
+
+#: A fit document is tens of kilobytes; a larger file is refused before it is parsed.
+MAX_DOCUMENT_BYTES = 4 << 20
+#: No array of a fit document is longer (channels, covariance rows, diagnostics lists).
+MAX_ARRAY_LENGTH = 4096
+#: Objects and arrays nested deeper than this are refused (the schema needs about 6).
+MAX_DEPTH = 32
+#: Channels of a table a document may describe.
+MAX_CHANNELS = 64
+#: Relative tolerance of a derived entry against its source (written from one float64).
+_DERIVED_RTOL = 1e-9
 
 
+class FitDocumentError(ValueError):
+    """A fit document that is not a valid ``microfit.fit/1`` document.
+
+    The message is ``"<file>: <JSON path>: <reason>"`` (the path omitted for the whole
+    document), each part escaped for the terminal.
+
+    Attributes
+    ----------
+    path : str
+        The file (or a description of the source).
+    where : str
+        The JSON path, e.g. ``parameters.f0.value[1]`` (empty for the document as a whole).
+    reason : str
+    """
+
+    def __init__(self, path, where, reason):
+        self.path, self.where, self.reason = str(path), where, reason
+        parts = [printable(self.path)] + ([printable(where)] if where else [])
+        super().__init__(": ".join(parts + [printable(reason)]))
+
+
+# ---------------------------------------------------------------------- writing
 def _clean(value):
     """JSON-safe: numpy to Python, non-finite floats to None."""
     if isinstance(value, dict):
@@ -60,6 +143,288 @@ def _clean(value):
     return value
 
 
+def fit_document_text(doc):
+    """The JSON text of the document ``doc`` (numpy values converted, non-finite as null)."""
+    return json.dumps(_clean(doc), indent=2, allow_nan=False) + "\n"
+
+
+def write_fit_document(doc, path, *, force=False):
+    """Write the document ``doc`` to ``path`` atomically; never overwrites unless ``force``."""
+    atomic_write(path, fit_document_text(doc), force=force)
+
+
+# ---------------------------------------------------------------------- reading
+def _where(parts):
+    """A JSON path as text: ``parameters.f0.value[1]``."""
+    out = ""
+    for part in parts:
+        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
+    return out
+
+
+def _no_constant(name):
+    raise ValueError(f"{name} is not JSON (non-finite numbers are written as null)")
+
+
+def _unique_keys(pairs):
+    obj = {}
+    for key, value in pairs:
+        if key in obj:
+            raise ValueError(f"key {key!r} appears twice in one object")
+        obj[key] = value
+    return obj
+
+
+def _check_structure(doc, source):
+    """Depth, array lengths and finite numbers, iteratively (no recursion on hostile input)."""
+    stack = [(doc, (), 1)]
+    while stack:
+        value, parts, depth = stack.pop()
+        if isinstance(value, (dict, list)) and depth > MAX_DEPTH:
+            raise FitDocumentError(source, _where(parts), f"nested deeper than {MAX_DEPTH}")
+        if isinstance(value, dict):
+            stack.extend((v, parts + (k,), depth + 1) for k, v in value.items())
+        elif isinstance(value, list):
+            if len(value) > MAX_ARRAY_LENGTH:
+                raise FitDocumentError(source, _where(parts), f"array of {len(value)} entries "
+                                       f"(at most {MAX_ARRAY_LENGTH})")
+            stack.extend((v, parts + (i,), depth + 1) for i, v in enumerate(value))
+        elif isinstance(value, float) and not math.isfinite(value):
+            raise FitDocumentError(source, _where(parts), "number too large for a float")
+
+
+def _schema_error(doc, source):
+    """The first JSON Schema violation of ``doc`` (best match), as a FitDocumentError."""
+    import jsonschema
+
+    schema = json.loads(SCHEMA_PATH.read_text())
+    validator = jsonschema.Draft202012Validator(schema)
+    error = jsonschema.exceptions.best_match(validator.iter_errors(doc))
+    if error is None:
+        return None
+    where = _where(error.absolute_path)
+    if error.validator in ("required", "additionalProperties", "propertyNames", "const",
+                           "enum"):
+        message = error.message if len(error.message) <= 200 else error.message[:197] + "..."
+        return FitDocumentError(source, where, message)
+    instance = error.instance
+    if isinstance(instance, (dict, list)):
+        kind = "object" if isinstance(instance, dict) else "list"
+        shown = f"{kind} of {len(instance)} entr{'y' if len(instance) == 1 else 'ies'}"
+    else:
+        shown = json.dumps(instance)
+        shown = shown if len(shown) <= 60 else shown[:57] + "..."
+    rule = json.dumps(error.validator_value)
+    rule = rule if len(rule) <= 60 else rule[:57] + "..."
+    return FitDocumentError(source, where,
+                            f"{shown} does not match the schema ({error.validator}: {rule})")
+
+
+def _expected_names(model):
+    """The parameter entries of a document of ``model``: (free or fixed, derived)."""
+    names = list(model.param_names)
+    derived = ["roughness_x", "roughness_y"] if model.anisotropic else \
+        ["alpha_x", "alpha_y", "roughness"]
+    return names, derived
+
+
+def _derived_value(model, name, params):
+    source = "alpha" + name[len("roughness"):] if name.startswith("roughness") else "alpha"
+    a = params[source]["value"]
+    if a is None or not name.startswith("roughness") or model.roughness_convention == "linear":
+        return source, a
+    return source, math.sqrt(a)
+
+
+def _check_values(doc, source):
+    """The checks the schema cannot make: bounds, shapes, names, consistency."""
+    from ..model import Model
+
+    try:
+        model = Model(**doc["model"])
+    except ValueError as err:
+        raise FitDocumentError(source, "model", str(err)) from None
+    channels = doc["data"]["channels"]
+    n_channels = len(channels)
+    if n_channels > MAX_CHANNELS:
+        raise FitDocumentError(source, "data.channels", f"{n_channels} channels (at most "
+                               f"{MAX_CHANNELS})")
+    params = doc["parameters"]
+    required, derived = _expected_names(model)
+    allowed = set(required) | set(derived) | set(model.optional_param_names)
+    for name in required + derived:
+        if name not in params:
+            raise FitDocumentError(source, "parameters", f"{name!r} missing (a {model!r} has "
+                                   "parameters " + ", ".join(required + derived) + ")")
+    for name in params:
+        if name not in allowed:
+            raise FitDocumentError(source, f"parameters.{name}", f"not a parameter of {model!r}")
+    for name, entry in params.items():
+        base = "alpha" + name[len("roughness"):] if name.startswith("roughness") else name
+        spec = SPECS[base]
+        lower, upper = spec.lower, spec.upper
+        if name.startswith("roughness") and model.roughness_convention == "squared":
+            lower, upper = math.sqrt(lower), math.sqrt(upper)
+        for key in ("value", "stderr"):
+            value = entry[key]
+            values = value if isinstance(value, list) else [value]
+            if spec.colour and len(values) != n_channels:
+                raise FitDocumentError(source, f"parameters.{name}.{key}",
+                                       f"{len(values)} entries for {n_channels} channels "
+                                       f"({', '.join(channels)})")
+            for i, v in enumerate(values):
+                at = f"parameters.{name}.{key}" + (f"[{i}]" if spec.colour else "")
+                if v is None:
+                    continue
+                if key == "stderr" and v < 0:
+                    raise FitDocumentError(source, at, f"{v!r} is negative")
+                if key == "value" and not lower <= v <= upper:
+                    raise FitDocumentError(source, at, f"{v!r} outside [{lower:g}, {upper:g}]")
+        for bound, expected in (("lower", spec.lower), ("upper", spec.upper)):
+            if bound in entry and not name.startswith("roughness") and entry[bound] != expected:
+                raise FitDocumentError(source, f"parameters.{name}.{bound}",
+                                       f"{entry[bound]!r}, but {name}'s {bound} bound is "
+                                       f"{expected!r}")
+        if "posterior" in entry:
+            for stat, value in entry["posterior"].items():
+                n = len(value) if isinstance(value, list) else None
+                if (n is None) == spec.colour or (spec.colour and n != n_channels):
+                    raise FitDocumentError(source, f"parameters.{name}.posterior.{stat}",
+                                           f"shape does not match {name}'s value")
+    for name in derived:
+        src, expected = _derived_value(model, name, params)
+        got = params[name]["value"]
+        if expected is None or got is None:
+            if (expected is None) != (got is None):
+                raise FitDocumentError(source, f"parameters.{name}.value",
+                                       f"{got!r}, but {src} is {params[src]['value']!r}")
+            continue
+        if not math.isclose(got, expected, rel_tol=_DERIVED_RTOL, abs_tol=1e-300):
+            rule = (f" ({model.roughness_convention} roughness convention)"
+                    if name.startswith("roughness") else " (an isotropic model's axes equal it)")
+            raise FitDocumentError(source, f"parameters.{name}.value",
+                                   f"{got!r} disagrees with {src} = {params[src]['value']!r}"
+                                   + rule)
+    _check_covariance(doc, source, required, params, n_channels)
+    fit = doc["fit"]
+    if fit["steps"] < 0:
+        raise FitDocumentError(source, "fit.steps", f"{fit['steps']} is negative")
+    rms = fit["residual_rms"]
+    if rms is not None and rms < 0:
+        raise FitDocumentError(source, "fit.residual_rms", f"{rms!r} is negative")
+
+
+def _check_covariance(doc, source, required, params, n_channels):
+    """Names: unique labels of free entries; matrix (and correlation): square over them."""
+    labels = []
+    for name in required:
+        if params[name]["fixed"]:
+            continue
+        labels += [f"{name}[{i}]" for i in range(n_channels)] if SPECS[name].colour else [name]
+    cov = doc["covariance"]
+    names = cov["names"]
+    if len(set(names)) != len(names):
+        raise FitDocumentError(source, "covariance.names", "a name appears twice")
+    for i, label in enumerate(names):
+        if label not in labels:
+            raise FitDocumentError(source, f"covariance.names[{i}]",
+                                   f"{label!r} is not a free parameter entry (free: "
+                                   + (", ".join(labels) or "none") + ")")
+    for key in ("matrix", "correlation"):
+        if key not in cov:
+            continue
+        rows = cov[key]
+        if len(rows) != len(names):
+            raise FitDocumentError(source, f"covariance.{key}", f"{len(rows)} rows for "
+                                   f"{len(names)} names")
+        for i, row in enumerate(rows):
+            if len(row) != len(names):
+                raise FitDocumentError(source, f"covariance.{key}[{i}]", f"{len(row)} entries "
+                                       f"for {len(names)} names")
+        for i in range(len(names)):
+            diagonal = rows[i][i]
+            if key == "matrix" and diagonal is not None and diagonal < 0:
+                raise FitDocumentError(source, f"covariance.matrix[{i}][{i}]",
+                                       f"variance {diagonal!r} is negative")
+
+
+def validate_fit_document(doc, source="<document>"):
+    """Check a parsed document (see the module notes); returns it unchanged.
+
+    Raises
+    ------
+    FitDocumentError
+        Naming ``source`` and the JSON path of the first problem found.
+    """
+    _check_structure(doc, source)
+    if not isinstance(doc, dict):
+        raise FitDocumentError(source, "", f"a JSON {type(doc).__name__}, not an object")
+    if doc.get("schema") not in READABLE_SCHEMAS:
+        found = doc.get("schema")
+        shown = json.dumps(found) if isinstance(found, (str, int, float, bool, type(None))) \
+            else type(found).__name__
+        raise FitDocumentError(source, "schema", f"{shown[:60]}: not a {SCHEMA} document "
+                               f"(readable: {', '.join(READABLE_SCHEMAS)})")
+    error = _schema_error(doc, source)
+    if error is not None:
+        raise error
+    _check_values(doc, source)
+    return doc
+
+
+def read_fit_document(path):
+    """The validated ``microfit.fit/1`` document at ``path``, as a dict.
+
+    Parameters
+    ----------
+    path : str or os.PathLike
+
+    Returns
+    -------
+    dict
+        The document as parsed (``null`` stays ``None``).
+
+    Raises
+    ------
+    FitDocumentError
+        The file is too large, not UTF-8, not strict JSON or not a valid document (see the
+        module notes); the message names the file and the JSON path.
+    OSError
+        The file cannot be read (missing, a folder, a FIFO or device:
+        :func:`microfit.io.inputs.read_input`).
+    """
+    from .inputs import read_input
+
+    source = os.fspath(path)
+    try:
+        size = os.stat(path).st_size
+    except OSError:
+        size = 0  # read_input reports it
+    if size > MAX_DOCUMENT_BYTES:
+        raise FitDocumentError(source, "", f"{size} bytes (a fit document is at most "
+                               f"{MAX_DOCUMENT_BYTES})")
+    data = read_input(path)
+    if len(data) > MAX_DOCUMENT_BYTES:
+        raise FitDocumentError(source, "", f"more than {MAX_DOCUMENT_BYTES} bytes")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as err:
+        raise FitDocumentError(source, "", f"not UTF-8 text (byte {err.start})") from None
+    try:
+        doc = json.loads(text, parse_constant=_no_constant, object_pairs_hook=_unique_keys)
+    except json.JSONDecodeError as err:
+        raise FitDocumentError(source, "", f"not valid JSON (line {err.lineno}, column "
+                               f"{err.colno}: {err.msg})") from None
+    except ValueError as err:
+        raise FitDocumentError(source, "", f"not valid JSON ({err})") from None
+    except RecursionError:
+        raise FitDocumentError(source, "", f"nested deeper than {MAX_DEPTH}") from None
+    return validate_fit_document(doc, source)
+
+
+# ---------------------------------------------------------------------- FitResult (moving)
+# The FitResult <-> dict conversion below moves to microfit.fitting.result; until then these
+# names keep FitResult.to_json and microfit.load_fit working.
 def _number(value):
     """A JSON number or list of numbers as float / float64 array; null (non-finite) is NaN."""
     if isinstance(value, list):
@@ -106,6 +471,7 @@ def fit_to_dict(result):
         params[name] = entry
     doc = {
         "schema": SCHEMA,
+        "conventions": CONVENTIONS,
         "model": {
             "ndf": model.ndf,
             "anisotropic": model.anisotropic,
@@ -130,49 +496,35 @@ def fit_to_dict(result):
 
 def write_fit(result, path, force=False):
     """Write ``result`` as ``microfit.fit/1`` JSON, atomically; never overwrites unless ``force``."""
-    text = json.dumps(fit_to_dict(result), indent=2, allow_nan=False) + "\n"
-    atomic_write(path, text, force=force)
+    write_fit_document(fit_to_dict(result), path, force=force)
 
 
 def load_fit(path):
     """Read a fit JSON back into a :class:`~microfit.fitting.FitResult` (model + parameters).
 
-    Raises ``ValueError`` naming the file for a document that is not ``microfit.fit/1``.
+    The document is validated first (:func:`read_fit_document`); raises
+    :class:`FitDocumentError` (a ``ValueError``) naming the file and the JSON path.
     """
     from ..fitting.result import FitResult
     from ..model import Model
 
-    path = Path(path)
-    try:
-        doc = json.loads(path.read_text())
-    except json.JSONDecodeError as err:
-        raise ValueError(f"{path}: not valid JSON (line {err.lineno}, column {err.colno})") from None
-    if not isinstance(doc, dict) or doc.get("schema") != SCHEMA:
-        found = doc.get("schema") if isinstance(doc, dict) else type(doc).__name__
-        raise ValueError(f"{path}: not a {SCHEMA} document (schema: {found!r})")
-    try:
-        model = Model(**doc["model"])
-        params, stderr = {}, {}
-        for name, entry in doc["parameters"].items():
-            params[name] = _number(entry["value"])
-            stderr[name] = _number(entry.get("stderr"))
-        cov = doc.get("covariance", {})
-        matrix = np.array(cov.get("matrix", []), dtype=float).reshape(
-            len(cov.get("names", [])), len(cov.get("names", []))
-        )
-        fixed = tuple(n for n, e in doc["parameters"].items()
-                      if e.get("fixed") and not e.get("derived"))
-        posterior = {n: e["posterior"] for n, e in doc["parameters"].items() if "posterior" in e}
-    except (KeyError, TypeError, ValueError) as err:
-        raise ValueError(f"{path}: malformed {SCHEMA} document ({err})") from None
+    doc = read_fit_document(path)
+    params = {name: _number(entry["value"]) for name, entry in doc["parameters"].items()}
+    stderr = {name: _number(entry["stderr"]) for name, entry in doc["parameters"].items()}
+    cov = doc["covariance"]
+    n = len(cov["names"])
+    matrix = np.array([[np.nan if v is None else v for v in row] for row in cov["matrix"]],
+                      dtype=float).reshape(n, n)
+    fixed = tuple(n for n, e in doc["parameters"].items() if e["fixed"] and not e["derived"])
+    posterior = {n: e["posterior"] for n, e in doc["parameters"].items() if "posterior" in e}
     return FitResult(
-        model=model,
+        model=Model(**doc["model"]),
         params=params,
         stderr=stderr,
         covariance=matrix,
-        covariance_names=tuple(cov.get("names", [])),
+        covariance_names=tuple(cov["names"]),
         fixed=fixed,
-        diagnostics=doc.get("fit", {}),
-        data=doc.get("data", {}),
+        diagnostics=doc["fit"],
+        data=doc["data"],
         posterior=posterior or None,
     )
