@@ -58,4 +58,8 @@ def make_fit(label, rel_sd=0.01):
         full["roughness"] = full["alpha"] ** 0.5
     return microfit.FitResult(model=model, params=full, stderr=stderr,
                               covariance=np.diag(np.square(sd)), covariance_names=tuple(labels),
-                              diagnostics={"converged": True}, data={})
+                              diagnostics={"converged": True, "message": "built by the test",
+                                           "steps": 0, "residual_rms": 0.0, "loss": "log",
+                                           "solver": "lm"},
+                              data={"path": "none.csv", "sha256": "0" * 64, "n_samples": 1,
+                                    "channels": ["r", "g", "b"]})

@@ -17,6 +17,8 @@ from .fit import EXAMPLES
 #: Subcommands with their own parser module: name -> module.
 COMMANDS = {
     "fit": "microfit.cli.fit",
+    "compare": "microfit.cli.compare",
+    "export": "microfit.cli.export",
     "warmup": "microfit.cli.warmup",
 }
 

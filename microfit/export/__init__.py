@@ -67,7 +67,9 @@ class ExportResult(NamedTuple):
     def summary(self):
         lines = [f"{self.target}: wrote " + ", ".join(str(p) for p in self.files)]
         if self.refit is not None:
-            lines.append("direct conversion " + self.refit["direct"].line())
+            direct = self.refit["direct"]
+            lines.append("direct conversion " + (direct if isinstance(direct, str)
+                                                 else direct.line()))
             lines.append("refit " + self.fidelity.line())
         else:
             lines.append(self.fidelity.line())
@@ -180,7 +182,8 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
     refit_out = None
     if refit_info is not None:
         d = refit_info["direct"]
-        refit_out = {"direct": d, "params": refit_info["result"].params}
+        refit_out = {"direct": d, "params": refit_info["result"].params,
+                     "stderr": refit_info["result"].stderr}
     return ExportResult(to, files, prop.values, prop.stderr, fid, refit_out)
 
 
