@@ -55,8 +55,11 @@ from scipy.optimize import least_squares  # noqa: E402
 import microfit  # noqa: E402
 from microfit.fitting import batch as mf_batch  # noqa: E402
 from microfit.stress import uniform_hemisphere  # noqa: E402
-from microfit.fitting import _compile, lsq  # noqa: E402
+from microfit.fitting import _compile, _init, _problem, _residual, lsq  # noqa: E402
 from microfit.fitting import result as mf_result  # noqa: E402
+from microfit.fitting._layout import Layout  # noqa: E402
+from microfit.fitting._problem import BATCH_AXES, prepare, prepare_stacked  # noqa: E402
+from microfit.fitting._solver import solve as mf_solve  # noqa: E402
 from numpy_model import LogResidualProblem, NumpyBRDF  # noqa: E402
 
 TRUTH = dict(alpha=0.1225, f0=np.array([0.95, 0.64, 0.54]))
@@ -95,8 +98,7 @@ def stderr_floor(result, truth=TRUTH):
 def microfit_eps(table):
     """The log floor ``eps`` (per channel) microfit uses for ``table``: the baseline uses it too."""
     with jax.enable_x64(True):
-        return np.asarray(lsq._data_args(table, "log", {}, None, None, jnp.float64)[4],
-                          np.float64)
+        return np.asarray(prepare(table, "log", {}, None, None, jnp.float64).eps, np.float64)
 
 
 def problem_for(table, wi, wo, y, **kw):
@@ -104,17 +106,8 @@ def problem_for(table, wi, wo, y, **kw):
 
 
 def grid_start(table, model=MODEL):
-    """The start microfit's grid picks (the best candidate; as ``lsq._fit_impl`` does it)."""
-    with jax.enable_x64(True):
-        layout = lsq.Layout(("alpha", "f0"), (1, 3))
-        stage = lsq._subsample(table, lsq.COARSE_SIZE, 0)
-        grid_table = lsq._subsample(stage, 512, 1)
-        args = lsq._data_args(grid_table, "log", {}, None, None, jnp.float64)
-        rough = lsq._stack_candidates(model, {}, jnp.float64)
-        zs, objs = lsq._grid_starts_jit(rough, args, model=model, layout=layout, loss="log")
-        z = np.asarray(zs[int(np.nanargmin(np.asarray(objs)))])
-        p = layout.unpack(jnp.asarray(z), {})
-    return {"alpha": float(p["alpha"]), "f0": np.asarray(p["f0"], float)}
+    """The start microfit's grid picks (the best candidate, :func:`_init.best_start`)."""
+    return _init.best_start(table, model)
 
 
 # ---------------------------------------------------------------------- the runners
@@ -246,23 +239,8 @@ def random_truths(count, rng):
 
 
 def batch_grid_starts(tables, model=MODEL):
-    """Per-table grid starts, as ``fit_batch`` picks them (on its grid subsample of rows)."""
-    with jax.enable_x64(True):
-        layout = lsq.Layout(("alpha", "f0"), (1, 3))
-        size = getattr(mf_batch, "GRID_SIZE", None)
-        rows = None if size is None else lsq._subsample_rows(tables[0].n_samples, size, 1)
-        if rows is not None:
-            tables = [lsq._subsample(t, size, 1, idx=rows) for t in tables]
-        args = lsq._data_args_stacked(tables, "log", {}, None, None, jnp.float64)
-        rough = lsq._stack_candidates(model, {}, jnp.float64)
-        zs, objs = mf_batch._grid_batch(rough, args, model=model, layout=layout, loss="log")
-        best = np.argmin(np.nan_to_num(np.asarray(objs), nan=np.inf), axis=1)
-        z = np.asarray(zs)[np.arange(len(tables)), best]
-        out = []
-        for zi in z:
-            p = layout.unpack(jnp.asarray(zi), {})
-            out.append({"alpha": float(p["alpha"]), "f0": np.asarray(p["f0"], float)})
-    return out
+    """Per-table grid starts, as ``fit_batch`` picks them (:func:`_init.best_starts_stacked`)."""
+    return _init.best_starts_stacked(tables, model)
 
 
 def bench_batch(count, n, repeats, scipy_count, seed=12345):
@@ -407,8 +385,8 @@ def _call_key(args, kwargs):
     jitted, static = args[0], args[1]
     name = getattr(jitted, "__name__", None) or getattr(getattr(jitted, "fun", None),
                                                        "__name__", str(jitted))
-    name = {"_solve_impl": "solve", "_grid_starts": "grid init",
-            "_grid_batch_impl": "grid init (batched)",
+    name = {"solve_impl": "solve", "grid_starts": "grid init",
+            "grid_starts_stacked": "grid init (batched)",
             "_solve_batch_impl": "solve (batched)",
             "_pool_step_impl": "solve (batched, pool chunk)"}.get(name, name)
     dyn = [a for a in args[2:]]
@@ -424,7 +402,7 @@ def _call_key(args, kwargs):
     z0 = dyn[2] if len(dyn) > 2 else None
     if name.startswith("solve (batched") and z0 is not None:
         lanes = f", {z0.shape[0]} lanes"
-    return f"`_call`: {name}{extra}{lanes}" + (f", data {tuple(n)}" if n is not None else "")
+    return f"`call`: {name}{extra}{lanes}" + (f", data {tuple(n)}" if n is not None else "")
 
 
 def _median_profile(run, wraps, repeats):
@@ -501,12 +479,12 @@ def profile_fit(n, repeats):
     fit = microfit_runner(table, "lm")
     cold = fit()  # compile
     wraps = [
-        (lsq, "_call", None, _call_key),
-        (lsq, "_subsample", "`_subsample` (numpy)", None),
-        (lsq, "_data_args", "`_data_args` (numpy -> device, geometry and data terms)", None),
-        (lsq, "_assess", "`_assess` (numpy covariance + convergence check)", None),
+        (_compile, "call", None, _call_key),
+        (lsq, "subsample", "`subsample` (numpy)", None),
+        (lsq, "prepare", "`prepare` (numpy -> device, geometry and data terms)", None),
+        (lsq, "assess", "`assess` (numpy covariance + convergence check)", None),
         (mf_result.FitResult, "build", "`FitResult.build`", None),
-        (lsq.Layout, "jacobian_diag", "`Layout.jacobian_diag` (op-by-op JAX)", None),
+        (Layout, "jacobian_diag", "`Layout.jacobian_diag` (op-by-op JAX)", None),
     ]
     total, prof = _median_profile(fit, wraps, repeats)
     # Plain warm wall time without the wrappers (they block, which costs a little).
@@ -533,35 +511,36 @@ def _timed_both(fn, repeats):
     return statistics.median(wall), statistics.median(cpu)
 
 
-def step_costs(table, n_coarse=lsq.COARSE_SIZE, repeats=5, coarse=True):
+def step_costs(table, n_coarse=_problem.COARSE_SIZE, repeats=5, coarse=True):
     """Cost of the pieces of one solver step on the full table (and the coarse subsample).
 
-    microfit's own functions on the data of ``lsq._data_args`` (whose geometry and data
+    microfit's own functions on the prepared problem (``_problem.prepare``: its geometry and data
     terms are computed once per table; its cost is a row too), and one solve per solver as
     the fit compiles it, per step: microfit's ``lm`` (normal equations, one pass over the
     data per step), optimistix's (``optimistix-lm``) and ``gauss-newton`` (the refine of the
     other solvers on the full table).
     """
-    layout = lsq.Layout(("alpha", "f0"), (1, 3))
+    layout = Layout(("alpha", "f0"), (1, 3))
     out = []
-    tabs = [("full", table)] + ([("coarse", lsq._subsample(table, n_coarse, 0))] if coarse else [])
+    tabs = [("full", table)] + ([("coarse", _problem.subsample(table, n_coarse, 0))]
+                                if coarse else [])
     with jax.enable_x64(True):
         for label, tab in tabs:
-            args = lsq._data_args(tab, "log", {}, None, None, jnp.float64)
+            args = prepare(tab, "log", {}, None, None, jnp.float64)
             z = layout.pack({"alpha": jnp.asarray(0.13), "f0": jnp.asarray([0.9, 0.6, 0.5])})
             w, c = _timed_both(lambda: jax.block_until_ready(
-                lsq._data_args(tab, "log", {}, None, None, jnp.float64)), repeats)
+                prepare(tab, "log", {}, None, None, jnp.float64)), repeats)
             out.append((label, tab.n_samples,
-                        "`_data_args` (geometry and data terms, once per table)", w, c))
+                        "`prepare` (geometry and data terms, once per table)", w, c))
             fns = {
-                "residual `_residual_fn`": jax.jit(lambda z, a: lsq._residual_fn(
+                "residual `residual`": jax.jit(lambda z, a: _residual.residual(
                     MODEL, layout, "log", z, a)),
-                "sparse columns `_columns` (r and the nonzero dr_c/dz per channel)": jax.jit(
-                    lambda z, a: lsq._columns(MODEL, layout, "log", z, a)),
-                "Jacobian `_jacobian` (stacked (N, P) per channel)": jax.jit(
-                    lambda z, a: lsq._jacobian(MODEL, layout, "log", z, a)),
-                "`_normal_terms` (J^T J, J^T r, r^T r)": jax.jit(
-                    lambda z, a: lsq._normal_terms(MODEL, layout, "log", z, a)),
+                "sparse columns `columns` (r and the nonzero dr_c/dz per channel)": jax.jit(
+                    lambda z, a: _residual.columns(MODEL, layout, "log", z, a)),
+                "Jacobian `jacobian` (stacked (N, P) per channel)": jax.jit(
+                    lambda z, a: _residual.jacobian(MODEL, layout, "log", z, a)),
+                "`normal_terms` (J^T J, J^T r, r^T r)": jax.jit(
+                    lambda z, a: _residual.normal_terms(MODEL, layout, "log", z, a)),
             }
             for name, fn in fns.items():
                 w, c = _timed_both(lambda: jax.block_until_ready(fn(z, args)), repeats)
@@ -575,12 +554,12 @@ def step_costs(table, n_coarse=lsq.COARSE_SIZE, repeats=5, coarse=True):
                 static = dict(model=MODEL, layout=layout, loss="log", solver=solver,
                               max_steps=steps, step_tol=0.0, absolute=False)
                 call = lambda: jax.block_until_ready(  # noqa: E731
-                    _compile.call(lsq._solve, static, *tol, z, args))
+                    _compile.call(mf_solve, static, *tol, z, args))
                 k = max(int(call()[2]), 1)
                 w, c = _timed_both(call, repeats)
                 extra = "initial" if solver == "lm" else "final"
                 out.append((label, tab.n_samples,
-                            f"`_solve`, solver {solver} ({k} steps + {extra} normal terms), "
+                            f"`solve`, solver {solver} ({k} steps + {extra} normal terms), "
                             "per step", w / k, c / k))
     return out
 
@@ -593,12 +572,12 @@ def profile_batch(tables, repeats):
 
     run()
     wraps = [
-        (lsq, "_call", None, _call_key),
-        (lsq, "_data_args_stacked",
-         "`_data_args_stacked` (stack the tables, numpy -> device, geometry)", None),
-        (lsq, "_assess", "`_assess` per lane (numpy)", None),
+        (_compile, "call", None, _call_key),
+        (mf_batch, "prepare_stacked",
+         "`prepare_stacked` (stack the tables, numpy -> device, geometry)", None),
+        (mf_batch, "assess", "`assess` per lane (numpy)", None),
         (mf_result.FitResult, "build", "`FitResult.build` per lane", None),
-        (lsq.Layout, "jacobian_diag", "`Layout.jacobian_diag` per lane (op-by-op JAX)", None),
+        (Layout, "jacobian_diag", "`Layout.jacobian_diag` per lane (op-by-op JAX)", None),
     ]
     total, prof = _median_profile(run, wraps, repeats)
     return dict(total=total, agg=prof.summary())
@@ -608,49 +587,49 @@ def batch_step_costs(tables, repeats):
     """One pool chunk of ``fit_batch`` against the same work done lane by lane, unbatched.
 
     ``lanes`` tables of 10^3 samples: one ``_pool_step`` chunk (8 lm steps, the final normal
-    terms and the in-JAX convergence check, vmapped), the unbatched ``lsq._solve`` of 8
+    terms and the in-JAX convergence check, vmapped), the unbatched ``solve`` of 8
     steps on one table (times ``lanes``), and one vmapped ``_normal_terms`` (the cost of one
     step's linearisation for every lane).
     """
-    layout = lsq.Layout(("alpha", "f0"), (1, 3))
+    layout = Layout(("alpha", "f0"), (1, 3))
     lanes = len(tables)
     rows = []
     with jax.enable_x64(True):
-        args = lsq._data_args_stacked(tables, "log", {}, None, None, jnp.float64)
-        one_args = lsq._data_args(tables[0], "log", {}, None, None, jnp.float64)
+        args = prepare_stacked(tables, "log", {}, None, None, jnp.float64)
+        one_args = prepare(tables[0], "log", {}, None, None, jnp.float64)
         z = jnp.stack([layout.pack({"alpha": jnp.asarray(0.13), "f0": jnp.asarray([0.9, 0.6, 0.5])})
                        for _ in tables])
         # Tolerances and step_tol 0: no lane stops early (8 steps, unless a step is negligible).
         tol = (jnp.asarray(0.0), jnp.asarray(0.0))
         static = dict(model=MODEL, layout=layout, loss="log", solver="lm", max_steps=8,
                       n_res=tables[0].n_samples * tables[0].n_channels, absolute=False,
-                      step_tol=0.0, bounded=tuple(n != "rotation" for n in layout.entry_names))
+                      step_tol=0.0, bounded=layout.bounded)
         idx = jnp.arange(lanes)
         pool = lambda: jax.block_until_ready(  # noqa: E731
-            _compile.call(mf_batch._pool_step, static, *tol, z, idx, args))
+            _compile.call(mf_batch.pool_step, static, *tol, z, idx, args))
         k_pool = int(np.max(np.asarray(pool()[0][2])))
         w, c = _timed_both(pool, repeats)
-        rows.append((f"`_pool_step`: one chunk, {lanes} lanes x {k_pool} lm steps (vmapped)",
+        rows.append((f"`pool_step`: one chunk, {lanes} lanes x {k_pool} lm steps (vmapped)",
                      w, c))
         one = dict(model=MODEL, layout=layout, loss="log", solver="lm", max_steps=8,
                    step_tol=0.0, absolute=False)
         solve = lambda: jax.block_until_ready(  # noqa: E731
-            _compile.call(lsq._solve, one, *tol, z[0], one_args))
+            _compile.call(mf_solve, one, *tol, z[0], one_args))
         k_one = int(solve()[2])
         w, c = _timed_both(solve, repeats * 3)
-        rows.append((f"`lsq._solve`: one table x {k_one} lm steps, unbatched, times {lanes}",
+        rows.append((f"`solve`: one table x {k_one} lm steps, unbatched, times {lanes}",
                      w * lanes, c * lanes))
-        nt = jax.jit(jax.vmap(lambda zz, a: lsq._normal_terms(MODEL, layout, "log", zz, a),
-                              in_axes=(0, mf_batch._ARGS_AXES)))
+        nt = jax.jit(jax.vmap(lambda zz, a: _residual.normal_terms(MODEL, layout, "log", zz, a),
+                              in_axes=(0, BATCH_AXES)))
         w, c = _timed_both(lambda: jax.block_until_ready(nt(z, args)), repeats)
-        rows.append((f"vmapped `_normal_terms` over {lanes} lanes (one linearisation each)",
+        rows.append((f"vmapped `normal_terms` over {lanes} lanes (one linearisation each)",
                      w, c))
-        w, c = _timed_both(lambda: jax.block_until_ready(lsq._data_args(
+        w, c = _timed_both(lambda: jax.block_until_ready(prepare(
             tables[0], "log", {}, None, None, jnp.float64)), repeats * 5)
-        rows.append(("`_data_args` of one table (10^3 samples)", w, c))
-        w, c = _timed_both(lambda: jax.block_until_ready(lsq._data_args_stacked(
+        rows.append(("`prepare` of one table (10^3 samples)", w, c))
+        w, c = _timed_both(lambda: jax.block_until_ready(prepare_stacked(
             tables, "log", {}, None, None, jnp.float64)), repeats)
-        rows.append((f"`_data_args_stacked` of the {lanes} tables", w, c))
+        rows.append((f"`prepare_stacked` of the {lanes} tables", w, c))
     return markdown_table(["piece", "median wall ms", "median CPU ms"],
                           [(n, f"{w * 1e3:.1f}", f"{c * 1e3:.1f}") for n, w, c in rows])
 

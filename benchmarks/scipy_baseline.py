@@ -13,8 +13,6 @@ import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 from scipy.optimize import least_squares
 
@@ -22,27 +20,20 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from numpy_model import LogResidualProblem, NumpyBRDF  # noqa: E402
 
 from microfit import Model  # noqa: E402
-from microfit.fitting import lsq  # noqa: E402
+from microfit.fitting._init import best_start  # noqa: E402
+from microfit.fitting._problem import host_terms  # noqa: E402
 
 _MODEL = Model()
-_LAYOUT = lsq.Layout(("alpha", "f0"), (1, 3))
 
 
 def grid_start(table):
-    """The start microfit's grid initialisation picks for ``table`` (as ``lsq._fit_impl``)."""
-    with jax.enable_x64(True):
-        stage = lsq._subsample(table, lsq.COARSE_SIZE, 0)
-        args = lsq._data_args(lsq._subsample(stage, 512, 1), "log", {}, None, None,
-                              jnp.float64)
-        rough = lsq._stack_candidates(_MODEL, {}, jnp.float64)
-        zs, objs = lsq._grid_starts_jit(rough, args, model=_MODEL, layout=_LAYOUT, loss="log")
-        p = _LAYOUT.unpack(zs[int(np.nanargmin(np.asarray(objs)))], {})
-    return {"alpha": float(p["alpha"]), "f0": np.asarray(p["f0"], float)}
+    """The start microfit's grid initialisation picks for ``table`` (:func:`best_start`)."""
+    return best_start(table, _MODEL)
 
 
 def scipy_lm(table, truth):
     """``{"label", "params", "wall_s"}`` of scipy-lm on ``table`` (``truth`` is unused)."""
-    eps = lsq.LOG_FLOOR * table.values.max(axis=0)
+    eps = host_terms(table, "log", None)[0]  # microfit's log floor
     problem = LogResidualProblem(NumpyBRDF("ggx"), table.wi, table.wo, table.values, eps=eps)
     x0 = problem.to_x(grid_start(table))
     t0 = time.perf_counter()

@@ -2,7 +2,7 @@
 
 A plain ``jax.vmap`` of an optimistix solve runs every lane for as many steps as the slowest
 lane needs. Here the vmapped solve runs in chunks of a few steps; after each chunk, lanes that
-have converged (by the solver's criterion or the statistical check of :mod:`.lsq`) leave the
+have converged (by the solver's criterion or the statistical check of :mod:`._assess`) leave the
 batch, and the remaining lanes are compacted into a smaller batch (padded to a power of two,
 so the number of compiled shapes stays logarithmic).
 """
@@ -17,54 +17,44 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..params import SPECS
-from . import _compile, lsq
+from . import _compile
+from ._assess import assess, delta_covariance
+from ._init import grid_problem_stacked, grid_starts_stacked, stack_candidates
+from ._layout import as_fixed, layout_for
+from ._problem import BATCH_AXES, prepare_stacked
+from ._solver import MAX_STEPS_CODES, SOLVE_STATIC, SUCCESS, SolveOutput, solve_impl
+from ._solver.check import gauss_newton_check
 from .losses import LOSSES
 from .result import FitResult
 
 __all__ = ["fit_batch", "BatchFitResult"]
 
-#: vmap axes of the data arguments of lsq (fixed, geometry, y, term, eps, cos_i, scale, c,
-#: norm).
-_ARGS_AXES = (None, 0, 0, 0, 0, 0, 0, None, None)
-
-
-#: Rows per table of the grid initialisation.
-GRID_SIZE = 256
-
-
-def _grid_batch_impl(rough, args, **static):
-    fn = partial(lsq._grid_starts, **static)
-    return jax.vmap(fn, in_axes=(None, _ARGS_AXES))(rough, args)
-
-
 def _converged(out, n_res, absolute, step_tol, bounded):
-    """The statistical convergence check of :func:`lsq._assess`, in JAX, for one lane."""
-    z, code, _, jtj, g, rss = out
-    ok, _ = lsq._gauss_newton_check(z, jtj, g, rss, n_res=n_res, absolute=absolute,
-                                    step_tol=step_tol, bounded=bounded)
-    solver_ok = (code == 0) | jnp.isin(code, jnp.asarray(lsq._MAX_STEPS_CODES))
+    """The statistical convergence check of :func:`._assess.assess`, in JAX, for one lane."""
+    ok, _ = gauss_newton_check(out.z, out.jtj, out.g, out.rss, n_res=n_res, absolute=absolute,
+                               step_tol=step_tol, bounded=bounded)
+    solver_ok = (out.code == SUCCESS) | jnp.isin(out.code, jnp.asarray(MAX_STEPS_CODES))
     return ok & solver_ok
 
 
-def _pool_step_impl(rtol, atol, z, lanes, args, *, n_res, absolute, step_tol, bounded,
+def _pool_step_impl(rtol, atol, z, lanes, problem, *, n_res, absolute, step_tol, bounded,
                     **static):
     """One chunk of solver steps for the lanes of the pool (gathered inside the program)."""
-    sub = tuple(
+    sub = type(problem)(*(
         a if axis is None else jax.tree_util.tree_map(lambda x: x[lanes], a)
-        for a, axis in zip(args, _ARGS_AXES)
-    )
-    fn = partial(lsq._solve_impl, step_tol=step_tol, absolute=absolute, **static)
-    out = jax.vmap(fn, in_axes=(None, None, 0, _ARGS_AXES))(rtol, atol, z, sub)
+        for a, axis in zip(problem, BATCH_AXES)
+    ))
+    fn = partial(solve_impl, step_tol=step_tol, absolute=absolute, **static)
+    out = jax.vmap(fn, in_axes=(None, None, 0, BATCH_AXES))(rtol, atol, z, sub)
     conv = jax.vmap(partial(_converged, n_res=n_res, absolute=absolute, step_tol=step_tol,
                             bounded=bounded))(out)
     return out, conv
 
 
-_grid_batch = jax.jit(_grid_batch_impl, static_argnames=("model", "layout", "loss"))
-_pool_step = jax.jit(
+#: :func:`_pool_step_impl`, jitted (call it through :func:`._compile.call`).
+pool_step = jax.jit(
     _pool_step_impl,
-    static_argnames=lsq._SOLVE_STATIC + ("n_res", "bounded"),
+    static_argnames=SOLVE_STATIC + ("n_res", "bounded"),
 )
 
 
@@ -113,23 +103,18 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
         raise ValueError("loss='robust' is not available in fit_batch (use microfit.fit)")
     t_start = time.perf_counter()
     compile_before = _compile.COMPILE_STATS["seconds"]
-    fixed = lsq._as_fixed(model, fix, tables[0].n_channels)
-    free = [n for n in model.param_names if n not in fixed]
-    layout = lsq.Layout(tuple(free), tuple(tables[0].n_channels if SPECS[n].colour else 1
-                                           for n in free))
+    fixed = as_fixed(model, fix, tables[0].n_channels)
+    layout = layout_for(model, fixed, tables[0].n_channels)
     x64 = dtype == "float64"
     jdtype = jnp.float64 if x64 else jnp.float32
     n_tables = len(tables)
     with jax.enable_x64(x64):
-        args = lsq._data_args_stacked(tables, loss, fixed, log_floor, None, jdtype)
+        problem = prepare_stacked(tables, loss, fixed, log_floor, None, jdtype)
         # The grid start of every table from the same subsample of rows (as in `fit`).
-        rows = lsq._subsample_rows(tables[0].n_samples, GRID_SIZE, 1)
-        grid_args = args if rows is None else lsq._data_args_stacked(
-            [lsq._subsample(t, GRID_SIZE, 1, idx=rows) for t in tables], loss, fixed,
-            log_floor, None, jdtype)
-        rough = lsq._stack_candidates(model, fixed, jdtype)
-        zs, objs = _compile.call(_grid_batch, dict(model=model, layout=layout, loss=loss), rough,
-                             grid_args)
+        grid = grid_problem_stacked(tables, loss, fixed, log_floor, jdtype, problem=problem)
+        rough = stack_candidates(model, fixed, jdtype)
+        zs, objs = _compile.call(grid_starts_stacked, dict(model=model, layout=layout,
+                                                           loss=loss), rough, grid)
         best = np.argmin(np.nan_to_num(np.asarray(objs), nan=np.inf), axis=1)
         z = np.asarray(zs)[np.arange(n_tables), best]
 
@@ -139,7 +124,7 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
         static = dict(model=model, layout=layout, loss=loss, solver=solver,
                       max_steps=chunk_steps, n_res=tables[0].n_samples * tables[0].n_channels,
                       absolute=tables[0].sigma is not None, step_tol=float(step_tol),
-                      bounded=tuple(n != "rotation" for n in layout.entry_names))
+                      bounded=layout.bounded)
         tol = (jnp.asarray(rtol, jdtype), jnp.asarray(atol, jdtype))
         final = [None] * n_tables
         steps = np.zeros(n_tables, dtype=int)
@@ -150,8 +135,8 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
         chunks = 0
         while active.any():
             lanes = np.where(active, slots, slots[np.argmax(active)])
-            out, conv = _compile.call(_pool_step, static, *tol, jnp.asarray(z_slots, jdtype),
-                                  jnp.asarray(lanes), args)
+            out, conv = _compile.call(pool_step, static, *tol, jnp.asarray(z_slots, jdtype),
+                                      jnp.asarray(lanes), problem)
             out = [np.asarray(o) for o in out]
             conv = np.asarray(conv)
             chunks += 1
@@ -159,36 +144,35 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
                 lane = slots[k]
                 steps[lane] += int(out[2][k])
                 code = int(out[1][k])
-                done = (conv[k] or code == 0 or steps[lane] >= max_steps
-                        or code not in lsq._MAX_STEPS_CODES)
+                done = (conv[k] or code == SUCCESS or steps[lane] >= max_steps
+                        or code not in MAX_STEPS_CODES)
                 if not done:
                     z_slots[k] = out[0][k]
                     continue
-                final[lane] = tuple(o[k] for o in out)
+                final[lane] = SolveOutput(*(o[k] for o in out))
                 if queue:
                     slots[k] = queue.pop(0)
                     z_slots[k] = z[slots[k]]
                 else:
                     active[k] = False
-        z_final = jnp.asarray(np.stack([f[0] for f in final]))
+        z_final = jnp.asarray(np.stack([f.z for f in final]))
         values = jax.vmap(lambda zz: layout.unpack(zz, {}))(z_final)
-        dpdz_all = np.asarray(jax.vmap(layout.jacobian_diag)(z_final))
         values = {k: np.asarray(v) for k, v in values.items()}
     compile_s = _compile.COMPILE_STATS["seconds"] - compile_before
 
     items = []
     for lane, table in enumerate(tables):
-        check = lsq._assess(final[lane], table, layout, step_tol, allow_max_steps=True)
-        dpdz = dpdz_all[lane]
-        cov = check["cov_z"] * np.outer(dpdz, dpdz)
+        check = assess(final[lane], table, layout, step_tol, allow_max_steps=True)
+        with jax.enable_x64(x64):
+            cov = delta_covariance(layout, check.z, check.cov_z)
         diag = dict(solver=solver, loss=loss, dtype=np.dtype(jdtype).name, n_free=layout.size,
-                    converged=check["converged"], message=check["message"],
-                    solver_result=int(check["code"]), steps=int(steps[lane]),
-                    objective=float(check["rss"]), residual_rms=float(np.sqrt(check["rss"])),
+                    converged=check.converged, message=check.message,
+                    solver_result=int(check.code), steps=int(steps[lane]),
+                    objective=float(check.rss), residual_rms=float(np.sqrt(check.rss)),
                     n_samples=table.n_samples, n_channels=table.n_channels,
-                    at_bound=check["at_bound"], batch=True)
+                    at_bound=check.at_bound, batch=True)
         lane_values = {k: v[lane] for k, v in values.items()}
-        items.append(FitResult.build(model, layout, check["z"], cov, fixed, table, diag,
+        items.append(FitResult.build(model, layout, check.z, cov, fixed, table, diag,
                                      values=lane_values))
     names = items[0].params.keys()
     params = {n: np.stack([np.asarray(r.params[n]) for r in items]) for n in names}

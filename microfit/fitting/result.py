@@ -9,7 +9,7 @@ import numpy as np
 
 from ..model import Model
 from ..params import SPECS
-from ._derived import add_derived, derived_names, derived_source
+from ._derived import add_derived
 
 __all__ = ["FitResult"]
 

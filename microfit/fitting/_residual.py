@@ -1,0 +1,151 @@
+"""The residual of a fit, its structured Jacobian, the normal equations and the objective.
+
+Every function takes the static configuration ``(model, layout, loss)``, the unconstrained
+free-parameter vector ``z`` (:class:`~._layout.Layout`) and the prepared
+:class:`~._problem.Problem`. Residuals are per-channel 1-D arrays.
+"""
+
+from __future__ import annotations
+
+from functools import partial
+
+import jax
+import jax.numpy as jnp
+
+from ..params import SPECS
+from .losses import residual_from_term
+
+__all__ = ["model_values", "residual", "columns", "jacobian", "residual_with_jacobian",
+           "normal_terms", "objective", "objective_jit"]
+
+
+def model_values(model, params, geo):
+    """The BRDF of ``model`` at ``params`` on a precomputed geometry, per channel.
+
+    The one place fitting calls the model's geometry-level evaluation (``Model`` has no
+    public name for it yet).
+    """
+    return model._eval_geometry(params, geo)
+
+
+def _channel(model, loss, params, problem, c):
+    """The residual of channel ``c`` at the constrained ``params``."""
+    f = model_values(model, params, problem.geo)
+    return residual_from_term(loss, f[c], problem.term[c], problem.eps[c], problem.cos_i,
+                              problem.scale[c], problem.cauchy_c) * problem.norm
+
+
+def residual(model, layout, loss, z, problem):
+    """The scaled residual at ``z``: a tuple of per-channel ``(N,)`` arrays."""
+    params = layout.unpack(z, problem.fixed)
+    f = model_values(model, params, problem.geo)
+    return tuple(
+        residual_from_term(loss, f[c], problem.term[c], problem.eps[c], problem.cos_i,
+                           problem.scale[c], problem.cauchy_c) * problem.norm
+        for c in range(len(problem.y))
+    )
+
+
+def objective(model, layout, loss, z, problem):
+    """``r^T r`` of the scaled residual (a mean square), from per-channel 1-D sums."""
+    return sum(jnp.sum(rc * rc) for rc in residual(model, layout, loss, z, problem))
+
+
+@partial(jax.jit, static_argnames=("model", "layout", "loss"))
+def objective_jit(z, problem, *, model, layout, loss):
+    """:func:`objective`, jitted (call it through :func:`._compile.call`)."""
+    return objective(model, layout, loss, z, problem)
+
+
+def columns(model, layout, loss, z, problem):
+    """Per channel, the residual and its nonzero Jacobian columns ``[(entry, dr_c/dz_entry)]``.
+
+    One JVP per free entry and channel, with every other parameter a constant, so each
+    tangent flows only through the terms that depend on it. The sparsity is structural: the
+    entry ``k`` of a per-channel colour (``f0[k]``, ...) touches channel ``k`` only, so it is
+    never differentiated, stored or summed for the other channels (the shared roughness
+    touches all). This is several times faster on XLA:CPU than ``jax.jacfwd`` of the whole
+    residual, whose vmapped ``(P, N)`` tangents defeat fusion. The chain rule through the
+    bound transforms is the diagonal ``dp/dz``.
+    """
+    params = layout.unpack(z, problem.fixed)
+    dpdz = layout.jacobian_diag(z)
+    out = []
+    for c in range(len(problem.y)):
+        cols, k = [], 0
+        for name, size in zip(layout.names, layout.sizes):
+            colour = SPECS[name].colour
+            for j in range(size):
+                if colour and size > 1 and j != c:
+                    k += 1
+                    continue
+                value = params[name][j] if colour else params[name]
+
+                def single(t, name=name, j=j, colour=colour, c=c):
+                    q = dict(params)
+                    q[name] = params[name].at[j].set(t) if colour else t
+                    return _channel(model, loss, q, problem, c)
+
+                _, col = jax.jvp(single, (value,), (jnp.ones_like(value),))
+                cols.append((k, col * dpdz[k]))
+                k += 1
+        out.append((_channel(model, loss, params, problem, c), cols))
+    return out
+
+
+def jacobian(model, layout, loss, z, problem):
+    """Per-channel Jacobians ``dr_c/dz``, each ``(N, P)``, zero where :func:`columns` has
+    no column."""
+    out = []
+    for r, cols in columns(model, layout, loss, z, problem):
+        dense = [jnp.zeros_like(r)] * layout.size
+        for k, col in cols:
+            dense[k] = col
+        out.append(jnp.stack(dense, axis=-1))
+    return tuple(out)
+
+
+def residual_with_jacobian(model, layout, loss, problem):
+    """The residual ``(z, args) -> r(z)`` whose JVP is ``J dz`` with ``J`` from
+    :func:`jacobian`.
+
+    optimistix linearises the residual and lineax materialises that linear map by vmapping
+    it; with this custom JVP the materialisation is a matrix product, not ``P`` vmapped
+    passes through the BRDF.
+    """
+
+    @jax.custom_jvp
+    def fn(z):
+        return residual(model, layout, loss, z, problem)
+
+    @fn.defjvp
+    def fn_jvp(primals, tangents):
+        (z,), (dz,) = primals, tangents
+        jac = jacobian(model, layout, loss, z, problem)
+        return fn(z), tuple(j @ dz for j in jac)
+
+    return lambda z, _args: fn(z)
+
+
+def normal_terms(model, layout, loss, z, problem):
+    """``(J^T J, J^T r, r^T r)`` of the scaled residual, from :func:`columns`.
+
+    Built from 1-D sums of products of the nonzero columns, channel by channel, which XLA
+    fuses with the computation of the columns (a stacked ``(N, P)`` matrix product was
+    slower here, and the dense form sums products of columns known to be zero).
+    """
+    p = layout.size
+    dtype = z.dtype
+    jtj = [[jnp.zeros((), dtype)] * p for _ in range(p)]
+    g = [jnp.zeros((), dtype)] * p
+    rss = jnp.zeros((), dtype)
+    for r, cols in columns(model, layout, loss, z, problem):
+        for a, (ia, ca) in enumerate(cols):
+            g[ia] = g[ia] + jnp.sum(ca * r)
+            for ib, cb in cols[a:]:
+                v = jnp.sum(ca * cb)
+                jtj[ia][ib] = jtj[ia][ib] + v
+                if ib != ia:
+                    jtj[ib][ia] = jtj[ib][ia] + v
+        rss = rss + jnp.sum(r * r)
+    return jnp.stack([jnp.stack(row) for row in jtj]), jnp.stack(g), rss

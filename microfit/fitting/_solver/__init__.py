@@ -1,0 +1,93 @@
+"""The solvers of a least-squares fit, behind one jitted entry point (:data:`solve`).
+
+``"lm"`` is microfit's Levenberg-Marquardt on the normal equations (:mod:`.lm`); the others
+are optimistix's (:mod:`.optx`, imported only when one of them is chosen, so that
+``import microfit`` never imports optimistix or lineax). Every solver returns a
+:class:`SolveOutput`; result codes are optimistix's numbering (:data:`SUCCESS`,
+:data:`MAX_STEPS_CODES`, :data:`NONFINITE`).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import jax
+
+from .._residual import normal_terms
+
+__all__ = ["SOLVERS", "SolveOutput", "SOLVE_STATIC", "solve", "solve_impl", "SUCCESS",
+           "MAX_STEPS_CODES", "NONFINITE", "message"]
+
+SOLVERS = ("lm", "optimistix-lm", "gauss-newton", "dogleg", "bfgs")
+
+#: Result codes (the values of ``optimistix.RESULTS``: one numbering for every solver).
+SUCCESS = 0
+#: "stopped at the step cap" (not a failure in itself): optimistix's ``max_steps_reached``
+#: and ``nonlinear_max_steps_reached``.
+MAX_STEPS_CODES = (1, 7)
+#: optimistix's ``nonfinite``.
+NONFINITE = 9
+
+_MESSAGES = {
+    MAX_STEPS_CODES[0]: "The maximum number of solver steps was reached. Try increasing "
+                        "`max_steps`.",
+    MAX_STEPS_CODES[1]: "The maximum number of steps was reached in the nonlinear solver. The "
+                        "problem may not be solveable (e.g., a root-find on a function that "
+                        "has no roots), or you may need to increase `max_steps`.",
+    NONFINITE: "Nonfinite (inf or nan) values detected during solve.",
+}
+
+
+class SolveOutput(NamedTuple):
+    """What a solve returns (arrays; batched solves add a leading axis to each)."""
+
+    z: object
+    """The unconstrained solution."""
+    code: object
+    """Result code (:data:`SUCCESS`, :data:`MAX_STEPS_CODES`, ...)."""
+    steps: object
+    """Solver steps taken."""
+    jtj: object
+    """``J^T J`` of the scaled residual at ``z``."""
+    g: object
+    """``J^T r`` at ``z``."""
+    rss: object
+    """``r^T r`` at ``z`` (the objective)."""
+
+
+def message(code):
+    """The readable message of a result code (optimistix's wording)."""
+    if code in _MESSAGES:
+        return _MESSAGES[code]
+    from . import optx
+
+    return optx.message(code) or f"solver result {code}"
+
+
+def solve_impl(rtol, atol, z0, problem, *, model, layout, loss, solver, max_steps,
+               step_tol=0.0, absolute=False, damping=1e-3):
+    """One solve from ``z0``; returns a :class:`SolveOutput`.
+
+    ``solver="lm"`` is :func:`.lm.solve`; the others are optimistix's. ``step_tol`` and
+    ``absolute`` configure the statistical stopping rule of ``"lm"``, ``damping`` its
+    initial damping.
+    """
+    if solver == "lm":
+        from .lm import solve as lm_solve
+
+        return lm_solve(rtol, atol, z0, problem, model=model, layout=layout, loss=loss,
+                        max_steps=max_steps, step_tol=step_tol, absolute=absolute,
+                        damping=damping)
+    from . import optx
+
+    z, code, steps = optx.solve(rtol, atol, z0, problem, model=model, layout=layout,
+                                loss=loss, solver=solver, max_steps=max_steps)
+    return SolveOutput(z, code, steps, *normal_terms(model, layout, loss, z, problem))
+
+
+#: Static arguments of :data:`solve`.
+SOLVE_STATIC = ("model", "layout", "loss", "solver", "max_steps", "step_tol", "absolute",
+                "damping")
+
+#: :func:`solve_impl`, jitted (call it through :func:`microfit.fitting._compile.call`).
+solve = jax.jit(solve_impl, static_argnames=SOLVE_STATIC)
