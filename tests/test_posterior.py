@@ -24,7 +24,7 @@ import pytest
 import microfit
 from data_synth.generate import synthesize
 from microfit import MeasurementTable, Model
-from microfit.fitting import _compile, lsq
+from microfit.fitting import _compile, _ensemble, _logprob, lsq
 from microfit.fitting import posterior as P
 from microfit.fitting import FitResult
 from microfit.fitting.lsq import ConvergenceWarning
@@ -70,6 +70,7 @@ def test_one_compilation_one_call_per_half_ensemble(copper):
     before = P.COMPILE_STATS["count"]
     post = quiet_sample(table, MODEL, result, walkers=12, steps=40, seed=0)
     assert P.COMPILE_STATS["count"] == before + 1
+    assert _compile.persistent_cache_dir() is None  # nothing loaded from disk here
     # One call places the initial ensemble, then emcee calls once per half ensemble per
     # step: all walkers of a half in one vectorised call, no per-walker loop.
     assert post.log_prob.calls == 1 + 2 * 40
@@ -81,14 +82,11 @@ def test_one_compilation_one_call_per_half_ensemble(copper):
 
 def test_log_likelihood_is_reduced_as_per_channel_1d_sums(copper):
     table, _, result = copper
-    problem = P._problem(table, MODEL, result, "log", {}, None, None, None, 4.0, None,
-                         "float64")
-    lp = P._batched(problem, 2)
-    static = dict(model=problem.model, layout=problem.layout, loss=problem.loss,
-                  likelihood=problem.likelihood, nuisance=problem.nuisance,
-                  ordered=problem.ordered)
+    target = _logprob.build_target(table, MODEL, result, "log", {}, None, None, None, 4.0,
+                                   None, "float64")
+    lp = _logprob.batched(target, 2)
     t = jnp.asarray([0.12, 0.9, 0.6, 0.5])
-    jaxpr = jax.make_jaxpr(partial(P._log_prob_one, **static))(t, *lp.dynamic)
+    jaxpr = jax.make_jaxpr(partial(_logprob.log_prob_one, **target.static()))(t, *lp.dynamic)
     sums = [e for e in _equations(jaxpr.jaxpr) if e.primitive.name == "reduce_sum"]
     big = [e for e in sums if e.invars[0].aval.size >= table.n_samples]
     assert len(big) == table.n_channels  # one sum per channel ...
@@ -134,7 +132,13 @@ def test_log_probability_is_the_fit_objective(copper):
     assert np.all(out == -np.inf)
 
 
-def test_known_gaussian_target_recovers_mean_and_covariance():
+#: Step cap of the known-Gaussian run (the 6,000-step stretch-move run is
+#: ``benchmarks/bench_posterior.py gaussian``).
+GAUSSIAN_STEPS = 2500
+
+
+@pytest.mark.parametrize("moves", ["de"])
+def test_known_gaussian_target_recovers_mean_and_covariance(moves):
     """The sampler wiring (batched log-prob, run loop, burn-in, thinning) on a target with
     known moments, as emcee's integration tests do."""
     mean = np.array([1.0, -2.0, 0.5])
@@ -149,18 +153,19 @@ def test_known_gaussian_target_recovers_mean_and_covariance():
 
     with jax.enable_x64(True):
         dyn = (jnp.asarray(mean), jnp.asarray(prec))
-        compiled = P._compile(log_gauss, {}, jnp.zeros((16, 3)), *dyn)
-    lp = P._BatchedLogProb(compiled, dyn, 16, jnp.float64)
+        compiled = _logprob.compile_log_prob(log_gauss, {}, jnp.zeros((16, 3)), *dyn)
+    lp = _logprob.BatchedLogProb(compiled, dyn, 16, jnp.float64)
     rng = np.random.default_rng(3)
     start = lambda: (mean + 0.1 * sd * rng.standard_normal((32, 3)), None)  # noqa: E731
-    run = P._run_ensemble(lp, start, labels=("a", "b", "c"), walkers=32, steps=6000, seed=2,
-                          progress=False, chain_path=None, fingerprint={}, tau_factor=50.0,
-                          check_every=100, save_every=10.0)
-    assert run["converged"]
-    assert lp.calls == 1 + 2 * run["n"]
-    flat, burn, thin, warn = P._reduce(run, ("a", "b", "c"), 50.0, None)
-    assert not warn and burn >= 2 * np.max(run["tau"]) - 1 and thin >= 1
-    n_eff = run["n"] * 32 / np.max(run["tau"])
+    settings = _ensemble.RunSettings(walkers=32, steps=GAUSSIAN_STEPS, seed=2, progress=False,
+                                     chain_path=None, tau_factor=50.0, check_every=100,
+                                     save_every=10.0, moves=moves)
+    run = _ensemble.run_ensemble(lp, start, ("a", "b", "c"), settings, {})
+    assert run.converged, run.tau
+    assert lp.calls == 1 + 2 * run.n
+    flat, burn, thin, warn = _ensemble.reduce_run(run, ("a", "b", "c"), 50.0, None)
+    assert not warn and burn >= 2 * np.max(run.tau) - 1 and thin >= 1
+    n_eff = run.n * 32 / np.max(run.tau)
     se = sd / math.sqrt(n_eff)
     assert np.all(np.abs(flat.mean(axis=0) - mean) < 5 * se)
     np.testing.assert_allclose(flat.std(axis=0), sd, rtol=0.08)
@@ -169,10 +174,10 @@ def test_known_gaussian_target_recovers_mean_and_covariance():
 
 def test_walkers_start_from_the_laplace_approximation_inside_the_bounds(copper, copper_post):
     table, _, result = copper
-    problem = P._problem(table, MODEL, result, "log", {}, None, None, None, 4.0, None,
-                         "float64")
+    problem = _logprob.build_target(table, MODEL, result, "log", {}, None, None, None, 4.0,
+                                    None, "float64")
     rng = np.random.default_rng(0)
-    pos, lp = P._initial_positions(problem, result, 400, rng, copper_post.log_prob, 1.0)
+    pos, lp = _ensemble.initial_positions(problem, result, 400, rng, copper_post.log_prob, 1.0)
     assert pos.shape == (400, 4) and np.all(np.isfinite(lp))
     np.testing.assert_allclose(lp, copper_post.log_prob(pos))
     np.testing.assert_allclose(pos.mean(axis=0), np.r_[result.params["alpha"], result.params["f0"]],
@@ -190,7 +195,7 @@ def test_walkers_start_from_the_laplace_approximation_inside_the_bounds(copper, 
         stderr=result.stderr, covariance=np.where(held, np.nan, result.covariance),
         covariance_names=result.covariance_names, diagnostics=result.diagnostics,
         data=result.data)
-    pos, lp = P._initial_positions(problem, on_bound, 64, rng, copper_post.log_prob, 1.0)
+    pos, lp = _ensemble.initial_positions(problem, on_bound, 64, rng, copper_post.log_prob, 1.0)
     assert np.all(pos[:, 1] <= 1.0) and np.all(problem.inside(pos)) and np.all(np.isfinite(lp))
 
 
@@ -260,7 +265,7 @@ def test_resume_after_an_interruption_loses_no_steps(copper, tmp_path, monkeypat
     reference = quiet_sample(table, MODEL, result, steps=150, **kwargs)
 
     path = tmp_path / "chain.npz"
-    original = P._BatchedLogProb.__call__
+    original = _logprob.BatchedLogProb.__call__
     calls = {"n": 0}
 
     def interrupting(self, coords):
@@ -269,10 +274,10 @@ def test_resume_after_an_interruption_loses_no_steps(copper, tmp_path, monkeypat
             raise KeyboardInterrupt
         return original(self, coords)
 
-    monkeypatch.setattr(P._BatchedLogProb, "__call__", interrupting)
+    monkeypatch.setattr(_logprob.BatchedLogProb, "__call__", interrupting)
     with pytest.raises(KeyboardInterrupt):
         quiet_sample(table, MODEL, result, steps=150, chain_path=path, **kwargs)
-    monkeypatch.setattr(P._BatchedLogProb, "__call__", original)
+    monkeypatch.setattr(_logprob.BatchedLogProb, "__call__", original)
     with np.load(path) as saved:
         assert saved["chain"].shape == (57, 8, 4)  # every complete step was written
 
@@ -335,8 +340,8 @@ def test_student_t_resists_outliers(copper):
     z_g = abs(gauss.summary["alpha"]["median"] - truth["alpha"]) / gauss.summary["alpha"]["std"]
     assert z_t < z_g
     # A fit with the robust loss gets the Student-t likelihood by default.
-    problem = P._problem(copper[0], MODEL, copper[2], "robust", {}, None, None, None, 4.0,
-                         None, "float64")
+    problem = _logprob.build_target(copper[0], MODEL, copper[2], "robust", {}, None, None,
+                                    None, 4.0, None, "float64")
     assert (problem.likelihood, problem.loss) == ("student-t", "log")
 
 
