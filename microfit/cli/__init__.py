@@ -19,6 +19,7 @@ COMMANDS = {
     "fit": "microfit.cli.fit",
     "compare": "microfit.cli.compare",
     "export": "microfit.cli.export",
+    "preview": "microfit.cli.preview",
     "warmup": "microfit.cli.warmup",
 }
 

@@ -1,0 +1,52 @@
+"""``microfit preview``: the environment estimate is the directional albedo (white-furnace
+check of the renderer), outputs are PNG/EXR written through the atomic writer, and an existing
+output is kept without --force."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from PIL import Image
+
+import microfit
+from microfit.cli import main
+from microfit.export import preview
+from test_export_cases import make_fit
+
+
+def test_environment_term_is_the_directional_albedo():
+    # Under a constant environment of radiance 1 and no light, a pixel's radiance is
+    # integral f cos dwi (Veach's balance-heuristic estimate vs microfit's quadrature).
+    fit = make_fit("plastic")
+    image = preview.render(fit, 33, irradiance=0.0, environment=1.0, samples=256).image
+    centre = image[16, 16]  # the view direction is the normal there
+    want = np.asarray(microfit.energy.directional_reflectance(
+        fit.model, fit.model_params(), 1.0 - 1e-9))
+    np.testing.assert_allclose(centre, want, rtol=0.03)
+
+
+def test_png_and_exr_outputs(tmp_path, capsys):
+    fit_path = tmp_path / "a.json"
+    make_fit("aniso-schlick").to_json(fit_path)
+    png = tmp_path / "s.png"
+    args = ["preview", str(fit_path), "-o", str(png), "--size", "48", "--samples", "4"]
+    assert main(args + ["--quiet"]) == 0
+    assert Image.open(png).size == (48, 48)
+    before = png.read_bytes()
+    assert main(args) == 2  # exists, no --force
+    assert "already exists" in capsys.readouterr().err
+    assert png.read_bytes() == before
+    exr = tmp_path / "s.exr"
+    assert main(["preview", str(fit_path), "-o", str(exr), "--size", "16", "--samples", "2",
+                 "--quiet"]) == 0
+    import OpenEXR
+
+    with OpenEXR.File(str(exr)) as f:
+        rgb = np.asarray(f.channels()["RGB"].pixels)
+    assert rgb.shape == (16, 16, 3) and np.all(np.isfinite(rgb)) and rgb.max() > 0
+
+
+def test_bad_output_suffix_exits_2(tmp_path):
+    fit_path = tmp_path / "a.json"
+    make_fit("iso-schlick").to_json(fit_path)
+    assert main(["preview", str(fit_path), "-o", str(tmp_path / "s.jpg")]) == 2
