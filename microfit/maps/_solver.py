@@ -66,6 +66,12 @@ GRID_SHAPES = ((1.0, 0.0), (3.0, 0.0), (3.0, math.pi / 4), (3.0, math.pi / 2),
 #: Largest damping of a step that may count as converged (a Gauss-Newton step within ~10 %).
 NEAR_GN_DAMPING = 0.1
 
+#: Default step count: isotropic, anisotropic (the rotation needs more; see bench_maps).
+DEFAULT_STEPS = {False: 10, True: 20}
+
+#: Largest change of a shared variable in one step (log alpha: a factor e; rotation: rad).
+MAX_STEP = 0.5
+
 #: Bounds of the solver variables (log alpha; colours in [0, 1]).
 LOG_ALPHA_BOUNDS = (math.log(1e-3), 0.0)
 
@@ -87,8 +93,9 @@ class SolverConfig:
     ----------
     model : microfit.Model
         GGX or Beckmann, isotropic or anisotropic, Schlick Fresnel, with or without diffuse.
-    steps : int
-        Levenberg-Marquardt steps run for every lane (converged lanes are frozen).
+    steps : int, optional
+        Levenberg-Marquardt steps run for every lane (converged lanes are frozen); default
+        ``DEFAULT_STEPS`` of the model kind (isotropic 10, anisotropic 20).
     step_tol : float
         A lane has converged when its Gauss-Newton step is below ``step_tol`` standard errors
         in every variable.
@@ -96,7 +103,7 @@ class SolverConfig:
     """
 
     model: Model = Model()
-    steps: int = 10
+    steps: int | None = None
     step_tol: float = 0.01
     dtype: str = "float32"
 
@@ -106,6 +113,8 @@ class SolverConfig:
             raise ValueError(f"fit-maps supports fresnel='schlick' only, got {m.fresnel!r}")
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
+        if self.steps is None:
+            object.__setattr__(self, "steps", DEFAULT_STEPS[bool(m.anisotropic)])
         if int(self.steps) < 1:
             raise ValueError(f"steps must be >= 1, got {self.steps!r}")
 
@@ -335,13 +344,18 @@ class _Lane(NamedTuple):
     eps: jax.Array
 
 
-def _clip(model, shared, colour):
+def _take_step(model, shared, colour, d_sh, d_col):
+    """Apply a step: at most ``MAX_STEP`` per variable (log alpha, rotation; a zero rotation
+    derivative at an isotropic start must not throw the angle away), projected onto the
+    bounds, the rotation wrapped into [-pi/2, pi/2)."""
     lo, hi = LOG_ALPHA_BOUNDS
+    shared = shared + jnp.clip(jnp.nan_to_num(d_sh), -MAX_STEP, MAX_STEP)
     if model.anisotropic:
-        shared = jnp.concatenate([jnp.clip(shared[:2], lo, hi), shared[2:]])
+        shared = jnp.concatenate([jnp.clip(shared[:2], lo, hi), _wrap_rotation(shared[2:])])
     else:
         shared = jnp.clip(shared, lo, hi)
-    return shared, {n: jnp.clip(v, 0.0, 1.0) for n, v in colour.items()}
+    return shared, {n: jnp.clip(colour[n] + jnp.nan_to_num(d_col[n]), 0.0, 1.0)
+                    for n in colour}
 
 
 def _grid_candidates(model, dtype):
@@ -482,7 +496,7 @@ def _fit_lane(y, weight, geo, cands, *, config, n_ch):
         done = done | (lam > 1e8)
         st_s, st_c = solve_arrow(nrm, lam)
         d_sh, d_col = _flat(jnp.stack(st_s), st_c, names)
-        cand_sh, cand_col = _clip(model, shared + d_sh, {n: colour[n] + d_col[n] for n in names})
+        cand_sh, cand_col = _take_step(model, shared, colour, d_sh, d_col)
         return (shared, colour, rss, nrm, cand_sh, cand_col, (st_s, st_c), lam, done), None
 
     zeros = jax.tree_util.tree_map(jnp.zeros_like,
@@ -514,8 +528,14 @@ def _fit_lane(y, weight, geo, cands, *, config, n_ch):
     params = _to_params(model, shared, colour)
     stderr = dict(se_c)
     if model.anisotropic:
-        params["rotation"] = _wrap_rotation(params["rotation"])
-        stderr.update(alpha_x=params["alpha_x"] * se_s[0], alpha_y=params["alpha_y"] * se_s[1],
+        # One of the two equivalent solutions: (ax, ay, rot) = (ay, ax, rot + pi/2).
+        swap = params["alpha_x"] < params["alpha_y"]
+        ax, ay = params["alpha_x"], params["alpha_y"]
+        se_x, se_y = ax * se_s[0], ay * se_s[1]
+        params["alpha_x"], params["alpha_y"] = jnp.where(swap, ay, ax), jnp.where(swap, ax, ay)
+        params["rotation"] = _wrap_rotation(params["rotation"] + jnp.where(swap, 0.5 * math.pi,
+                                                                             0.0))
+        stderr.update(alpha_x=jnp.where(swap, se_y, se_x), alpha_y=jnp.where(swap, se_x, se_y),
                       rotation=se_s[2])
     else:
         stderr["alpha"] = params["alpha"] * se_s[0]
