@@ -24,7 +24,7 @@ import pytest
 import microfit
 from data_synth.generate import synthesize
 from microfit import MeasurementTable, Model
-from microfit.fitting import _compile, _ensemble, _logprob, lsq
+from microfit.fitting import _compile, _ensemble, _logprob, _problem, _residual
 from microfit.fitting import posterior as P
 from microfit.fitting import FitResult
 from microfit.fitting.lsq import ConvergenceWarning
@@ -116,13 +116,13 @@ def test_log_probability_is_the_fit_objective(copper):
     table, _, result = copper
     post = quiet_sample(table, MODEL, result, walkers=8, steps=2)
     layout = post.layout
-    args = lsq._data_args(table, "log", {}, None, None, jnp.float64)
+    problem = _problem.prepare(table, "log", {}, None, None, jnp.float64)
     static = dict(model=MODEL, layout=layout, loss="log")
     rows = np.array([[0.12, 0.95, 0.63, 0.54], [0.118, 0.94, 0.64, 0.53],
                      [0.2, 0.7, 0.5, 0.4]])
     logp = post.log_prob(rows)
-    obj = np.array([float(_compile.call(lsq._objective, static, layout.pack(
-        {"alpha": r[0], "f0": r[1:]}), args)) for r in rows])
+    obj = np.array([float(_compile.call(_residual.objective_jit, static, layout.pack(
+        {"alpha": r[0], "f0": r[1:]}), problem)) for r in rows])
     n_res = table.n_samples * table.n_channels
     np.testing.assert_allclose(logp - logp[0], -0.5 * n_res * (obj - obj[0]), rtol=1e-9,
                                atol=1e-7)
@@ -395,25 +395,42 @@ def test_fixed_parameters_and_argument_checks(copper):
 
 
 # ---------------------------------------------------------------------- calibration
+#: Tables of the calibration test (the 100-table coverage run is
+#: ``benchmarks/bench_posterior.py calibration``).
+CALIBRATION_TABLES = 6
+
+
 def test_calibration_fast():
-    """90 % intervals of known truth on 6 tables: coverage near 90 % (loose band here; the
-    full 50-table run is in benchmarks/results/posterior.md), posterior widths equal to the
-    Laplace ones (the posterior is near Gaussian at this sample size)."""
-    hits, laplace_hits, ratios = [], [], []
-    for seed in range(100, 106):
+    """Posteriors of known truth on 6 tables, tested with bands that can fail either way.
+
+    Per table, the squared Mahalanobis distance of the truth from the posterior mean under
+    the posterior covariance is chi-square with 4 degrees of freedom for a calibrated,
+    near-Gaussian posterior; the sum over the tables is chi-square with 24. Its two-sided
+    0.1 % band catches intervals about 1.5x too narrow or 1.8x too wide. The 24 intervals
+    at 90 % (4 per table, correlated within one) only bound the coverage from below: at
+    this size 24 of 24 inside has probability 0.9^24 = 8 %, so no upper bound is testable;
+    too wide is the chi-square band's job, and the posterior sd against the Laplace one.
+    """
+    from scipy import stats
+
+    d2, hits, ratios = [], [], []
+    for seed in range(100, 100 + CALIBRATION_TABLES):
         table, truth = synthetic(seed=seed)
         result = microfit.fit(table, MODEL, coarse=None)
         post = quiet_sample(table, MODEL, result, walkers=16, steps=800, seed=seed)
+        t = np.r_[truth["alpha"], truth["f0"]]
+        dev = post.chain.mean(axis=0) - t
+        d2.append(float(dev @ np.linalg.solve(np.cov(post.chain.T), dev)))
         for name in ("alpha", "f0"):
             lo, hi = post.interval(name, 0.9)
-            t = np.atleast_1d(truth[name])
-            hits += list((lo <= t) & (t <= hi))
-            value, err = np.atleast_1d(result.params[name]), np.atleast_1d(result.stderr[name])
-            laplace_hits += list(np.abs(value - t) <= 1.6449 * err)
-            ratios += list(np.atleast_1d(post.summary[name]["std"]) / err)
-    coverage = np.mean(hits)
-    assert 0.7 <= coverage <= 1.0, coverage
-    assert abs(coverage - np.mean(laplace_hits)) <= 0.15
+            tn = np.atleast_1d(truth[name])
+            hits += list((lo <= tn) & (tn <= hi))
+            ratios += list(np.atleast_1d(post.summary[name]["std"])
+                           / np.atleast_1d(result.stderr[name]))
+    dof = 4 * CALIBRATION_TABLES
+    total = sum(d2)
+    assert stats.chi2.ppf(5e-4, dof) < total < stats.chi2.ppf(1 - 5e-4, dof), d2
+    assert np.mean(hits) >= stats.binom.ppf(1e-3, len(hits), 0.9) / len(hits), hits
     assert 0.8 < np.median(ratios) < 1.25, ratios
 
 
@@ -436,14 +453,19 @@ def test_cli_posterior_writes_a_valid_json(copper, tmp_path, monkeypatch):
     csv = tmp_path / "copper.csv"
     table.to_csv(csv)
     monkeypatch.setenv("MICROFIT_CACHE_DIR", str(tmp_path / "cache"))
+    # The CLI turns the persistent executable cache on for the process: off again afterwards.
+    monkeypatch.setattr(_compile, "_STORE", {"dir": None})
     out = tmp_path / "fit.json"
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         code = cli.main(["fit", str(csv), "-o", str(out), "--posterior", "--walkers", "8",
                          "--steps", "100", "--chain", str(tmp_path / "c.npz"), "--quiet",
                          "--plot", str(tmp_path / "fig.png")])
-    assert code in (0, 1)
     doc = json.loads(out.read_text())
+    # The documented exit status: 0 when the fit and the posterior converged, else 1 (100
+    # steps are far from 50 autocorrelation times: 1 here).
+    assert code == (0 if doc["fit"]["converged"] and doc["fit"]["posterior"]["converged"] else 1)
+    assert not doc["fit"]["posterior"]["converged"] and code == 1
     jsonschema.validate(doc, json.loads(SCHEMA_PATH.read_text()))
     assert set(doc["parameters"]["alpha"]["posterior"]) == {
         "median", "mean", "std", "q05", "q16", "q84", "q95"}

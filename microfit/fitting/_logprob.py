@@ -25,9 +25,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..params import SPECS, to_unconstrained
-from . import lsq as _lsq
+from ._layout import Layout
 from ._prior import NUISANCE, NUISANCE_BOUNDS, entry_bounds, parse_prior
-from .lsq import Layout
+from ._problem import prepare
+from ._residual import residual
 
 __all__ = ["LIKELIHOODS", "COMPILE_STATS", "Target", "LogProbArgs", "BatchedLogProb",
            "build_target", "batched", "compile_log_prob", "log_prob_one"]
@@ -44,7 +45,7 @@ class LogProbArgs(NamedTuple):
     """The dynamic (array) arguments of the log-probability program."""
 
     data: object
-    """The prepared table (least-squares data, residual normalisation 1)."""
+    """The prepared table (:class:`~._problem.Problem`, residual normalisation 1)."""
     lower: object
     upper: object
     log_uniform: object
@@ -111,19 +112,6 @@ class Target:
             scale=to(self.s_known), n_res=to(float(self.n_res)))
 
 
-# ---------------------------------------------------------------------- the data
-def _prepare(table, loss, fixed, log_floor, dtype):
-    """The least-squares data of ``table`` with residual normalisation 1 (a log-likelihood,
-    not a mean square)."""
-    args = _lsq._data_args(table, loss, fixed, log_floor, None, dtype)
-    return args[:-1] + (jnp.asarray(1.0, dtype),)
-
-
-def _residual(model, layout, loss, z, data):
-    """The per-channel residuals of the least-squares fit at unconstrained ``z``."""
-    return _lsq._residual_fn(model, layout, loss, z, data)
-
-
 # ---------------------------------------------------------------------- the jitted core
 def _to_z(layout, theta):
     """Constrained entries -> the unconstrained vector of :class:`Layout` (scalar work)."""
@@ -143,7 +131,7 @@ def log_prob_one(t, args, *, model, layout, loss, likelihood, nuisance, ordered)
     if ordered is not None:
         inside = inside & (t[ordered[0]] >= t[ordered[1]])
     tc = jnp.clip(t, args.lower, args.upper)  # keeps the BRDF finite; t is rejected anyway
-    res = _residual(model, layout, loss, _to_z(layout, tc[:k]), args.data)
+    res = residual(model, layout, loss, _to_z(layout, tc[:k]), args.data)
     s = tc[k] if nuisance else args.scale
     # Per-channel 1-D sums; the scalar factors are per walker, never per sample.
     if likelihood == "gaussian":
@@ -291,7 +279,9 @@ def build_target(table, model, fit_result, loss, fixed, prior, likelihood, sigma
 
     jdtype = jnp.float64 if dtype == "float64" else jnp.float32
     with jax.enable_x64(True):
-        data = _prepare(table, residual_loss, fixed, log_floor, jdtype)
+        # Residual normalisation 1: a log-likelihood, not the fit's mean square.
+        data = prepare(table, residual_loss, fixed, log_floor, None, jdtype)._replace(
+            norm=jnp.asarray(1.0, jdtype))
     weight_rows = table.n_samples if table.weight is None else int(np.sum(table.weight > 0))
     return Target(
         model=model, layout=layout, loss=residual_loss, likelihood=likelihood,

@@ -1,13 +1,19 @@
-"""Posterior sampling of a fitted :class:`microfit.Model` with emcee.
+"""Posterior sampling of a fitted :class:`microfit.Model` with emcee: the API, the result
+(:class:`Posterior`) and its summaries.
 
-The affine-invariant ensemble sampler of Goodman & Weare (2010), as implemented by emcee
-(Foreman-Mackey et al. 2013), explores the posterior of the free parameters. All walkers of
-one emcee call are evaluated by a single jitted, vmapped JAX log-probability
-(``vectorize=True``): the per-channel residuals come from the least-squares residual of
-:mod:`microfit.fitting.lsq` (so the likelihood matches the fit's loss exactly) and are reduced per
-channel as 1-D sums. The executable is compiled once per configuration and table shape
-(:data:`COMPILE_STATS` counts compilations); emcee's half-ensemble batches are evaluated in
-blocks of a fixed size, so the whole run, the initial state included, uses one shape.
+emcee's ensemble sampler (Foreman-Mackey et al. 2013) explores the posterior of the free
+parameters, by default with differential-evolution moves (ter Braak 2006; the affine-invariant
+stretch move of Goodman & Weare 2010 is selectable). All walkers of one emcee call are
+evaluated by a single jitted, vmapped JAX log-probability (``vectorize=True``): the
+per-channel residuals come from the least-squares residual of :mod:`microfit.fitting._residual`
+(so the likelihood matches the fit's loss exactly) and are reduced per channel as 1-D sums.
+The executable is compiled once per configuration and table shape (:data:`COMPILE_STATS`
+counts compilations); emcee's half-ensemble batches are evaluated in blocks of a fixed size,
+so the whole run, the initial state included, uses one shape.
+
+The parts: :mod:`._prior` (supports and densities), :mod:`._logprob` (the target and its
+compiled log-probability), :mod:`._ensemble` (walker start, run loop, convergence, thinning),
+:mod:`._chain` (the chain file).
 
 Parameter space
     The sampler works on the constrained parameters themselves, with hard bounds: a proposal
@@ -56,6 +62,8 @@ Nothing lost
 
 References
 ----------
+C. J. F. ter Braak, "A Markov Chain Monte Carlo version of the genetic algorithm Differential
+Evolution", Statistics and Computing 16, 239-249, 2006.
 J. Goodman, J. Weare, "Ensemble samplers with affine invariance", Comm. App. Math. Comp. Sci.
 5(1), 65-80, 2010.
 D. Foreman-Mackey, D. W. Hogg, D. Lang, J. Goodman, "emcee: The MCMC Hammer", PASP 125, 306,
@@ -71,19 +79,20 @@ import time
 import warnings
 from dataclasses import dataclass, field
 
-import jax
 import numpy as np
 
 from ..data import MeasurementTable
 from ..model import Model
 from ..params import SPECS
-from ..roughness import alpha_to_roughness
-from . import lsq as _lsq
 from ._chain import CHAIN_FORMAT, fingerprint
+from ._derived import derived_names, derived_source, derived_values
 from ._ensemble import MOVES, RunSettings, initial_positions, reduce_run, run_ensemble
 from ._logprob import COMPILE_STATS, LIKELIHOODS, batched, build_target
 from ._prior import NUISANCE, PRIORS
-from .lsq import ConvergenceWarning, Layout
+from ._layout import Layout, as_fixed
+from .losses import LOSSES
+from .lsq import ConvergenceWarning
+from .lsq import fit as least_squares_fit
 
 __all__ = [
     "sample_posterior",
@@ -177,14 +186,9 @@ class Posterior:
             return self.chain
         if name == NUISANCE and NUISANCE in self.labels:
             return self.chain[:, self.labels.index(NUISANCE)]
-        derived = _derived_source(self.model, name)
+        derived = derived_source(self.model, name)
         if derived is not None:
-            src, conv = derived
-            values = self.samples(src)
-            if conv is None:
-                return values
-            with jax.enable_x64(True):
-                return np.asarray(alpha_to_roughness(values, conv), dtype=np.float64)
+            return derived_values(self.model, name, self.samples(derived[0]))
         if name not in self.layout.names:
             known = list(self.summary) + ([NUISANCE] if NUISANCE in self.labels else [])
             raise KeyError(f"{name!r} was not sampled; sampled: {', '.join(known)}")
@@ -214,28 +218,14 @@ class Posterior:
         return out
 
 
-def _derived_source(model, name):
-    """``(source parameter, roughness convention or None)`` of a derived name, else None."""
-    conv = model.roughness_convention
-    if not model.anisotropic:
-        if name in ("alpha_x", "alpha_y"):
-            return "alpha", None
-        if name == "roughness":
-            return "alpha", conv
-    elif name in ("roughness_x", "roughness_y"):
-        return "alpha_" + name[-1], conv
-    return None
-
-
 def _summarise(post_like, model, layout):
+    """:func:`_stats` of every sampled parameter and its derived entries (those of an
+    isotropic ``alpha`` right after it)."""
     summary = {}
     order = list(layout.names)
-    if "alpha" in order:
-        order[order.index("alpha") + 1 : order.index("alpha") + 1] = [
-            "alpha_x", "alpha_y", "roughness"]
-    for axis in ("x", "y"):
-        if f"alpha_{axis}" in layout.names:
-            order.append(f"roughness_{axis}")
+    derived = [n for n in derived_names(model) if derived_source(model, n)[0] in order]
+    at = order.index("alpha") + 1 if "alpha" in order else len(order)
+    order[at:at] = derived
     for name in order:
         summary[name] = _stats(post_like.samples(name))
     return summary
@@ -362,7 +352,7 @@ def sample_posterior(
                            tau_factor=tau_factor, check_every=int(check_every),
                            save_every=save_every, moves=moves)
     fit_result, loss, fix = _resolve_fit(table, model, fit_result, loss, fix, seed)
-    fixed = _lsq._as_fixed(model, fix, table.n_channels)
+    fixed = as_fixed(model, fix, table.n_channels)
     target = build_target(table, model, fit_result, loss, fixed, prior, likelihood, sigma, df,
                           log_floor, dtype)
     if settings.walkers < 2 * target.ndim:
@@ -420,7 +410,7 @@ def _resolve_fit(table, model, fit_result, loss, fix, seed):
     """
     if fit_result is None:
         loss = "log" if loss is None else loss
-        fit_result = _lsq.fit(table, model, loss=loss, fix=fix, seed=seed)
+        fit_result = least_squares_fit(table, model, loss=loss, fix=fix, seed=seed)
     else:
         if fit_result.model != model:
             raise ValueError(f"fit_result is a fit of {fit_result.model!r}, not of {model!r}")
@@ -439,8 +429,8 @@ def _resolve_fit(table, model, fit_result, loss, fix, seed):
         if fix is not None and set(fix) != set(fit_fixed):
             raise ValueError(f"fix={sorted(fix)} but fit_result fixed {sorted(fit_fixed)}")
         fix = fit_fixed
-    if loss not in _lsq.LOSSES:
-        raise ValueError(f"unknown loss {loss!r}; valid: {', '.join(map(repr, _lsq.LOSSES))}")
+    if loss not in LOSSES:
+        raise ValueError(f"unknown loss {loss!r}; valid: {', '.join(map(repr, LOSSES))}")
     return fit_result, loss, fix
 
 
