@@ -5,8 +5,8 @@ float64, at N direction pairs (default 10^6), this times
 
 - ``value``: the BRDF values, three ways on the JAX side: the public ``Model.eval`` on
   ``(N, 3)`` device arrays (returns ``(N, 3)``), the structure-of-arrays path
-  (``Model._eval_channels`` on component arrays, returning one 1-D array per channel; half
-  vector and cosines included), and the fit's path, ``Model._eval_geometry`` on the
+  (``Model.traced_eval_channels`` on component arrays, returning one 1-D array per channel; half
+  vector and cosines included), and the fit's path, ``Model.traced_eval_geometry`` on the
   parameter-independent geometry (``microfit.model.geometry``) computed once beforehand;
   numpy: ``NumpyBRDF.eval`` (half vector and cosines included) and ``eval_channels`` on its
   geometry computed once.
@@ -204,18 +204,18 @@ def bench_case(label, dtype, n, repeats, quick, rng):
     row("value", "microfit `Model.eval` ((N,3) in/out)", timed(ev, repeats))
 
     # --- JAX value, structure of arrays (geometry included)
-    soa = jax.jit(lambda p, a, b: model._eval_channels(p, a, b))
-    row("value", "microfit SoA `_eval_channels`",
+    soa = jax.jit(lambda p, a, b: model.traced_eval_channels(p, a, b))
+    row("value", "microfit SoA `traced_eval_channels`",
         timed(lambda: jax.block_until_ready(soa(params, comps_i, comps_o)), repeats))
 
     # --- JAX value, geometry precomputed once (the fit's and the posterior's path)
     geo = jax.block_until_ready(jax.jit(lambda a, b: geometry(a, b, jdt))(comps_i, comps_o))
-    soa_geo = jax.jit(lambda p, g: model._eval_geometry(p, g))
+    soa_geo = jax.jit(lambda p, g: model.traced_eval_geometry(p, g))
     got = soa_geo(params, geo)
     assert got[0].dtype == np_dtype, (got[0].dtype, dtype)
     np.testing.assert_allclose(np.stack([np.asarray(c, np.float64) for c in got], axis=-1),
                                ref, rtol=tol, atol=1e-30)
-    row("value", "microfit `_eval_geometry`, geometry precomputed (as in the fit)",
+    row("value", "microfit `traced_eval_geometry`, geometry precomputed (as in the fit)",
         timed(lambda: jax.block_until_ready(soa_geo(params, geo)), repeats))
 
     # --- value + Jacobian
@@ -246,8 +246,8 @@ def bench_case(label, dtype, n, repeats, quick, rng):
         row("value+J", f"numpy forward differences ({p_count + 1} evals)",
             timed(numpy_fd, max(1, repeats // 2)), p_count)
 
-    val_jac = jax.jit(lambda v, a, b: (model._eval(unvec(v), a, b),
-                                       jax.jacfwd(lambda u: model._eval(unvec(u), a, b))(v)))
+    val_jac = jax.jit(lambda v, a, b: (model.traced_eval(unvec(v), a, b),
+                                       jax.jacfwd(lambda u: model.traced_eval(unvec(u), a, b))(v)))
     row("value+J", "microfit `jax.jacfwd` (value + (N,C,P))",
         timed(lambda: jax.block_until_ready(val_jac(vec, wi_d, wo_d)), repeats), p_count)
 

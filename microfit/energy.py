@@ -81,7 +81,6 @@ __all__ = [
     "fresnel_avg",
     "fresnel_avg_schlick",
     "fresnel_ms",
-    "multiscatter",
 ]
 
 #: File name of the shipped table, inside the package's ``data`` folder.
@@ -292,7 +291,7 @@ def albedo(mu, alpha, *, ndf="ggx"):
     to ``mu = COS_MIN`` and ``alpha = ALPHA_MIN``, below which the inputs are clamped), and
     clamped to ``[0, 1]`` against the interpolation's overshoot. Broadcasts.
     """
-    _ndf._check(ndf)
+    _ndf.check_ndf(ndf)
     table, _, n_mu, n_r = _padded(ndf)
     mu = jnp.asarray(mu)
     alpha = jnp.asarray(alpha)
@@ -315,7 +314,7 @@ def albedo(mu, alpha, *, ndf="ggx"):
 def albedo_avg(alpha, *, ndf="ggx"):
     """Interpolated ``E_avg(alpha)`` (Catmull-Rom in ``r = sqrt(alpha)``, clamped to
     ``[0, 1]``). Differentiable."""
-    _ndf._check(ndf)
+    _ndf.check_ndf(ndf)
     _, table, _, n_r = _padded(ndf)
     alpha = jnp.asarray(alpha)
     dtype = jnp.result_type(alpha, jnp.zeros(()).dtype)
@@ -368,17 +367,6 @@ def fresnel_ms(F_avg, E_avg):
     return F_avg * F_avg * E_avg / (1.0 - F_avg * (1.0 - E_avg))
 
 
-def multiscatter(mu_i, mu_o, alpha, F_avg, *, ndf="ggx"):
-    """The compensation term ``f_ms F_ms``, shape ``broadcast(mu) + F_avg.shape[-1:]``.
-
-    ``mu_i``, ``mu_o`` are cosines above the horizon; ``F_avg`` has one entry per colour
-    channel (:func:`fresnel_avg_schlick`, :func:`fresnel_avg`).
-    """
-    lobe = f_ms(mu_i, mu_o, alpha, ndf=ndf)
-    colour = fresnel_ms(jnp.asarray(F_avg), albedo_avg(alpha, ndf=ndf)[..., None])
-    return lobe[..., None] * colour
-
-
 # ---------------------------------------------------------------------- furnace
 def directional_reflectance(model, params, mu_o, *, order=96, n_smooth=64, split=False):
     """``integral f(wi, wo) cos(theta_i) dwi`` of a :class:`microfit.Model`, per channel.
@@ -409,9 +397,9 @@ def _directional_reflectance(model, params, mu_o, order, n_smooth):
     weights = jnp.asarray(np.outer(w, w).reshape(-1), dtype)
     mu_o = jnp.clip(mu_o.astype(dtype), 1e-6, 1.0)
     wo = jnp.stack([jnp.sqrt(1.0 - mu_o * mu_o), jnp.zeros_like(mu_o), mu_o])
-    wi, pdf = specular._sample("vndf", params, wo, u)
+    wi, pdf = specular.traced_sample("vndf", params, wo, u)
     wo_b = jnp.broadcast_to(wo, wi.shape)
-    f = specular._eval(params, wi, wo_b)
+    f = specular.traced_eval(params, wi, wo_b)
     ok = pdf > 0
     ratio = jnp.where(ok, wi[:, 2] / jnp.where(ok, pdf, 1.0), 0.0)
     total = jnp.sum(f * (ratio * weights)[:, None], axis=0)
@@ -428,6 +416,6 @@ def _directional_reflectance(model, params, mu_o, order, n_smooth):
         )
         w_s = jnp.asarray((np.outer(0.5 * wm, np.pi * wp) * mm).reshape(-1), dtype)
         wo_s = jnp.broadcast_to(wo, wi_s.shape)
-        smooth = model._eval(params, wi_s, wo_s) - specular._eval(params, wi_s, wo_s)
+        smooth = model.traced_eval(params, wi_s, wo_s) - specular.traced_eval(params, wi_s, wo_s)
         rest = jnp.sum(smooth * w_s[:, None], axis=0)
     return total, rest

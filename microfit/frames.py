@@ -84,16 +84,32 @@ def reflect(w, m):
     return 2.0 * jnp.sum(w * m, axis=-1, keepdims=True) * m - w
 
 
-def rotate_z(w, angle):
+def rotate_z(w, angle, *, inverse=False):
     """Rotate ``w`` counter-clockwise about the normal by ``angle`` (radians).
 
-    To express a direction in a tangent frame that is itself rotated by ``rotation`` (the
-    anisotropy orientation), use ``rotate_z(w, -rotation)``.
+    Parameters
+    ----------
+    w : array_like of shape (..., 3), or tuple of 3 arrays
+        Directions; a tuple ``(x, y, z)`` of component arrays gives a tuple back (the
+        models' structure of arrays).
+    angle : array_like
+        Radians, broadcast against the components.
+    inverse : bool
+        Rotate by ``-angle`` instead: express ``w`` in a tangent frame that is itself
+        rotated by ``angle`` (the anisotropy orientation). Equal to ``rotate_z(w, -angle)``
+        in value, written with the cosine and sine of ``angle`` itself.
     """
-    w = jnp.asarray(w)
     c, s = jnp.cos(angle), jnp.sin(angle)
-    x, y = w[..., 0], w[..., 1]
-    return jnp.stack([c * x - s * y, s * x + c * y, w[..., 2]], axis=-1)
+    if isinstance(w, tuple):
+        x, y, z = w
+    else:
+        w = jnp.asarray(w)
+        x, y, z = w[..., 0], w[..., 1], w[..., 2]
+    if inverse:
+        out = (c * x + s * y, c * y - s * x, z)
+    else:
+        out = (c * x - s * y, s * x + c * y, z)
+    return out if isinstance(w, tuple) else jnp.stack(out, axis=-1)
 
 
 def _rotate_y(w, angle):

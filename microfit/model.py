@@ -26,7 +26,7 @@ from . import ndf as _ndf
 from . import roughness as _roughness
 from . import sampling as _sampling
 from ._numerics import clamp_alpha, clamp_cos
-from .frames import components
+from .frames import components, rotate_z
 from .params import SPECS
 
 __all__ = ["Model", "geometry"]
@@ -65,8 +65,7 @@ class Model:
         Needs ``masking="smith-correlated"`` (the albedo table is computed for it). An
         anisotropic model uses the isotropic table at ``alpha = sqrt(alpha_x alpha_y)``
         (an approximation: the compensation then depends on the elevations only, not on
-        the azimuths; the furnace stays within 0.93-1.03 at alpha = (0.5, 0.25) but drops
-        to 0.76 at (1, 0.25), see benchmarks/results/energy.md).
+        the azimuths; its furnace error, measured, is in benchmarks/results/energy.md).
     roughness_convention : {"squared", "linear"}
         How perceptual roughness maps to alpha at the edges (``alpha = r^2`` or ``r``).
 
@@ -266,7 +265,7 @@ class Model:
             horizon (or for ``wo`` below it): such a sample has weight 0, never NaN. The
             one-sample estimate of ``integral f cos`` is ``where(pdf > 0, f cos / pdf, 0)``.
         """
-        _sampling._check(self.ndf, sampling)
+        _sampling.check_sampling(self.ndf, sampling)
         wo = jnp.asarray(wo)
         if _is_key(u):
             shape = wo.shape[:-1] if shape is None else tuple(shape)
@@ -280,26 +279,27 @@ class Model:
         Zero where ``wi`` or ``wo`` is at or below the horizon; over the upper hemisphere it
         integrates to the probability that a sample stays above the horizon.
         """
-        _sampling._check(self.ndf, sampling)
+        _sampling.check_sampling(self.ndf, sampling)
         return _pdf_jit(self, sampling, params, wi, wo)
 
     def _tangent_frame(self, params, w):
         """``(w in the rotated tangent frame, alpha_x, alpha_y-or-None)``."""
         if not self.anisotropic:
             return w, params["alpha"], None
-        c, s = jnp.cos(params["rotation"]), jnp.sin(params["rotation"])
-        x, y, z = w[..., 0], w[..., 1], w[..., 2]
-        w = jnp.stack([c * x + s * y, c * y - s * x, z], axis=-1)
+        w = rotate_z(w, params["rotation"], inverse=True)
         return w, params["alpha_x"], params["alpha_y"]
 
     def _from_tangent_frame(self, params, w):
         if not self.anisotropic:
             return w
-        c, s = jnp.cos(params["rotation"]), jnp.sin(params["rotation"])
-        x, y, z = w[..., 0], w[..., 1], w[..., 2]
-        return jnp.stack([c * x - s * y, s * x + c * y, z], axis=-1)
+        return rotate_z(w, params["rotation"])
 
-    def _sample(self, sampling, params, wo, u):
+    # ------------------------------------------------------------------ traceable forms
+    # Not jitted and without the API edge's checks: for use inside a caller's own
+    # jax.jit / jacfwd / vmap (the fit, the furnace, the stress harness, the benchmarks).
+
+    def traced_sample(self, sampling, params, wo, u):
+        """:meth:`sample` with uniforms ``u`` and a static ``sampling``, traceable."""
         dtype = jnp.result_type(*jax.tree_util.tree_leaves((params, wo, u)))
         wo_t, ax, ay = self._tangent_frame(params, jnp.asarray(wo, dtype))
         wi_t, pdf = _sampling.sample(
@@ -307,14 +307,16 @@ class Model:
         )
         return self._from_tangent_frame(params, wi_t), pdf
 
-    def _pdf(self, sampling, params, wi, wo):
+    def traced_pdf(self, sampling, params, wi, wo):
+        """:meth:`pdf`, traceable."""
         dtype = jnp.result_type(*jax.tree_util.tree_leaves((params, wi, wo)))
         wi_t, ax, ay = self._tangent_frame(params, jnp.asarray(wi, dtype))
         wo_t, _, _ = self._tangent_frame(params, jnp.asarray(wo, dtype))
         return _sampling.pdf(wi_t, wo_t, ax, ay, ndf=self.ndf, sampling=sampling)
 
-    def _eval(self, params, wi, wo):
-        return jnp.stack(self._eval_channels(params, wi, wo), axis=-1)
+    def traced_eval(self, params, wi, wo):
+        """:meth:`eval`, traceable: BRDF values of shape ``(..., C)``."""
+        return jnp.stack(self.traced_eval_channels(params, wi, wo), axis=-1)
 
     def _channels(self, params):
         sizes = {params[n].shape[-1] for n in params if SPECS[n].colour}
@@ -323,12 +325,12 @@ class Model:
             raise ValueError(f"colour parameters disagree on the channel count: {sorted(sizes)}")
         return sizes.pop() if sizes else 1
 
-    def _eval_channels(self, params, wi, wo):
+    def traced_eval_channels(self, params, wi, wo):
         """The BRDF as a tuple of ``C`` arrays of shape ``(...)`` (structure of arrays)."""
         dtype = jnp.result_type(*jax.tree_util.tree_leaves((params, wi, wo)))
-        return self._eval_geometry(params, geometry(wi, wo, dtype))
+        return self.traced_eval_geometry(params, geometry(wi, wo, dtype))
 
-    def _eval_geometry(self, params, geo):
+    def traced_eval_geometry(self, params, geo):
         """The BRDF from precomputed :func:`geometry`, a tuple of ``C`` arrays.
 
         Everything here depends on the parameters; what does not was computed once in
@@ -341,8 +343,7 @@ class Model:
             ax, ay = params["alpha_x"], params["alpha_y"]
             # Express the directions in the tangent frame rotated by `rotation` (the half
             # vector of the rotated pair is the rotated half vector).
-            c, s = jnp.cos(params["rotation"]), jnp.sin(params["rotation"])
-            wi, wo, h = ((c * x + s * y, c * y - s * x, z) for x, y, z in (wi, wo, h))
+            wi, wo, h = (rotate_z(w, params["rotation"], inverse=True) for w in (wi, wo, h))
         else:
             ax, ay = params["alpha"], None
         valid, cos_d = geo["valid"], geo["cos_d"]
@@ -367,6 +368,9 @@ class Model:
                 f = f + colour["diffuse_albedo"] * _INV_PI
             out.append(jnp.where(valid, f, 0.0))
         return tuple(out)
+
+    #: The former private name, until microfit/fitting/_residual.py calls the public one.
+    _eval_geometry = traced_eval_geometry
 
     def _G(self, wi, wo, ax, ay):
         if self.masking == "smith-correlated":
@@ -429,17 +433,17 @@ def geometry(wi, wo, dtype=None):
 
 @partial(jax.jit, static_argnums=0)
 def _eval_jit(model, params, wi, wo):
-    return model._eval(params, wi, wo)
+    return model.traced_eval(params, wi, wo)
 
 
 @partial(jax.jit, static_argnums=(0, 1))
 def _sample_jit(model, sampling, params, wo, u):
-    return model._sample(sampling, params, wo, u)
+    return model.traced_sample(sampling, params, wo, u)
 
 
 @partial(jax.jit, static_argnums=(0, 1))
 def _pdf_jit(model, sampling, params, wi, wo):
-    return model._pdf(sampling, params, wi, wo)
+    return model.traced_pdf(sampling, params, wi, wo)
 
 
 def _is_key(u):

@@ -162,20 +162,20 @@ _D = {"ggx": D_ggx, "beckmann": D_beckmann}
 _LAMBDA = {"ggx": Lambda_ggx, "beckmann": Lambda_beckmann}
 
 
-def _check(ndf):
+def check_ndf(ndf):
     if ndf not in NDFS:
         raise ValueError(f"unknown ndf {ndf!r}; valid: {', '.join(map(repr, NDFS))}")
 
 
 def D(m, alpha_x, alpha_y=None, *, ndf="ggx"):
     """The NDF ``D(m)`` named by ``ndf`` (``"ggx"`` or ``"beckmann"``)."""
-    _check(ndf)
+    check_ndf(ndf)
     return _D[ndf](m, alpha_x, alpha_y)
 
 
 def Lambda(w, alpha_x, alpha_y=None, *, ndf="ggx"):
     """Smith's ``Lambda(w)`` of the NDF named by ``ndf``."""
-    _check(ndf)
+    check_ndf(ndf)
     return _LAMBDA[ndf](w, alpha_x, alpha_y)
 
 

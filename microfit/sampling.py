@@ -101,8 +101,8 @@ _SQRT_PI_2 = 0.5 * math.sqrt(math.pi)
 _BECKMANN_SPLIT = 0.9
 
 
-def _check(ndf, sampling):
-    _ndf._check(ndf)
+def check_sampling(ndf, sampling):
+    _ndf.check_ndf(ndf)
     if sampling not in SAMPLINGS:
         raise ValueError(
             f"unknown sampling {sampling!r}; valid: {', '.join(map(repr, SAMPLINGS))}"
@@ -175,7 +175,7 @@ def sample_ndf(u, alpha_x, alpha_y=None, *, ndf="ggx"):
     m : array, shape (..., 3)
         Unit microfacet normals in the upper hemisphere.
     """
-    _ndf._check(ndf)
+    _ndf.check_ndf(ndf)
     u1, u2 = _split_u(u)
     ax, ay = _alphas(alpha_x, alpha_y)
     one_minus = 1.0 - u1  # in (0, 1]
@@ -426,7 +426,7 @@ def sample_vndf_beckmann(wo, u, alpha_x, alpha_y=None, *, n_iter=BECKMANN_VNDF_I
 
 def sample_microfacet(wo, u, alpha_x, alpha_y=None, *, ndf="ggx", sampling="vndf"):
     """Sample a microfacet normal by the named strategy (see :data:`SAMPLINGS`)."""
-    _check(ndf, sampling)
+    check_sampling(ndf, sampling)
     if sampling == "ndf":
         u = jnp.asarray(u)
         shape = jnp.broadcast_shapes(jnp.shape(wo)[:-1], u.shape[:-1])
@@ -440,7 +440,7 @@ def sample_microfacet(wo, u, alpha_x, alpha_y=None, *, ndf="ggx", sampling="vndf
 
 def pdf_microfacet(m, wo, alpha_x, alpha_y=None, *, ndf="ggx", sampling="vndf"):
     """Density of :func:`sample_microfacet` over the sphere of normals ``m``."""
-    _check(ndf, sampling)
+    check_sampling(ndf, sampling)
     if sampling == "ndf":
         return pdf_ndf(m, alpha_x, alpha_y, ndf=ndf)
     return D_visible(m, wo, alpha_x, alpha_y, ndf=ndf)
@@ -468,7 +468,7 @@ def pdf_full(wi, wo, alpha_x, alpha_y=None, *, ndf="ggx", sampling="vndf"):
     ``wo.m > 0``. Integrates to 1 over the sphere of ``wi``; zero for ``wo`` at or below the
     horizon.
     """
-    _check(ndf, sampling)
+    check_sampling(ndf, sampling)
     wi = jnp.asarray(wi)
     wo_up, above = _upper_wo(wo)
     h = half_vector(wi, wo_up)

@@ -256,10 +256,10 @@ def _eval_checker(model):
     import jax.numpy as jnp
 
     def one_set(params, wi, wo):
-        value = model._eval(params, wi, wo)
-        jac = jax.jacfwd(lambda p: model._eval(p, wi, wo))(params)
+        value = model.traced_eval(params, wi, wo)
+        jac = jax.jacfwd(lambda p: model.traced_eval(p, wi, wo))(params)
         g_p, g_i, g_o = jax.vmap(
-            jax.grad(lambda p, a, b: jnp.sum(model._eval(p, a, b)), argnums=(0, 1, 2)),
+            jax.grad(lambda p, a, b: jnp.sum(model.traced_eval(p, a, b)), argnums=(0, 1, 2)),
             in_axes=(None, 0, 0),
         )(params, wi, wo)
         return value, jac, g_p, g_i, g_o
@@ -355,10 +355,10 @@ def _sample_checker(model, sampling):
     import jax.numpy as jnp
 
     def one_set(params, wo, u):
-        wi, pdf = model._sample(sampling, params, wo, u)
-        pdf2 = model._pdf(sampling, params, wi, wo)
-        jac = jax.jacfwd(lambda p: model._sample(sampling, p, wo, u))(params)
-        g = jax.vmap(jax.grad(lambda p, a, b: model._pdf(sampling, p, a, b)),
+        wi, pdf = model.traced_sample(sampling, params, wo, u)
+        pdf2 = model.traced_pdf(sampling, params, wi, wo)
+        jac = jax.jacfwd(lambda p: model.traced_sample(sampling, p, wo, u))(params)
+        g = jax.vmap(jax.grad(lambda p, a, b: model.traced_pdf(sampling, p, a, b)),
                      in_axes=(None, 0, 0))(params, wi, wo)
         return wi, pdf, pdf2, jac, g
 
@@ -429,7 +429,7 @@ def stress_sampling(model, sampling, quick, counter, rel_report):
         p64 = {k: jax.numpy.asarray(np.asarray(v, np.float32), jax.numpy.float64)
                for k, v in stacked.items()}
         pdf_ref = jax.device_get(jax.jit(jax.vmap(
-            lambda p, a, b: model._pdf(sampling, p, a, b), in_axes=(0, 0, None)))(
+            lambda p, a, b: model.traced_pdf(sampling, p, a, b), in_axes=(0, 0, None)))(
             p64, jax.numpy.asarray(wi32, jax.numpy.float64),
             jax.numpy.asarray(np.asarray(wo, np.float32), jax.numpy.float64)))
     raw, raw_idx, worst, idx, n_tiny = _worst_rel(res["float32"][1], pdf_ref)

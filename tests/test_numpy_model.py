@@ -103,7 +103,7 @@ def test_derivatives_match_jax(config):
             i += size
         return out
 
-    jacobian = jax.jit(jax.jacfwd(lambda v: model._eval(unvec(v), wi, wo)))  # one compile
+    jacobian = jax.jit(jax.jacfwd(lambda v: model.traced_eval(unvec(v), wi, wo)))  # one compile
     for alpha in (0.01, 0.3, 0.8):
         params = _params(model, alpha)
         vec = jnp.concatenate([jnp.atleast_1d(params[n]) for n in names])
