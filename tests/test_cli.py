@@ -62,15 +62,14 @@ def test_fit_gold_cold_then_warm(env, tmp_path):
         assert "Traceback" not in proc.stderr
         runs.append((proc, json.loads(out.read_text())))
     (cold, doc_cold), (warm, doc_warm) = runs
-    # The summary table: parameters with standard errors, residuals and time.
+    # The fit report (microfit/fitting/report.py; its content is checked in test_report.py).
     lines = warm.stdout.splitlines()
-    assert lines[0].startswith("model: Model(ndf='ggx'")
-    assert lines[1].split() == ["parameter", "value", "stderr"]
-    rows = {line.split()[0]: line for line in lines[2:] if line.split()}
-    for name in ("alpha", "alpha_x", "alpha_y", "roughness", "f0"):
+    assert lines[0] == "[[Model]]" and "GGX" in lines[1]
+    rows = {line.split()[0]: line for line in lines if line.startswith("    ") and line.split()}
+    for name in ("alpha", "roughness", "f0"):
         assert name in rows, warm.stdout
-    assert "converged: True" in warm.stdout
-    assert "residual RMS" in warm.stdout and "wall" in warm.stdout
+    assert "= True (converged)" in warm.stdout
+    assert "reduced chi-square" in warm.stdout and "time" in warm.stdout
     assert lines[-1].startswith("wrote ") and "end to end, from process start" in lines[-1]
     # The JSON: same data, same result; gold's alpha is 0.09 (roughness 0.3).
     assert doc_cold["data"]["path"].endswith("gold_goniometer.csv")
@@ -254,3 +253,19 @@ def test_help_shows_examples(env, capsys, monkeypatch):
     assert "symbolic link as an output is written through" in proc.stdout
     top = _main(["--help"], capsys, monkeypatch)
     assert top.returncode == 0 and "examples:" in top.stdout
+
+
+def test_warmup_leaves_nothing_to_compile(capsys, monkeypatch):
+    """``microfit warmup --rows 64`` compiles the default configuration's programs: a later
+    fit of another 64-row table in the same process compiles nothing."""
+    from microfit import Model, fit
+    from microfit.cli import warmup
+    from microfit.fitting._compile import COMPILE_STATS
+
+    monkeypatch.setattr(warmup, "enable_compilation_cache", lambda: None)
+    proc = _main(["warmup", "--rows", "64"], capsys, monkeypatch)
+    assert proc.returncode == 0, proc
+    assert proc.stdout.startswith("warmed 1 configuration x 1 row count: "), proc.stdout
+    before = COMPILE_STATS["count"]
+    fit(warmup.synthetic_table(Model(), 64, seed=7), Model())
+    assert COMPILE_STATS["count"] == before

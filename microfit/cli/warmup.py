@@ -115,9 +115,9 @@ def run(args):
     before = COMPILE_STATS["count"]
     bar = tqdm(work, unit="fit", file=sys.stderr, dynamic_ncols=True,
                disable=args.quiet or not sys.stderr.isatty())
-    for (config, model), rows in bar:
-        bar.set_description(f"{config.label()}, {rows} rows")
-        table = synthetic_table(model, rows)
+    for (config, model), n in bar:
+        bar.set_description(f"{config.label()}, {n} rows")
+        table = synthetic_table(model, n)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
             fit(table, model, loss=args.loss, solver=args.solver, dtype=args.dtype)
