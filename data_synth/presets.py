@@ -52,7 +52,6 @@ PARAM_KEYS = (
 )
 
 _ROUGHNESS_KEYS = ("alpha", "alpha_x", "alpha_y", "roughness", "roughness_x", "roughness_y")
-_COLOUR_KEYS = ("f0", "f90", "eta", "k", "ior")
 
 
 @dataclass(frozen=True)

@@ -54,12 +54,3 @@ def clamp_alpha(alpha):
 def clamp_cos(cos):
     """A cosine clamped to ``[COS_MIN, 1]`` (use only where the direction is known valid)."""
     return jnp.clip(cos, COS_MIN, 1.0)
-
-
-def where_valid(valid, x, safe_value=1.0):
-    """First half of the double where: replace ``x`` by ``safe_value`` outside ``valid``.
-
-    Use it on an *input* of an expression that is only meaningful where ``valid`` holds, and
-    mask the *output* with ``jnp.where(valid, out, 0)``.
-    """
-    return jnp.where(valid, x, jnp.asarray(safe_value, dtype=jnp.result_type(x)))
