@@ -1,0 +1,223 @@
+"""End-to-end latency: what a user waits for, ``microfit fit`` against a numpy + scipy script.
+
+Every figure is a process wall time (interpreter start, imports, reading, fitting, writing),
+the median of ``--reps`` runs, microfit and ``scipy_script.py`` side by side in one run:
+
+- warm ``microfit fit`` (the persistent cache filled by an earlier, untimed run) of a 10^3-row
+  isotropic table and of a 10^4-row anisotropic table;
+- a table of a new row count (10^3 + 1 rows) after the 10^3-row one: its compilations are
+  counted (the JSON's ``fit.compiles``), not only timed;
+- cold (an empty ``MICROFIT_CACHE_DIR``) for each model configuration;
+- many tables of 10^3 - 10^4 rows: one ``microfit fit ... --out-dir`` against the script
+  looped over the same files (one process per table, as a shell loop runs it), with the median
+  parameter error of each against the truth;
+- the CSV reader's share: ``MeasurementTable.read_csv`` of those tables in one process.
+
+Writes ``benchmarks/results/latency.md`` (``--force`` to replace it; ``--out`` elsewhere).
+``--quick`` runs one repetition, two cold configurations and 10 tables (minutes, not the
+full figures). Usage: ``python benchmarks/bench_latency.py [--quick] [--force]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+HERE = Path(__file__).resolve().parent
+SCRIPT = HERE / "scipy_script.py"
+MICROFIT = [sys.executable, "-m", "microfit.cli", "fit"]
+
+#: Cold-start configurations: (label, data-synth preset, microfit flags).
+CONFIGURATIONS = [
+    ("GGX iso", "gold", []),
+    ("GGX aniso", "brushed-aluminium", ["--anisotropic"]),
+    ("GGX iso + diffuse", "rough-plastic", ["--diffuse"]),
+    ("Beckmann iso", "gold", ["--ndf", "beckmann"]),
+    ("GGX iso, separable Smith", "gold", ["--masking", "smith-separable"]),
+    ("GGX iso + multiscatter", "gold", ["--multiscatter"]),
+    ("GGX iso, conductor Fresnel", "gold", ["--fresnel", "conductor"]),
+]
+
+
+def _table(folder, name, preset, rows, seed):
+    """A synthetic CSV (random geometry, 2 % log-normal noise) and its truth."""
+    from data_synth.generate import generate
+
+    path = Path(folder) / f"{name}.csv"
+    side = generate(preset, None, path, force=True, geometry="random", samples=rows,
+                    noise="lognormal:sigma=0.02", seed=seed)
+    return path, side["truth"]["params"]
+
+
+def _wall(cmd, env):
+    """Process wall time of ``cmd`` (seconds) and its completed process."""
+    t0 = time.perf_counter()
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
+    wall = time.perf_counter() - t0
+    if proc.returncode not in (0, 1):
+        raise RuntimeError(f"{' '.join(map(str, cmd))} failed: {proc.stderr.strip()[-400:]}")
+    return wall, proc
+
+
+def _microfit(table, out, flags, env):
+    wall, _ = _wall(MICROFIT + [str(table), "-o", str(out), "-f", "-q"] + flags, env)
+    return wall, json.loads(Path(out).read_text())["fit"]
+
+
+def _scipy(tables, flags, env):
+    wall, proc = _wall([sys.executable, str(SCRIPT)] + [str(t) for t in tables] + flags, env)
+    return wall, [json.loads(line)["x"] for line in proc.stdout.splitlines()]
+
+
+def _median(values):
+    return statistics.median(values)
+
+
+def _env(cache):
+    env = dict(os.environ, MICROFIT_CACHE_DIR=str(cache))
+    env.pop("JAX_ENABLE_X64", None)
+    return env
+
+
+def warm_rows(work, cache, reps):
+    """Warm single-table fits (10^3 iso, 10^4 aniso) and a new row count."""
+    env = _env(cache)
+    rows = []
+    cases = [("10^3 rows, isotropic (gold)", "gold", 1000, []),
+             ("10^4 rows, anisotropic (brushed aluminium)", "brushed-aluminium", 10000,
+              ["--anisotropic"])]
+    for label, preset, n, flags in cases:
+        table, _ = _table(work, f"warm{n}", preset, n, seed=1)
+        out = Path(work) / f"warm{n}.json"
+        _microfit(table, out, flags, env)  # fills the cache (not timed)
+        walls, fits = zip(*(_microfit(table, out, flags, env) for _ in range(reps)))
+        scipy = [_scipy([table], flags, env)[0] for _ in range(reps)]
+        rows.append((label, _median(walls), _median(scipy), fits[-1]["compiles"],
+                     fits[-1]["end_to_end_s"]))
+    table, _ = _table(work, "new1001", "gold", 1001, seed=2)
+    wall, fit = _microfit(table, Path(work) / "new1001.json", [], env)
+    scipy = _scipy([table], [], env)[0]
+    rows.append(("10^3 + 1 rows after 10^3 (new row count)", wall, scipy, fit["compiles"],
+                 fit["end_to_end_s"]))
+    return rows
+
+
+def cold_rows(work, configurations):
+    """Each configuration in a process with an empty cache."""
+    rows = []
+    for label, preset, flags in configurations:
+        table, _ = _table(work, f"cold-{preset}", preset, 1000, seed=3)
+        with tempfile.TemporaryDirectory(prefix="microfit-cold-") as cache:
+            wall, fit = _microfit(table, Path(work) / "cold.json", flags, _env(cache))
+        rows.append((label, wall, fit["compiles"], fit["compile_time_s"]))
+    return rows
+
+
+def _alpha_error(x, truth):
+    return abs(x - truth["alpha"]) / truth["alpha"]
+
+
+def many_rows(work, cache, n_tables):
+    """One ``--out-dir`` run against the script looped (one process per table)."""
+    env = _env(cache)
+    folder = Path(work) / "many"
+    folder.mkdir()
+    rng = np.random.default_rng(4)
+    tables, truths = [], []
+    for i, n in enumerate(rng.integers(1000, 10001, n_tables)):
+        path, truth = _table(folder, f"t{i:03d}", "gold", int(n), seed=100 + i)
+        tables.append(path)
+        truths.append(truth)
+    _microfit(tables[0], Path(work) / "prime.json", [], env)  # a warm cache, as the issue says
+    out = Path(work) / "many-out"
+    wall_mf, _ = _wall(MICROFIT + [str(folder), "--out-dir", str(out), "-f", "-q"], env)
+    err_mf = [_alpha_error(json.loads((out / f"{t.stem}.json").read_text())
+                           ["parameters"]["alpha"]["value"], truth)
+              for t, truth in zip(tables, truths)]
+    wall_sp, err_sp = 0.0, []
+    for table, truth in zip(tables, truths):
+        wall, xs = _scipy([table], [], env)
+        wall_sp += wall
+        err_sp.append(_alpha_error(xs[0][0], truth))
+    from microfit import MeasurementTable
+
+    t0 = time.perf_counter()
+    for table in tables:
+        MeasurementTable.read_csv(table)
+    read_s = time.perf_counter() - t0
+    return {"n": n_tables, "microfit_s": wall_mf, "scipy_s": wall_sp,
+            "microfit_err": _median(err_mf), "scipy_err": _median(err_sp), "read_s": read_s}
+
+
+def report(warm, cold, many, args):
+    lines = [
+        "# End-to-end latency: `microfit fit` against a numpy + scipy script",
+        "",
+        f"`python benchmarks/bench_latency.py{' --quick' if args.quick else ''}`, "
+        f"{time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, {platform.node()}, "
+        f"{os.cpu_count()} CPUs, Python {platform.python_version()}. Process wall times "
+        f"(interpreter start to exit), median of {args.reps}. {args.note}",
+        "",
+        "## Warm (persistent cache filled by an earlier run)",
+        "",
+        "| run | microfit s | scipy script s | microfit compiles | microfit end to end (its own report) s |",
+        "|---|---|---|---|---|",
+    ]
+    lines += [f"| {label} | {mf:.2f} | {sp:.2f} | {c} | {e2e:.2f} |"
+              for label, mf, sp, c, e2e in warm]
+    lines += ["", "## Cold (empty `MICROFIT_CACHE_DIR`), 10^3 rows, default solver", "",
+              "| configuration | microfit s | compiles | compile s |", "|---|---|---|---|"]
+    lines += [f"| {label} | {wall:.2f} | {c} | {cs:.2f} |" for label, wall, c, cs in cold]
+    lines += ["", f"## {many['n']} tables of 10^3 - 10^4 rows (gold, random geometry)", "",
+              "| | wall s | median relative alpha error |", "|---|---|---|",
+              f"| `microfit fit DIR --out-dir OUT` (one process, warm cache) | "
+              f"{many['microfit_s']:.2f} | {many['microfit_err']:.2e} |",
+              f"| `scipy_script.py` looped (one process per table) | {many['scipy_s']:.2f} | "
+              f"{many['scipy_err']:.2e} |",
+              "",
+              f"Reading the {many['n']} CSVs with `MeasurementTable.read_csv` in one process: "
+              f"{many['read_s']:.2f} s ({100 * many['read_s'] / many['microfit_s']:.0f} % of "
+              "the microfit run).", ""]
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--quick", action="store_true",
+                        help="1 repetition, 2 cold configurations, 10 tables")
+    parser.add_argument("--reps", type=int, help="repetitions per figure (default 3; 1 quick)")
+    parser.add_argument("--tables", type=int, help="tables of the many-table run (default 100)")
+    parser.add_argument("--note", default="", help="a sentence for the report (e.g. the load)")
+    parser.add_argument("--out", default=str(HERE / "results" / "latency.md"))
+    parser.add_argument("-f", "--force", action="store_true", help="replace an existing --out")
+    args = parser.parse_args(argv)
+    args.reps = args.reps or (1 if args.quick else 3)
+    from microfit.io.atomic import check_target, atomic_write
+
+    check_target(args.out, force=args.force)  # before minutes of work
+    configurations = CONFIGURATIONS[:2] if args.quick else CONFIGURATIONS
+    with tempfile.TemporaryDirectory(prefix="microfit-latency-") as work:
+        cache = Path(work) / "cache"
+        warm = warm_rows(work, cache, args.reps)
+        print(*warm, sep="\n")
+        cold = cold_rows(work, configurations)
+        print(*cold, sep="\n")
+        many = many_rows(work, cache, args.tables or (10 if args.quick else 100))
+        print(many)
+    text = report(warm, cold, many, args)
+    atomic_write(args.out, text, force=args.force)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
