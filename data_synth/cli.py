@@ -12,6 +12,7 @@ Examples
         -o brushed.csv
     data-synth --material copper --noise lognormal:sigma=0.02 -o copper.binary   # MERL file
     data-synth --list
+    data-synth capture --size 64 -o capture/   # a spatially varying capture (EXR stack)
 
 Bad input ends with a one-line message on stderr and exit status 2; nothing is written.
 """
@@ -45,7 +46,9 @@ def _epilog():
     from .geometries import GEOMETRIES
     from .noise import NOISE_MODELS
 
-    lines = ["material presets (F0 from spectral IOR data; data-synth --list for values):"]
+    lines = ["subcommand: data-synth capture --size N -o DIR writes a synthetic N x N "
+             "spatially varying capture (data-synth capture --help)",
+             "material presets (F0 from spectral IOR data; data-synth --list for values):"]
     lines += [f"  {name:<18} {text}" for name, text in _PRESET_LINES]
     lines.append("geometries:")
     lines += [f"  {name:<18} {text}" for name, (_, text) in GEOMETRIES.items()]
@@ -213,6 +216,11 @@ def _run(args, out):
 
 def main(argv=None):
     """Entry point of the ``data-synth`` console script; returns the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv and argv[0] == "capture":  # a subcommand with its own parser
+        from .capture import main as capture_main
+
+        return capture_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
     try:

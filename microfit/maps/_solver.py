@@ -81,8 +81,11 @@ LOG_ALPHA_BOUNDS = (math.log(1e-3), 0.0)
 MAX_VIF = 1e6
 MAX_LOG_ALPHA_SE = 1.0
 
-#: ... and every colour parameter a standard error below this (half its range [0, 1]).
+#: ... every colour parameter a standard error below this (half its range [0, 1]) ...
 MAX_COLOUR_SE = 0.5
+
+#: ... and the rotation (anisotropic models) a standard error below this (radians).
+MAX_ROTATION_SE = 0.25
 
 
 @dataclass(frozen=True)
@@ -524,6 +527,8 @@ def _fit_lane(y, weight, geo, cands, *, config, n_ch):
     identifiable &= jnp.all(jnp.isfinite(se_s))
     for v in se_c.values():
         identifiable &= jnp.all(v < MAX_COLOUR_SE)
+    if model.anisotropic:  # a near-isotropic texel leaves the rotation undetermined
+        identifiable &= se_s[2] < MAX_ROTATION_SE
 
     params = _to_params(model, shared, colour)
     stderr = dict(se_c)

@@ -1,0 +1,190 @@
+"""Synthetic spatially varying captures: an image stack, its manifest and ground-truth maps.
+
+``data-synth capture --size N -o DIR`` writes an ``N x N`` capture of a flat sample under a
+directional light seen by an orthographic camera (every texel sees the same light and view
+directions in the sample's base frame):
+
+* ``DIR/images/img_###.exr``: linear RGB radiance ``f(wi, wo) cos(theta_i) E`` (float32, one
+  file per light/view pair, irradiance ``E`` = 1);
+* ``DIR/capture.json``: the manifest (:data:`FORMAT`), per image the file, the light and view
+  directions (unit vectors pointing away from the surface) and the irradiance;
+* ``DIR/truth.npz``: the ground-truth maps (``alpha_x``, ``alpha_y``, ``rotation``, ``f0``,
+  ``diffuse_albedo``, one value per texel) of the anisotropic GGX + Schlick + Lambert model
+  (``microfit.Model(anisotropic=True, diffuse=True)``, whose ``eval`` gives the values).
+
+The material has four quadrants: rough (alpha 0.25), smooth (0.06), brushed (alpha 0.3 x 0.08,
+rotated 30 deg), medium (0.12); F0 follows gradients across the sample (red with the column,
+green with the row, blue against the column) and each quadrant has its own diffuse albedo.
+The light/view set is a small dome: four views (0, 30, 45 and 55 deg elevation off the
+normal) with eight lights each, at the mirror direction and at 4-40 deg from it in several
+azimuths, so every lobe is sampled; measurement noise comes from :mod:`data_synth.noise`
+(default 2 % log-normal) applied to the BRDF before the cosine and irradiance.
+
+Base frame of the directions: ``z`` the sample normal, ``x`` along increasing columns,
+``y`` towards row 0 (image up).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["FORMAT", "capture_directions", "truth_maps", "write_capture", "main"]
+
+#: Manifest format name (read by :func:`microfit.maps.read_capture`).
+FORMAT = "microfit.capture/1"
+
+_VIEWS = ((0.0, 0.0), (30.0, 0.0), (45.0, 120.0), (55.0, 240.0))  # (theta, phi) degrees
+_OFFSETS = ((0.0, 0.0), (4.0, 90.0), (8.0, 0.0), (12.0, 225.0), (18.0, 135.0),
+            (25.0, 300.0), (32.0, 45.0), (40.0, 180.0))  # off the mirror: (angle, azimuth)
+
+
+def _unit(theta_deg, phi_deg):
+    t, p = math.radians(theta_deg), math.radians(phi_deg)
+    return np.array([math.sin(t) * math.cos(p), math.sin(t) * math.sin(p), math.cos(t)])
+
+
+def capture_directions(min_elevation_deg=10.0):
+    """``(lights, views)``: unit vectors ``(M, 3)`` of the synthetic dome (32 pairs).
+
+    Each light sits at an angular offset from the view's mirror direction; a light that
+    would fall below ``min_elevation_deg`` above the horizon is pulled up to it.
+    """
+    lights, views = [], []
+    zmin = math.sin(math.radians(min_elevation_deg))
+    for theta, phi in _VIEWS:
+        v = _unit(theta, phi)
+        mirror = np.array([-v[0], -v[1], v[2]])
+        # An orthonormal basis around the mirror direction.
+        helper = np.array([0.0, 1.0, 0.0]) if abs(mirror[0]) > 0.9 else np.array([1.0, 0, 0])
+        e1 = np.cross(mirror, helper)
+        e1 /= np.linalg.norm(e1)
+        e2 = np.cross(mirror, e1)
+        for off, az in _OFFSETS:
+            o, a = math.radians(off), math.radians(az)
+            light = math.cos(o) * mirror + math.sin(o) * (math.cos(a) * e1 + math.sin(a) * e2)
+            if light[2] < zmin:
+                horiz = light[:2] / np.linalg.norm(light[:2])
+                light = np.array([*(horiz * math.sqrt(1 - zmin**2)), zmin])
+            lights.append(light / np.linalg.norm(light))
+            views.append(v)
+    return np.array(lights), np.array(views)
+
+
+def truth_maps(size):
+    """Ground-truth parameter maps of an ``size x size`` sample (arrays ``(size, size[, 3])``)."""
+    n = int(size)
+    u = np.broadcast_to(np.linspace(0.0, 1.0, n)[None, :], (n, n))
+    v = np.broadcast_to(np.linspace(0.0, 1.0, n)[:, None], (n, n))
+    top, left = v < 0.5, u < 0.5
+    quad = np.where(top, np.where(left, 0, 1), np.where(left, 2, 3))
+    ax = np.array([0.25, 0.06, 0.30, 0.12])[quad]
+    ay = np.array([0.25, 0.06, 0.08, 0.12])[quad]
+    rot = np.array([0.0, 0.0, math.radians(30.0), 0.0])[quad]
+    f0 = np.stack([0.2 + 0.7 * u, 0.2 + 0.6 * v, 0.9 - 0.6 * u], axis=-1)
+    diffuse = np.array([[0.30, 0.20, 0.10], [0.04, 0.04, 0.04], [0.05, 0.06, 0.08],
+                        [0.10, 0.30, 0.20]])[quad]
+    return {"alpha_x": ax, "alpha_y": ay, "rotation": rot, "f0": f0, "diffuse_albedo": diffuse}
+
+
+def _render(model, truth, light, view):
+    """BRDF values ``(H, W, 3)`` of every texel for one light/view pair."""
+    import jax
+
+    h, w = truth["alpha_x"].shape
+    flat = {k: np.asarray(a).reshape(h * w, *np.shape(a)[2:]) for k, a in truth.items()}
+    with jax.enable_x64(True):
+        f = jax.vmap(lambda p: model.eval(p, light, view))(flat)
+    return np.asarray(f).reshape(h, w, 3)
+
+
+def write_capture(out_dir, size, *, noise="lognormal:sigma=0.02", seed=0, force=False):
+    """Write a synthetic capture into ``out_dir`` (created); returns the manifest path."""
+    import microfit
+    from microfit.io.atomic import atomic_write
+    from microfit.maps.exr import write_exr
+
+    from .noise import apply_noise, parse_noise
+
+    size = int(size)
+    if size < 2:
+        raise ValueError(f"--size must be >= 2, got {size}")
+    stages = parse_noise(noise) if noise else ()
+    out = Path(out_dir)
+    manifest_path = out / "capture.json"
+    if manifest_path.exists() and not force:
+        raise FileExistsError(f"{manifest_path}: already exists (use --force to overwrite)")
+    (out / "images").mkdir(parents=True, exist_ok=True)
+    model = microfit.Model(anisotropic=True, diffuse=True)
+    truth = truth_maps(size)
+    lights, views = capture_directions()
+    seeds = np.random.SeedSequence(seed).spawn(len(lights))
+    images = []
+    for k, (light, view) in enumerate(zip(lights, views)):
+        f = _render(model, truth, light, view).reshape(size * size, 3)
+        if stages:
+            wi = np.broadcast_to(light, (size * size, 3))
+            wo = np.broadcast_to(view, (size * size, 3))
+            f = apply_noise(stages, f, wi, wo, seeds[k]).values
+        radiance = (f * light[2]).reshape(size, size, 3)
+        name = f"images/img_{k:03d}.exr"
+        write_exr(out / name, {c: radiance[:, :, i] for i, c in enumerate("RGB")}, force=True)
+        images.append({"file": name, "light": [float(x) for x in light],
+                       "view": [float(x) for x in view], "irradiance": 1.0})
+    with_path = out / "truth.npz"
+    import io
+
+    buf = io.BytesIO()
+    np.savez(buf, **truth)
+    atomic_write(with_path, buf.getvalue(), force=True)
+    manifest = {
+        "format": FORMAT,
+        "width": size,
+        "height": size,
+        "channels": ["R", "G", "B"],
+        "pixel": "radiance f(wi, wo) cos(theta_i) irradiance, linear Rec.709",
+        "frame": "z = sample normal, x = increasing column, y = towards row 0",
+        "images": images,
+        "truth": {"file": "truth.npz", "model": {"ndf": "ggx", "anisotropic": True,
+                                                 "masking": "smith-correlated",
+                                                 "fresnel": "schlick", "diffuse": True}},
+        "noise": [s.describe() for s in stages],
+        "seed": seed,
+    }
+    atomic_write(manifest_path, json.dumps(manifest, indent=2) + "\n", force=force)
+    return manifest_path
+
+
+def build_parser():
+    p = argparse.ArgumentParser(
+        prog="data-synth capture",
+        description="Write a synthetic N x N spatially varying capture (EXR images, a JSON "
+        "manifest, ground-truth maps) into a folder.")
+    p.add_argument("--size", "-n", type=int, required=True, help="texels per side")
+    p.add_argument("--output", "-o", required=True, help="output folder")
+    p.add_argument("--noise", default="lognormal:sigma=0.02",
+                   help="noise chain on the BRDF (data-synth --help lists them; '' for none)")
+    p.add_argument("--seed", "-s", type=int, default=0)
+    p.add_argument("--force", "-f", action="store_true", help="overwrite an existing capture")
+    return p
+
+
+def main(argv=None):
+    """``data-synth capture``: returns the exit status (2 on bad input, one line)."""
+    parser = build_parser()
+    parser.error = lambda msg: parser.exit(2, f"data-synth capture: error: {msg}\n")
+    args = parser.parse_args(argv)
+    try:
+        path = write_capture(args.output, args.size, noise=args.noise, seed=args.seed,
+                             force=args.force)
+    except (ValueError, FileExistsError, OSError) as exc:
+        sys.stderr.write(f"data-synth capture: error: {' '.join(str(exc).split())}\n")
+        return 2
+    sys.stdout.write(f"data-synth capture: wrote {path} ({args.size} x {args.size} texels, "
+                     f"{len(capture_directions()[0])} images)\n")
+    return 0

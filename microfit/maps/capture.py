@@ -1,0 +1,295 @@
+"""Captures: a stack of linear images plus the light and view direction of each.
+
+A capture on disk is a JSON manifest (``"format": "microfit.capture/1"``, written e.g. by
+``data-synth capture``) naming one linear EXR image per light/view pair::
+
+    {"format": "microfit.capture/1", "width": 512, "height": 512, "channels": ["R", "G", "B"],
+     "images": [{"file": "images/img_000.exr", "light": [x, y, z], "view": [x, y, z],
+                 "irradiance": 1.0}, ...],
+     "normal_map": "normal.exr", "tangent_map": "tangent.exr"}
+
+A pixel holds the reflected radiance ``f(wi, wo) cos(theta_i) E`` of a directional light of
+irradiance ``E`` (at normal incidence) seen by an orthographic camera; ``light`` and ``view``
+point away from the surface in the sample's base frame (``z`` its normal). Optional normal
+and tangent maps (channels ``X``, ``Y``, ``Z``, base frame) give each texel its own local
+frame (the tangent is made orthogonal to the normal; without a tangent map the base ``x``
+axis projected onto the tangent plane). The same capture held in memory (or in an ``.npz``
+with arrays ``pixels (M, H, W, C)``, ``lights (M, 3)``, ``views (M, 3)``, optional
+``irradiance (M,)``, ``normals (H, W, 3)``, ``tangents (H, W, 3)``) serves the Python API.
+
+Rows are read in bands (:meth:`Capture.read_rows`): the capture is never held whole. Every
+error names the file and what is wrong. Non-finite and non-positive pixels, and light/view
+pairs below a texel's horizon, are dropped per sample and counted.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import NamedTuple
+
+import numpy as np
+
+__all__ = ["CaptureError", "Capture", "ImageSpec", "RowBand", "read_capture", "CAPTURE_FORMAT"]
+
+CAPTURE_FORMAT = "microfit.capture/1"
+
+
+class CaptureError(ValueError):
+    """A capture that cannot be used; the message names the file and what is wrong."""
+
+
+@dataclass(frozen=True)
+class ImageSpec:
+    """One image of a capture: its file (None in memory), directions and irradiance."""
+
+    file: Path | None
+    light: np.ndarray
+    view: np.ndarray
+    irradiance: float
+
+
+class RowBand(NamedTuple):
+    """The samples of a band of rows, texels row-major.
+
+    ``y`` BRDF values ``(T, M, C)`` (1/sr; dropped samples hold 0), ``weight`` ``(T, M, C)``
+    (1 kept, 0 dropped), ``wi``/``wo`` local directions, ``(M, 3)`` when every texel shares
+    the base frame or ``(T, M, 3)``; ``dropped`` counts of dropped samples by reason.
+    """
+
+    y: np.ndarray
+    weight: np.ndarray
+    wi: np.ndarray
+    wo: np.ndarray
+    dropped: dict
+
+
+@dataclass
+class Capture:
+    """A capture: size, channels, images, optional frame maps (see the module notes)."""
+
+    source: Path | None
+    height: int
+    width: int
+    channels: tuple
+    images: tuple
+    normal_map: Path | None = None
+    tangent_map: Path | None = None
+    arrays: dict = field(default_factory=dict, repr=False)
+
+    @property
+    def n_images(self):
+        return len(self.images)
+
+    @classmethod
+    def from_arrays(cls, pixels, lights, views, irradiance=None, normals=None, tangents=None,
+                    channels=None, source=None):
+        """A capture held in memory: ``pixels (M, H, W, C)``, ``lights``/``views (M, 3)``."""
+        where = f"{source}: " if source else ""
+        pixels = np.asarray(pixels, np.float32)
+        if pixels.ndim != 4:
+            raise CaptureError(f"{where}pixels must have shape (images, height, width, "
+                               f"channels), got {pixels.shape}")
+        m, h, w, c = pixels.shape
+        lights, views = np.asarray(lights, float), np.asarray(views, float)
+        for name, arr in (("lights", lights), ("views", views)):
+            if arr.shape != (m, 3):
+                raise CaptureError(f"{where}{name} must have shape ({m}, 3), got {arr.shape}")
+        irr = np.ones(m) if irradiance is None else np.asarray(irradiance, float)
+        if irr.shape != (m,):
+            raise CaptureError(f"{where}irradiance must have shape ({m},), got {irr.shape}")
+        images = tuple(
+            ImageSpec(None, _direction(lights[k], f"{where}image {k}", "light"),
+                      _direction(views[k], f"{where}image {k}", "view"),
+                      _irradiance(irr[k], f"{where}image {k}"))
+            for k in range(m))
+        arrays = {"pixels": pixels}
+        for name, arr in (("normals", normals), ("tangents", tangents)):
+            if arr is not None:
+                arr = np.asarray(arr, np.float32)
+                if arr.shape != (h, w, 3):
+                    raise CaptureError(f"{where}{name} must have shape ({h}, {w}, 3), "
+                                       f"got {arr.shape}")
+                arrays[name] = arr
+        chans = tuple(channels) if channels else tuple("RGB"[:c]) if c <= 3 else tuple(
+            f"C{i}" for i in range(c))
+        return cls(source, h, w, chans, images, arrays=arrays)
+
+    # ------------------------------------------------------------------ reading rows
+    def _pixels(self, first, last):
+        """Pixels ``(M, rows, W, C)`` of rows ``first..last`` (inclusive)."""
+        if "pixels" in self.arrays:
+            return self.arrays["pixels"][:, first:last + 1]
+        from .exr import read_exr_rows
+
+        return np.stack([read_exr_rows(im.file, self.channels, first, last)
+                         for im in self.images])
+
+    def _frame_rows(self, first, last):
+        """Normals and tangents ``(rows, W, 3)`` of the band, or ``(None, None)``."""
+        from .exr import read_exr_rows
+
+        def rows(key, path):
+            if key in self.arrays:
+                return self.arrays[key][first:last + 1]
+            if path is not None:
+                return read_exr_rows(path, ("X", "Y", "Z"), first, last)
+            return None
+
+        return rows("normals", self.normal_map), rows("tangents", self.tangent_map)
+
+    def read_rows(self, first, last):
+        """The samples of rows ``first..last`` (inclusive) as a :class:`RowBand`."""
+        pix = self._pixels(first, last)  # (M, R, W, C)
+        m, r, w, c = pix.shape
+        pix = pix.reshape(m, r * w, c).transpose(1, 0, 2)  # (T, M, C)
+        lights = np.stack([im.light for im in self.images])
+        views = np.stack([im.view for im in self.images])
+        irr = np.array([im.irradiance for im in self.images])
+        normals, tangents = self._frame_rows(first, last)
+        if normals is None:
+            wi, wo = lights, views
+            cos_i = np.broadcast_to(lights[:, 2], (r * w, m))
+            above = np.ones((r * w, m), bool)
+        else:
+            n, t, b = _frames(normals.reshape(-1, 3),
+                              None if tangents is None else tangents.reshape(-1, 3))
+            to_local = np.stack([t, b, n], axis=1)  # (T, 3, 3): rows = local axes
+            wi = np.einsum("tij,mj->tmi", to_local, lights)
+            wo = np.einsum("tij,mj->tmi", to_local, views)
+            above = (wi[..., 2] > 0) & (wo[..., 2] > 0)
+            cos_i = np.where(above, wi[..., 2], 1.0)
+        finite = np.isfinite(pix)
+        positive = finite & (pix > 0)
+        keep = positive & above[:, :, None]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            y = np.where(keep, pix / (irr[None, :, None] * cos_i[:, :, None]), 0.0)
+        dropped = {"non_finite": int((~finite).sum()),
+                   "non_positive": int((finite & ~positive).sum()),
+                   "below_horizon": int((positive & ~above[:, :, None]).sum())}
+        return RowBand(y.astype(np.float32), keep.astype(np.float32), wi, wo, dropped)
+
+
+def _frames(normals, tangents):
+    """Orthonormal ``(n, t, b)`` per texel from a normal (and optional tangent) map."""
+    n = normals / np.linalg.norm(normals, axis=-1, keepdims=True)
+    t = np.broadcast_to([1.0, 0.0, 0.0], n.shape) if tangents is None else tangents
+    t = t - np.sum(t * n, axis=-1, keepdims=True) * n
+    t = t / np.linalg.norm(t, axis=-1, keepdims=True)
+    return n, t, np.cross(n, t)
+
+
+def _direction(vec, where, what):
+    v = np.asarray(vec, float)
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise CaptureError(f"{where}: {what} direction must be 3 finite numbers, got {vec!r}")
+    norm = np.linalg.norm(v)
+    if norm == 0:
+        raise CaptureError(f"{where}: {what} direction is the zero vector")
+    v = v / norm
+    if v[2] <= 0:
+        raise CaptureError(f"{where}: {what} direction {list(np.round(v, 4))} is at or below "
+                           "the horizon (z <= 0)")
+    return v
+
+
+def _irradiance(value, where):
+    try:
+        e = float(value)
+    except (TypeError, ValueError):
+        raise CaptureError(f"{where}: irradiance must be a number, got {value!r}") from None
+    if not (np.isfinite(e) and e > 0):
+        raise CaptureError(f"{where}: irradiance must be finite and > 0, got {value!r}")
+    return e
+
+
+def read_capture(path):
+    """Open a capture: a ``microfit.capture/1`` JSON manifest or an ``.npz`` array form.
+
+    Only headers are read here (sizes, channels); pixels are read by bands of rows later.
+    Raises :class:`CaptureError` naming the file and the problem (missing image, size or
+    channel mismatch, a direction below the horizon, a malformed manifest).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CaptureError(f"{path}: capture manifest not found")
+    if path.suffix == ".npz":
+        try:
+            with np.load(path) as data:
+                arrays = {k: data[k] for k in data.files}
+        except (OSError, ValueError) as exc:
+            raise CaptureError(f"{path}: not a readable .npz file ({exc})") from None
+        missing = [k for k in ("pixels", "lights", "views") if k not in arrays]
+        if missing:
+            raise CaptureError(f"{path}: missing array(s) {', '.join(missing)}")
+        return Capture.from_arrays(arrays["pixels"], arrays["lights"], arrays["views"],
+                                   arrays.get("irradiance"), arrays.get("normals"),
+                                   arrays.get("tangents"), source=path)
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise CaptureError(f"{path}: not a UTF-8 JSON manifest") from None
+    except json.JSONDecodeError as exc:
+        raise CaptureError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno}, column "
+                           f"{exc.colno})") from None
+    if not isinstance(doc, dict) or doc.get("format") != CAPTURE_FORMAT:
+        got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+        raise CaptureError(f"{path}: not a capture manifest (format {got!r}, expected "
+                           f"{CAPTURE_FORMAT!r})")
+    size = {}
+    for key in ("width", "height"):
+        val = doc.get(key)
+        if not isinstance(val, int) or isinstance(val, bool) or val < 1:
+            raise CaptureError(f"{path}: {key!r} must be a positive integer, got {val!r}")
+        size[key] = val
+    channels = doc.get("channels", ["R", "G", "B"])
+    if (not isinstance(channels, list) or not channels
+            or not all(isinstance(c, str) for c in channels)):
+        raise CaptureError(f"{path}: 'channels' must be a list of channel names, got "
+                           f"{channels!r}")
+    entries = doc.get("images")
+    if not isinstance(entries, list) or not entries:
+        raise CaptureError(f"{path}: 'images' must be a non-empty list")
+    from .exr import ExrError, exr_info
+
+    def check_image(file, names, what):
+        try:
+            h, w, have, _ = exr_info(file)
+        except ExrError as exc:
+            raise CaptureError(f"{path}: {what}: {exc}") from None
+        if (h, w) != (size["height"], size["width"]):
+            raise CaptureError(f"{path}: {what} {file} is {w} x {h}, the manifest says "
+                               f"{size['width']} x {size['height']}")
+        lacking = [c for c in names if c not in have]
+        if lacking:
+            raise CaptureError(f"{path}: {what} {file} lacks channel(s) {', '.join(lacking)} "
+                               f"(has {', '.join(have)})")
+
+    images = []
+    for k, entry in enumerate(entries):
+        what = f"image {k}"
+        if not isinstance(entry, dict) or not isinstance(entry.get("file"), str):
+            raise CaptureError(f"{path}: {what} needs a 'file' name")
+        file = path.parent / entry["file"]
+        where = f"{path}: {what} ({entry['file']})"
+        for key in ("light", "view"):
+            if key not in entry:
+                raise CaptureError(f"{where}: missing {key!r} direction")
+        light = _direction(entry["light"], where, "light")
+        view = _direction(entry["view"], where, "view")
+        irr = _irradiance(entry.get("irradiance", 1.0), where)
+        check_image(file, channels, what)
+        images.append(ImageSpec(file, light, view, irr))
+    maps = {}
+    for key in ("normal_map", "tangent_map"):
+        name = doc.get(key)
+        if name is None:
+            maps[key] = None
+            continue
+        if not isinstance(name, str):
+            raise CaptureError(f"{path}: {key!r} must be a file name, got {name!r}")
+        check_image(path.parent / name, ("X", "Y", "Z"), key.replace("_", " "))
+        maps[key] = path.parent / name
+    return Capture(path, size["height"], size["width"], tuple(channels), tuple(images),
+                   normal_map=maps["normal_map"], tangent_map=maps["tangent_map"])
