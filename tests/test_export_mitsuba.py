@@ -88,3 +88,55 @@ def test_uv_frame_carries_the_rotation(tmp_path):
         b = np.cross(n, t)
         want = np.cos(rot) * t + np.sin(rot) * b
         assert np.dot(np.array(si.sh_frame.s), want) > 0.995
+
+
+def mitsuba_render(shape, size, seed, spp=256):
+    """The exported shape rendered by Mitsuba as microfit's preview sets it up: orthographic
+    view from +z, the preview's directional light and constant environment, box filter."""
+    from microfit.export import preview
+
+    mi.set_variant(mts.VARIANT)
+    light = np.asarray(preview.DEFAULT_LIGHT) / np.linalg.norm(preview.DEFAULT_LIGHT)
+    scene = mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": "path", "max_depth": 2},
+        "sensor": {"type": "orthographic",
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[0, 0, 5], target=[0, 0, 0],
+                                                              up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": size, "height": size,
+                            "rfilter": {"type": "box"}, "pixel_format": "rgb"},
+                   "sampler": {"type": "independent", "sample_count": spp}},
+        "sun": {"type": "directional", "direction": (-light).tolist(), "irradiance": 3.0},
+        "env": {"type": "constant", "radiance": 0.2},
+        "shape": shape,
+    })
+    return np.asarray(mi.render(scene, seed=seed))
+
+
+def test_render_matches_microfit_preview_within_noise(tmp_path):
+    """Metric: mean absolute pixel difference over the sphere's inner disc (r^2 < 0.8, no
+    silhouette pixels), relative to the mean. Mitsuba (256 spp, seed 0) against microfit's
+    preview of the same target model (4x4 supersampled, 32 environment samples) must differ
+    less than two Mitsuba renders of different seeds do (the render's own noise), and the
+    image means by less than 1 %."""
+    from microfit.export import preview
+
+    # Anisotropic (rotation through the OBJ's UVs), coloured F0, diffuse (the blendbsdf).
+    fit = make_fit("plastic-coloured-f0")
+    result = microfit.export(fit, "mitsuba", tmp_path / "m.xml")
+    plan = mts.plan(fit)
+    size = 32
+    ours = preview.render_model(plan.target.model, mts.target_params(plan, result.values),
+                                4 * size, samples=32).image
+    ours = ours.reshape(size, 4, size, 4, 3).mean(axis=(1, 3))
+    shape = json.loads((tmp_path / "m.json").read_text())["shape"]
+    shape["filename"] = str(tmp_path / shape["filename"])
+    theirs, again = (mitsuba_render(shape, size, seed) for seed in (0, 1))
+    c = (np.arange(size) + 0.5) / size * 2 - 1
+    x, y = np.meshgrid(c, -c)
+    inner = x * x + y * y < 0.8
+    scale = ours[inner].mean()
+    diff = np.abs(theirs[inner] - ours[inner]).mean() / scale
+    noise = np.abs(theirs[inner] - again[inner]).mean() / scale
+    assert diff < noise, (diff, noise)
+    assert abs(theirs[inner].mean() - scale) / scale < 0.01

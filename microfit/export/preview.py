@@ -24,7 +24,7 @@ import numpy as np
 
 from .mesh import frame_at
 
-__all__ = ["Preview", "render", "measured_panel", "to_png_bytes", "tangent_overlay"]
+__all__ = ["Preview", "render", "render_model", "measured_panel", "to_png_bytes", "tangent_overlay"]
 
 DEFAULT_LIGHT = (-0.45, 0.55, 0.7)
 
@@ -63,13 +63,20 @@ def _env_lookup(env, w):
     return env[np.minimum((v * h).astype(int), h - 1), np.minimum((u * wdt).astype(int), wdt - 1)]
 
 
-def render(fit, size=256, *, light=DEFAULT_LIGHT, irradiance=3.0, environment=0.2,
-           samples=32, seed=0) -> Preview:
-    """Render the sphere with the fitted model.
+def render(fit, size=256, **options) -> Preview:
+    """Render the sphere with the fitted model (:func:`render_model` of ``fit``'s model)."""
+    return render_model(fit.model, fit.model_params(), size, **options)
+
+
+def render_model(model, params, size=256, *, light=DEFAULT_LIGHT, irradiance=3.0,
+                 environment=0.2, samples=32, seed=0) -> Preview:
+    """Render the sphere with ``model`` at ``params``.
 
     Parameters
     ----------
-    fit : microfit.FitResult
+    model : microfit.Model
+    params : dict
+        Its parameter pytree.
     size : int
         Image width and height in pixels.
     light : 3-tuple
@@ -83,37 +90,37 @@ def render(fit, size=256, *, light=DEFAULT_LIGHT, irradiance=3.0, environment=0.
     seed : int
     """
     mask, n, t, b = _pixels(size)
-    params = fit.model_params()
     wo_world = np.broadcast_to([0.0, 0.0, 1.0], n.shape)
     wo = _local(wo_world, t, b, n)
     l_world = np.asarray(light, float) / np.linalg.norm(light)
     wi = _local(np.broadcast_to(l_world, n.shape), t, b, n)
-    f = np.asarray(fit.model.eval(params, wi, wo))
+    f = np.asarray(model.eval(params, wi, wo))
     radiance = f * np.clip(wi[:, 2:3], 0.0, None) * irradiance
     if samples:
-        radiance = radiance + _environment(fit, params, wo, t, b, n, environment, samples, seed)
+        radiance = radiance + _environment(model, params, wo, t, b, n, environment, samples,
+                                           seed)
     image = np.zeros((size, size, radiance.shape[1]))
     image[mask] = radiance
     if image.shape[2] == 1:
         image = np.repeat(image, 3, axis=2)
-    rot = float(fit.params.get("rotation", 0.0)) if fit.model.anisotropic else 0.0
+    rot = float(params["rotation"]) if model.anisotropic else 0.0
     return Preview(image, mask, wi, wo, rot)
 
 
-def _environment(fit, params, wo, t, b, n, environment, samples, seed):
+def _environment(model, params, wo, t, b, n, environment, samples, seed):
     half = max(samples // 2, 1)
     key = jax.random.PRNGKey(seed)
     k1, k2 = jax.random.split(key)
     m = wo.shape[0]
     total = 0.0
     wo_rep = np.repeat(wo, half, axis=0)
-    wi_v, _ = fit.model.sample(params, jnp.asarray(wo_rep), k1)
+    wi_v, _ = model.sample(params, jnp.asarray(wo_rep), k1)
     u = np.asarray(jax.random.uniform(k2, (m * half, 2), dtype=jnp.float64))
     r, a = np.sqrt(u[:, 0]), 2 * math.pi * u[:, 1]
     wi_c = np.stack([r * np.cos(a), r * np.sin(a), np.sqrt(np.clip(1 - u[:, 0], 0, None))], -1)
     for wi_s in (np.asarray(wi_v), wi_c):
-        f = np.asarray(fit.model.eval(params, wi_s, wo_rep))
-        p_v = np.asarray(fit.model.pdf(params, wi_s, wo_rep))
+        f = np.asarray(model.eval(params, wi_s, wo_rep))
+        p_v = np.asarray(model.pdf(params, wi_s, wo_rep))
         cos = np.clip(wi_s[:, 2], 0.0, None)
         p_mix = 0.5 * p_v + 0.5 * cos / math.pi
         weight = np.where(p_mix > 0, cos / np.where(p_mix > 0, p_mix, 1.0), 0.0)
