@@ -21,6 +21,7 @@ COMMANDS = {
     "export": "microfit.cli.export",
     "preview": "microfit.cli.preview",
     "warmup": "microfit.cli.warmup",
+    "fit-maps": "microfit.cli.maps",
 }
 
 #: Subcommands that parse their own arguments (imported only when run): name -> (module, help).

@@ -562,7 +562,7 @@ def _fit_batch(y, weight, wi, wo, *, config, shared_geometry):
     return jax.vmap(fn, in_axes=(0, 0, (geo_axis, geo_axis), None))(y, weight, (wi, wo), cands)
 
 
-def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig()):
+def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None):
     """Fit ``config.model`` to every texel's samples at once.
 
     Parameters
@@ -574,6 +574,9 @@ def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig()):
     weight : array_like, shape (T, M) or (T, M, C), optional
         Per-sample weight; 0 drops a sample (a non-finite or missing pixel).
     config : SolverConfig
+    sharding : microfit.maps.sharding.TexelSharding, optional
+        Split the texels over devices (``T`` must be a multiple of the device count);
+        each lane's arithmetic is the same on any device.
 
     Returns
     -------
@@ -596,5 +599,11 @@ def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig()):
         y = jnp.where(finite, y, 0.0)
         wi, wo = jnp.asarray(wi, dtype), jnp.asarray(wo, dtype)
         shared = wi.ndim == 2
-        return _fit_batch(jnp.swapaxes(y, 1, 2), jnp.swapaxes(weight, 1, 2), wi, wo,
-                          config=config, shared_geometry=shared)
+        y, weight = jnp.swapaxes(y, 1, 2), jnp.swapaxes(weight, 1, 2)
+        if sharding is not None:
+            if t % sharding.n_devices:
+                raise ValueError(f"{t} texels do not split over {sharding.n_devices} devices")
+            y, weight = (jax.device_put(a, sharding.lanes) for a in (y, weight))
+            geo = sharding.replicated if shared else sharding.lanes
+            wi, wo = (jax.device_put(a, geo) for a in (wi, wo))
+        return _fit_batch(y, weight, wi, wo, config=config, shared_geometry=shared)

@@ -189,7 +189,7 @@ def _direction(vec, where, what):
         raise CaptureError(f"{where}: {what} direction is the zero vector")
     v = v / norm
     if v[2] <= 0:
-        raise CaptureError(f"{where}: {what} direction {list(np.round(v, 4))} is at or below "
+        raise CaptureError(f"{where}: {what} direction {[round(float(x), 4) for x in v]} is at or below "
                            "the horizon (z <= 0)")
     return v
 

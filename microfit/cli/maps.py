@@ -1,0 +1,108 @@
+"""``microfit fit-maps MANIFEST.json --out-dir DIR``: per-texel fits of a capture into EXR maps.
+
+The capture (a ``microfit.capture/1`` manifest and its EXR images, or an ``.npz``) is read and
+fitted in tiles; each finished tile is checkpointed, so the same command after an
+interruption resumes where it stopped. The maps and ``maps.json`` appear only when every
+tile is done (see :mod:`microfit.maps.writer`). Bad input: one line, exit status 2.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from ._common import CLIError, Once, integer_option
+
+EXAMPLES = """\
+examples:
+  data-synth capture --size 64 -o capture/
+  microfit fit-maps capture/capture.json --out-dir maps/ --anisotropic --diffuse
+  microfit fit-maps scan.npz --out-dir maps/ --dtype float64 -q
+  XLA_FLAGS=--xla_force_host_platform_device_count=2 microfit fit-maps ...   (2 CPU devices)
+
+exit status: 0 maps written; 2 bad options or input (nothing written), or another run's
+checkpoints in DIR (use --force). An interrupted run leaves DIR/.fit-maps; run the same
+command again to resume.
+"""
+
+
+def add_parser(sub):
+    p = sub.add_parser(
+        "fit-maps",
+        help="fit every texel of an image capture and write EXR parameter maps",
+        description="Fit a microfacet model to every texel of a capture (EXR stack + JSON "
+        "manifest, or NPZ) and write EXR maps of the parameters with their standard errors, "
+        "the objective, convergence and identifiability masks, and maps.json.",
+        epilog=EXAMPLES,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("capture", help="capture manifest (.json) or array file (.npz)")
+    p.add_argument("--out-dir", required=True, action=Once, metavar="DIR",
+                   help="output folder (created)")
+    p.add_argument("--ndf", choices=("ggx", "beckmann"), default="ggx")
+    p.add_argument("--anisotropic", action="store_true", help="fit alpha_x, alpha_y, rotation")
+    p.add_argument("--masking", default="smith-correlated",
+                   choices=("smith-correlated", "smith-separable", "schlick-direct",
+                            "schlick-ibl"))
+    p.add_argument("--diffuse", action="store_true", help="add a Lambertian lobe")
+    p.add_argument("--multiscatter", action="store_true", help="Kulla-Conty compensation")
+    p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
+    p.add_argument("--steps", type=integer_option(1, 1000), default=None,
+                   help="solver steps per texel (default: 10 isotropic, 20 anisotropic)")
+    p.add_argument("--tile-texels", type=integer_option(1), default=None, metavar="N",
+                   help="texels per tile, rounded to whole rows (default: 8192)")
+    p.add_argument("-f", "--force", action="store_true",
+                   help="overwrite finished maps / discard another run's checkpoints")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
+    p.set_defaults(func=run)
+    return p
+
+
+def run(args):
+    from pathlib import Path
+
+    from ..model import Model
+
+    try:
+        model = Model(ndf=args.ndf, anisotropic=args.anisotropic, masking=args.masking,
+                      diffuse=args.diffuse, multiscatter=args.multiscatter)
+    except ValueError as exc:
+        raise CLIError(str(exc)) from None
+    out = Path(args.out_dir)
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"--out-dir {out}: exists and is not a folder")
+    from ..maps import CaptureError, CheckpointError, fit_maps, read_capture
+    from ..maps.exr import ExrError
+    from ..maps.run import DEFAULT_TILE_TEXELS
+
+    try:
+        capture = read_capture(args.capture)
+    except (CaptureError, ExrError) as exc:
+        raise CLIError(str(exc)) from None
+    if (out / "maps.json").exists() and not args.force:
+        raise CLIError(f"{out / 'maps.json'}: a finished fit is already there (use --force "
+                       "to fit again)")
+    show = not args.quiet and sys.stderr.isatty()
+    bar = None
+    if show:
+        from tqdm import tqdm
+
+        bar = tqdm(total=capture.height * capture.width, unit="texel", unit_scale=True,
+                   desc="fit-maps", file=sys.stderr)
+    try:
+        doc = fit_maps(capture, out, model, dtype=args.dtype, steps=args.steps,
+                       tile_texels=args.tile_texels or DEFAULT_TILE_TEXELS, force=args.force,
+                       progress=bar.update if bar else None)
+    except (CheckpointError, FileExistsError) as exc:
+        raise CLIError(str(exc)) from None
+    except (CaptureError, ExrError) as exc:
+        raise CLIError(str(exc)) from None
+    finally:
+        if bar is not None:
+            bar.close()
+    if not args.quiet:
+        s = doc["summary"]
+        print(f"microfit fit-maps: wrote {out}/maps.json and {len(doc['files'])} EXR maps "
+              f"({capture.width} x {capture.height} texels; converged {s['converged']}, "
+              f"identifiable {s['identifiable']})")
+    return 0
