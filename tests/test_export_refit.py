@@ -61,3 +61,23 @@ def test_cli_unsupported_and_existing_output_exit_2(tmp_path, capsys):
     assert "already exists" in capsys.readouterr().err
     assert out.read_bytes() == before
     assert main(["export", str(good), "--to", "gltf", "-o", str(out), "-f", "--quiet"]) == 0
+
+
+def test_refit_to_mitsuba_recovers_its_conductor(tmp_path):
+    # Data made by Mitsuba's own model (separable Smith, conductor Fresnel); the fit to be
+    # exported is a Schlick/correlated one. --refit fits eta and k themselves.
+    from microfit.export import mitsuba
+
+    truth = dict(alpha=0.15, eta=[1.2, 0.9, 0.6], k=[6.0, 5.0, 4.0])
+    target = mitsuba.plan(make_fit("iso-schlick")).target.model
+    table = target_table(target, truth, seed=1)
+    result = microfit.export(make_fit("iso-schlick"), "mitsuba", tmp_path / "m.xml",
+                             refit=table)
+    refit, se = result.refit["params"], result.refit["stderr"]
+    assert abs(refit["alpha"] - truth["alpha"]) < 4 * se["alpha"]
+    # eta and k are strongly correlated through F; the reflectance they give is what is
+    # identified: recover F0 = ((n-1)^2 + k^2) / ((n+1)^2 + k^2) to the noise level.
+    f0 = microfit.fresnel.f0_from_conductor
+    np.testing.assert_allclose(f0(np.asarray(result.values["eta"]), np.asarray(result.values["k"])),
+                               f0(np.asarray(truth["eta"]), np.asarray(truth["k"])), rtol=0.01)
+    assert result.fidelity.to_data.rel_rms < 1.5 * NOISE

@@ -117,16 +117,17 @@ def propagate(convert, vector: FitVector) -> Propagated:
     def flat(t):
         return jax.flatten_util.ravel_pytree(convert(vector.params(t)))[0]
 
-    # One compiled program for the values and one for the Jacobian (eagerly, every jnp
-    # operation of the conversion would be compiled on its own).
-    values = jax.jit(lambda t: convert(vector.params(t)))(theta)
-    _, unravel = jax.flatten_util.ravel_pytree(values)
+    # One compiled program for the values and the Jacobian (eagerly, every jnp operation of
+    # the conversion would be compiled on its own).
     if theta.size:
-        jac = np.asarray(jax.jit(jax.jacfwd(flat))(theta), dtype=np.float64)
+        values, jac = jax.jit(lambda t: (convert(vector.params(t)), jax.jacfwd(flat)(t)))(theta)
+        jac = np.asarray(jac, dtype=np.float64)
         var = np.einsum("ij,jk,ik->i", jac, vector.covariance, jac)
         err = np.sqrt(np.clip(var, 0.0, None))
     else:
+        values = jax.jit(lambda t: convert(vector.params(t)))(theta)
         err = np.zeros(flat(theta).shape)
+    _, unravel = jax.flatten_util.ravel_pytree(values)
     return Propagated(_host(values), _host(unravel(jnp.asarray(err))))
 
 
