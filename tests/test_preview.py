@@ -44,6 +44,11 @@ def test_png_and_exr_outputs(tmp_path, capsys):
     with OpenEXR.File(str(exr)) as f:
         rgb = np.asarray(f.channels()["RGB"].pixels)
     assert rgb.shape == (16, 16, 3) and np.all(np.isfinite(rgb)) and rgb.max() > 0
+    # Any RGB EXR serves as a latitude-longitude environment.
+    lit = tmp_path / "lit.png"
+    assert main(["preview", str(fit_path), "-o", str(lit), "--size", "16", "--samples", "2",
+                 "--env", str(exr), "--quiet"]) == 0
+    assert Image.open(lit).size == (16, 16)
 
 
 def test_bad_output_suffix_exits_2(tmp_path):
