@@ -68,16 +68,19 @@ def copper_post(copper):
 def test_one_compilation_one_call_per_half_ensemble(copper):
     table, _, result = copper
     before = P.COMPILE_STATS["count"]
-    post = quiet_sample(table, MODEL, result, walkers=12, steps=40, seed=0)
+    post = quiet_sample(table, MODEL, result, walkers=12, steps=40, seed=0, moves="de")
     assert P.COMPILE_STATS["count"] == before + 1
     assert _compile.persistent_cache_dir() is None  # nothing loaded from disk here
     # One call places the initial ensemble, then emcee calls once per half ensemble per
     # step: all walkers of a half in one vectorised call, no per-walker loop.
     assert post.log_prob.calls == 1 + 2 * 40
-    # Another run of the same configuration and shape (other seed, other length): no new
-    # compilation.
-    quiet_sample(table, MODEL, result, walkers=12, steps=25, seed=5)
+    # Another run of the same configuration and shape (other seed, other length, other
+    # moves): no new compilation. The Laplace move proposes for all walkers at once: one
+    # call (two blocks of the one compiled size) per such step, two per DE step.
+    mixed = quiet_sample(table, MODEL, result, walkers=12, steps=25, seed=5)
     assert P.COMPILE_STATS["count"] == before + 1
+    assert 1 + 25 < mixed.log_prob.calls < 1 + 2 * 25
+    assert mixed.diagnostics["moves"] == "laplace-de"
 
 
 def test_log_likelihood_is_reduced_as_per_channel_1d_sums(copper):
@@ -137,10 +140,12 @@ def test_log_probability_is_the_fit_objective(copper):
 GAUSSIAN_STEPS = 2500
 
 
-@pytest.mark.parametrize("moves", ["de"])
+@pytest.mark.parametrize("moves", ["de", "laplace-de"])
 def test_known_gaussian_target_recovers_mean_and_covariance(moves):
     """The sampler wiring (batched log-prob, run loop, burn-in, thinning) on a target with
-    known moments, as emcee's integration tests do."""
+    known moments, as emcee's integration tests do. The Laplace move gets a deliberately
+    wrong approximation (centre off by half a standard deviation, covariance 1.5x too
+    large): Metropolis-Hastings corrects for it, the moments stay those of the target."""
     mean = np.array([1.0, -2.0, 0.5])
     sd = np.array([0.5, 2.0, 0.01])
     corr = np.array([[1.0, 0.6, 0.0], [0.6, 1.0, -0.4], [0.0, -0.4, 1.0]])
@@ -160,9 +165,10 @@ def test_known_gaussian_target_recovers_mean_and_covariance(moves):
     settings = _ensemble.RunSettings(walkers=32, steps=GAUSSIAN_STEPS, seed=2, progress=False,
                                      chain_path=None, tau_factor=50.0, check_every=100,
                                      save_every=10.0, moves=moves)
-    run = _ensemble.run_ensemble(lp, start, ("a", "b", "c"), settings, {})
+    approx = _ensemble.Laplace(mean + 0.5 * sd, np.linalg.cholesky(1.5 * cov))
+    run = _ensemble.run_ensemble(lp, start, ("a", "b", "c"), settings, {}, approx=approx)
     assert run.converged, run.tau
-    assert lp.calls == 1 + 2 * run.n
+    assert lp.calls == 1 + 2 * run.n or moves != "de"
     flat, burn, thin, warn = _ensemble.reduce_run(run, ("a", "b", "c"), 50.0, None)
     assert not warn and burn >= 2 * np.max(run.tau) - 1 and thin >= 1
     n_eff = run.n * 32 / np.max(run.tau)
@@ -261,7 +267,9 @@ def test_json_export_with_posterior_validates(copper, copper_post, tmp_path):
 # ---------------------------------------------------------------------- resume
 def test_resume_after_an_interruption_loses_no_steps(copper, tmp_path, monkeypatch):
     table, _, result = copper
-    kwargs = dict(walkers=8, seed=4, progress=False, check_every=10, save_every=1e9)
+    # tau_factor: never converged, so every run goes to its step cap.
+    kwargs = dict(walkers=8, seed=4, progress=False, check_every=10, save_every=1e9,
+                  tau_factor=1000.0)
     reference = quiet_sample(table, MODEL, result, steps=150, **kwargs)
 
     path = tmp_path / "chain.npz"
@@ -270,7 +278,7 @@ def test_resume_after_an_interruption_loses_no_steps(copper, tmp_path, monkeypat
 
     def interrupting(self, coords):
         calls["n"] += 1
-        if calls["n"] > 1 + 2 * 57:  # during step 58
+        if calls["n"] > 90:  # in the middle of a step, about step 60
             raise KeyboardInterrupt
         return original(self, coords)
 
@@ -278,11 +286,13 @@ def test_resume_after_an_interruption_loses_no_steps(copper, tmp_path, monkeypat
     with pytest.raises(KeyboardInterrupt):
         quiet_sample(table, MODEL, result, steps=150, chain_path=path, **kwargs)
     monkeypatch.setattr(_logprob.BatchedLogProb, "__call__", original)
-    with np.load(path) as saved:
-        assert saved["chain"].shape == (57, 8, 4)  # every complete step was written
+    with np.load(path) as saved:  # every complete step was written
+        done = len(saved["chain"])
+        assert 40 < done < 90 and saved["chain"].shape[1:] == (8, 4)
+        np.testing.assert_array_equal(saved["chain"], reference.full_chain[:done])
 
     resumed = quiet_sample(table, MODEL, result, steps=150, chain_path=path, **kwargs)
-    assert resumed.diagnostics["n_steps_resumed"] == 57
+    assert resumed.diagnostics["n_steps_resumed"] == done
     assert resumed.diagnostics["n_steps"] == 150
     # Bit for bit the chain of the uninterrupted run.
     np.testing.assert_array_equal(resumed.full_chain, reference.full_chain)

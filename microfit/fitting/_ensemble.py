@@ -7,11 +7,16 @@ window, ``c = 5``, as emcee estimates it), or at the step cap; burn-in ``2 max(t
 thinning ``min(tau) / 2`` (emcee's documentation). With a chain path, the chain is saved
 periodically, at the end and on interruption, and a later call resumes it bit for bit.
 
-Moves (:data:`MOVES`): ``"de"`` (default), differential evolution (ter Braak 2006), whose
-autocorrelation time on a near-Gaussian posterior is about a third of that of the
-affine-invariant ``"stretch"`` move of Goodman & Weare (2010) (measured on a 4- and a
-6-parameter fit: ``benchmarks/bench_posterior.py moves``); ``"de-snooker"`` mixes in the
-snooker update (ter Braak & Vrugt 2008; 20 %), for posteriors far from Gaussian.
+Moves (:data:`MOVES`): ``"laplace-de"`` (default) mixes an independence proposal from the
+Laplace approximation (a Student-t around the least-squares point, :func:`laplace_move`;
+50 %) with differential evolution (ter Braak 2006; 50 %). On a near-Gaussian posterior most
+independence proposals are accepted and successive states are nearly independent, so the
+autocorrelation time is a few steps; where the Laplace approximation is poor, the
+differential-evolution half still moves the walkers (and the convergence check sees the
+longer autocorrelation time). ``"de"`` is differential evolution alone, ``"de-snooker"``
+with snooker updates (ter Braak & Vrugt 2008; 20 %), ``"stretch"`` the affine-invariant move
+of Goodman & Weare (2010). Measured autocorrelation times on a 6-parameter anisotropic fit
+of 10^4 rows: about 5, 17, 20 and 60 steps (``benchmarks/bench_posterior.py moves``).
 
 References
 ----------
@@ -20,6 +25,8 @@ Evolution", Statistics and Computing 16, 239-249, 2006.
 C. J. F. ter Braak, J. A. Vrugt, "Differential Evolution Markov Chain with snooker updater and
 fewer chains", Statistics and Computing 18, 435-446, 2008.
 J. Goodman, J. Weare, Comm. App. Math. Comp. Sci. 5(1), 65-80, 2010.
+L. Tierney, "Markov chains for exploring posterior distributions", Annals of Statistics 22,
+1701-1728, 1994 (independence samplers).
 A. D. Sokal, *Monte Carlo Methods in Statistical Mechanics*, 1997.
 """
 
@@ -35,11 +42,15 @@ import numpy as np
 from ._chain import CHAIN_FORMAT, load_chain, save_chain
 from ._prior import NUISANCE_BOUNDS
 
-__all__ = ["MOVES", "Run", "Reduced", "RunSettings", "emcee_moves", "initial_positions",
-           "integrated_time", "run_ensemble", "reduce_run"]
+__all__ = ["MOVES", "Laplace", "Run", "Reduced", "RunSettings", "emcee_moves",
+           "initial_positions", "integrated_time", "laplace", "laplace_draws", "laplace_move",
+           "run_ensemble", "reduce_run"]
 
 #: Move mixtures of emcee (name -> ``[(move, weight), ...]`` built by :func:`emcee_moves`).
-MOVES = ("de", "de-snooker", "stretch")
+MOVES = ("laplace-de", "de", "de-snooker", "stretch")
+
+#: Share of the Laplace independence move in ``"laplace-de"``.
+LAPLACE_WEIGHT = 0.5
 
 
 class RunSettings(NamedTuple):
@@ -54,7 +65,7 @@ class RunSettings(NamedTuple):
     tau_factor: float
     check_every: int
     save_every: float
-    moves: str = "de"
+    moves: str = "laplace-de"
 
 
 class Run(NamedTuple):
@@ -83,10 +94,15 @@ class Reduced(NamedTuple):
     warnings: list
 
 
-def emcee_moves(name):
-    """emcee's move list for ``name`` (one of :data:`MOVES`)."""
+def emcee_moves(name, approx=None):
+    """emcee's move list for ``name`` (one of :data:`MOVES`); ``"laplace-de"`` needs the
+    :class:`Laplace` approximation ``approx``."""
     import emcee
 
+    if name == "laplace-de":
+        if approx is None:
+            raise ValueError("moves='laplace-de' needs the Laplace approximation")
+        return [(laplace_move(approx), LAPLACE_WEIGHT), (emcee.moves.DEMove(), 1 - LAPLACE_WEIGHT)]
     if name == "de-snooker":
         return [(emcee.moves.DEMove(), 0.8), (emcee.moves.DESnookerMove(), 0.2)]
     if name == "de":
@@ -123,9 +139,18 @@ def laplace(target, fit_result):
     return centre, cov
 
 
-def initial_positions(target, fit_result, walkers, rng, log_prob, init_scale):
-    """Walkers drawn from the Laplace approximation, inside the prior's support, and their
-    log-probabilities (``(walkers, P)``, ``(walkers,)``)."""
+class Laplace(NamedTuple):
+    """The Laplace approximation of the posterior, ready to draw from."""
+
+    centre: np.ndarray
+    """The least-squares point, nudged inside the support."""
+    chol: np.ndarray
+    """Lower Cholesky factor of the covariance (entries without a Laplace variance get a
+    small one of their own, uncorrelated)."""
+
+
+def laplace_draws(target, fit_result):
+    """The :class:`Laplace` approximation of ``target``'s posterior from ``fit_result``."""
     centre, cov = laplace(target, fit_result)
     width = target.hi - target.lo
     diag = np.diag(cov).copy()
@@ -142,6 +167,13 @@ def initial_positions(target, fit_result, walkers, rng, log_prob, init_scale):
     centre = np.clip(centre, target.lo + 1e-9 * width, target.hi - 1e-9 * width)
     if target.ordered is not None and centre[target.ordered[0]] < centre[target.ordered[1]]:
         centre[target.ordered[0]] = centre[target.ordered[1]]
+    return Laplace(centre, chol)
+
+
+def initial_positions(target, fit_result, walkers, rng, log_prob, init_scale):
+    """Walkers drawn from the Laplace approximation, inside the prior's support, and their
+    log-probabilities (``(walkers, P)``, ``(walkers,)``)."""
+    centre, chol = laplace_draws(target, fit_result)
     out, out_lp = np.empty((0, target.ndim)), np.empty(0)
     scale = float(init_scale)
     for attempt in range(200):
@@ -159,6 +191,43 @@ def initial_positions(target, fit_result, walkers, rng, log_prob, init_scale):
         f"could not place {walkers} walkers with a finite posterior around the least-squares "
         f"solution (got {len(out)}); check the fit and the priors"
     )
+
+
+#: Independence proposal from the Laplace approximation: a multivariate Student-t with these
+#: degrees of freedom, its scale matrix the Laplace covariance times ``LAPLACE_SCALE**2``
+#: (heavier tails and a wider core than a near-Gaussian posterior's, so the ratio
+#: posterior/proposal stays bounded: the condition for a uniformly ergodic independence
+#: sampler, Tierney 1994).
+LAPLACE_DF = 5.0
+LAPLACE_SCALE = 1.25
+
+
+def laplace_move(approx, df=LAPLACE_DF, scale=LAPLACE_SCALE):
+    """emcee's Metropolis-Hastings move with the independence proposal of ``approx``.
+
+    Every walker proposes a fresh draw ``x'`` from the Student-t around the least-squares
+    point, accepted with probability ``min(1, p(x') q(x) / (p(x) q(x')))``. On a posterior
+    close to its Laplace approximation most proposals are accepted and successive states are
+    nearly independent (autocorrelation time of a few steps); where it is not, the
+    differential-evolution share of the mixture still moves the walkers.
+    """
+    import emcee
+
+    centre = approx.centre
+    factor = scale * approx.chol
+    d = len(centre)
+
+    def log_q(x):
+        y = np.linalg.solve(factor, (x - centre).T)
+        return -0.5 * (df + d) * np.log1p(np.sum(y * y, axis=0) / df)
+
+    def proposal(coords, random):
+        n = len(coords)
+        z = random.standard_normal((n, d)) @ factor.T
+        new = centre + z / np.sqrt(random.chisquare(df, size=n) / df)[:, None]
+        return new, log_q(coords) - log_q(new)
+
+    return emcee.moves.MHMove(proposal)
 
 
 # ---------------------------------------------------------------------- the run
@@ -197,7 +266,7 @@ class _Buffer:
         return ok, tau
 
 
-def run_ensemble(log_prob, start, labels, settings, fingerprint):
+def run_ensemble(log_prob, start, labels, settings, fingerprint, approx=None):
     """Run emcee's ensemble sampler until convergence or the step cap; save and resume.
 
     Parameters
@@ -211,6 +280,8 @@ def run_ensemble(log_prob, start, labels, settings, fingerprint):
     settings : RunSettings
     fingerprint : dict
         What a saved chain must match (:func:`microfit.fitting._chain.fingerprint`).
+    approx : Laplace, optional
+        The Laplace approximation (needed by the ``"laplace-de"`` moves).
 
     Returns
     -------
@@ -239,7 +310,7 @@ def run_ensemble(log_prob, start, labels, settings, fingerprint):
     converged, tau = buf.check()
     if buf.n < steps and not converged:
         sampler = emcee.EnsembleSampler(walkers, len(labels), log_prob, vectorize=True,
-                                        moves=emcee_moves(settings.moves))
+                                        moves=emcee_moves(settings.moves, approx))
         previous = np.array(state.coords)
         last_save = time.perf_counter()
         completed = False

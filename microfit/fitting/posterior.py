@@ -2,8 +2,9 @@
 (:class:`Posterior`) and its summaries.
 
 emcee's ensemble sampler (Foreman-Mackey et al. 2013) explores the posterior of the free
-parameters, by default with differential-evolution moves (ter Braak 2006; the affine-invariant
-stretch move of Goodman & Weare 2010 is selectable). All walkers of one emcee call are
+parameters, by default with a mixture of independence proposals from the Laplace
+approximation and differential-evolution moves (ter Braak 2006; the affine-invariant stretch
+move of Goodman & Weare 2010 is selectable). All walkers of one emcee call are
 evaluated by a single jitted, vmapped JAX log-probability (``vectorize=True``): the
 per-channel residuals come from the least-squares residual of :mod:`microfit.fitting._residual`
 (so the likelihood matches the fit's loss exactly) and are reduced per channel as 1-D sums.
@@ -42,17 +43,21 @@ Likelihood
 
 Convergence
     The integrated autocorrelation time ``tau`` of every parameter is estimated with emcee's
-    implementation of Sokal's automatic window (Sokal 1997; ``c = 5``). The run stops when the
-    chain is longer than ``tau_factor`` (50) times the largest ``tau``, or at the step cap;
-    the burn-in is ``2 max(tau)`` and the thinning ``min(tau) / 2``, as emcee's documentation
-    recommends. A chain that did not converge is never reported
-    silently: :class:`~microfit.fitting.lsq.ConvergenceWarning` is raised as a warning and
+    implementation of Sokal's automatic window (Sokal 1997; ``c = 5``) every
+    ``check_every`` steps. The run stops when the chain is longer than ``tau_factor`` (50)
+    times the largest ``tau``, or at the step cap; the burn-in is ``2 max(tau)`` and the
+    thinning ``min(tau) / 2``, as emcee's documentation recommends. Walkers start from the
+    Laplace approximation, and the default moves draw from it (:mod:`._ensemble`). A chain
+    that did not converge is never reported silently:
+    :class:`~microfit.fitting.lsq.ConvergenceWarning` is raised as a warning and
     ``diagnostics["converged"]`` is false.
 
 Precision
-    ``dtype="float64"`` (default) or ``"float32"`` for the BRDF inside the log-probability;
-    float32 runs about 2-3x faster on XLA:CPU, its log-probabilities differ from float64 by a
-    few 1e-3 (``benchmarks/results/posterior.md``), far below the posterior's scale of 1.
+    ``dtype="auto"`` (default) evaluates the BRDF inside the log-probability in float32 for
+    tables of :data:`FLOAT32_ROWS` rows or more, in float64 below (``"float64"``,
+    ``"float32"`` force one). float32 runs about twice as fast on XLA:CPU; its
+    log-probabilities differ from float64 by a few 1e-3 and move posterior means by less than
+    1e-3 posterior standard deviations (``benchmarks/results/posterior.md``).
 
 Nothing lost
     With ``chain_path`` the chain (every step, the log-probabilities, the acceptance counts
@@ -86,7 +91,8 @@ from ..model import Model
 from ..params import SPECS
 from ._chain import CHAIN_FORMAT, fingerprint
 from ._derived import derived_names, derived_source, derived_values
-from ._ensemble import MOVES, RunSettings, initial_positions, reduce_run, run_ensemble
+from ._ensemble import (MOVES, RunSettings, initial_positions, laplace_draws, reduce_run,
+                        run_ensemble)
 from ._logprob import COMPILE_STATS, LIKELIHOODS, batched, build_target
 from ._prior import NUISANCE, PRIORS
 from ._layout import Layout, as_fixed
@@ -103,6 +109,9 @@ __all__ = [
     "CHAIN_FORMAT",
     "COMPILE_STATS",
 ]
+
+#: ``dtype="auto"`` evaluates the log-probability in float32 from this many table rows on.
+FLOAT32_ROWS = 4096
 
 #: Quantiles of the summary (``q05``, ``q16``, ``q84``, ``q95``).
 QUANTILES = {"q05": 0.05, "q16": 0.16, "q84": 0.84, "q95": 0.95}
@@ -249,12 +258,12 @@ def sample_posterior(
     fix=None,
     loss=None,
     log_floor=None,
-    dtype="float64",
+    dtype="auto",
     tau_factor=50.0,
-    check_every=100,
+    check_every=50,
     save_every=10.0,
     init_scale=1.0,
-    moves="de",
+    moves="laplace-de",
 ):
     """Sample the posterior of ``model``'s free parameters given ``table`` with emcee.
 
@@ -301,8 +310,11 @@ def sample_posterior(
         The residual (:mod:`microfit.fitting.losses`); default the fit's, or ``"log"``.
     log_floor : float or array, optional
         ``eps`` of the log residual, as in :func:`microfit.fit`.
-    dtype : {"float64", "float32"}
-        Precision of the log-probability's BRDF evaluation.
+    dtype : {"auto", "float64", "float32"}
+        Precision of the log-probability's BRDF evaluation; ``"auto"``: float32 for tables
+        of at least :data:`FLOAT32_ROWS` rows (twice as fast there; it moves posterior means
+        by less than 1e-3 posterior standard deviations, ``benchmarks/results/posterior.md``),
+        float64 below.
     tau_factor : float
         Convergence: chain length > ``tau_factor`` times the largest autocorrelation time.
     check_every : int
@@ -311,11 +323,15 @@ def sample_posterior(
         Minimum seconds between periodic saves of the chain.
     init_scale : float
         Walkers start at ``N(p_lsq, init_scale^2 C_laplace)`` restricted to the bounds.
-    moves : {"de", "de-snooker", "stretch"}
-        emcee's moves: differential evolution (default; on near-Gaussian posteriors its
-        autocorrelation time is about a third of the stretch move's, so a converged chain
-        needs a third of the steps: ``benchmarks/results/posterior.md``), differential
-        evolution mixed with snooker updates (20 %), or the affine-invariant stretch move.
+    moves : {"laplace-de", "de", "de-snooker", "stretch"}
+        emcee's moves. ``"laplace-de"`` (default): half the steps propose independent draws
+        from a Student-t around the least-squares fit with the Laplace covariance (nearly
+        independent successive states on a near-Gaussian posterior), half are differential
+        evolution (which follows the posterior where the Laplace approximation does not);
+        ``"de"``: differential evolution alone; ``"de-snooker"``: with snooker updates;
+        ``"stretch"``: the affine-invariant stretch move. Autocorrelation times on a 6-
+        parameter anisotropic fit: about 5, 17, 20 and 60 steps
+        (``benchmarks/results/posterior.md``).
 
     Returns
     -------
@@ -347,6 +363,8 @@ def sample_posterior(
     t_start = time.perf_counter()
     _check_arguments(table, model, dtype, moves, walkers=walkers, steps=steps,
                      check_every=check_every)
+    if dtype == "auto":
+        dtype = "float32" if table.n_samples >= FLOAT32_ROWS else "float64"
     settings = RunSettings(walkers=int(walkers), steps=int(steps), seed=seed,
                            progress=progress, chain_path=chain_path,
                            tau_factor=tau_factor, check_every=int(check_every),
@@ -366,7 +384,8 @@ def sample_posterior(
         log_prob,
         lambda: initial_positions(target, fit_result, settings.walkers, rng, log_prob,
                                   init_scale),
-        target.labels, settings, fingerprint(target, table, settings.walkers, dtype))
+        target.labels, settings, fingerprint(target, table, settings.walkers, dtype),
+        approx=laplace_draws(target, fit_result))
     reduced = reduce_run(run, target.labels, tau_factor, chain_path)
     for message in reduced.warnings:
         warnings.warn(message, ConvergenceWarning, stacklevel=2)
@@ -392,8 +411,8 @@ def _check_arguments(table, model, dtype, moves, **counts):
         raise TypeError(f"table must be a MeasurementTable, got {type(table).__name__}")
     if not isinstance(model, Model):
         raise TypeError(f"model must be a microfit.Model, got {type(model).__name__}")
-    if dtype not in ("float64", "float32"):
-        raise ValueError(f"unknown dtype {dtype!r}; valid: 'float64', 'float32'")
+    if dtype not in ("auto", "float64", "float32"):
+        raise ValueError(f"unknown dtype {dtype!r}; valid: 'auto', 'float64', 'float32'")
     if moves not in MOVES:
         raise ValueError(f"unknown moves {moves!r}; valid: " + ", ".join(map(repr, MOVES)))
     minimum = {"walkers": 2, "steps": 1, "check_every": 1}
@@ -434,7 +453,8 @@ def _resolve_fit(table, model, fit_result, loss, fix, seed):
     return fit_result, loss, fix
 
 
-_MOVE_NAMES = {"de-snooker": "differential evolution 80 % + snooker 20 %",
+_MOVE_NAMES = {"laplace-de": "Laplace independence proposal 50 % + differential evolution 50 %",
+               "de-snooker": "differential evolution 80 % + snooker 20 %",
                "de": "differential evolution", "stretch": "stretch move"}
 
 
