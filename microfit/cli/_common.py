@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import argparse
 import math
-import os
 
 from ..errors import printable
 
@@ -68,30 +67,19 @@ def integer_option(minimum, maximum=None):
 
 
 def enable_compilation_cache():
-    """The persistent caches, so a repeated fit neither traces nor compiles again.
+    """microfit's persistent executable cache, so a repeated fit neither traces nor compiles.
 
-    microfit's own executable cache (:func:`microfit.fitting._compile.enable_persistent_cache`:
-    traced, lowered and compiled programs, in ``executables/``) and JAX's compilation cache
-    (``jax/``), both in ``$MICROFIT_CACHE_DIR`` (default ``$XDG_CACHE_HOME/microfit``, i.e.
-    ``~/.cache/microfit``). Returns the folder, or ``None`` when it cannot be created (the
-    fit then runs uncached; nothing fails).
+    :func:`microfit.fitting._compile.enable_persistent_cache`: traced, lowered and compiled
+    programs kept in ``$MICROFIT_CACHE_DIR/executables`` (default ``~/.cache/microfit``).
+    JAX's own persistent compilation cache is not switched on as well: an executable that
+    came out of it and was then serialised by microfit's cache crashed when loaded by a
+    later process ("Function ... not found"), while microfit's cache alone loads cleanly.
+    Returns the executables folder, or ``None`` when it cannot be created (the fit then runs
+    uncached; nothing fails).
     """
-    import jax
-
     from ..fitting._compile import enable_persistent_cache
 
-    root = os.environ.get("MICROFIT_CACHE_DIR") or os.path.join(
-        os.environ.get("XDG_CACHE_HOME") or os.path.expanduser("~/.cache"), "microfit")
-    jax_cache = os.path.join(root, "jax")
-    try:
-        os.makedirs(jax_cache, exist_ok=True)
-    except OSError:
-        return None
-    enable_persistent_cache(root)
-    jax.config.update("jax_compilation_cache_dir", jax_cache)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
-    jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
-    return root
+    return enable_persistent_cache()
 
 
 def _fix_number(item, text):

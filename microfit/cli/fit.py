@@ -330,7 +330,7 @@ def _run_one(plan, args):
     job = plan.jobs[0]
     result, post = _fit_one(job, plan, args, say)
     if not quiet:
-        print(result.summary())
+        print("\n".join(printable(line) for line in result.summary().splitlines()))
         print(f"wrote {printable(job.output.path)} "
               f"({result.diagnostics['end_to_end_s']:.2f} s end to end, from process start)")
     ok = result.converged and (post is None or post.converged)
