@@ -52,7 +52,7 @@ sys.path.insert(0, str(HERE.parent))
 import microfit  # noqa: E402
 from microfit.fitting import lsq  # noqa: E402
 from microfit.model import geometry  # noqa: E402
-from microfit.stress import uniform_hemisphere  # noqa: E402
+from microfit.frames import uniform_hemisphere  # noqa: E402
 from numpy_model import NumpyBRDF  # noqa: E402
 
 RESULTS = HERE / "results"

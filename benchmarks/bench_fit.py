@@ -54,7 +54,7 @@ from scipy.optimize import least_squares  # noqa: E402
 
 import microfit  # noqa: E402
 from microfit.fitting import batch as mf_batch  # noqa: E402
-from microfit.stress import uniform_hemisphere  # noqa: E402
+from microfit.frames import uniform_hemisphere  # noqa: E402
 from microfit.fitting import _compile, _init, _problem, _residual, lsq  # noqa: E402
 from microfit.fitting import result as mf_result  # noqa: E402
 from microfit.fitting._layout import Layout  # noqa: E402

@@ -1,11 +1,12 @@
-"""`microfit bench` end to end on a tiny matrix: valid CSV, JSON, PNG and Markdown."""
+"""`microfit bench` end to end on a tiny matrix: valid CSV, JSON, PNG and Markdown; its command
+line refuses bad use with one line before any work."""
 
 import csv
 import json
 
 import pytest
 
-from microfit import bench
+from microfit.tools import bench
 from microfit.fitting import SOLVERS
 
 TINY = [dict(bench.DEFAULT, n=256, coarse=2000), dict(bench.DEFAULT, n=256, starts=1)]
@@ -59,3 +60,51 @@ def test_matrices():
     assert any(c["coarse"] is None for c in full) and any(c["starts"] == 1 for c in full)
     assert {c["method"] for c in full} == {"lsq", "posterior"}
     assert len(bench.quick_matrix()) <= 5
+
+
+def test_outputs_are_refused_before_the_work(tmp_path, capsys):
+    """A missing --out-dir folder or an existing output: exit 2, one line, nothing written,
+    and no folder created (the bench once made benchmarks/results/ wherever it ran)."""
+    missing = tmp_path / "nowhere" / "results"
+    assert bench.main(["--quick", "--out-dir", str(missing), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "no such folder" in err and not missing.parent.exists()
+    (tmp_path / "bench.md").write_text("old")
+    assert bench.main(["--quick", "--out-dir", str(tmp_path), "-q"]) == 2
+    assert "already exists" in capsys.readouterr().err
+    assert (tmp_path / "bench.md").read_text() == "old"
+
+
+@pytest.mark.parametrize("argv", [["--bogus"], ["--seeds", "x"]])
+def test_bad_options_are_one_line(argv, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        bench.main(argv)
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.count("\n") == 1 and "usage" not in err, err
+
+
+def test_a_bad_baseline_is_one_line(capsys):
+    assert bench.main(["--baseline", "nofile"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "FILE.py:FUNCTION" in err, err
+
+
+def test_help_states_the_measured_time_and_the_right_sense(capsys):
+    with pytest.raises(SystemExit):
+        bench.main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert f"--quick a small matrix ({bench.QUICK_TIME} on a 2-core machine" in text
+    assert "--no-skip-table leave out the eval/fit cost table" in text
+
+
+def test_progress_is_silent_off_a_terminal(capsys):
+    import io
+
+    from microfit.tools.progress import Progress
+
+    stream = io.StringIO()  # not a terminal
+    with Progress(3, "bench", stream=stream) as progress:
+        assert not progress.enabled
+        with progress.task("one"):
+            progress.write("a line")
+    assert stream.getvalue() == ""

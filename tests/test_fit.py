@@ -310,7 +310,7 @@ def test_fit_batch_matches_single_fits_and_does_not_recompile():
 
 def _hemisphere(rng, n):
     """Uniform directions over the hemisphere above 3 degrees of elevation."""
-    from microfit.stress import uniform_hemisphere
+    from microfit.frames import uniform_hemisphere
 
     return uniform_hemisphere(n, rng, min_elevation_deg=3.0)
 
@@ -319,11 +319,11 @@ def test_local_minimum_from_a_far_init_is_not_reported_converged():
     """From a far ``init`` the solver stops in a local minimum (chi2/dof ~ 365, found by
     ``microfit stress``); the grid start proves a better one exists, so the fit says it
     did not converge, and a near init still converges."""
-    from microfit.stress import _truth_table
+    from microfit.tools.stress import truth_table
 
     model = microfit.Model(diffuse=True)
     truth = dict(alpha=0.36, f0=[0.04] * 3, diffuse_albedo=[0.05, 0.2, 0.5])
-    table = _truth_table(model, truth, "random", 1000, 272)
+    table = truth_table(model, truth, "random", 1000, 272)
     with pytest.warns(microfit.ConvergenceWarning, match="local minimum"):
         far = microfit.fit(table, model, starts=1,
                            init=dict(alpha=0.002, f0=[0.5] * 3, diffuse_albedo=[0.9] * 3))

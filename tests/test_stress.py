@@ -10,7 +10,7 @@ import json
 import numpy as np
 import pytest
 
-from microfit import stress
+from microfit.tools import stress
 
 KNOWN_BECKMANN_VNDF = "sample beckmann"
 
@@ -31,8 +31,10 @@ def test_quick_grid_covers_every_section(report):
     checked = report["checked"]
     assert any(k.startswith("eval ") and "jacfwd" in k for k in checked)
     assert any(k.startswith("eval ") and "grad[" in k for k in checked)
-    assert any(k.startswith("sample ") for k in checked) or any("sample" in n for n in report["notes"])
-    assert any(k.startswith("LUT ") for k in checked) or report["notes"]
+    assert any(k.startswith("sample ") and "jacfwd" in k for k in checked)
+    assert any(k.startswith("LUT ") and "/dalpha" in k for k in checked)
+    assert report["notes"] == []
+    assert all(report["checked"][k] > 0 for k in checked)
     assert len(report["fits"]) >= 9
     assert {r["geometry"] for r in report["fits"]} >= {"random", "in-plane", "backscatter",
                                                        "single-incidence"}
@@ -57,7 +59,9 @@ def test_no_false_convergence(report):
 def test_report_formats(report, tmp_path):
     text = stress.format_report(report, "microfit stress --quick")
     assert "## Summary" in text and "| fits with converged=True but wrong |" in text
-    json.dumps(report, default=stress._jsonable)
+    back = json.loads(json.dumps(report, default=stress.jsonable))
+    assert back["nan_inf"] == report["nan_inf"] and len(back["fits"]) == len(report["fits"])
+    assert back["checked"] == report["checked"]
 
 
 def test_judge_flags_a_wrong_converged_fit():
@@ -80,12 +84,30 @@ def test_judge_flags_a_wrong_converged_fit():
     assert bad and "chi2" in reasons[0]
 
 
-def test_main_writes_the_report(tmp_path):
+def test_main_writes_the_report(tmp_path, capsys):
+    """Exit status 0 exactly when every count is zero (the LUT section passes its bar)."""
     out = tmp_path / "stress.md"
     rc = stress.main(["--quick", "--sections", "lut", "-o", str(out), "-q"])
-    assert out.exists() and "microfit stress" in out.read_text()
-    assert rc in (0, 1)
+    text = out.read_text()
+    assert "microfit stress" in text and "**PASSED**" in text
+    assert rc == 0
+    assert capsys.readouterr().err == ""  # -q: nothing on stderr
     assert stress.main(["--quick", "--sections", "lut", "-o", str(out), "-q"]) == 2  # no --force
+    assert "already exists" in capsys.readouterr().err and out.read_text() == text
+
+
+@pytest.mark.parametrize("argv", [["--bogus"], ["--sections", "eval,nope"], ["--seed", "x"]])
+def test_bad_use_is_one_line(argv, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        stress.main(argv)
+    err = capsys.readouterr().err
+    assert exit_.value.code == 2 and err.count("\n") == 1 and "usage" not in err, err
+
+
+def test_an_output_in_a_missing_folder_is_refused_before_the_work(tmp_path, capsys):
+    assert stress.main(["--quick", "-o", str(tmp_path / "no" / "r.md"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "does not exist" in err
 
 
 def test_no_other_failures(report):

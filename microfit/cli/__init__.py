@@ -26,8 +26,8 @@ COMMANDS = {
 
 #: Subcommands that parse their own arguments (imported only when run): name -> (module, help).
 _DELEGATED = {
-    "stress": ("microfit.stress", "numerical stress test: NaN/Inf, false convergence, float32 error"),
-    "bench": ("microfit.bench", "run time against error over a matrix of fit configurations"),
+    "stress": ("microfit.tools.stress", "numerical stress test: NaN/Inf, false convergence, float32 error"),
+    "bench": ("microfit.tools.bench", "run time against error over a matrix of fit configurations"),
 }
 
 
