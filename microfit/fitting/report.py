@@ -213,10 +213,10 @@ class FitStatistics:
     loss: str
 
 
-def _log_prior_volume(result):
-    """``log`` of the volume of the default (uniform-within-bounds) prior of the free entries."""
+def _log_prior_volume(labels):
+    """``log`` of the volume of the default (uniform-within-bounds) prior of these entries."""
     total = 0.0
-    for label in result.covariance_names:
+    for label in labels:
         spec = SPECS[label.partition("[")[0]]
         total += math.log(spec.upper - spec.lower)
     return total
@@ -252,12 +252,16 @@ def fit_statistics(result) -> FitStatistics:
         chi2 = reduced = None
         neg2 = n * math.log(max(rss / n, 1e-300))
         log_like = -0.5 * n * (math.log(2 * math.pi * max(rss / n, 1e-300)) + 1.0)
-    cov = np.asarray(result.covariance, dtype=np.float64)
-    finite = np.all(np.isfinite(cov), axis=0) if cov.size else np.zeros(0, bool)
-    sub = cov[np.ix_(finite, finite)] if cov.size else cov
+    # Entries on a bound have no Laplace covariance (NaN): they count as held there (their
+    # Occam factor is left out of log Z; the AIC/BIC count them as free).
+    kc = len(result.covariance_names)
+    cov = np.asarray(result.covariance, dtype=np.float64).reshape(kc, kc)
+    finite = np.isfinite(np.diag(cov))
+    sub = cov[np.ix_(finite, finite)]
     sign, logdet = np.linalg.slogdet(sub) if sub.size else (1.0, 0.0)
     kk = int(np.sum(finite))
-    log_z = (log_like - _log_prior_volume(result) + 0.5 * kk * math.log(2 * math.pi)
+    free = [lab for lab, ok in zip(result.covariance_names, finite) if ok]
+    log_z = (log_like - _log_prior_volume(free) + 0.5 * kk * math.log(2 * math.pi)
              + 0.5 * logdet) if sign > 0 else float("nan")
     return FitStatistics(
         n=n, n_samples=n_samples, n_channels=n_channels, n_free=k, dof=dof, rss=rss,
