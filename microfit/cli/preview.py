@@ -1,7 +1,8 @@
 """``microfit preview FIT.json -o sphere.png|sphere.exr [--data DATA.csv] [--env ENV.exr]``:
 a sphere shaded with the fitted model under a directional light and an environment; the
 tangent direction drawn for anisotropic fits; with ``--data``, measured | fitted side by side
-(the directional-light term, the measured one from the nearest table direction pair).
+(the directional-light term, the measured one from the nearest table direction pair; dark
+blue where the table has none near).
 """
 
 from __future__ import annotations
@@ -63,8 +64,11 @@ def run(args):
         fitted = pv.render(fit, args.size, samples=0)
         measured = pv.measured_panel(fitted, table, args.size,
                                      isotropic=not fit.model.anisotropic)
+        right = fitted.image
+        if fit.model.anisotropic and not args.no_tangent:
+            right = pv.tangent_overlay(right, fitted)
         gap = np.zeros((args.size, max(args.size // 32, 2), 3))
-        image = np.concatenate([measured, gap, fitted.image], axis=1)
+        image = np.concatenate([measured, gap, right], axis=1)
     try:
         if out.suffix.lower() == ".png":
             atomic_write(out, pv.to_png_bytes(image), force=args.force)

@@ -146,10 +146,16 @@ def _half_coordinates(wi, wo, isotropic):
     return np.stack([h[:, 0], h[:, 1], theta_d], -1)
 
 
+#: A pixel farther than this from every measured pair (in :func:`_half_coordinates`) is not
+#: shaded from the data but painted :data:`NO_DATA` (dark blue).
+MAX_DISTANCE = 0.08
+NO_DATA = (0.0, 0.0, 0.02)
+
+
 def measured_panel(preview: Preview, table, size, irradiance=3.0, isotropic=True):
     """The directional-light term shaded with the measured value of the nearest direction pair
-    (nearest in half/difference angles, :func:`_half_coordinates`): where the table has no
-    direction close to a pixel's, the panel shows the nearest one's value (patches)."""
+    (nearest in half/difference angles, :func:`_half_coordinates`; patches where the table is
+    sparse); pixels without a measured pair within :data:`MAX_DISTANCE` show :data:`NO_DATA`."""
     key = _half_coordinates(np.asarray(table.wi), np.asarray(table.wo), isotropic)
     query = _half_coordinates(preview.wi_light, preview.wo, isotropic)
     values = np.asarray(table.values, float)
@@ -157,11 +163,17 @@ def measured_panel(preview: Preview, table, size, irradiance=3.0, isotropic=True
     for start in range(0, query.shape[0], 2048):
         q = query[start:start + 2048]
         d = ((q[:, None, :] - key[None, :, :]) ** 2).sum(-1)
-        out[start:start + 2048] = values[np.argmin(d, axis=1)]
+        nearest = np.argmin(d, axis=1)
+        far = d[np.arange(q.shape[0]), nearest] > MAX_DISTANCE ** 2
+        out[start:start + 2048] = np.where(far[:, None], np.nan, values[nearest])
     out = out * np.clip(preview.wi_light[:, 2:3], 0.0, None) * irradiance
+    if out.shape[1] == 1:
+        out = np.repeat(out, 3, axis=1)
+    scale = np.nanpercentile(out, 99.5) if np.any(np.isfinite(out)) else 1.0
+    out = np.where(np.isnan(out), np.asarray(NO_DATA)[None, :] * scale, out)
     image = np.zeros((size, size, out.shape[1]))
     image[preview.mask] = out
-    return np.repeat(image, 3, axis=2) if image.shape[2] == 1 else image
+    return image
 
 
 def tangent_overlay(image, preview: Preview, spacing=24, length=9):
