@@ -48,7 +48,7 @@ STRESS_COLOURS = {
 }
 
 
-def _stacked_params(model, config, dtype):
+def stacked_params(model, config, dtype):
     colours = dict(STRESS_COLOURS[config["fresnel"]])
     if config["fresnel"] == "dielectric" and config["anisotropic"]:
         colours["eta"] = 0.7  # TIR beyond 44 degrees
@@ -60,7 +60,7 @@ def _stacked_params(model, config, dtype):
     return jax.tree.map(lambda *leaves: jnp.stack(leaves), *sets)
 
 
-def _checker(model):
+def checker(model):
     """``(outputs, run)``: values, per-point jacfwd and per-point grad over the grid, and a
     jitted reduction of them to all-finite flags and the largest value below the horizon."""
 
@@ -92,11 +92,11 @@ def _checker(model):
 @pytest.mark.parametrize("config", STRESS_CONFIGS, ids=[config_id(c) for c in STRESS_CONFIGS])
 def test_no_nan_or_inf_on_the_stress_grid(config, dtype):
     model = microfit.Model(**config)
-    stacked = _stacked_params(model, config, dtype)
+    stacked = stacked_params(model, config, dtype)
     wi, wo = (jnp.asarray(w, dtype) for w in stress_direction_pairs())
     n_points = wi.shape[0] * jax.tree.leaves(stacked)[0].shape[0]
     assert n_points >= 100_000
-    outputs, run = _checker(model)
+    outputs, run = checker(model)
     shapes = jax.eval_shape(outputs, stacked, wi, wo)
     assert all(s.dtype == dtype for s in jax.tree.leaves(shapes)), "float32 must stay float32"
     finite, below_max, n_below = run(stacked, wi, wo)

@@ -1,0 +1,216 @@
+"""No silent wrong answers ([trust] items 1, 2, 5): a fit that cannot identify its
+parameters, whose error bars the log floor would shrink, or whose model plainly does not
+describe the data says so.
+
+Each case was first reproduced against the previous assessment (``converged: True`` in all of
+them): one row gave ``alpha 0.3516 +- 3.5e-09``; fifty copies of one row stderr 0; a
+near-mirror table (alpha = 3e-4, gold goniometer geometry, 2 % log-normal noise) put the truth
+30-80 standard errors away (3 of 1,950 rows above the floor); flat Lambertian data fitted with
+the specular-only default (RMS 0.25 log units against noise 0.02) converged.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+import microfit
+from data_synth.generate import synthesize
+from fit_cases import fit_quiet
+from microfit.fitting import _assess
+from microfit.fitting._solver import SUCCESS, SolveOutput
+from microfit.frames import spherical_to_vector
+
+pytestmark = pytest.mark.precision("float64")
+
+ONE_ROW = [10.0, 0.0, 20.0, 180.0, 0.1, 0.2, 0.3]
+
+
+def rows_table(rows):
+    """A table from rows ``theta_i, phi_i, theta_o, phi_o, r, g, b`` (degrees)."""
+    rows = np.asarray(rows, np.float64)
+    wi = np.asarray(spherical_to_vector(np.radians(rows[:, 0]), np.radians(rows[:, 1])))
+    wo = np.asarray(spherical_to_vector(np.radians(rows[:, 2]), np.radians(rows[:, 3])))
+    return microfit.MeasurementTable.from_arrays(wi, wo, rows[:, 4:7])
+
+
+def _all_stderr(result):
+    return np.concatenate([np.ravel(result.stderr[n]) for n in result.model.param_names])
+
+
+# ----------------------------------------------------------------------------- item 1
+
+
+def test_one_row_is_not_identified():
+    """Three residuals, four free parameters: not converged, stderr infinite (not 3.5e-9)."""
+    result, warned = fit_quiet(rows_table([ONE_ROW]), microfit.Model())
+    assert not result.converged and warned
+    message = result.diagnostics["message"]
+    assert "not identifiable" in message and "fewer residuals (3) than free parameters (4)" \
+        in message, message
+    assert np.all(np.isinf(_all_stderr(result)))
+
+
+def test_copies_of_one_row_are_rank_deficient():
+    """Fifty copies of one row: 150 residuals, but J^T J has rank 3 (each channel one row);
+    the undetermined combination mixes alpha with the three f0 (stderr was 0)."""
+    result, warned = fit_quiet(rows_table([ONE_ROW] * 50), microfit.Model())
+    assert not result.converged and warned
+    message = result.diagnostics["message"]
+    assert "rank 3 < 4" in message and "alpha" in message and "f0[0]" in message, message
+    assert np.all(np.isinf(_all_stderr(result)))
+
+
+def _output(jtj, rss=1e-4, z=None):
+    p = len(jtj)
+    z = np.zeros(p) if z is None else z
+    return SolveOutput(z=np.asarray(z, np.float64), code=SUCCESS, steps=3,
+                       jtj=np.asarray(jtj, np.float64), g=np.zeros(p), rss=np.float64(rss))
+
+
+def _layout(names=("alpha", "f0"), sizes=(1, 1)):
+    from microfit.fitting._layout import Layout
+
+    return Layout(tuple(names), tuple(sizes))
+
+
+def _table(n):
+    rng = np.random.default_rng(0)
+    w = np.tile([[0.0, 0.0, 1.0]], (n, 1))
+    return microfit.MeasurementTable.from_arrays(w, w, rng.uniform(0.5, 1.0, (n, 1)))
+
+
+def test_assessment_reports_rank_condition_and_dof():
+    """A well-conditioned J^T J: full rank, its equilibrated condition, dof = N C - P."""
+    a = _assess.assess(_output([[4.0, 1.0], [1.0, 2.0]]), _table(100), _layout(), 0.01)
+    assert a.converged and a.identified and a.rank == 2
+    assert a.dof == pytest.approx(98, abs=1e-3)  # N C - P (w = y / (y + eps) ~ 1 - 1e-6)
+    c = np.array([[1.0, 1.0 / math.sqrt(8.0)], [1.0 / math.sqrt(8.0), 1.0]])
+    assert a.condition == pytest.approx(np.linalg.cond(c), rel=1e-12)
+    d = a.diagnostics["identifiability"]
+    assert d["rank"] == 2 and d["n_free"] == 2 and d["undetermined"] == []
+    assert d["dof"] == pytest.approx(98, abs=1e-3)
+    assert np.all(np.isfinite(np.diag(a.cov_z)))
+
+
+def test_assessment_names_the_undetermined_combination():
+    """Columns proportional: rank 1, the combination alpha - f0 (equilibrated) named, and
+    its entries' variances infinite."""
+    a = _assess.assess(_output([[1.0, 2.0], [2.0, 4.0]]), _table(100), _layout(), 0.01)
+    assert not a.converged and a.rank == 1 and math.isinf(a.condition)
+    assert a.undetermined == ["0.71 alpha - 0.71 f0[0]"] or a.undetermined == [
+        "0.71 f0[0] - 0.71 alpha"]
+    assert np.all(np.isinf(np.diag(a.cov_z)))
+    assert "rank 1 < 2" in a.message
+
+
+def test_ill_conditioned_but_finite_is_a_warning():
+    """Correlation 1 - 1e-7 (condition ~2e7 > ILL_CONDITION): converged, finite error bars,
+    and a warning naming the poorly determined combination."""
+    rho = 1.0 - 1e-7
+    a = _assess.assess(_output([[1.0, rho], [rho, 1.0]]), _table(100), _layout(), 0.01)
+    assert a.converged and a.identified and a.rank == 2
+    assert a.condition > _assess.ILL_CONDITION
+    assert np.all(np.isfinite(np.diag(a.cov_z)))
+    assert a.warnings and "ill-determined" in a.warnings[0] and "alpha" in a.warnings[0]
+
+
+@pytest.mark.xfail(strict=True, reason="needs the one-line hook in lsq._fit_impl: "
+                   "assess(..., model=model, fixed=fixed, options=options, "
+                   "diagnostics=diagnostics)")
+def test_fit_diagnostics_carry_the_identifiability():
+    table = microfit.MeasurementTable.read_csv("examples/data/gold_goniometer.csv")
+    result = microfit.fit(table, microfit.Model())
+    d = result.diagnostics["identifiability"]
+    assert d["rank"] == 4 and d["condition"] < 1e3
+    assert d["dof"] == pytest.approx(1950 * 3 - 4, abs=0.5)
+
+
+# ----------------------------------------------------------------------------- item 2
+
+#: Near-mirror roughness values and seeds of the calibration test.
+MIRROR_ALPHAS = (3e-4, 1e-3)
+MIRROR_SEEDS = (0, 1, 2)
+
+
+def _mirror(alpha, seed):
+    tab = synthesize(None, dict(ndf="ggx", alpha=alpha, f0=[1.0, 0.78, 0.34]),
+                     geometry="goniometer", samples=2000, noise="lognormal:sigma=0.02",
+                     seed=seed)
+    return microfit.MeasurementTable.from_arrays(tab.wi, tab.wo, tab.values), tab.truth
+
+
+def test_near_mirror_error_bars_are_calibrated():
+    """alpha in {3e-4, 1e-3} on the gold goniometer geometry (3-8 of 1,950 rows above the
+    log floor), 2 % log-normal noise, 3 seeds: |z| < 3 for >= 95 % of the free parameters not
+    on a bound. (Counting the rows below the floor as perfect fits put |z| at 30-80.)"""
+    zs = []
+    for alpha in MIRROR_ALPHAS:
+        for seed in MIRROR_SEEDS:
+            table, truth = _mirror(alpha, seed)
+            result, warned = fit_quiet(table, microfit.Model())
+            assert result.converged and not warned, result.diagnostics["message"]
+            for label in result.covariance_names:
+                if label in result.diagnostics["at_bound"]:
+                    continue
+                name, _, idx = label.partition("[")
+                i = int(idx.rstrip("]")) if idx else None
+                got = result.params[name] if i is None else result.params[name][i]
+                err = result.stderr[name] if i is None else result.stderr[name][i]
+                true = truth.params[name] if i is None else truth.params[name][i]
+                zs.append((float(got) - float(true)) / float(err))
+    zs = np.abs(np.asarray(zs))
+    assert len(zs) >= 20
+    assert np.mean(zs < 3.0) >= 0.95, np.round(zs, 2)
+
+
+def test_mirror_with_fewer_informative_rows_than_parameters_says_so():
+    """alpha = 1e-4: ~3 residuals above the floor for 4 parameters: not converged (no degree
+    of freedom to estimate the noise), stderr infinite rather than tiny."""
+    table, _ = _mirror(1e-4, 1)
+    result, warned = fit_quiet(table, microfit.Model())
+    assert not result.converged and warned
+    assert "no residual degree of freedom" in result.diagnostics["message"]
+    assert np.all(np.isinf(_all_stderr(result)))
+
+
+# ----------------------------------------------------------------------------- item 5
+
+
+def _lambertian(with_sigma, seed=0):
+    tab = synthesize(None, dict(ndf="ggx", diffuse=True, alpha=0.3, f0=0.0,
+                                diffuse_albedo=0.5),
+                     geometry="goniometer", samples=2000, noise="lognormal:sigma=0.02",
+                     seed=seed)
+    sigma = tab.sigma if with_sigma else None
+    return microfit.MeasurementTable.from_arrays(tab.wi, tab.wo, tab.values, sigma=sigma)
+
+
+def test_wrong_model_with_known_sigma_is_a_lack_of_fit():
+    """Flat Lambertian data with its sigma, fitted specular-only: reduced chi-square far above
+    1, not converged, the figure in the message and the flag in the diagnostics."""
+    table = _lambertian(with_sigma=True)
+    assert table.sigma is not None
+    result, warned = fit_quiet(table, microfit.Model())
+    assert not result.converged and warned
+    message = result.diagnostics["message"]
+    assert message.startswith("lack of fit: reduced chi-square"), message
+
+
+def test_right_model_with_known_sigma_passes_the_chi_square():
+    table = _lambertian(with_sigma=True)
+    result, warned = fit_quiet(table, microfit.Model(diffuse=True))
+    assert result.converged and not warned, result.diagnostics["message"]
+
+
+@pytest.mark.xfail(strict=True, reason="needs the one-line hook in lsq._fit_impl (the "
+                   "residual-structure test needs the fit's residuals)")
+def test_wrong_model_without_sigma_is_a_lack_of_fit():
+    """Without sigma: the residual RMS (0.25) against the local noise from successive rows of
+    the goniometer scan (0.07): far outside the noise, not converged."""
+    result, warned = fit_quiet(_lambertian(with_sigma=False), microfit.Model())
+    assert not result.converged and warned
+    assert result.diagnostics["message"].startswith("lack of fit: the residual RMS")
+    assert result.diagnostics["lack_of_fit"]["flag"] == "far outside the noise"
