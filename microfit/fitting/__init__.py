@@ -1,5 +1,8 @@
 """Fitting: least squares, posteriors (emcee), batches of fits (``microfit.fitting``)."""
 
+from ._compile import disable_persistent_cache as disable_persistent_cache
+from ._compile import enable_persistent_cache as enable_persistent_cache
+from ._compile import persistent_cache_dir as persistent_cache_dir
 from .batch import BatchFitResult as BatchFitResult
 from .batch import fit_batch as fit_batch
 from .lsq import SOLVERS as SOLVERS

@@ -18,6 +18,14 @@ from the arguments in hand and the JSON header, and the bytes go to XLA only whe
 key equals the current key exactly and the payload's SHA-256 matches. A stale, corrupt or
 foreign entry is ignored and rebuilt (then overwritten); entries are written to a temporary
 file and renamed (:mod:`microfit.io.atomic`), so concurrent processes never see a half file.
+
+The executable's parts are read from jax's ``Compiled`` object, as
+``jax.experimental.serialize_executable.serialize`` reads them; the key holds the jax version,
+so an upgrade starts a fresh set of entries, and any failure to describe or rebuild an
+executable falls back to compiling it (programs with effects, callbacks, several devices or
+result nodes other than tuples, lists, dicts, None and NamedTuples stay in memory only).
+The folder is trusted like any other file of the user's: an entry that passes the checks is
+handed to XLA, which runs its code.
 """
 
 from __future__ import annotations
@@ -33,8 +41,10 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
-__all__ = ["COMPILE_STATS", "call", "compiled", "enable_persistent_cache", "persistent_cache_dir"]
+__all__ = ["COMPILE_STATS", "call", "compiled", "disable_persistent_cache",
+           "enable_persistent_cache", "persistent_cache_dir"]
 
 #: Ahead-of-time compiled executables, keyed by the static configuration and the shapes and
 #: dtypes of the dynamic arguments.
@@ -124,13 +134,21 @@ def compiled(jitted, static, *dynamic, cache=None, stats=None):
         jitted,
         tuple(sorted(static.items())),
         treedef,
-        tuple((jnp.shape(x), jnp.result_type(x), x64) for x in leaves),
+        tuple((_aval_key(x), x64) for x in leaves),
     )
     executable = cache.get(key)
     if executable is None:
         executable = _persistent(jitted, static, dynamic, leaves, treedef, stats)
         cache[key] = executable
     return executable
+
+
+def _aval_key(x):
+    """Shape, dtype and weak type of an argument: attribute reads for arrays (``jnp.shape``
+    plus ``jnp.result_type`` cost ~15 us a leaf, a fit's calls have ~100 leaves)."""
+    if isinstance(x, (jax.Array, np.ndarray)):
+        return x.shape, x.dtype, bool(getattr(x, "weak_type", False))
+    return jnp.shape(x), jnp.result_type(x), None
 
 
 def call(jitted, static, *dynamic):
@@ -274,7 +292,7 @@ def _describe(executable):
         device = jax.devices()[0]
         for sharding in (*unloaded.input_shardings, *unloaded.output_shardings):
             if not (isinstance(sharding, SingleDeviceSharding)
-                    and sharding._device == device and sharding.memory_kind == "device"):
+                    and sharding.device_set == {device} and sharding.memory_kind == "device"):
                 return None
         tree = _tree_spec(executable.out_tree)
         xla = unloaded.xla_executable
@@ -342,6 +360,7 @@ def _rebuild(header, payload, dynamic, avals):
     """
     from jax._src import core
     from jax._src.interpreters import pxla
+    from jax._src.layout import Layout
     from jax._src.lib import xla_client as xc
     from jax._src.stages import ArgInfo
     from jax.sharding import SingleDeviceSharding
@@ -370,9 +389,11 @@ def _rebuild(header, payload, dynamic, avals):
     in_avals = [avals[i] for i in kept]
     in_shardings = [SingleDeviceSharding(device)] * len(in_avals)
     out_shardings = [SingleDeviceSharding(device)] * len(out_avals)
-    in_layouts, out_layouts = pxla._get_layouts_from_executable(
-        xla_executable, [None] * len(in_avals), [None] * len(out_avals), 0, in_avals,
-        out_avals)
+    # XLA's own layouts, as jit records them for a program without effects.
+    in_layouts = [Layout.from_pjrt_layout(x) for x in xla_executable.get_parameter_layouts()]
+    out_layouts = [Layout.from_pjrt_layout(x) for x in xla_executable.get_output_layouts()]
+    if len(in_layouts) != len(in_avals) or len(out_layouts) != len(out_avals):
+        raise ValueError("the executable's signature differs")
     unloaded = pxla.UnloadedMeshExecutable(
         xla_executable=xla_executable, device_list=devices, backend=backend,
         input_avals=in_avals, input_shardings=in_shardings, output_avals=out_avals,
