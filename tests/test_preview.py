@@ -5,7 +5,6 @@ output is kept without --force."""
 from __future__ import annotations
 
 import numpy as np
-import pytest
 from PIL import Image
 
 import microfit

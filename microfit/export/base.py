@@ -12,7 +12,8 @@ import numpy as np
 
 from .. import fresnel as _fresnel
 
-__all__ = ["Plan", "UnsupportedExport", "axes", "reflectance", "f0_f90", "edge_tint", "rgb", "channels", "target_dict"]
+__all__ = ["Plan", "UnsupportedExport", "axes", "reflectance", "f0_f90", "edge_tint", "rgb",
+           "channels", "target_dict"]
 
 #: The angle of Hoffman's F82-tint model (OpenPBR, Blender's Principled metals): 82 degrees.
 F82_COS = math.cos(math.radians(82.0))

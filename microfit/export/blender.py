@@ -122,7 +122,7 @@ def target_params(plan_, values) -> dict:
     return target_dict(**rough, eta=eta, diffuse_albedo=values["base_color"])
 
 
-_TEMPLATE = '''"""Blender material from a microfit fit (run: blender --python THIS, or python with bpy).
+_TEMPLATE = '''"""Blender material from a microfit fit (blender --python THIS, or Python with bpy).
 
 Written by `microfit export --to blender`. Principled BSDF conventions: see the module notes of
 microfit.export.blender; standard errors and the fidelity statement are in the

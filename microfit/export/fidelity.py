@@ -172,7 +172,8 @@ def hemisphere_grid(n_theta=9, n_phi=12):
     wi_all = []
     for dphi in (math.pi, 0.5 * math.pi):
         for tt in theta:
-            wo = np.stack([np.sin(tt) * np.cos(p.ravel() + dphi), np.sin(tt) * np.sin(p.ravel() + dphi),
+            az = p.ravel() + dphi
+            wo = np.stack([np.sin(tt) * np.cos(az), np.sin(tt) * np.sin(az),
                            np.full(p.size, np.cos(tt))], -1)
             wi_all.append(wi)
             wo_all.append(wo)

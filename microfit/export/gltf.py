@@ -58,8 +58,8 @@ def plan(result, refit=False) -> Plan:
     metal = not model.diffuse and bool(np.all(f90 == 1.0))
     caveats = []
     if model.fresnel != "schlick":
-        caveats.append(f"glTF's Fresnel is Schlick's with the fitted F0: the fitted {model.fresnel} "
-                       "curve is not reproduced at grazing angles")
+        caveats.append("glTF's Fresnel is Schlick's with the fitted F0: the fitted "
+                       f"{model.fresnel} curve is not reproduced at grazing angles")
     if model.masking != "smith-correlated":
         caveats.append(f"glTF's masking is height-correlated Smith, the fit used {model.masking}")
     if model.multiscatter:
@@ -74,7 +74,6 @@ def plan(result, refit=False) -> Plan:
         Model(ndf="ggx", anisotropic=model.anisotropic, masking="smith-correlated",
               fresnel="schlick", diffuse=model.diffuse, multiscatter=False),
         diffuse_rule="gltf",
-        fixed={} if not metal else {},
         caveats=tuple(caveats),
     )
     specular = False

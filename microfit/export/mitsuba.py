@@ -14,7 +14,8 @@ tangent, ``alpha_v`` along the bitangent):
 A diffuse lobe is added exactly, as ``blendbsdf`` of weight ``w = (1 - max rho) / 2`` between
 ``diffuse`` of reflectance ``rho / (1 - w)`` (at most 1, as Mitsuba requires of an RGB
 reflectance) and the conductor with the (unbounded, scalar) ``specular_reflectance = 1 / w``:
-``(1 - w) rho / (1 - w) / pi + w f_spec / w`` is the sum. Mitsuba has no additive BSDF, and ``roughplastic``'s diffuse term (internal scattering through precomputed
+``(1 - w) rho / (1 - w) / pi + w f_spec / w`` is the sum. Mitsuba has no additive BSDF, and
+``roughplastic``'s diffuse term (internal scattering through precomputed
 rough-dielectric transmittance tables) is not microfit's model, so its fidelity could not be
 stated. (A ``roughplastic`` / ``principled`` variant is not offered.)
 

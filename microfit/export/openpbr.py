@@ -55,7 +55,8 @@ def plan(result, refit=False) -> Plan:
     metal = not model.diffuse
     caveats = []
     if model.masking != "smith-correlated":
-        caveats.append(f"OpenPBR's masking is height-correlated Smith, the fit used {model.masking}")
+        caveats.append("OpenPBR's masking is height-correlated Smith, the fit used "
+                       f"{model.masking}")
     if model.multiscatter:
         caveats.append("OpenPBR asks renderers for energy compensation; how much is the renderer's")
     if metal and model.fresnel != "schlick":
