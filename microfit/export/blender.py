@@ -7,7 +7,9 @@ Blender's conventions (Principled BSDF of Blender 4.x/5.x, Cycles), as this modu
   along the tangent, ``alpha_y = r^2 aspect`` (:func:`microfit.roughness.disney_to_alpha`);
   so ``alpha_x / alpha_y <= 10``: a stronger anisotropy is clamped, and the fidelity says so.
 * ``Anisotropic Rotation`` is a fraction of a full turn (1 = 360 degrees) about the normal,
-  counter-clockwise seen from outside: ``rotation / (2 pi)`` modulo 1 (the axes are swapped
+  counter-clockwise seen from outside (Cycles' ``kernel/svm/closure.h`` of the Principled BSDF
+  v2: ``aspect = sqrtf(1 - anisotropic * 0.9f)``, ``alpha_x = r^2 / aspect``, and
+  ``T = rotate_around_axis(T, N, anisotropic_rotation * 2 pi)``, read there): ``rotation / (2 pi)`` modulo 1 (the axes are swapped
   and a quarter turn added where ``alpha_y > alpha_x``). The tangent is the UV map's
   (a ``Tangent`` node in UV-map mode is connected).
 * metals: ``Metallic = 1``, ``Base Color = F0``, ``Specular Tint`` = the F82 edge tint of the
