@@ -13,16 +13,25 @@
 ``kernels``
     One half-ensemble call (16 walkers x 10^4 samples), best of interleaved rounds: the
     machine's uncontended speed of microfit's log-probability (float64, float32; the
-    parameter-independent geometry is computed once per problem, in ``lsq._data_args``) and
+    parameter-independent geometry is computed once per problem, in ``_problem.prepare``) and
     of numpy per walker (its geometry computed once too).
 
 ``calibration``
-    Over >= 50 synthetic tables with known truth (different noise seeds, the same geometry),
+    Over 50 synthetic tables per case (100 in all) with known truth (different noise seeds, the same geometry),
     how often the 90 % (and 68 %) intervals contain the truth, for the posterior and for the
     Laplace intervals of the least-squares fit (value +- 1.645 / 1 stderr). Two cases:
     brushed aluminium with the table's sigma, and copper without a sigma column (the noise
     level sampled as a nuisance parameter; the Laplace covariance is then scaled by the
     residual variance).
+
+``latency``
+    ``microfit fit --posterior``'s wait after the fit on a ~10^4-row anisotropic table: the
+    time to a converged chain (50 tau) for every move mixture of
+    :data:`microfit.fitting.posterior.MOVES`, a first run and a second (compiled) one.
+
+``gaussian``
+    A known 3-D Gaussian (the long version of the test's): steps to convergence, tau and the
+    error of the recovered moments for every move mixture.
 
 Results are written (not asserted) to ``benchmarks/results/posterior.md``, each section with
 the command that produced it::
@@ -30,6 +39,9 @@ the command that produced it::
     python benchmarks/bench_posterior.py speed
     python benchmarks/bench_posterior.py kernels
     python benchmarks/bench_posterior.py calibration
+    python benchmarks/bench_posterior.py latency
+    python benchmarks/bench_posterior.py gaussian
+    python benchmarks/bench_posterior.py calibration --tables 10 --cases brushed   # small
     python benchmarks/bench_posterior.py speed --steps 200 --quick   # a smoke run
 
 References
@@ -60,6 +72,7 @@ import numpy as np  # noqa: E402
 import microfit  # noqa: E402
 from data_synth.generate import synthesize  # noqa: E402
 from microfit import MeasurementTable, Model  # noqa: E402
+from microfit.fitting import _ensemble, _logprob  # noqa: E402
 from microfit.fitting import posterior as P  # noqa: E402
 from microfit.fitting.lsq import ConvergenceWarning  # noqa: E402
 
@@ -88,9 +101,10 @@ class NumpyLogProb:
             raise NotImplementedError("the numpy baseline covers the benchmarked configuration")
         self.brdf = numpy_model.NumpyBRDF("ggx", anisotropic=m.anisotropic)
         self.geom = self.brdf.geometry(table.wi, table.wo)
-        # (fixed, geometry, y, data term, eps, cos_i, scale, cauchy_c, norm); numpy takes
-        # y and eps and computes its own log data; scale may be a scalar per channel.
-        _, _, y, _, eps, _, scale, _, _ = problem.args
+        # numpy takes y and eps of the prepared problem and computes its own log data;
+        # scale may be a scalar per channel.
+        data = problem.data
+        y, eps, scale = data.y, data.eps, data.scale
         self.eps = np.asarray(eps, np.float64)
         self.log_y = [np.log(np.asarray(yc, np.float64) + e) for yc, e in zip(y, self.eps)]
         self.scale = [np.asarray(s, np.float64) for s in scale]
@@ -126,17 +140,17 @@ def speed(args):
     model = Model(anisotropic=True)
     result = microfit.fit(table, model)
     fixed = {}
-    problems = {dt: P._problem(table, model, result, "log", fixed, None, None, None, 4.0,
-                               None, dt) for dt in ("float64", "float32")}
+    problems = {dt: _logprob.build_target(table, model, result, "log", fixed, None, None,
+                                          None, 4.0, None, dt) for dt in ("float64", "float32")}
     batch = (walkers + 1) // 2
     t0 = time.perf_counter()
-    jax_lp = {dt: P._batched(p, batch) for dt, p in problems.items()}
+    jax_lp = {dt: _logprob.batched(p, batch) for dt, p in problems.items()}
     compile_s = time.perf_counter() - t0
     np_lp = NumpyLogProb(problems["float64"], table)
 
     rng = np.random.default_rng(1)
-    p0, lp0 = P._initial_positions(problems["float64"], result, walkers, rng,
-                                   jax_lp["float64"], 1.0)
+    p0, lp0 = _ensemble.initial_positions(problems["float64"], result, walkers, rng,
+                                          jax_lp["float64"], 1.0)
     # Agreement of the three log-probabilities on the starting walkers.
     ref = jax_lp["float64"](p0)
     err_np = float(np.max(np.abs(np.array([np_lp(p) for p in p0]) - ref)))
@@ -249,12 +263,12 @@ def kernels(args):
     model = Model(anisotropic=True)
     result = microfit.fit(table, model)
     batch = 16
-    problems = {dt: P._problem(table, model, result, "log", {}, None, None, None, 4.0, None,
-                               dt) for dt in ("float64", "float32")}
+    problems = {dt: _logprob.build_target(table, model, result, "log", {}, None, None, None,
+                                          4.0, None, dt) for dt in ("float64", "float32")}
     rng = np.random.default_rng(1)
-    theta, _ = P._initial_positions(problems["float64"], result, batch, rng,
-                                    P._batched(problems["float64"], batch), 1.0)
-    calls = {f"microfit {dt}": P._batched(p, batch) for dt, p in problems.items()}
+    theta, _ = _ensemble.initial_positions(problems["float64"], result, batch, rng,
+                                           _logprob.batched(problems["float64"], batch), 1.0)
+    calls = {f"microfit {dt}": _logprob.batched(p, batch) for dt, p in problems.items()}
     np_lp = NumpyLogProb(problems["float64"], table)
     calls["numpy, 16 calls of one walker"] = lambda th: np.array([np_lp(t) for t in th])
     ref = calls["microfit float64"](theta)
@@ -293,7 +307,7 @@ def _labels(name, value):
     return [f"{name}[{i}]" for i in range(value.size)] if value.size > 1 else [name]
 
 
-def calibration_case(case, tables, walkers, steps, verbose):
+def calibration_case(case, tables, walkers, steps, verbose, moves="laplace-de"):
     spec = CASES[case]
     rows = {}  # label -> list of (post90, lap90, post68, lap68, width ratio)
     conv, taus, nsteps, walls = [], [], [], []
@@ -309,7 +323,7 @@ def calibration_case(case, tables, walkers, steps, verbose):
             warnings.simplefilter("ignore", ConvergenceWarning)
             result = microfit.fit(table, spec["model"])
             post = P.sample_posterior(table, spec["model"], result, walkers=walkers,
-                                      steps=steps, seed=seed, progress=False)
+                                      steps=steps, seed=seed, progress=False, moves=moves)
         walls.append(time.perf_counter() - t0)
         conv.append(post.converged)
         taus.append(post.diagnostics["tau_max"])
@@ -361,7 +375,7 @@ def calibration(args):
     for case in args.cases:
         spec = CASES[case]
         allv, table_md, note = calibration_case(case, args.tables, args.walkers, args.steps,
-                                                args.verbose)
+                                                args.verbose, args.moves)
         total.append(allv)
         what = ("brushed aluminium (anisotropic: alpha_x, alpha_y, rotation, F0 x 3), "
                 f"goniometer of 16 incidences, ~{spec['samples']} samples, log-normal noise "
@@ -372,9 +386,89 @@ def calibration(args):
                 "by the residual variance")
         out += [f"### {case}: {what}", "", table_md, "", note, ""]
     allv = np.concatenate(total)
-    out.append(f"Over both cases: posterior 90 % coverage {allv[:, 0].mean():.1%}, Laplace "
+    out.insert(0, f"Moves: `{args.moves}`.\n")
+    out.append(f"Over {'both cases' if len(args.cases) > 1 else 'the case'}: posterior 90 % coverage {allv[:, 0].mean():.1%}, Laplace "
                f"{allv[:, 1].mean():.1%} ({len(allv)} pairs); the target band is 80-97 %.")
     return "\n".join(out)
+
+
+# ---------------------------------------------------------------------- latency
+def latency(args):
+    """``microfit fit --posterior``'s wait after the fit, on a ~10^4-row anisotropic table:
+    per moves, a first run (compiling the log-probability) and a second one (another seed;
+    what a warm process pays), to a converged chain (50 tau)."""
+    synth = synthesize("brushed-aluminium", geometry="goniometer", samples=args.samples,
+                       noise="lognormal:sigma=0.03", seed=2)
+    table = MeasurementTable.from_arrays(synth.wi, synth.wo, synth.values, sigma=synth.sigma)
+    model = Model(anisotropic=True)
+    t0 = time.perf_counter()
+    result = microfit.fit(table, model)
+    fit_s = time.perf_counter() - t0
+    lines = [f"Table: brushed aluminium, goniometer, {table.n_samples} rows, log-normal noise "
+             f"3 % with its sigma; {len(result.covariance_names)} free parameters; fit "
+             f"{fit_s:.1f} s (first, compiling). {args.walkers} walkers (the CLI's default), "
+             "step cap 5,000, convergence: chain longer than 50 tau, checked every 50 steps.",
+             "", "| moves | dtype | first run (s) | second run (s) | steps | tau max | "
+             "converged | acceptance | log-prob (s, 2nd) |", "|---|---|---|---|---|---|---|---|---|"]
+    for moves in args.moves:
+        walls, post = [], None
+        for seed in (1, 2):
+            t0 = time.perf_counter()
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", ConvergenceWarning)
+                post = P.sample_posterior(table, model, result, walkers=args.walkers,
+                                          steps=5000, seed=seed, progress=False, moves=moves)
+            walls.append(time.perf_counter() - t0)
+        d = post.diagnostics
+        lines.append(f"| {moves} | {d['dtype']} | {walls[0]:.2f} | {walls[1]:.2f} | "
+                     f"{d['n_steps']} | {d['tau_max']:.1f} | {d['converged']} | "
+                     f"{d['acceptance_fraction']:.2f} | {d['log_prob_s']:.2f} |")
+        if args.verbose:
+            print(lines[-1], flush=True)
+    lines += ["", "Second run: the log-probability already compiled, as in a process whose "
+              "persistent executable cache is warm (loading it costs ~0.1 s)."]
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------- gaussian
+def gaussian(args):
+    """A 3-D Gaussian with known moments (sd over 2.3 decades, correlations 0.6 and -0.4),
+    32 walkers, every moves; ``laplace-de`` gets a deliberately wrong approximation (centre
+    off by half an sd, covariance 1.5x) that Metropolis-Hastings must correct."""
+    import jax.numpy as jnp
+
+    mean = np.array([1.0, -2.0, 0.5])
+    sd = np.array([0.5, 2.0, 0.01])
+    corr = np.array([[1.0, 0.6, 0.0], [0.6, 1.0, -0.4], [0.0, -0.4, 1.0]])
+    cov = corr * np.outer(sd, sd)
+    prec = np.linalg.inv(cov)
+
+    @jax.jit
+    def log_gauss(theta, m, p):
+        return jax.vmap(lambda t: -0.5 * (t - m) @ p @ (t - m))(theta)
+
+    with jax.enable_x64(True):
+        dyn = (jnp.asarray(mean), jnp.asarray(prec))
+        compiled = _logprob.compile_log_prob(log_gauss, {}, jnp.zeros((16, 3)), *dyn)
+    approx = _ensemble.Laplace(mean + 0.5 * sd, np.linalg.cholesky(1.5 * cov))
+    lines = [f"Step cap {args.steps}; 32 walkers; converged = longer than 50 tau.", "",
+             "| moves | steps | tau max | converged | max mean error (sd) | "
+             "max sd error | max corr error |", "|---|---|---|---|---|---|---|"]
+    for moves in args.moves:
+        lp = _logprob.BatchedLogProb(compiled, dyn, 16, jnp.float64)
+        rng = np.random.default_rng(3)
+        start = lambda: (mean + 0.1 * sd * rng.standard_normal((32, 3)), None)  # noqa: E731
+        settings = _ensemble.RunSettings(walkers=32, steps=args.steps, seed=2, progress=False,
+                                         chain_path=None, tau_factor=50.0, check_every=50,
+                                         save_every=1e9, moves=moves)
+        run = _ensemble.run_ensemble(lp, start, ("a", "b", "c"), settings, {}, approx=approx)
+        flat = _ensemble.reduce_run(run, ("a", "b", "c"), 50.0, None).flat
+        lines.append(
+            f"| {moves} | {run.n} | {np.max(run.tau):.1f} | {run.converged} | "
+            f"{np.max(np.abs(flat.mean(axis=0) - mean) / sd):.3f} | "
+            f"{np.max(np.abs(flat.std(axis=0) / sd - 1)):.3f} | "
+            f"{np.max(np.abs(np.corrcoef(flat.T) - corr)):.3f} |")
+    return "\n".join(lines)
 
 
 # ---------------------------------------------------------------------- results file
@@ -385,7 +479,7 @@ def _machine():
 
 
 def _write_section(name, text, command, elapsed):
-    from microfit.io._atomic import atomic_write
+    from microfit.io.atomic import atomic_write
 
     RESULTS.parent.mkdir(parents=True, exist_ok=True)
     doc = RESULTS.read_text() if RESULTS.exists() else (
@@ -422,14 +516,24 @@ def main(argv=None):
     c.add_argument("--walkers", type=int, default=32)
     c.add_argument("--steps", type=int, default=6000, help="step cap per chain")
     c.add_argument("--cases", nargs="+", default=list(CASES), choices=list(CASES))
-    for p in (s, k, c):
+    c.add_argument("--moves", default="laplace-de", choices=P.MOVES)
+    la = sub.add_parser("latency", help="time to a converged chain after the fit, per moves")
+    la.add_argument("--samples", type=int, default=10_500, help="goniometer samples asked "
+                    "(about 10^4 rows remain above the horizon)")
+    la.add_argument("--walkers", type=int, default=32)
+    la.add_argument("--moves", nargs="+", default=list(P.MOVES), choices=P.MOVES)
+    g = sub.add_parser("gaussian", help="a known 3-D Gaussian target, moments per moves")
+    g.add_argument("--steps", type=int, default=6000, help="step cap")
+    g.add_argument("--moves", nargs="+", default=list(P.MOVES), choices=P.MOVES)
+    for p in (s, k, c, la, g):
         p.add_argument("--no-write", action="store_true", help="print, do not write results")
         p.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
     command = "python benchmarks/bench_posterior.py " + " ".join(
         a for a in (argv if argv is not None else sys.argv[1:]) if a not in ("-v", "--verbose"))
     t0 = time.perf_counter()
-    text = {"speed": speed, "kernels": kernels, "calibration": calibration}[args.what](args)
+    text = {"speed": speed, "kernels": kernels, "calibration": calibration,
+            "latency": latency, "gaussian": gaussian}[args.what](args)
     elapsed = time.perf_counter() - t0
     print(text)
     if not args.no_write:

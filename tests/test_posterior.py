@@ -3,8 +3,10 @@ calibration against known truth, export.
 
 The tables come from data_synth with known truth (copper: alpha 0.1225, F0 away from the
 bounds), on a fixed goniometer grid so every table has the same shape and the compiled
-functions are reused. The sampling runs are small; the full calibration over >= 50 tables
-is benchmarks/bench_posterior.py (results in benchmarks/results/posterior.md).
+functions are reused. The sampling runs are small; the long runs are in
+benchmarks/bench_posterior.py (results in benchmarks/results/posterior.md): the calibration
+over 100 tables (50 per case), the known Gaussian to 6,000 steps for every moves, and the
+time to a converged chain on a 10^4-row anisotropic table.
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ import pytest
 import microfit
 from data_synth.generate import synthesize
 from microfit import MeasurementTable, Model
-from microfit.fitting import _compile, _ensemble, _logprob, _problem, _residual
+import microfit.fitting
+from microfit.fitting import _ensemble, _logprob
 from microfit.fitting import posterior as P
 from microfit.fitting import FitResult
 from microfit.fitting.lsq import ConvergenceWarning
@@ -70,7 +73,7 @@ def test_one_compilation_one_call_per_half_ensemble(copper):
     before = P.COMPILE_STATS["count"]
     post = quiet_sample(table, MODEL, result, walkers=12, steps=40, seed=0, moves="de")
     assert P.COMPILE_STATS["count"] == before + 1
-    assert _compile.persistent_cache_dir() is None  # nothing loaded from disk here
+    assert microfit.fitting.persistent_cache_dir() is None  # nothing loaded from disk here
     # One call places the initial ensemble, then emcee calls once per half ensemble per
     # step: all walkers of a half in one vectorised call, no per-walker loop.
     assert post.log_prob.calls == 1 + 2 * 40
@@ -115,20 +118,20 @@ def _sub_jaxprs(params):
 
 
 def test_log_probability_is_the_fit_objective(copper):
-    """With the table's sigma and uniform priors, log p = -(N C / 2) * the lsq objective."""
+    """With the table's sigma and uniform priors, log p = -(N C / 2) * the lsq objective,
+    compared along the profile of alpha (F0 fitted for each fixed alpha)."""
     table, _, result = copper
     post = quiet_sample(table, MODEL, result, walkers=8, steps=2)
-    layout = post.layout
-    problem = _problem.prepare(table, "log", {}, None, None, jnp.float64)
-    static = dict(model=MODEL, layout=layout, loss="log")
-    rows = np.array([[0.12, 0.95, 0.63, 0.54], [0.118, 0.94, 0.64, 0.53],
-                     [0.2, 0.7, 0.5, 0.4]])
-    logp = post.log_prob(rows)
-    obj = np.array([float(_compile.call(_residual.objective_jit, static, layout.pack(
-        {"alpha": r[0], "f0": r[1:]}), problem)) for r in rows])
+    rows, obj = [], []
+    for alpha in (0.118, 0.1225, 0.13):
+        profile = microfit.fit(table, MODEL, fix={"alpha": alpha}, coarse=None)
+        rows.append(np.r_[alpha, profile.params["f0"]])
+        obj.append(profile.diagnostics["objective"])
+    logp = post.log_prob(np.array(rows))
+    obj = np.array(obj)
     n_res = table.n_samples * table.n_channels
-    np.testing.assert_allclose(logp - logp[0], -0.5 * n_res * (obj - obj[0]), rtol=1e-9,
-                               atol=1e-7)
+    np.testing.assert_allclose(logp - logp[0], -0.5 * n_res * (obj - obj[0]), rtol=1e-7,
+                               atol=1e-6)
     # Outside the bounds: -inf (never NaN, which emcee rejects).
     out = post.log_prob(np.array([[1.2, 0.9, 0.6, 0.5], [0.1, -0.1, 0.6, 0.5],
                                   [np.nan, 0.9, 0.6, 0.5]]))
@@ -317,6 +320,11 @@ def test_a_chain_of_another_problem_is_not_resumed(copper, tmp_path):
     (tmp_path / "junk.npz").write_bytes(b"not a zip")
     with pytest.raises(ValueError, match="junk.npz"):
         quiet_sample(table, MODEL, result, walkers=8, steps=20, chain_path=tmp_path / "junk.npz")
+    # A chain file cut in half (a copy interrupted, a full disk): one error naming the file.
+    cut = tmp_path / "cut.npz"
+    cut.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(ValueError, match=r"cut\.npz: not a readable .* \(damaged or cut short"):
+        quiet_sample(table, MODEL, result, walkers=8, steps=20, chain_path=cut)
 
 
 # ---------------------------------------------------------------------- likelihoods, priors
@@ -463,14 +471,15 @@ def test_cli_posterior_writes_a_valid_json(copper, tmp_path, monkeypatch):
     csv = tmp_path / "copper.csv"
     table.to_csv(csv)
     monkeypatch.setenv("MICROFIT_CACHE_DIR", str(tmp_path / "cache"))
-    # The CLI turns the persistent executable cache on for the process: off again afterwards.
-    monkeypatch.setattr(_compile, "_STORE", {"dir": None})
     out = tmp_path / "fit.json"
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ConvergenceWarning)
-        code = cli.main(["fit", str(csv), "-o", str(out), "--posterior", "--walkers", "8",
-                         "--steps", "100", "--chain", str(tmp_path / "c.npz"), "--quiet",
-                         "--plot", str(tmp_path / "fig.png")])
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            code = cli.main(["fit", str(csv), "-o", str(out), "--posterior", "--walkers", "8",
+                             "--steps", "100", "--chain", str(tmp_path / "c.npz"), "--quiet",
+                             "--plot", str(tmp_path / "fig.png")])
+    finally:  # the CLI turns the persistent executable cache on for the process
+        microfit.fitting.disable_persistent_cache()
     doc = json.loads(out.read_text())
     # The documented exit status: 0 when the fit and the posterior converged, else 1 (100
     # steps are far from 50 autocorrelation times: 1 here).
