@@ -47,7 +47,9 @@ def exported(tmp_path_factory):
     folder = tmp_path_factory.mktemp("gltf")
     out = {}
     for label in GGX_CASES:
-        out[label] = microfit.export(make_fit(label), "gltf", folder / f"{label}.gltf")
+        # One binary container among them (same material, .glb layout).
+        suffix = ".glb" if label == "plastic" else ".gltf"
+        out[label] = microfit.export(make_fit(label), "gltf", folder / f"{label}{suffix}")
     return out
 
 

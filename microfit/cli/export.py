@@ -62,7 +62,9 @@ def add_parser(sub):
     )
     p.add_argument("fit", help="fit JSON (microfit.fit/1)")
     p.add_argument("--to", required=True, choices=tuple(TARGETS), help="target")
-    p.add_argument("-o", "--output", help="output path (default: FIT's name, target suffix)")
+    p.add_argument("-o", "--output",
+                   help="output path (default: FIT's name with .gltf/.mtlx/.xml/.py; for glTF "
+                   "a .glb name writes the binary container)")
     p.add_argument("--refit", metavar="DATA.csv",
                    help="fit the target's own model to these data and export that")
     p.add_argument("-f", "--force", action="store_true", help="overwrite existing outputs")

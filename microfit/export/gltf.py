@@ -1,4 +1,5 @@
-"""glTF 2.0 export: a UV sphere with normals, tangents and texture coordinates, and the material.
+"""glTF 2.0 export: a UV sphere with normals, tangents and texture coordinates, and the material
+(``.gltf`` with the buffer embedded, or a ``.glb`` container).
 
 Material (Khronos glTF 2.0 specification, Appendix B; extensions ``KHR_materials_ior``,
 ``KHR_materials_specular``, ``KHR_materials_anisotropy``):
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import base64
 import json
+import struct
 
 import jax.numpy as jnp
 import numpy as np
@@ -36,7 +38,8 @@ from .base import Plan, UnsupportedExport, axes, channels, f0_f90, rgb, target_d
 from .fidelity import TargetModel
 from .mesh import uv_sphere
 
-__all__ = ["NAME", "SUFFIX", "plan", "convert", "target_params", "document", "write", "read"]
+__all__ = ["NAME", "SUFFIX", "plan", "convert", "target_params", "document", "glb", "write",
+           "read"]
 
 NAME = "gltf"
 SUFFIX = ".gltf"
@@ -158,8 +161,9 @@ def _accessor(doc, blob, array, kind, target=None, minmax=False):
     return len(doc["accessors"]) - 1
 
 
-def document(values, name="microfit", extras=None) -> dict:
-    """The complete glTF 2.0 document (JSON dict, buffer embedded as a data URI)."""
+def document(values, name="microfit", extras=None, binary=False):
+    """The complete glTF 2.0 document: a JSON dict with the buffer as a data URI, or, with
+    ``binary``, ``(dict without the URI, buffer bytes)`` for a ``.glb``."""
     sphere = uv_sphere()
     doc = {"asset": {"version": "2.0", "generator": "microfit export"}, "scene": 0,
            "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0, "name": name}],
@@ -176,8 +180,10 @@ def document(values, name="microfit", extras=None) -> dict:
         {"attributes": attributes, "indices": indices, "material": 0, "mode": 4}]}]
     while len(blob) % 4:
         blob.append(0)
-    doc["buffers"] = [{"byteLength": len(blob), "uri": "data:application/octet-stream;base64,"
-                       + base64.b64encode(bytes(blob)).decode("ascii")}]
+    doc["buffers"] = [{"byteLength": len(blob)}]
+    if not binary:
+        doc["buffers"][0]["uri"] = ("data:application/octet-stream;base64,"
+                                    + base64.b64encode(bytes(blob)).decode("ascii"))
     pbr = {"baseColorFactor": [float(v) for v in values["baseColorFactor"]] + [1.0],
            "metallicFactor": float(values["metallicFactor"]),
            "roughnessFactor": float(values["roughnessFactor"])}
@@ -199,13 +205,29 @@ def document(values, name="microfit", extras=None) -> dict:
     if extras:
         material["extras"] = extras
     doc["materials"] = [material]
-    return doc
+    return (doc, bytes(blob)) if binary else doc
+
+
+def glb(doc, blob) -> bytes:
+    """A binary glTF container (glTF 2.0 spec, "GLB File Format"): header, JSON and BIN chunks,
+    each padded to 4 bytes (JSON with spaces, BIN with zeros)."""
+    text = json.dumps(doc, separators=(",", ":")).encode("utf-8")
+    text += b" " * (-len(text) % 4)
+    blob += b"\0" * (-len(blob) % 4)
+    total = 12 + 8 + len(text) + 8 + len(blob)
+    header = struct.pack("<4sII", b"glTF", 2, total)
+    return (header + struct.pack("<I4s", len(text), b"JSON") + text
+            + struct.pack("<I4s", len(blob), b"BIN\0") + blob)
 
 
 def write(out, values, stderr, plan_, *, force=False, extras=None):
-    """Write the ``.gltf`` (JSON; ``.glb`` is not offered) atomically; returns the paths."""
-    text = json.dumps(document(values, extras=extras), indent=1) + "\n"
-    atomic_write(out, text, force=force)
+    """Write the ``.gltf`` (JSON, embedded buffer) or, for an ``.glb`` name, the binary
+    container, atomically; returns the paths."""
+    if str(out).lower().endswith(".glb"):
+        atomic_write(out, glb(*document(values, extras=extras, binary=True)), force=force)
+    else:
+        atomic_write(out, json.dumps(document(values, extras=extras), indent=1) + "\n",
+                     force=force)
     return [out]
 
 
