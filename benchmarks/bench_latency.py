@@ -64,7 +64,7 @@ def _wall(cmd, env):
     t0 = time.perf_counter()
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900)
     wall = time.perf_counter() - t0
-    if proc.returncode not in (0, 1):
+    if proc.returncode not in (0, 1) or "Traceback" in proc.stderr:
         raise RuntimeError(f"{' '.join(map(str, cmd))} failed: {proc.stderr.strip()[-400:]}")
     return wall, proc
 
@@ -141,9 +141,10 @@ def many_rows(work, cache, n_tables):
     _microfit(tables[0], Path(work) / "prime.json", [], env)  # a warm cache, as the issue says
     out = Path(work) / "many-out"
     wall_mf, _ = _wall(MICROFIT + [str(folder), "--out-dir", str(out), "-f", "-q"], env)
-    err_mf = [_alpha_error(json.loads((out / f"{t.stem}.json").read_text())
-                           ["parameters"]["alpha"]["value"], truth)
-              for t, truth in zip(tables, truths)]
+    docs = [json.loads((out / f"{t.stem}.json").read_text()) for t in tables]
+    err_mf = [_alpha_error(doc["parameters"]["alpha"]["value"], truth)
+              for doc, truth in zip(docs, truths)]
+    compiles = sum(doc["fit"]["compiles"] for doc in docs)
     wall_sp, err_sp = 0.0, []
     for table, truth in zip(tables, truths):
         wall, xs = _scipy([table], [], env)
@@ -155,7 +156,7 @@ def many_rows(work, cache, n_tables):
     for table in tables:
         MeasurementTable.read_csv(table)
     read_s = time.perf_counter() - t0
-    return {"n": n_tables, "microfit_s": wall_mf, "scipy_s": wall_sp,
+    return {"n": n_tables, "microfit_s": wall_mf, "scipy_s": wall_sp, "compiles": compiles,
             "microfit_err": _median(err_mf), "scipy_err": _median(err_sp), "read_s": read_s}
 
 
@@ -187,7 +188,8 @@ def report(warm, cold, many, args):
               "",
               f"Reading the {many['n']} CSVs with `MeasurementTable.read_csv` in one process: "
               f"{many['read_s']:.2f} s ({100 * many['read_s'] / many['microfit_s']:.0f} % of "
-              "the microfit run).", ""]
+              f"the microfit run). Programs compiled by the microfit run: {many['compiles']} "
+              "(row counts not seen before).", ""]
     return "\n".join(lines)
 
 
