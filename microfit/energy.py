@@ -81,6 +81,8 @@ __all__ = [
     "fresnel_avg",
     "fresnel_avg_schlick",
     "fresnel_ms",
+    "catmull_rom_weights",
+    "pad_linear",
 ]
 
 #: File name of the shipped table, inside the package's ``data`` folder.
@@ -228,14 +230,14 @@ def average_albedo(table):
 
 
 def _catmull_rom_1d_np(values, t):
-    padded = _pad_linear(values, 0)
+    padded = pad_linear(values, 0)
     i = np.clip(np.floor(t).astype(int), 0, values.size - 2)
-    wts = _cr_weights(t - i, xp=np)
+    wts = catmull_rom_weights(t - i, xp=np)
     return sum(wts[..., k] * padded[i + k] for k in range(4))
 
 
 # ---------------------------------------------------------------------- interpolation
-def _cr_weights(f, xp=jnp):
+def catmull_rom_weights(f, xp=jnp):
     """Catmull-Rom weights of the four neighbours of a point at fraction ``f`` of its interval.
 
     Shape ``f.shape + (4,)``; ``xp`` is ``jax.numpy`` (differentiable) or ``numpy``.
@@ -260,7 +262,7 @@ def _locate(x, n):
     return i.astype(jnp.int32), t - i
 
 
-def _pad_linear(table, axis):
+def pad_linear(table, axis):
     """Extend a table by one linearly extrapolated entry at both ends of ``axis``."""
     table = np.moveaxis(np.asarray(table, dtype=np.float64), axis, 0)
     first = 2 * table[0] - table[1]
@@ -273,8 +275,8 @@ def _padded(ndf):
     lut = load_lut()
     if ndf not in lut.E:
         raise ValueError(f"the albedo table has no {ndf!r} entry; it has {sorted(lut.E)}")
-    e2 = _pad_linear(_pad_linear(lut.E[ndf], 0), 1)
-    e1 = _pad_linear(lut.E_avg[ndf], 0)
+    e2 = pad_linear(pad_linear(lut.E[ndf], 0), 1)
+    e1 = pad_linear(lut.E_avg[ndf], 0)
     return e2, e1, lut.mu.size, lut.r.size
 
 
@@ -304,7 +306,7 @@ def albedo(mu, alpha, *, ndf="ggx"):
     rows = i_r[..., None, None] + taps[:, None]
     cols = i_mu[..., None, None] + taps[None, :]
     values = flat[rows * (n_mu + 2) + cols]  # (..., 4, 4)
-    w_r, w_mu = _cr_weights(f_r), _cr_weights(f_mu)
+    w_r, w_mu = catmull_rom_weights(f_r), catmull_rom_weights(f_mu)
     # Catmull-Rom overshoots the table by up to 3.4e-4 where E -> 1 (alpha -> 0, grazing
     # mu; measured by `microfit stress`): an albedo is clamped to [0, 1].
     return jnp.clip(jnp.einsum("...ab,...a,...b->...", values, w_r, w_mu), 0.0, 1.0)
@@ -320,7 +322,7 @@ def albedo_avg(alpha, *, ndf="ggx"):
     dtype = jnp.result_type(alpha, jnp.zeros(()).dtype)
     i_r, f_r = _locate(_r_of_alpha(alpha.astype(dtype)), n_r)
     values = jnp.asarray(table, dtype)[i_r[..., None] + jnp.arange(4)]
-    return jnp.clip(jnp.sum(values * _cr_weights(f_r), axis=-1), 0.0, 1.0)
+    return jnp.clip(jnp.sum(values * catmull_rom_weights(f_r), axis=-1), 0.0, 1.0)
 
 
 # ---------------------------------------------------------------------- compensation

@@ -27,9 +27,7 @@ the table took 100 s and ``--check`` another 30 min, most of it the Beckmann ref
 from __future__ import annotations
 
 import argparse
-import os
 import sys
-import tempfile
 import time
 from pathlib import Path
 
@@ -40,6 +38,7 @@ jax.config.update("jax_enable_x64", True)
 import numpy as np  # noqa: E402
 
 from microfit import energy  # noqa: E402
+from microfit.io.atomic import atomic_output  # noqa: E402
 
 NDFS = ("ggx", "beckmann")
 DEFAULT_OUTPUT = Path(__file__).resolve().parents[1] / "microfit" / "data" / energy.LUT_FILE
@@ -48,11 +47,11 @@ DEFAULT_OUTPUT = Path(__file__).resolve().parents[1] / "microfit" / "data" / ene
 def interpolate_centres(table):
     """Catmull-Rom interpolant of ``table`` (on a uniform (r, s) grid) at the cell centres."""
     n_r, n_s = table.shape
-    lut_like = energy._pad_linear(energy._pad_linear(table, 0), 1)
+    lut_like = energy.pad_linear(energy.pad_linear(table, 0), 1)
     t_r = np.arange(n_r - 1) + 0.5
     t_s = np.arange(n_s - 1) + 0.5
-    w_r = energy._cr_weights(np.full(n_r - 1, 0.5), xp=np)
-    w_s = energy._cr_weights(np.full(n_s - 1, 0.5), xp=np)
+    w_r = energy.catmull_rom_weights(np.full(n_r - 1, 0.5), xp=np)
+    w_s = energy.catmull_rom_weights(np.full(n_s - 1, 0.5), xp=np)
     i_r = np.floor(t_r).astype(int)
     i_s = np.floor(t_s).astype(int)
     out = np.zeros((n_r - 1, n_s - 1))
@@ -141,15 +140,8 @@ def main(argv=None):
     arrays.update({f"meta_{key}": np.array(value) for key, value in meta.items()})
 
     args.output.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(suffix=".npz", dir=args.output.parent)
-    os.close(fd)
-    try:
-        np.savez_compressed(tmp, **arrays)
-        os.chmod(tmp, 0o644)  # mkstemp makes it private
-        os.replace(tmp, args.output)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    with atomic_output(args.output, "wb", force=True) as f:  # the shipped table is rebuilt
+        np.savez_compressed(f, **arrays)
     print(f"wrote {args.output}")
     for line in summary:
         print(line)
