@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from functools import partial
+from functools import lru_cache, partial
 from typing import NamedTuple
 
 import jax
@@ -552,14 +552,28 @@ def _wrap_rotation(rot):
     return jnp.mod(rot + 0.5 * math.pi, math.pi) - 0.5 * math.pi
 
 
-@partial(jax.jit, static_argnames=("config", "shared_geometry"))
-def _fit_batch(y, weight, wi, wo, *, config, shared_geometry):
+def _fit_batch_impl(y, weight, wi, wo, *, config, shared_geometry):
     """``y``, ``weight``: (T, C, M); ``wi``, ``wo``: (M, 3) shared or (T, M, 3) per texel."""
     dtype = y.dtype
     cands = _grid_candidates(config.model, dtype)
     geo_axis = None if shared_geometry else 0
     fn = partial(_fit_lane, config=config, n_ch=y.shape[1])
     return jax.vmap(fn, in_axes=(0, 0, (geo_axis, geo_axis), None))(y, weight, (wi, wo), cands)
+
+
+_fit_batch = jax.jit(_fit_batch_impl, static_argnames=("config", "shared_geometry"))
+
+
+@lru_cache(maxsize=None)
+def _fit_sharded(config, shared_geometry, sharding):
+    """The solver under ``shard_map``: each device runs the program of its own lanes."""
+    from jax.sharding import PartitionSpec as P
+
+    geo = P() if shared_geometry else P("texels")
+    fn = partial(_fit_batch_impl, config=config, shared_geometry=shared_geometry)
+    return jax.jit(jax.shard_map(fn, mesh=sharding.lanes.mesh,
+                                 in_specs=(P("texels"), P("texels"), geo, geo),
+                                 out_specs=P("texels"), check_vma=False))
 
 
 def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None):
@@ -575,8 +589,7 @@ def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None):
         Per-sample weight; 0 drops a sample (a non-finite or missing pixel).
     config : SolverConfig
     sharding : microfit.maps.sharding.TexelSharding, optional
-        Split the texels over devices (``T`` must be a multiple of the device count);
-        each lane's arithmetic is the same on any device.
+        Split the texels over devices (``T`` must be a multiple of the device count).
 
     Returns
     -------
@@ -606,4 +619,5 @@ def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None):
             y, weight = (jax.device_put(a, sharding.lanes) for a in (y, weight))
             geo = sharding.replicated if shared else sharding.lanes
             wi, wo = (jax.device_put(a, geo) for a in (wi, wo))
+            return _fit_sharded(config, shared, sharding)(y, weight, wi, wo)
         return _fit_batch(y, weight, wi, wo, config=config, shared_geometry=shared)

@@ -1,9 +1,11 @@
 """The texel axis over devices: one mesh axis ``"texels"`` across the local devices.
 
 Texels are independent lanes, so the solver's program partitions without communication:
-the lane inputs are placed with ``NamedSharding(mesh, P("texels"))`` and XLA's sharding
-propagation runs each device's share of lanes on that device; directions shared by all
-texels are replicated. On CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
+the lane inputs are placed with ``NamedSharding(mesh, P("texels"))`` and the solver runs
+under ``jax.shard_map`` over that mesh, so each device runs the program of its own lanes
+with no communication; directions shared by all texels are replicated. Masks are identical
+to a one-device run; values agree to the last bits (XLA:CPU compiles the partitioned
+program differently: measured 3e-7 absolute in float32, 4e-16 in float64). On CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
 gives ``N`` host devices (set before JAX starts). Several processes or hosts each fit their
 own tiles on their local devices (:func:`microfit.maps.fit_maps` with ``distributed=True``).
 
