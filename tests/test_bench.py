@@ -93,7 +93,7 @@ def test_help_states_the_measured_time_and_the_right_sense(capsys):
     with pytest.raises(SystemExit):
         bench.main(["--help"])
     text = " ".join(capsys.readouterr().out.split())
-    assert f"--quick a small matrix ({bench.QUICK_TIME} on a 2-core machine" in text
+    assert f"--quick a small matrix ({bench.QUICK_TIME}; the full matrix takes" in text
     assert "--no-skip-table leave out the eval/fit cost table" in text
 
 

@@ -66,10 +66,11 @@ __all__ = ["DEFAULT", "run_bench", "default_matrix", "quick_matrix", "main", "ad
            "pareto_front", "pareto_by_problem", "write_outputs", "skip_table", "import_table",
            "load_baseline"]
 
-#: Wall times of ``microfit bench`` measured on this project's 2-core CPU machine (busy with
-#: other work; an idle one is faster); the help texts state them.
-QUICK_TIME = "about 70 s"
-FULL_TIME = "about 5 min"
+#: Run times of ``microfit bench``, measured on this project's 2-core CPU machine: the quick
+#: matrix took 37 s of CPU time (223 s of wall time while the machine was shared by eight
+#: sessions), the full matrix 262 s on the idle machine (BENCHMARKS.md).
+QUICK_TIME = "about 40 s of CPU time on a 2-core machine, longer when it is busy"
+FULL_TIME = "about 4.5 min"
 
 
 def count_tasks(matrix, quick, skip, imports, baseline):
@@ -153,8 +154,8 @@ def load_baseline(spec):
 def add_arguments(parser):
     """Add the ``microfit bench`` options to an argparse parser."""
     parser.add_argument("--quick", action="store_true",
-                        help=f"a small matrix ({QUICK_TIME} on a 2-core machine; the full "
-                             f"matrix takes {FULL_TIME})")
+                        help=f"a small matrix ({QUICK_TIME}; the full matrix takes "
+                             f"{FULL_TIME} on the idle machine)")
     parser.add_argument("--out-dir", metavar="DIR",
                         help="write bench.csv/.json/.md and bench_pareto.png into this "
                              "existing folder (default: print the Markdown report only)")

@@ -143,17 +143,18 @@ def count_tasks(quick, sections):
             + ("lut" in sections) + (len(fit_cases(quick)) if "fit" in sections else 0))
 
 
-#: Wall times of ``microfit stress`` measured on this project's 2-core CPU machine (busy with
-#: other work; an idle one is faster); the help texts state them.
-QUICK_TIME = "about 60 s"
-FULL_TIME = "about 5 min"
+#: Run times of ``microfit stress``, measured on this project's 2-core CPU machine: the quick
+#: grid took 56 s of CPU time (290 s of wall time while the machine was shared by eight
+#: sessions), the full grid about 150 s on the idle machine (BENCHMARKS.md).
+QUICK_TIME = "about 1 min of CPU time on a 2-core machine, longer when it is busy"
+FULL_TIME = "about 2.5 min"
 
 
 def add_arguments(parser):
     """Add the ``microfit stress`` options to an argparse parser."""
     parser.add_argument("--quick", action="store_true",
-                        help=f"a small grid, as the tests run it ({QUICK_TIME} on a 2-core "
-                             f"machine; the full grid takes {FULL_TIME})")
+                        help=f"a small grid, as the tests run it ({QUICK_TIME}; the full "
+                             f"grid takes {FULL_TIME} on the idle machine)")
     parser.add_argument("-o", "--output", metavar="REPORT.md",
                         help="write the Markdown report here (default: print it)")
     parser.add_argument("--json", metavar="REPORT.json", help="also write the report as JSON")

@@ -1,0 +1,360 @@
+"""The house rules, checked over the whole tree ([house] issue).
+
+* No module reaches into another module's underscore names: neither ``from M import _name``
+  nor ``alias._name`` on an imported module or object of microfit or data_synth, anywhere in
+  ``microfit/``, ``data_synth/``, ``benchmarks/``, ``examples/``, ``scripts/`` and the tests
+  (a test may reach into the private helpers of the module its file is named after). A
+  private *module* (``fitting/_problem.py``) is the home of an internal API: its plain names
+  may be used anywhere, as the [house] issue intends for the benchmarks.
+* No import circle among microfit's modules (the graph of module-level imports, from the AST).
+* The core package never imports the harnesses (``microfit.tools``) and ``import microfit``
+  stays without them.
+* Every file the project writes has the mode of an ordinary file: 0644 under umask 022.
+"""
+
+from __future__ import annotations
+
+import ast
+import io
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+TREES = ("microfit", "data_synth", "benchmarks", "examples", "scripts", "tests")
+PACKAGES = ("microfit", "data_synth")
+
+#: Reaches not fixed yet ("file: expression"), each marked with its owner. Empty is the goal.
+ALLOWED_REACHES: set[str] = {
+    "benchmarks/bench_chi2.py: ts._pdf_missing_cos",  # [proof] H3: a test's private helper
+    "benchmarks/bench_chi2.py: ts._wo",  # [proof] H3: a test's private helper
+    "tests/test_maps_solver.py: solver._to_params",  # [scale] H8: maps/_solver.py
+}
+
+
+# ----------------------------------------------------------------------------- the AST walk
+def _module_name(path: Path) -> str:
+    rel = path.relative_to(ROOT).with_suffix("")
+    parts = list(rel.parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _is_package(path: Path) -> bool:
+    return path.name == "__init__.py"
+
+
+def _python_files():
+    for tree in TREES:
+        base = ROOT / tree
+        if base.is_dir():
+            yield from sorted(p for p in base.rglob("*.py") if "__pycache__" not in p.parts)
+
+
+def _resolve(path: Path, node: ast.ImportFrom) -> str:
+    """The absolute module name of a ``from ... import`` (relative levels resolved)."""
+    if node.level == 0:
+        return node.module or ""
+    package = _module_name(path).split(".")
+    if not _is_package(path):
+        package = package[:-1]
+    base = package[: len(package) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+#: Folders whose modules are imported by their bare names (``import helpers``, ``chi2``).
+SCRIPT_FOLDERS = ("tests", "benchmarks")
+
+
+def _module_file(name: str) -> Path | None:
+    """The file of a project module (microfit, data_synth, or a tests/benchmarks module)."""
+    parts = name.split(".")
+    if not parts or not parts[0]:
+        return None
+    if parts[0] not in PACKAGES:
+        for folder in SCRIPT_FOLDERS:
+            candidate = ROOT / folder / (parts[0] + ".py")
+            if len(parts) == 1 and candidate.is_file():
+                return candidate
+        return None
+    base = ROOT.joinpath(*parts)
+    for candidate in (base.with_suffix(".py"), base / "__init__.py"):
+        if candidate.is_file():
+            return candidate
+    return None
+
+
+def _is_private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def _inside(importer: str, package: str) -> bool:
+    return importer == package or importer.startswith(package + ".")
+
+
+def _project_name(name: str) -> bool:
+    """Whether ``name`` (a module, or an object in one) belongs to this project."""
+    return _module_file(name.split(".")[0]) is not None
+
+
+def _test_may_reach(path: Path, module: str) -> bool:
+    """A test file named after the module (``test_compile*.py`` for ``..._compile``)."""
+    if path.parent.name != "tests":
+        return False
+    stem = path.stem.removeprefix("test_")
+    last = module.split(".")[-1].lstrip("_")
+    return bool(last) and stem.startswith(last)
+
+
+def private_reaches(path: Path) -> list[str]:
+    """Every reach into another module's underscore names in the file at ``path``."""
+    tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+    importer = _module_name(path)
+    rel = path.relative_to(ROOT).as_posix()
+    imported = {}  # local name -> absolute module (or module.object) it refers to
+    found = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.asname:
+                    imported[alias.asname] = alias.name
+                else:
+                    imported[alias.name.split(".")[0]] = alias.name.split(".")[0]
+        elif isinstance(node, ast.ImportFrom):
+            source = _resolve(path, node)
+            for alias in node.names:
+                target = f"{source}.{alias.name}"
+                imported[alias.asname or alias.name] = target
+                if not _is_private(alias.name) or _module_file(target) is not None:
+                    continue  # a plain name, or a private module (an internal API's home)
+                if _module_file(source) is None or _test_may_reach(path, source):
+                    continue  # another project's names; a test of its own module
+                found.append(f"{rel}: from {source} import {alias.name}")
+    for node in ast.walk(tree):
+        if not isinstance(node, ast.Attribute) or not _is_private(node.attr):
+            continue
+        chain = []
+        base = node.value
+        while isinstance(base, ast.Attribute):
+            chain.append(base.attr)
+            base = base.value
+        if not isinstance(base, ast.Name) or base.id not in imported:
+            continue  # self._x, obj._x of local objects: the object's own business
+        owner = ".".join([imported[base.id]] + chain[::-1])
+        if _module_file(f"{owner}.{node.attr}") is not None:
+            continue  # a private module: the home of an internal API
+        if not _project_name(owner) or _test_may_reach(path, owner):
+            continue  # another project's internals (jax, optimistix); a test of its module
+        found.append(f"{rel}: {ast.unparse(node)}")
+    return found
+
+
+def test_no_module_reaches_into_another_modules_private_names():
+    found = sorted({r for p in _python_files() for r in private_reaches(p)})
+    unexpected = [r for r in found if r not in ALLOWED_REACHES]
+    assert not unexpected, "private reach across modules:\n" + "\n".join(unexpected)
+    stale = sorted(ALLOWED_REACHES - set(found))
+    assert not stale, "fixed, remove from ALLOWED_REACHES:\n" + "\n".join(stale)
+
+
+def test_the_reach_detector_finds_both_forms(tmp_path, monkeypatch):
+    sample = ROOT / "tests" / "_house_sample.py"
+    code = ("from microfit import model\nfrom microfit.io.merl import _error\n"
+            "import microfit.ndf as ndf\nx = ndf._D\ny = model.Model._eval_geometry\n"
+            "class A:\n    def f(self):\n        return self._x\n")
+    monkeypatch.setattr(Path, "read_text", lambda self, encoding=None: code)
+    found = private_reaches(sample)
+    assert sorted(found) == sorted(["tests/_house_sample.py: from microfit.io.merl import _error",
+                                    "tests/_house_sample.py: ndf._D",
+                                    "tests/_house_sample.py: model.Model._eval_geometry"])
+
+
+# ----------------------------------------------------------------------------- import graph
+def _import_time_nodes(node):
+    """The import statements that run when the module is imported (not inside functions)."""
+    for child in ast.iter_child_nodes(node):
+        if isinstance(child, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+            continue
+        if isinstance(child, (ast.Import, ast.ImportFrom)):
+            yield child
+        else:
+            yield from _import_time_nodes(child)
+
+
+def _module_level_imports(path: Path):
+    """Absolute names imported at import time (module body, not inside functions)."""
+    out = set()
+    for node in _import_time_nodes(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            out.update(alias.name for alias in node.names)
+            continue
+        source = _resolve(path, node)
+        for alias in node.names:
+            sub = f"{source}.{alias.name}"
+            out.add(sub if _module_file(sub) is not None else source)
+    return out
+
+
+def import_graph(package="microfit"):
+    graph = {}
+    for path in sorted((ROOT / package).rglob("*.py")):
+        name = _module_name(path)
+        targets = set()
+        for target in _module_level_imports(path):
+            while target and _module_file(target) is None:
+                target = target.rpartition(".")[0]
+            if target and target.startswith(package) and target != name:
+                targets.add(target)
+        graph[name] = targets
+    return graph
+
+
+def _cycles(graph):
+    """Strongly connected components with more than one module (Tarjan)."""
+    index, low, stack, on_stack, out = {}, {}, [], set(), []
+    counter = [0]
+
+    def strong(v):
+        index[v] = low[v] = counter[0]
+        counter[0] += 1
+        stack.append(v)
+        on_stack.add(v)
+        for w in graph.get(v, ()):
+            if w not in index:
+                strong(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                out.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            strong(v)
+    return out
+
+
+def test_no_import_circle_in_microfit():
+    cycles = _cycles(import_graph())
+    assert not cycles, "import circles (module-level imports):\n" + "\n".join(
+        " <-> ".join(c) for c in cycles)
+
+
+def test_the_cycle_finder_finds_a_cycle():
+    assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _cycles({"a": {"b"}, "b": set()}) == []
+
+
+def test_the_core_never_imports_the_harnesses():
+    graph = import_graph()
+    core = {m: t for m, t in graph.items() if not _inside(m, "microfit.tools")
+            and not _inside(m, "microfit.cli")}
+    reach = sorted(f"{m} -> {t}" for m, ts in core.items() for t in ts
+                   if _inside(t, "microfit.tools"))
+    assert not reach, reach
+    code = ("import sys, microfit, microfit.model, microfit.data, microfit.fitting\n"
+            "print(sorted(m for m in sys.modules if m.startswith('microfit.tools')))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         check=True, cwd=ROOT)
+    assert out.stdout.strip() == "[]"
+
+
+# ----------------------------------------------------------------------------- file modes
+@pytest.fixture
+def umask_022():
+    old = os.umask(0o022)
+    yield
+    os.umask(old)
+
+
+def _mode(path):
+    return Path(path).stat().st_mode & 0o777
+
+
+def test_every_kind_of_written_file_is_0644_under_umask_022(tmp_path, umask_022):
+    """CSV, MERL, EXR, data_synth's CSV + sidecar, bench outputs, stress report, and the
+    kinds other modules write through the same writer (fit JSON, chain .npz, PNG)."""
+    from microfit import MeasurementTable
+    from microfit.io import atomic, exr, merl
+    from microfit.tools.bench import write_outputs
+
+    import data_synth
+
+    written = []
+    rng = np.random.default_rng(0)
+    w = np.tile([0.0, 0.0, 1.0], (4, 1))
+    table = MeasurementTable.from_arrays(w, w, rng.uniform(0.1, 1.0, (4, 3)))
+    table.to_csv(tmp_path / "table.csv")
+    written.append("table.csv")
+    merl.write_merl(tmp_path / "m.binary", np.full((3,) + merl.MERL_SHAPE, 0.5))
+    written.append("m.binary")
+    exr.export_lut(tmp_path / "albedo.exr")
+    written.append("albedo.exr")
+    data_synth.generate("gold", output=tmp_path / "synth.csv", samples=50, seed=1)
+    written += ["synth.csv", "synth.json"]
+    row = dict(label="default", solver="lm", dtype="float64", n=10, loss="log", model="iso",
+               starts=1, coarse=None, method="lsq", wall_s=0.01, rel_err=0.01, error="")
+    out = dict(rows=[row], notes=[], quick=True, seeds=1, repeats=1, jax="-", python="-",
+               machine="-", wall_s=1.0)
+    paths = write_outputs(out, tmp_path)
+    written += [p.name for p in paths.values()]
+    # Written by other modules through the same writer: fit JSON, chain, PNG, stress report.
+    atomic.atomic_write(tmp_path / "fit.json", json.dumps({"schema": "microfit.fit/1"}))
+    buf = io.BytesIO()
+    np.savez(buf, chain=np.zeros((2, 3)))
+    atomic.atomic_write(tmp_path / "chain.npz", buf.getvalue())
+    atomic.atomic_write(tmp_path / "stress.md", "# microfit stress report\n")
+    with atomic.atomic_output(tmp_path / "fit.png", "wb") as f:
+        f.write(b"\x89PNG\r\n\x1a\n")
+    written += ["fit.json", "chain.npz", "stress.md", "fit.png"]
+    modes = {name: oct(_mode(tmp_path / name)) for name in written}
+    assert set(modes.values()) == {"0o644"}, modes
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(written)  # no temp files
+
+
+def test_force_keeps_an_existing_files_mode_and_a_symlink(tmp_path, umask_022):
+    from microfit.io.atomic import atomic_write
+
+    target = tmp_path / "fit.json"
+    atomic_write(target, "{}")
+    target.chmod(0o600)
+    atomic_write(target, '{"a": 1}', force=True)
+    assert _mode(target) == 0o600 and target.read_text() == '{"a": 1}'
+    link = tmp_path / "link.json"
+    link.symlink_to(target.name)
+    with pytest.raises(FileExistsError, match="already exists"):
+        atomic_write(link, "{}")
+    atomic_write(link, '{"b": 2}', force=True)
+    assert link.is_symlink() and target.read_text() == '{"b": 2}' and _mode(target) == 0o600
+
+
+@pytest.mark.parametrize("kind", ["fifo", "device", "folder"])
+def test_special_targets_are_refused_even_with_force(tmp_path, kind):
+    from microfit.io.atomic import atomic_write
+
+    if kind == "fifo":
+        path = tmp_path / "pipe"
+        os.mkfifo(path)
+    elif kind == "device":
+        path = Path("/dev/null")
+    else:
+        path = tmp_path
+    before = sorted(tmp_path.iterdir())
+    with pytest.raises(OSError, match="not a regular file|is a directory") as err:
+        atomic_write(path, "x", force=True)
+    assert "\n" not in str(err.value) and not str(err.value).startswith("[Errno")
+    assert sorted(tmp_path.iterdir()) == before
