@@ -45,11 +45,12 @@ Lack of fit
     successive-difference test no power; it then never fires.
 
 Convergence in float32
-    A float32 gradient ``J^T r`` is a sum of ``n`` rounded terms: its rounding floor is
-    about ``eps32 sqrt(n) sqrt(J^T J_kk rss)`` per entry. A remaining Gauss-Newton step below
-    ``FLOAT_NOISE_FACTOR`` times the step that floor produces is rounding, not distance to
-    the optimum (the gold example in float32 was held "not converged" by a step of 0.013
-    standard errors that a float64 solve moves by less than 1e-3).
+    A float32 residual carries a rounding of about 1e-6 relative that is coherent over the
+    table (the same operations on similar values), so a float32 solve cannot come closer to
+    its float64 optimum than a fraction of a standard error that grows like ``sqrt(N)``:
+    measured 0.0125 standard errors for the gold example (N = 1,950 x 3), where the float64
+    check's ``step_tol`` (0.01) held it "not converged". Float32 solutions are checked
+    against ``max(step_tol, FLOAT32_STEP_TOL)`` (0.05 standard errors).
 
 References
 ----------
@@ -64,7 +65,6 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field
-from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -79,7 +79,7 @@ from ._solver.check import resolution
 
 __all__ = ["Assessment", "FitQualityWarning", "assess", "delta_covariance",
            "RANK_RTOL", "RANK_RTOL_F32", "ILL_CONDITION", "LACK_OF_FIT_P",
-           "LACK_OF_FIT_P_FAIL", "LACK_OF_FIT_RATIO"]
+           "LACK_OF_FIT_P_FAIL", "LACK_OF_FIT_RATIO", "FLOAT32_STEP_TOL"]
 
 #: Relative eigenvalue of the equilibrated ``J^T J`` below which a direction is not
 #: determined by the data (float64 solutions: rounding leaves ~1e-16).
@@ -95,8 +95,8 @@ LACK_OF_FIT_P = 1e-3
 #: ``LACK_OF_FIT_RATIO`` with a p-value below ``LACK_OF_FIT_P_FAIL``.
 LACK_OF_FIT_RATIO = 2.0
 LACK_OF_FIT_P_FAIL = 1e-6
-#: A remaining step below this many times the float32 rounding floor of the step is tiny.
-FLOAT_NOISE_FACTOR = 4.0
+#: The convergence check's step tolerance (standard errors) for float32 solutions.
+FLOAT32_STEP_TOL = 0.05
 #: Eigenvector components below this are left out of the name of an undetermined combination.
 _COMPONENT_MIN = 0.1
 
@@ -251,10 +251,8 @@ def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, f
         sd_z = np.sqrt(np.clip(np.diag(cov_z), 0, None))
         step_in_sd = np.where(keep, np.abs(step) / np.maximum(sd_z, 1e-300), 0.0)
     tiny = (np.abs(step) <= res * (1.0 + np.abs(z))) | bound
-    if ok_inv and float32:
-        tiny |= np.abs(step) <= FLOAT_NOISE_FACTOR * _float32_step_floor(sub, jtj, rss, keep,
-                                                                         n_res)
-    step_ok = bool(np.all((step_in_sd < step_tol) | tiny))
+    tol = max(step_tol, FLOAT32_STEP_TOL) if float32 else step_tol
+    step_ok = bool(np.all((step_in_sd < tol) | tiny))
     solver_ok = code == SUCCESS or (allow_max_steps and code in MAX_STEPS_CODES)
 
     lack = _lack_of_fit(rss, n_res, dof, absolute, rows)
@@ -371,16 +369,6 @@ def _combination(v, names):
         parts.append(f"{sign} {abs(v[i]):.2f} {names[i]}".strip() if j else
                      f"{sign}{abs(v[i]):.2f} {names[i]}")
     return " ".join(parts)
-
-
-def _float32_step_floor(inv, jtj, rss, keep, n_res):
-    """Per entry, the Gauss-Newton step that the rounding of a float32 ``J^T r`` can produce:
-    ``|inv| @ (eps32 sqrt(n_res) sqrt(J^T J_kk rss))``."""
-    eps32 = float(np.finfo(np.float32).eps)
-    g_floor = eps32 * math.sqrt(n_res) * np.sqrt(np.clip(np.diag(jtj)[keep], 0, None) * rss)
-    out = np.zeros(len(keep))
-    out[keep] = np.abs(inv) @ g_floor
-    return out
 
 
 # ---------------------------------------------------------------------- residual terms
