@@ -30,10 +30,10 @@ from microfit import sampling  # noqa: E402
 
 def power_cases():
     """``(name, case, wrong pdf)``: each must be rejected."""
-    wo60, wo20 = ts._wo(60.0), ts._wo(20.0)
+    wo60, wo20 = ts.view_direction(60.0), ts.view_direction(20.0)
     return [
         ("NDF pdf missing cos(theta_m)", (("ggx", "ndf"), False, 0.3, 60.0),
-         ts._pdf_missing_cos(wo60, 0.3)),
+         ts.pdf_missing_cos(wo60, 0.3)),
         ("VNDF samples against the NDF-sampling pdf", (("ggx", "vndf"), False, 0.3, 60.0),
          lambda w: sampling.pdf_full(w, wo60, 0.3, sampling="ndf")),
         ("Beckmann VNDF pdf with alpha 5 % off", (("beckmann", "vndf"), True, 0.3, 20.0),

@@ -31,8 +31,6 @@ PACKAGES = ("microfit", "data_synth")
 
 #: Reaches not fixed yet ("file: expression"), each marked with its owner. Empty is the goal.
 ALLOWED_REACHES: set[str] = {
-    "benchmarks/bench_chi2.py: ts._pdf_missing_cos",  # [proof] H3: a test's private helper
-    "benchmarks/bench_chi2.py: ts._wo",  # [proof] H3: a test's private helper
     "tests/test_maps_solver.py: solver._to_params",  # [scale] H8: maps/_solver.py
 }
 

@@ -66,7 +66,8 @@ def case_id(case):
     return f"{ndf}-{smp}-{'aniso' if aniso else 'iso'}-a{alpha}-th{theta:g}"
 
 
-def _wo(theta_deg, phi_deg=30.0):
+def view_direction(theta_deg, phi_deg=30.0):
+    """The unit direction at polar angle ``theta_deg``, azimuth ``phi_deg`` (degrees)."""
     return spherical_to_vector(jnp.deg2rad(theta_deg), jnp.deg2rad(phi_deg))
 
 
@@ -89,7 +90,7 @@ def run_chi2(case, pdf=None, key=0, sampler=None, level=LEVEL):
     (ndf, smp), aniso, alpha, theta = case
     ax, ay = _alphas(alpha, aniso)
     ay = ax if ay is None else ay
-    wo = _wo(theta)
+    wo = view_direction(theta)
     kw = dict(ndf=ndf, smp=smp, aniso=aniso)
     if sampler is None:
         def sampler(u):
@@ -115,7 +116,7 @@ def test_chi2_every_sampler(case):
     assert abs(result.total_probability - 1.0) < N_CELLS * RUN_TOL, result.report(case_id(case))
 
 
-def _pdf_missing_cos(wo, alpha):
+def pdf_missing_cos(wo, alpha):
     """NDF-sampling pdf without cos(theta_m): the classic mistake."""
 
     def pdf(w):
@@ -130,7 +131,7 @@ def test_chi2_rejects_pdf_missing_cos_theta_m():
     """The harness has power: the classic wrong pdf is rejected (the other power checks, a
     pdf of another sampler and alpha 5 % off, are in ``benchmarks/bench_chi2.py``)."""
     case = (("ggx", "ndf"), False, 0.3, 60.0)
-    result = run_chi2(case, pdf=_pdf_missing_cos(_wo(60.0), 0.3))
+    result = run_chi2(case, pdf=pdf_missing_cos(view_direction(60.0), 0.3))
     assert not result.passed, result.report("wrong pdf accepted")
 
 
@@ -138,7 +139,7 @@ def test_chi2_through_model_api_with_rotation():
     """Model.sample with an anisotropy rotation, histogram against Model.pdf (upper part)."""
     model = microfit.Model(ndf="ggx", anisotropic=True)
     params = model.params(alpha_x=0.5, alpha_y=0.1, rotation=0.7, f0=1.0)
-    wo = _wo(70.0, 200.0)
+    wo = view_direction(70.0, 200.0)
 
     u = jax.random.uniform(jax.random.key(7), (N_SAMPLES, 2))
     wi, pdf = model.sample(params, jnp.broadcast_to(wo, (N_SAMPLES, 3)), u)
@@ -168,7 +169,7 @@ def test_microfacet_densities_integrate_to_one(ndf, aniso):
     for alpha, theta in itertools.product(ALPHAS, (0.0, 60.0, 85.0)):
         ax, ay = _alphas(alpha, aniso)
         ay = ax if ay is None else ay
-        wo = _wo(theta)
+        wo = view_direction(theta)
         total_ndf = chi2.cell_probabilities(lambda m: pdf_ndf(m, ax, ay)).sum()
         total_vis = chi2.cell_probabilities(lambda m: d_vis(m, wo, ax, ay)).sum()
         # To the quadrature's own bound, N_CELLS * CELL_TOL = 3.2e-6 (measured worst: 3e-12
@@ -182,7 +183,7 @@ def test_upper_hemisphere_pdf_integrates_to_visible_fraction(smp):
     """Model.pdf integrates over the upper hemisphere to P(sample above the horizon) < 1."""
     model = microfit.Model(ndf="ggx")
     params = model.params(alpha=1.0, f0=1.0)
-    wo = _wo(85.0)
+    wo = view_direction(85.0)
     upper = chi2.cell_probabilities(
         lambda w: model.pdf(params, w, jnp.broadcast_to(wo, w.shape), sampling=smp)
     ).sum()
@@ -226,7 +227,7 @@ def test_samplers_finite_at_grazing_and_extreme_roughness(ndf, smp, dtype):
     u = np.stack([u1, u2], axis=-1).reshape(-1, 2)
     u = jnp.asarray(np.minimum(u, 1.0 - np.finfo(dtype).eps), dtype)  # u in [0, 1)
     combos = list(itertools.product(STRESS_ALPHAS, STRESS_THETAS))
-    wo = jnp.stack([_wo(theta, 37.0) for _, theta in combos]).astype(dtype)
+    wo = jnp.stack([view_direction(theta, 37.0) for _, theta in combos]).astype(dtype)
     ax = jnp.asarray([alpha for alpha, _ in combos], dtype)
     for aniso in (False, True):
         finite_wi, finite_pdf, norm_err, below_ok = _stress(
@@ -242,7 +243,7 @@ def test_samplers_finite_at_grazing_and_extreme_roughness(ndf, smp, dtype):
 @pytest.mark.parametrize("ndf, smp", SAMPLERS, ids=[f"{n}-{s}" for n, s in SAMPLERS])
 def test_wo_below_horizon_gives_weight_zero(ndf, smp):
     u = jax.random.uniform(jax.random.key(1), (64, 2))
-    wo = jnp.stack([jnp.asarray([0.0, 0.0, -1.0]), jnp.asarray([1.0, 0.0, 0.0]), _wo(120.0)])
+    wo = jnp.stack([jnp.asarray([0.0, 0.0, -1.0]), jnp.asarray([1.0, 0.0, 0.0]), view_direction(120.0)])
 
     @jax.jit
     def run(wo, u):
@@ -257,8 +258,8 @@ def test_wo_below_horizon_gives_weight_zero(ndf, smp):
 def test_pdf_gradients_are_finite():
     """Model.pdf is differentiable in the roughness, also for grazing and invalid pairs."""
     model = microfit.Model(ndf="beckmann", anisotropic=True)
-    wo = jnp.stack([_wo(t) for t in (0.0, 60.0, 89.99, 95.0)])
-    wi = jnp.stack([_wo(t, 210.0) for t in (10.0, 60.0, 89.999, 100.0)])
+    wo = jnp.stack([view_direction(t) for t in (0.0, 60.0, 89.99, 95.0)])
+    wi = jnp.stack([view_direction(t, 210.0) for t in (10.0, 60.0, 89.999, 100.0)])
 
     def loss(ax, ay, rot):
         params = {"alpha_x": ax, "alpha_y": ay, "rotation": rot, "f0": jnp.ones(1)}
@@ -285,13 +286,13 @@ def test_beckmann_vndf_sample_derivatives():
     vals = np.asarray([0.0, 1e-7, 0.25, 0.5, 0.95, 0.999, one])
     u = jnp.asarray(np.stack(np.meshgrid(vals, vals, indexing="ij"), axis=-1).reshape(-1, 2))
     for theta, alpha in itertools.product((0.0, 30.0, 80.0, 89.999, 90.0 - 1e-6), (1e-4, 0.3, 1.0)):
-        wo = _wo(theta)
+        wo = view_direction(theta)
         assert bool(jnp.all(jnp.isfinite(rev(alpha, wo, u)))), (theta, alpha)
         d_wi, d_pdf = fwd(alpha, wo, u)
         assert bool(jnp.all(jnp.isfinite(d_wi)) and jnp.all(jnp.isfinite(d_pdf))), (theta, alpha)
     grid = np.linspace(0.05, 0.95, vals.size)  # same shape as u: no recompilation
     inner = jnp.asarray(np.stack(np.meshgrid(grid, grid, indexing="ij"), axis=-1).reshape(-1, 2))
-    wo = _wo(60.0)
+    wo = view_direction(60.0)
     d_wi, _ = fwd(0.4, wo, inner)
     h = 1e-6
     f_jit = jax.jit(f)
@@ -322,7 +323,7 @@ def test_beckmann_slope_inversion_reaches_float64_resolution():
 def test_model_sample_accepts_uniforms_and_keys():
     model = microfit.Model(ndf="ggx")
     params = model.params(alpha=0.2, f0=0.9)
-    wo = _wo(40.0)
+    wo = view_direction(40.0)
     wi, pdf = model.sample(params, wo, jax.random.key(0), shape=(4, 11))
     assert wi.shape == (4, 11, 3) and pdf.shape == (4, 11)
     wi_b, pdf_b = model.sample(params, jnp.broadcast_to(wo, (11, 3)), jax.random.PRNGKey(1))
@@ -339,9 +340,9 @@ def test_model_sample_rejects_unknown_sampling():
     model = microfit.Model(ndf="beckmann")
     params = model.params(alpha=0.2, f0=0.9)
     with pytest.raises(ValueError, match="unknown sampling"):
-        model.sample(params, _wo(10.0), jnp.zeros(2), sampling="bogus")
+        model.sample(params, view_direction(10.0), jnp.zeros(2), sampling="bogus")
     with pytest.raises(ValueError, match="vndf-caps"):
-        model.pdf(params, _wo(10.0), _wo(20.0), sampling="vndf-caps")
+        model.pdf(params, view_direction(10.0), view_direction(20.0), sampling="vndf-caps")
 
 
 def test_model_rotation_matches_rotated_frame():
@@ -350,7 +351,7 @@ def test_model_rotation_matches_rotated_frame():
     rot = 0.6
     p_rot = model.params(alpha_x=0.4, alpha_y=0.1, rotation=rot, f0=1.0)
     p0 = model.params(alpha_x=0.4, alpha_y=0.1, rotation=0.0, f0=1.0)
-    wo = _wo(50.0, 75.0)
+    wo = view_direction(50.0, 75.0)
     u = jax.random.uniform(jax.random.key(4), (100, 2))
     wi_rot, pdf_rot = model.sample(p_rot, wo, u)
     wi0, pdf0 = model.sample(p0, microfit.frames.rotate_z(wo, -rot), u)
@@ -363,7 +364,7 @@ def test_vndf_weight_is_g2_over_g1(ndf):
     """With F = 1, f cos(theta_i) / pdf_vndf = G2(wi, wo) / G1(wo) (Heitz 2018, sec. 2)."""
     model = microfit.Model(ndf=ndf)
     params = model.params(alpha=0.6, f0=1.0)
-    wo = _wo(75.0)
+    wo = view_direction(75.0)
     wi, pdf = model.sample(params, wo, jax.random.key(5), shape=(2000,))
     f = model.eval(params, wi, jnp.broadcast_to(wo, wi.shape))[..., 0]
     ok = pdf > 0
