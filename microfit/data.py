@@ -21,7 +21,7 @@ import numpy as np
 
 from .errors import MeasurementError, MeasurementWarning
 from .io import csv_schema as schema
-from .io import merl, table_csv
+from .io import csv_reader, csv_writer, merl
 from .io.inputs import read_input
 
 __all__ = ["MeasurementTable", "MeasurementError", "MeasurementWarning"]
@@ -273,7 +273,7 @@ class MeasurementTable:
         plausible BRDF measurement). In a radian file, more than half of the rows having a
         theta > pi/2 means degrees; fewer are per-row below-horizon errors.
         """
-        content = table_csv.read_table_csv(path, drop_invalid=drop_invalid, units=units)
+        content = csv_reader.read_table_csv(path, drop_invalid=drop_invalid, units=units)
         if content.drop_note is not None:
             warnings.warn(content.drop_note, MeasurementWarning, stacklevel=2)
         fields = content._asdict()
@@ -407,7 +407,7 @@ class MeasurementTable:
         Notes
         -----
         Numbers are written with 17 significant digits, so a float64 reads back exactly.
-        See :func:`microfit.io.table_csv.write_table_csv`.
+        See :func:`microfit.io.csv_writer.write_table_csv`.
         """
-        table_csv.write_table_csv(path, self, directions=directions, units=units,
-                                  quantity=quantity, comments=comments, force=force)
+        csv_writer.write_table_csv(path, self, directions=directions, units=units,
+                                   quantity=quantity, comments=comments, force=force)

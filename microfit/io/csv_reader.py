@@ -1,4 +1,4 @@
-"""The measurement CSV file: reader, validator and writer (schema: :mod:`.csv_schema`).
+"""The measurement CSV file: reader and validator (schema: :mod:`.csv_schema`).
 
 :func:`read_table_csv` checks a file completely before anything uses it and raises
 :class:`~microfit.errors.MeasurementError` naming the file, the line (1-based, as an editor
@@ -9,7 +9,7 @@ shows it), the column and the offending value, e.g.::
 It returns the validated arrays as a :class:`CsvContent`;
 :meth:`microfit.MeasurementTable.read_csv` builds the table from them. The fast path parses
 the body with ``numpy.loadtxt``; the cell-by-cell parse runs only to locate an error.
-:func:`write_table_csv` writes a table back (17 significant digits: float64 round-trips).
+:func:`microfit.io.csv_writer.write_table_csv` writes a table back.
 """
 
 from __future__ import annotations
@@ -23,12 +23,11 @@ from typing import NamedTuple
 import numpy as np
 
 from ..errors import MeasurementError, printable
-from ..frames import spherical_to_vector, vector_to_spherical
+from ..frames import spherical_to_vector
 from . import csv_schema as schema
-from .atomic import atomic_output
 from .inputs import read_input
 
-__all__ = ["CsvContent", "read_table_csv", "parse_table_csv", "write_table_csv"]
+__all__ = ["CsvContent", "read_table_csv", "parse_table_csv"]
 
 _HALF_PI = np.pi / 2.0
 _TWO_PI = 2.0 * np.pi
@@ -462,77 +461,3 @@ def _check_units(csv, unit, declared, units_line, header_line, theta, phi, names
                 f"declare '# units: deg' (or call read_csv(..., units='rad') if they really "
                 f"are radians)",
                 line=units_line, column=names[theta_cols[0]], value=t_max)
-
-
-def write_table_csv(path, table, *, directions: str = "vectors", units: str = "deg",
-                    quantity: str = "brdf", comments=(), force: bool = False) -> None:
-    """Write a table in the CSV schema with :func:`microfit.io.atomic.atomic_output`.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-        Output file.
-    table : MeasurementTable
-        Or any object with its ``wi, wo, values, sigma, weight, channels, cos_i``.
-    directions : {"vectors", "angles"}
-        ``wi_x..wo_z`` columns (default; reads back bit for bit) or
-        ``theta_i, phi_i, theta_o, phi_o`` (``phi`` in (-180, 180] degrees).
-    units : {"deg", "rad"}
-        Angle unit for ``directions="angles"`` (written as ``# units:``).
-    quantity : {"brdf", "brdf_cos"}
-        Write f, or f cos(theta_i) (sigma likewise), declared as ``# quantity:``.
-    comments : sequence of str
-        Extra comment lines written first (without the leading ``#``).
-    force : bool
-        Replace an existing file; when False (default) an existing file raises
-        ``FileExistsError``.
-
-    Notes
-    -----
-    Numbers are written with 17 significant digits, so a float64 reads back exactly.
-    """
-    if directions not in ("vectors", "angles"):
-        raise ValueError(f"to_csv: directions must be 'vectors' or 'angles', got "
-                         f"{directions!r}")
-    if units not in schema.UNITS:
-        raise ValueError(f"to_csv: units must be one of {schema.UNITS}, got {units!r}")
-    if quantity not in schema.QUANTITIES:
-        raise ValueError(f"to_csv: quantity must be one of {schema.QUANTITIES}, got "
-                         f"{quantity!r}")
-    if table.channels == schema.RGB_COLUMNS:
-        value_cols, sigma_cols = schema.RGB_COLUMNS, schema.SIGMA_RGB_COLUMNS
-    elif table.channels == schema.MONO_COLUMNS:
-        value_cols, sigma_cols = schema.MONO_COLUMNS, schema.SIGMA_MONO_COLUMNS
-    else:
-        raise ValueError(f"to_csv: the CSV schema has channels r, g, b or value; this "
-                         f"table has {table.channels}")
-    header = []
-    columns = []
-    if directions == "vectors":
-        header += list(schema.VECTOR_COLUMNS)
-        columns += [table.wi, table.wo]
-    else:
-        header += list(schema.ANGLE_COLUMNS)
-        for w in (table.wi, table.wo):
-            theta, phi = vector_to_spherical(w, xp=np)
-            if units == "deg":
-                theta, phi = np.rad2deg(theta), np.rad2deg(phi)
-            columns += [theta[:, None], phi[:, None]]
-    factor = table.cos_i[:, None] if quantity == "brdf_cos" else 1.0
-    header += list(value_cols)
-    columns.append(table.values * factor)
-    if table.sigma is not None:
-        header += list(sigma_cols)
-        columns.append(table.sigma * factor)
-    if table.weight is not None:
-        header += list(schema.WEIGHT_COLUMNS)
-        columns.append(table.weight[:, None])
-    data = np.concatenate(columns, axis=1)
-    lines = [f"# {c}".rstrip() for c in comments]
-    if directions == "angles":
-        lines.append(schema.directive_line("units", units))
-    lines.append(schema.directive_line("quantity", quantity))
-    lines.append(",".join(header))
-    with atomic_output(path, "w", force=force) as f:
-        f.write("\n".join(lines) + "\n")
-        np.savetxt(f, data, fmt="%.17g", delimiter=",")
