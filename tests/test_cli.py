@@ -134,7 +134,7 @@ def test_fit_fixed_f0_and_dropped_rows(capsys, monkeypatch, tmp_path):
 
     assert parse_fix(["roughness=0.6", "f0=0.9,0.6,0.5"], Model()) == {
         "alpha": pytest.approx(0.36, rel=1e-12), "f0": [0.9, 0.6, 0.5]}
-    assert parse_fix(["roughness_x=0.5"], Model(roughness_convention="linear")) == {
+    assert parse_fix(["roughness_x=0.5"], Model(anisotropic=True, roughness_convention="linear")) == {
         "alpha_x": pytest.approx(0.5, rel=1e-12)}
 
 
