@@ -114,3 +114,18 @@ def test_uncertainty_sidecar_is_the_delta_method(exported):
     assert side["values"]["anisotropyRotation"]["stderr"] == pytest.approx(
         fit.stderr["rotation"], rel=1e-9)
     assert side["conventions"]["rotation"].startswith("radians, counter-clockwise")
+
+
+def test_fidelity_is_stated_on_the_fitted_table(tmp_path):
+    # A fit whose data.path / sha256 name the bundled table: the fidelity uses its directions
+    # and values (the target vs the data beside the fit vs the data).
+    table = ROOT / "examples" / "data" / "gold_goniometer.csv"
+    fit = make_fit("iso-schlick")
+    fit.data.update(path=str(table), sha256=microfit.MeasurementTable.read_csv(table).sha256,
+                    n_samples=1950)
+    result = microfit.export(fit, "gltf", tmp_path / "g.gltf")
+    assert result.fidelity.directions == "fitted-table" and result.fidelity.n == 1950
+    assert result.fidelity.to_data.rel_rms == pytest.approx(result.fidelity.fit_to_data.rel_rms)
+    fit.data["sha256"] = "0" * 64  # the table changed since the fit: not used
+    other = microfit.export(fit, "gltf", tmp_path / "h.gltf")
+    assert other.fidelity.directions == "hemisphere-grid" and other.fidelity.to_data is None
