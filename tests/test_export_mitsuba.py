@@ -19,8 +19,8 @@ mi = pytest.importorskip("mitsuba", reason="pip install mitsuba (README install 
 #: float32 inside Mitsuba; Beckmann: Mitsuba's G1 is Walter's rational approximation.
 RTOL = {"beckmann": 1e-2}
 
-CASES = ["iso-schlick", "aniso-swapped", "conductor", "plastic-coloured-f0", "beckmann",
-         "separable"]
+CASES = ["iso-schlick", "aniso-swapped", "conductor", "plastic", "plastic-coloured-f0",
+         "beckmann", "separable"]
 
 
 def mitsuba_eval(bsdf, wi, wo, rotation):

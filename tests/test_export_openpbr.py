@@ -15,7 +15,7 @@ from test_export_cases import make_fit
 
 mx = pytest.importorskip("MaterialX", reason="pip install MaterialX (README install command)")
 
-CASES = ["aniso-swapped", "conductor", "plastic-coloured-f0"]
+CASES = ["aniso-swapped", "conductor", "plastic", "plastic-coloured-f0"]
 
 
 @pytest.mark.parametrize("label", CASES)
@@ -40,7 +40,9 @@ def test_validates_and_inverts(tmp_path, label):
     if fit.model.diffuse:
         f0 = microfit.fresnel.f0_from_ior(values["specular_ior"]) * np.asarray(
             values["specular_color"])
-        np.testing.assert_allclose(f0, p["f0"], rtol=1e-9)
+        want = (microfit.fresnel.f0_from_ior(np.asarray(p["eta"]))
+                if fit.model.fresnel == "dielectric" else p["f0"])
+        np.testing.assert_allclose(f0, want, rtol=1e-9)
         np.testing.assert_allclose(values["base_color"], p["diffuse_albedo"], rtol=1e-9)
     elif fit.model.fresnel == "conductor":
         f0 = microfit.fresnel.f0_from_conductor(np.asarray(p["eta"]), np.asarray(p["k"]))
