@@ -269,3 +269,16 @@ def test_warmup_leaves_nothing_to_compile(capsys, monkeypatch):
     before = COMPILE_STATS["count"]
     fit(warmup.synthetic_table(Model(), 64, seed=7), Model())
     assert COMPILE_STATS["count"] == before
+
+
+def test_end_to_end_clock_falls_back_without_proc(monkeypatch):
+    """Where the OS does not tell the process start, "end to end" says what it measures."""
+    from microfit.cli import _clock
+
+    assert _clock.since_start().from_process_start  # Linux: /proc/self/stat
+
+    def no_proc():
+        raise OSError("no /proc here")
+
+    monkeypatch.setattr(_clock, "_proc_start_ticks", no_proc)
+    assert not _clock.since_start().from_process_start
