@@ -27,6 +27,7 @@ __all__ = [
     "f0_from_ior",
     "ior_from_f0",
     "f0_from_conductor",
+    "evaluate",
 ]
 
 #: The valid Fresnel names of :class:`microfit.Model`.
@@ -103,3 +104,18 @@ def ior_from_f0(f0):
 def f0_from_conductor(eta, k):
     """Normal-incidence reflectance of a conductor: ``((n-1)^2 + k^2) / ((n+1)^2 + k^2)``."""
     return ((eta - 1.0) ** 2 + k * k) / ((eta + 1.0) ** 2 + k * k)
+
+
+def evaluate(kind, cos_theta, params):
+    """The Fresnel term ``kind`` (one of :data:`FRESNELS`) with its parameters from a dict.
+
+    ``params`` holds ``f0`` (and optionally ``f90``) for ``"schlick"``, ``eta`` and ``k`` for
+    ``"conductor"``, ``eta`` for ``"dielectric"``: the names of :class:`microfit.Model`.
+    """
+    if kind == "schlick":
+        return schlick(cos_theta, params["f0"], params.get("f90", 1.0))
+    if kind == "conductor":
+        return conductor(cos_theta, params["eta"], params["k"])
+    if kind == "dielectric":
+        return dielectric(cos_theta, params["eta"])
+    raise ValueError(f"unknown fresnel {kind!r}; valid: {', '.join(map(repr, FRESNELS))}")

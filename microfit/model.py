@@ -392,11 +392,7 @@ class Model:
         return _energy.fresnel_avg(lambda mu: self._F(colour, mu))
 
     def _F(self, params, cos_d):
-        if self.fresnel == "schlick":
-            return _fresnel.schlick(cos_d, params["f0"], params.get("f90", 1.0))
-        if self.fresnel == "conductor":
-            return _fresnel.conductor(cos_d, params["eta"], params["k"])
-        return _fresnel.dielectric(cos_d, params["eta"])
+        return _fresnel.evaluate(self.fresnel, cos_d, params)
 
 
 def geometry(wi, wo, dtype=None):

@@ -17,30 +17,11 @@ __all__ = ["write_table_csv"]
 
 def write_table_csv(path, table, *, directions: str = "vectors", units: str = "deg",
                     quantity: str = "brdf", comments=(), force: bool = False) -> None:
-    """Write a table in the CSV schema with :func:`microfit.io.atomic.atomic_output`.
+    """Write ``table`` in the CSV schema with :func:`microfit.io.atomic.atomic_output`.
 
-    Parameters
-    ----------
-    path : str or os.PathLike
-        Output file.
-    table : MeasurementTable
-        Or any object with its ``wi, wo, values, sigma, weight, channels, cos_i``.
-    directions : {"vectors", "angles"}
-        ``wi_x..wo_z`` columns (default; reads back bit for bit) or
-        ``theta_i, phi_i, theta_o, phi_o`` (``phi`` in (-180, 180] degrees).
-    units : {"deg", "rad"}
-        Angle unit for ``directions="angles"`` (written as ``# units:``).
-    quantity : {"brdf", "brdf_cos"}
-        Write f, or f cos(theta_i) (sigma likewise), declared as ``# quantity:``.
-    comments : sequence of str
-        Extra comment lines written first (without the leading ``#``).
-    force : bool
-        Replace an existing file; when False (default) an existing file raises
-        ``FileExistsError``.
-
-    Notes
-    -----
-    Numbers are written with 17 significant digits, so a float64 reads back exactly.
+    ``table`` is a :class:`microfit.MeasurementTable` (or any object with its ``wi, wo,
+    values, sigma, weight, channels, cos_i``); the other parameters are those of
+    :meth:`microfit.MeasurementTable.to_csv`.
     """
     if directions not in ("vectors", "angles"):
         raise ValueError(f"to_csv: directions must be 'vectors' or 'angles', got "
