@@ -7,14 +7,13 @@ import sys
 import warnings
 from pathlib import Path
 
+import jsonschema  # a dev extra (pip install -e ".[dev]"): missing, these tests must fail
 import numpy as np
 import pytest
 
 import data_synth
 from data_synth import cli
 from data_synth.generate import generate, synthesize
-
-jsonschema = pytest.importorskip("jsonschema")
 
 REPO = Path(__file__).resolve().parents[1]
 
