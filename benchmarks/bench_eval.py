@@ -20,10 +20,11 @@ float64, at N direction pairs (default 10^6), this times
   (P + 1 evaluations), geometry included.
 
 Every figure is the median over ``--repeats`` calls (compiled and warmed first); ratios are
-against numpy's value evaluation in the same process. Results go to ``results/eval.md``.
+against numpy's value evaluation in the same process. Results go to ``results/eval.md``
+(an existing one is replaced only with ``--force``; ``--no-write`` prints only).
 
-    python benchmarks/bench_eval.py            # full: N = 10^6, 7 repeats
-    python benchmarks/bench_eval.py --quick    # N = 10^6, 3 repeats, fewer variants
+    python benchmarks/bench_eval.py --force            # full: N = 10^6, 7 repeats
+    python benchmarks/bench_eval.py --quick --force    # N = 10^6, 3 repeats, fewer variants
 """
 
 from __future__ import annotations
@@ -53,6 +54,7 @@ import microfit  # noqa: E402
 from microfit.fitting import _layout, _problem, _residual  # noqa: E402
 from microfit.model import geometry  # noqa: E402
 from microfit.frames import uniform_hemisphere  # noqa: E402
+from microfit.io.atomic import atomic_write, check_target  # noqa: E402
 from numpy_model import NumpyBRDF  # noqa: E402
 
 RESULTS = HERE / "results"
@@ -131,15 +133,14 @@ def markdown_table(header, rows):
     return "\n".join(out)
 
 
-def write_result(name, title, command, sections):
+def write_result(name, title, command, sections, force=False):
     """Write ``results/NAME.md``: the command, the date, the machine, then ``sections``."""
-    RESULTS.mkdir(exist_ok=True)
     now = datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
     text = [f"# {title}", "", f"Command: `{command}`  ", f"Date: {now}  ",
             f"Revision: {git_revision()}  ", f"Machine: {machine_info()}", ""]
     text += sections
     path = RESULTS / f"{name}.md"
-    path.write_text("\n".join(text).rstrip() + "\n")
+    atomic_write(path, "\n".join(text).rstrip() + "\n", force=force)
     return path
 
 
@@ -279,7 +280,14 @@ def main(argv=None):
     parser.add_argument("-n", type=int, default=10**6, help="direction pairs (default 10^6)")
     parser.add_argument("--repeats", type=int, default=None)
     parser.add_argument("--no-write", action="store_true", help="print only")
+    parser.add_argument("--force", action="store_true",
+                        help="replace an existing results/eval.md (refused otherwise)")
     args = parser.parse_args(argv)
+    if not args.no_write:
+        try:  # refuse before the work, not after it
+            check_target(RESULTS / "eval.md", force=args.force)
+        except OSError as exc:
+            parser.exit(2, f"bench_eval: error: {exc}\n")
     repeats = args.repeats or (3 if args.quick else 7)
     rng = np.random.default_rng(0)
     all_rows = []
@@ -305,7 +313,7 @@ def main(argv=None):
           f"{r['ratio']:.2f}x", f"{r['cpu'] * 1e3:.1f}", f"{args.n / r['cpu'] / 1e6:.1f}",
           f"{r['ratio_cpu']:.2f}x") for r in all_rows],
     )
-    command = "python benchmarks/bench_eval.py" + (" --quick" if args.quick else "") + (
+    command = "python benchmarks/bench_eval.py --force" + (" --quick" if args.quick else "") + (
         f" -n {args.n}" if args.n != 10**6 else "") + (
         f" --repeats {args.repeats}" if args.repeats else "")
     notes = [
@@ -326,7 +334,7 @@ def main(argv=None):
         f"Total benchmark time {elapsed:.0f} s.",
     ]
     if not args.no_write:
-        path = write_result("eval", "Model evaluation rate", command, notes)
+        path = write_result("eval", "Model evaluation rate", command, notes, args.force)
         print(f"wrote {path}")
 
 
