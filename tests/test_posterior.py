@@ -1,9 +1,9 @@
 """Posterior sampling (microfit.fitting.posterior): wiring, likelihood, convergence, resume,
 calibration against known truth, export.
 
-The tables come from data_synth with known truth (copper: alpha 0.1225, F0 away from the
-bounds), on a fixed goniometer grid so every table has the same shape and the compiled
-functions are reused. The sampling runs are small; the long runs are in
+The cases are in posterior_cases.py; the log-probability's structure is tested in
+test_logprob.py, the run loop on a known Gaussian and the walker start in test_ensemble.py.
+The sampling runs are small; the long runs are in
 benchmarks/bench_posterior.py (results in benchmarks/results/posterior.md): the calibration
 over 100 tables (50 per case), the known Gaussian to 6,000 steps for every moves, and the
 time to a converged chain on a 10^4-row anisotropic table.
@@ -16,48 +16,17 @@ import math
 import subprocess
 import sys
 import warnings
-from functools import partial
 
-import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 
 import microfit
-from data_synth.generate import synthesize
-from microfit import MeasurementTable, Model
 import microfit.fitting
-from microfit.fitting import _ensemble, _logprob
-from microfit.fitting import posterior as P
+from microfit import MeasurementTable
 from microfit.fitting import FitResult
+from microfit.fitting import posterior as P
 from microfit.fitting.lsq import ConvergenceWarning
-
-MODEL = Model()
-SAMPLES = 400
-
-
-def synthetic(material="copper", seed=0, noise="lognormal:sigma=0.03", sigma=True,
-              samples=SAMPLES):
-    """A synthetic goniometer table and its truth (the same directions for every seed)."""
-    tb = synthesize(material, geometry="goniometer", samples=samples, noise=noise, seed=seed)
-    table = MeasurementTable.from_arrays(tb.wi, tb.wo, tb.values,
-                                         sigma=tb.sigma if sigma else None)
-    return table, {k: np.asarray(v) for k, v in tb.truth.params.items()}
-
-
-def quiet_sample(*args, **kwargs):
-    """sample_posterior with its (expected, short-chain) convergence warnings silenced."""
-    kwargs.setdefault("progress", False)
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore", ConvergenceWarning)
-        return P.sample_posterior(*args, **kwargs)
-
-
-@pytest.fixture(scope="module")
-def copper():
-    table, truth = synthetic(seed=11)
-    result = microfit.fit(table, MODEL, coarse=None)
-    return table, truth, result
+from posterior_cases import MODEL, copper, quiet_sample, synthetic  # noqa: F401 (a fixture)
 
 
 @pytest.fixture(scope="module")
@@ -86,37 +55,6 @@ def test_one_compilation_one_call_per_half_ensemble(copper):
     assert mixed.diagnostics["moves"] == "laplace-de"
 
 
-def test_log_likelihood_is_reduced_as_per_channel_1d_sums(copper):
-    table, _, result = copper
-    target = _logprob.build_target(table, MODEL, result, "log", {}, None, None, None, 4.0,
-                                   None, "float64")
-    lp = _logprob.batched(target, 2)
-    t = jnp.asarray([0.12, 0.9, 0.6, 0.5])
-    jaxpr = jax.make_jaxpr(partial(_logprob.log_prob_one, **target.static()))(t, *lp.dynamic)
-    sums = [e for e in _equations(jaxpr.jaxpr) if e.primitive.name == "reduce_sum"]
-    big = [e for e in sums if e.invars[0].aval.size >= table.n_samples]
-    assert len(big) == table.n_channels  # one sum per channel ...
-    assert all(e.invars[0].aval.shape == (table.n_samples,) for e in big)  # ... each 1-D
-
-
-def _equations(jaxpr):
-    """Every equation of a jaxpr, nested ones (pjit, custom_jvp, ...) included."""
-    for eqn in jaxpr.eqns:
-        yield eqn
-        for sub in _sub_jaxprs(eqn.params):
-            yield from _equations(sub)
-
-
-def _sub_jaxprs(params):
-    for value in params.values():
-        for v in value if isinstance(value, (tuple, list)) else (value,):
-            inner = getattr(v, "jaxpr", None)
-            if inner is not None and hasattr(inner, "eqns"):
-                yield inner
-            elif hasattr(v, "eqns"):
-                yield v
-
-
 def test_log_probability_is_the_fit_objective(copper):
     """With the table's sigma and uniform priors, log p = -(N C / 2) * the lsq objective,
     compared along the profile of alpha (F0 fitted for each fixed alpha)."""
@@ -136,76 +74,6 @@ def test_log_probability_is_the_fit_objective(copper):
     out = post.log_prob(np.array([[1.2, 0.9, 0.6, 0.5], [0.1, -0.1, 0.6, 0.5],
                                   [np.nan, 0.9, 0.6, 0.5]]))
     assert np.all(out == -np.inf)
-
-
-#: Step cap of the known-Gaussian run (the 6,000-step stretch-move run is
-#: ``benchmarks/bench_posterior.py gaussian``).
-GAUSSIAN_STEPS = 2500
-
-
-@pytest.mark.parametrize("moves", ["de", "laplace-de"])
-def test_known_gaussian_target_recovers_mean_and_covariance(moves):
-    """The sampler wiring (batched log-prob, run loop, burn-in, thinning) on a target with
-    known moments, as emcee's integration tests do. The Laplace move gets a deliberately
-    wrong approximation (centre off by half a standard deviation, covariance 1.5x too
-    large): Metropolis-Hastings corrects for it, the moments stay those of the target."""
-    mean = np.array([1.0, -2.0, 0.5])
-    sd = np.array([0.5, 2.0, 0.01])
-    corr = np.array([[1.0, 0.6, 0.0], [0.6, 1.0, -0.4], [0.0, -0.4, 1.0]])
-    cov = corr * np.outer(sd, sd)
-    prec = np.linalg.inv(cov)
-
-    @jax.jit
-    def log_gauss(theta, m, p):
-        return jax.vmap(lambda t: -0.5 * (t - m) @ p @ (t - m))(theta)
-
-    with jax.enable_x64(True):
-        dyn = (jnp.asarray(mean), jnp.asarray(prec))
-        compiled = _logprob.compile_log_prob(log_gauss, {}, jnp.zeros((16, 3)), *dyn)
-    lp = _logprob.BatchedLogProb(compiled, dyn, 16, jnp.float64)
-    rng = np.random.default_rng(3)
-    start = lambda: (mean + 0.1 * sd * rng.standard_normal((32, 3)), None)  # noqa: E731
-    settings = _ensemble.RunSettings(walkers=32, steps=GAUSSIAN_STEPS, seed=2, progress=False,
-                                     chain_path=None, tau_factor=50.0, check_every=100,
-                                     save_every=10.0, moves=moves)
-    approx = _ensemble.Laplace(mean + 0.5 * sd, np.linalg.cholesky(1.5 * cov))
-    run = _ensemble.run_ensemble(lp, start, ("a", "b", "c"), settings, {}, approx=approx)
-    assert run.converged, run.tau
-    assert lp.calls == 1 + 2 * run.n or moves != "de"
-    flat, burn, thin, warn = _ensemble.reduce_run(run, ("a", "b", "c"), 50.0, None)
-    assert not warn and burn >= 2 * np.max(run.tau) - 1 and thin >= 1
-    n_eff = run.n * 32 / np.max(run.tau)
-    se = sd / math.sqrt(n_eff)
-    assert np.all(np.abs(flat.mean(axis=0) - mean) < 5 * se)
-    np.testing.assert_allclose(flat.std(axis=0), sd, rtol=0.08)
-    np.testing.assert_allclose(np.corrcoef(flat.T), corr, atol=0.08)
-
-
-def test_walkers_start_from_the_laplace_approximation_inside_the_bounds(copper, copper_post):
-    table, _, result = copper
-    problem = _logprob.build_target(table, MODEL, result, "log", {}, None, None, None, 4.0,
-                                    None, "float64")
-    rng = np.random.default_rng(0)
-    pos, lp = _ensemble.initial_positions(problem, result, 400, rng, copper_post.log_prob, 1.0)
-    assert pos.shape == (400, 4) and np.all(np.isfinite(lp))
-    np.testing.assert_allclose(lp, copper_post.log_prob(pos))
-    np.testing.assert_allclose(pos.mean(axis=0), np.r_[result.params["alpha"], result.params["f0"]],
-                               atol=0, rtol=1e-2)
-    sd = np.sqrt(np.diag(result.covariance))
-    np.testing.assert_allclose(pos.std(axis=0), sd, rtol=0.15)
-    np.testing.assert_allclose(np.corrcoef(pos.T), result.covariance / np.outer(sd, sd),
-                               atol=0.15)
-    # A parameter on its bound (gold's red F0 = 1; no Laplace variance there): the walkers
-    # start inside the bounds all the same.
-    held = np.zeros((4, 4), bool)
-    held[1, :] = held[:, 1] = True
-    on_bound = FitResult(
-        model=MODEL, params=dict(result.params, f0=np.r_[1.0, result.params["f0"][1:]]),
-        stderr=result.stderr, covariance=np.where(held, np.nan, result.covariance),
-        covariance_names=result.covariance_names, diagnostics=result.diagnostics,
-        data=result.data)
-    pos, lp = _ensemble.initial_positions(problem, on_bound, 64, rng, copper_post.log_prob, 1.0)
-    assert np.all(pos[:, 1] <= 1.0) and np.all(problem.inside(pos)) and np.all(np.isfinite(lp))
 
 
 # ---------------------------------------------------------------------- results
@@ -276,7 +144,8 @@ def test_resume_after_an_interruption_loses_no_steps(copper, tmp_path, monkeypat
     reference = quiet_sample(table, MODEL, result, steps=150, **kwargs)
 
     path = tmp_path / "chain.npz"
-    original = _logprob.BatchedLogProb.__call__
+    batched = type(reference.log_prob)  # the class of emcee's log_prob_fn
+    original = batched.__call__
     calls = {"n": 0}
 
     def interrupting(self, coords):
@@ -285,10 +154,10 @@ def test_resume_after_an_interruption_loses_no_steps(copper, tmp_path, monkeypat
             raise KeyboardInterrupt
         return original(self, coords)
 
-    monkeypatch.setattr(_logprob.BatchedLogProb, "__call__", interrupting)
+    monkeypatch.setattr(batched, "__call__", interrupting)
     with pytest.raises(KeyboardInterrupt):
         quiet_sample(table, MODEL, result, steps=150, chain_path=path, **kwargs)
-    monkeypatch.setattr(_logprob.BatchedLogProb, "__call__", original)
+    monkeypatch.setattr(batched, "__call__", original)
     with np.load(path) as saved:  # every complete step was written
         done = len(saved["chain"])
         assert 40 < done < 90 and saved["chain"].shape[1:] == (8, 4)
@@ -346,7 +215,9 @@ def test_nuisance_sigma_recovers_the_noise_level():
 
 def test_student_t_resists_outliers(copper):
     table, truth = synthetic(seed=8, noise="lognormal:sigma=0.03+outliers:fraction=0.05")
-    result = microfit.fit(table, MODEL, coarse=None)  # log loss: pulled by the outliers
+    with warnings.catch_warnings():  # log loss: pulled by the outliers, a lack of fit
+        warnings.simplefilter("ignore", ConvergenceWarning)
+        result = microfit.fit(table, MODEL, coarse=None)
     post = quiet_sample(table, MODEL, result, walkers=16, steps=1000, seed=3,
                         likelihood="student-t")
     lo, hi = post.interval("alpha", 0.99)
@@ -357,10 +228,14 @@ def test_student_t_resists_outliers(copper):
     z_t = abs(post.summary["alpha"]["median"] - truth["alpha"]) / post.summary["alpha"]["std"]
     z_g = abs(gauss.summary["alpha"]["median"] - truth["alpha"]) / gauss.summary["alpha"]["std"]
     assert z_t < z_g
-    # A fit with the robust loss gets the Student-t likelihood by default.
-    problem = _logprob.build_target(copper[0], MODEL, copper[2], "robust", {}, None, None,
-                                    None, 4.0, None, "float64")
-    assert (problem.likelihood, problem.loss) == ("student-t", "log")
+    # A fit with the robust loss gets the Student-t likelihood (of the log residual) by
+    # default.
+    table, _, fit = copper
+    robust = FitResult(model=MODEL, params=fit.params, stderr=fit.stderr,
+                       covariance=fit.covariance, covariance_names=fit.covariance_names,
+                       diagnostics=dict(fit.diagnostics, loss="robust"), data=fit.data)
+    d = quiet_sample(table, MODEL, robust, walkers=8, steps=2).diagnostics
+    assert (d["likelihood"], d["loss"]) == ("student-t", "log")
 
 
 def test_priors(copper):
