@@ -141,3 +141,28 @@ def test_two_devices_give_the_same_results():
     res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                          text=True, timeout=300)
     assert res.returncode == 0 and "ok" in res.stdout, res.stderr[-2000:]
+
+
+def test_two_processes_write_the_maps_of_one(fitted, tmp_path):
+    """Two processes on 127.0.0.1 (jax.distributed), each fitting its own tiles: the same
+    maps, byte for byte, as one process (isotropic model: the cheapest compile)."""
+    import socket
+
+    root, manifest, _ = fitted
+    single = fit_maps(manifest, tmp_path / "one", microfit.Model(), **OPTIONS)
+    assert single["summary"]["texels"] == 256
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    out = tmp_path / "dist"
+    cmd = [sys.executable, "-m", "microfit.cli", "fit-maps", str(manifest), "--out-dir",
+           str(out), "--tile-texels", "64", "-q", "--coordinator", f"127.0.0.1:{port}",
+           "--num-processes", "2", "--process-id"]
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    procs = [subprocess.Popen(cmd + [str(i)], env=env, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE, text=True) for i in (0, 1)]
+    for p in procs:
+        _, err = p.communicate(timeout=400)
+        assert p.returncode == 0, err[-2000:]
+    for name in ("alpha", "f0", "masks", "objective"):
+        assert (out / f"{name}.exr").read_bytes() == (tmp_path / "one" / f"{name}.exr").read_bytes()

@@ -19,6 +19,8 @@ examples:
   microfit fit-maps capture/capture.json --out-dir maps/ --anisotropic --diffuse
   microfit fit-maps scan.npz --out-dir maps/ --dtype float64 -q
   XLA_FLAGS=--xla_force_host_platform_device_count=2 microfit fit-maps ...   (2 CPU devices)
+  microfit fit-maps cap.json --out-dir maps/ --coordinator host0:4567 --num-processes 2 \
+      --process-id 0        (and --process-id 1 on the other host; a shared --out-dir)
 
 exit status: 0 maps written; 2 bad options or input (nothing written), or another run's
 checkpoints in DIR (use --force). An interrupted run leaves DIR/.fit-maps; run the same
@@ -51,6 +53,12 @@ def add_parser(sub):
                    help="solver steps per texel (default: 10 isotropic, 20 anisotropic)")
     p.add_argument("--tile-texels", type=integer_option(1), default=None, metavar="N",
                    help="texels per tile, rounded to whole rows (default: 8192)")
+    p.add_argument("--coordinator", metavar="HOST:PORT", default=None,
+                   help="several processes or hosts: the address of process 0 "
+                   "(jax.distributed.initialize); each process fits its own tiles into the "
+                   "shared --out-dir, process 0 writes the maps")
+    p.add_argument("--num-processes", type=integer_option(1), default=None)
+    p.add_argument("--process-id", type=integer_option(0), default=None)
     p.add_argument("-f", "--force", action="store_true",
                    help="overwrite finished maps / discard another run's checkpoints")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
@@ -69,6 +77,13 @@ def run(args):
     except ValueError as exc:
         raise CLIError(str(exc)) from None
     out = Path(args.out_dir)
+    distributed = args.coordinator is not None
+    if distributed != (args.num_processes is not None) or (
+            distributed != (args.process_id is not None)):
+        raise CLIError("--coordinator, --num-processes and --process-id go together")
+    if distributed and args.process_id >= args.num_processes:
+        raise CLIError(f"--process-id {args.process_id} is not below --num-processes "
+                       f"{args.num_processes}")
     if out.exists() and not out.is_dir():
         raise CLIError(f"--out-dir {out}: exists and is not a folder")
     from ..maps import CaptureError, CheckpointError, fit_maps, read_capture
@@ -82,6 +97,13 @@ def run(args):
     if (out / "maps.json").exists() and not args.force:
         raise CLIError(f"{out / 'maps.json'}: a finished fit is already there (use --force "
                        "to fit again)")
+    if distributed:  # before anything starts a JAX backend
+        import jax
+
+        # CPU devices of several processes need a collectives implementation (the barriers).
+        jax.config.update("jax_cpu_collectives_implementation", "gloo")
+        jax.distributed.initialize(args.coordinator, num_processes=args.num_processes,
+                                   process_id=args.process_id)
     show = not args.quiet and sys.stderr.isatty()
     bar = None
     if show:
@@ -92,7 +114,7 @@ def run(args):
     try:
         doc = fit_maps(capture, out, model, dtype=args.dtype, steps=args.steps,
                        tile_texels=args.tile_texels or DEFAULT_TILE_TEXELS, force=args.force,
-                       progress=bar.update if bar else None)
+                       progress=bar.update if bar else None, distributed=distributed)
     except (CheckpointError, FileExistsError) as exc:
         raise CLIError(str(exc)) from None
     except (CaptureError, ExrError) as exc:
@@ -100,6 +122,8 @@ def run(args):
     finally:
         if bar is not None:
             bar.close()
+    if doc is None:  # a process other than 0: its tiles are done, process 0 writes
+        return 0
     if not args.quiet:
         s = doc["summary"]
         print(f"microfit fit-maps: wrote {out}/maps.json and {len(doc['files'])} EXR maps "
