@@ -193,14 +193,16 @@ class FitStatistics:
     """Goodness of fit and model-selection numbers of one fit (see the module docstring).
 
     ``chi2``/``reduced_chi2`` are set only when the table has sigmas (``absolute``);
-    ``residual_rms`` always (in the loss's units).
+    ``residual_rms`` always (in the loss's units). ``dof`` is the assessment's
+    (``diagnostics["identifiability"]["dof"]``: residuals under the log floor not counted)
+    when the fit has one, else ``n - n_free``.
     """
 
     n: int
     n_samples: int
     n_channels: int
     n_free: int
-    dof: int
+    dof: float
     rss: float
     residual_rms: float
     absolute: bool
@@ -238,7 +240,11 @@ def fit_statistics(result) -> FitStatistics:
     n_channels = int(d.get("n_channels", len(result.data.get("channels") or [1])) or 1)
     n = max(n_samples * n_channels, 1)
     k = int(d.get("n_free", len(result.covariance_names)))
-    dof = max(n - k, 1)
+    # The assessment's degrees of freedom when present (residuals under the log floor carry
+    # no noise and are not counted there), else n - k.
+    ident = d.get("identifiability") or {}
+    dof = ident.get("dof") or (n - k)
+    dof = max(float(dof), 1.0)
     mean_square = d.get("objective")
     if mean_square is None:
         mean_square = float(d.get("residual_rms", float("nan"))) ** 2
@@ -402,7 +408,7 @@ def report(result) -> str:
               f"    residuals (n)      = {stats.n} ({stats.n_samples} samples x "
               f"{stats.n_channels} channels)",
               f"    free parameters    = {stats.n_free}",
-              f"    degrees of freedom = {stats.dof}",
+              f"    degrees of freedom = {stats.dof:.6g}",
               f"    loss               = {stats.loss}"]
     if stats.absolute:
         lines += [f"    chi-square         = {stats.chi2:.6g}",
