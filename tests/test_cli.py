@@ -256,8 +256,8 @@ def test_help_shows_examples(env, capsys, monkeypatch):
 
 
 def test_warmup_leaves_nothing_to_compile(capsys, monkeypatch):
-    """``microfit warmup --rows 64`` compiles the default configuration's programs: a later
-    fit of another 64-row table in the same process compiles nothing."""
+    """``microfit warmup --rows 64`` compiles the default configuration's programs for the
+    64-row bucket: a later fit of a 50-row table (same bucket) compiles nothing."""
     from microfit import Model, fit
     from microfit.cli import warmup
     from microfit.fitting._compile import COMPILE_STATS
@@ -267,7 +267,7 @@ def test_warmup_leaves_nothing_to_compile(capsys, monkeypatch):
     assert proc.returncode == 0, proc
     assert proc.stdout.startswith("warmed 1 configuration x 1 row count: "), proc.stdout
     before = COMPILE_STATS["count"]
-    fit(warmup.synthetic_table(Model(), 64, seed=7), Model())
+    fit(warmup.synthetic_table(Model(), 50, seed=7), Model())
     assert COMPILE_STATS["count"] == before
 
 

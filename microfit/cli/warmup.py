@@ -1,10 +1,10 @@
 """``microfit warmup [model flags | --all]``: fill the compilation cache before the first fit.
 
-For installs, CI images and cluster nodes: each configuration is fitted once to a small
-synthetic table of each row count asked for (noise-free values of the model at typical
-parameters on random directions), which leaves its compiled programs in the persistent cache
-(``$MICROFIT_CACHE_DIR``), so the first real ``microfit fit`` of that configuration does not
-compile them.
+For installs, CI images and cluster nodes: each configuration is fitted once to a synthetic
+table of each row count asked for (noise-free values of the model at typical parameters on
+random directions; by default one table per row bucket of the padded fitting programs), which
+leaves its compiled programs in the persistent cache (``$MICROFIT_CACHE_DIR``), so the first
+real ``microfit fit`` of that configuration does not compile them.
 """
 
 from __future__ import annotations
@@ -17,8 +17,8 @@ from typing import NamedTuple
 
 from ._common import CLIError, enable_compilation_cache, integer_option
 
-#: Row counts warmed by default: the sizes of typical goniometer tables.
-DEFAULT_ROWS = (1000, 10000)
+#: Tables up to this many rows are covered by default (one fit per row bucket).
+DEFAULT_MAX_ROWS = 20000
 
 #: Typical values of every parameter a configuration may have (linear RGB, radians).
 _TYPICAL = {
@@ -67,6 +67,17 @@ def configurations(args):
                           args.multiscatter)]
 
 
+def default_rows():
+    """One row count per bucket of the padded fitting programs, up to
+    :data:`DEFAULT_MAX_ROWS`: a fit of any table of those sizes then compiles nothing."""
+    from ..fitting._problem import bucket_size
+
+    rows = [bucket_size(1)]
+    while rows[-1] < DEFAULT_MAX_ROWS:
+        rows.append(bucket_size(rows[-1] + 1))
+    return rows
+
+
 def synthetic_table(model, rows, seed=0):
     """A noise-free table of ``model`` at typical parameters on ``rows`` random directions."""
     import numpy as np
@@ -109,7 +120,7 @@ def run(args):
     from .. import fit
     from ..fitting._compile import COMPILE_STATS
 
-    rows = args.rows or DEFAULT_ROWS
+    rows = args.rows or default_rows()
     work = list(itertools.product(zip(configs, models), rows))
     t0 = time.perf_counter()
     before = COMPILE_STATS["count"]
@@ -160,8 +171,8 @@ def add_parser(sub):
     p.add_argument("--solver", choices=SOLVERS, default="lm")
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     p.add_argument("--rows", type=integer_option(16, 10**7), action="append",
-                   help="row count to warm (repeatable; default "
-                   + ", ".join(map(str, DEFAULT_ROWS)) + ")")
+                   help="row count to warm (repeatable; default: one per row bucket up to "
+                   f"{DEFAULT_MAX_ROWS} rows, i.e. every table size up to that)")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=run, rows=None)
     return p
