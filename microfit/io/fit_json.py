@@ -1,8 +1,10 @@
 """The ``microfit.fit/1`` JSON document of a fit: its JSON Schema, a validated reader, a writer.
 
-This module maps a document to a ``dict`` and back, nothing more; it never imports
-:mod:`microfit.fitting` (the :class:`~microfit.fitting.FitResult` <-> dict conversion lives
-there). Layout (all values in the model's units: alpha, radians, linear RGB)::
+This module maps a document to a ``dict`` and back, nothing more: the
+:class:`~microfit.fitting.FitResult` <-> dict conversion lives in
+:mod:`microfit.fitting.result`. (The old names ``fit_to_dict``, ``write_fit`` and
+``load_fit`` at the end of this module, the only code here that touches a FitResult, stay
+until their last callers import them from :mod:`microfit.fitting` instead.) Layout (all values in the model's units: alpha, radians, linear RGB)::
 
     {
       "schema": "microfit.fit/1",
@@ -423,8 +425,9 @@ def read_fit_document(path):
 
 
 # ---------------------------------------------------------------------- FitResult (moving)
-# The FitResult <-> dict conversion below moves to microfit.fitting.result; until then these
-# names keep FitResult.to_json and microfit.load_fit working.
+# The FitResult <-> dict conversion lives in microfit.fitting.result; these old names remain
+# for the callers that still import them from here (microfit.export, cli/preview.py,
+# microfit.comparison, tests/test_fit.py) and go when those import microfit.fitting's.
 def _number(value):
     """A JSON number or list of numbers as float / float64 array; null (non-finite) is NaN."""
     if isinstance(value, list):
