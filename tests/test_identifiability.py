@@ -130,37 +130,40 @@ def test_fit_diagnostics_carry_the_identifiability():
 
 # ----------------------------------------------------------------------------- item 2
 
-#: Near-mirror roughness values and seeds of the calibration test.
-MIRROR_ALPHAS = (3e-4, 1e-3)
-MIRROR_SEEDS = (0, 1, 2)
+#: Near-mirror cases of the calibration test: (alpha, geometry, its options, seed). The gold
+#: goniometer geometry puts 3-8 of 1,950 rows above the floor; data_synth's "specular"
+#: geometry (a patch of pairs near the mirror direction, spread 0.15) 47 of 2,000 at seed 3,
+#: where the old assessment gave |z| = 12 (the "dense near-specular patch" of the issue:
+#: the same cause, most of its rows are still below the floor).
+MIRROR_CASES = [(alpha, "goniometer", None, seed) for alpha in (3e-4, 1e-3) for seed in (0, 1, 2)]
+MIRROR_CASES += [(3e-4, "specular", dict(spread=0.15, background=0.1), seed) for seed in (2, 3)]
 
 
-def _mirror(alpha, seed):
+def _mirror(alpha, seed, geometry="goniometer", options=None):
     tab = synthesize(None, dict(ndf="ggx", alpha=alpha, f0=[1.0, 0.78, 0.34]),
-                     geometry="goniometer", samples=2000, noise="lognormal:sigma=0.02",
-                     seed=seed)
+                     geometry=geometry, samples=2000, noise="lognormal:sigma=0.02",
+                     seed=seed, geometry_options=options)
     return microfit.MeasurementTable.from_arrays(tab.wi, tab.wo, tab.values), tab.truth
 
 
 def test_near_mirror_error_bars_are_calibrated():
-    """alpha in {3e-4, 1e-3} on the gold goniometer geometry (3-8 of 1,950 rows above the
-    log floor), 2 % log-normal noise, 3 seeds: |z| < 3 for >= 95 % of the free parameters not
-    on a bound. (Counting the rows below the floor as perfect fits put |z| at 30-80.)"""
+    """Near-mirror tables (:data:`MIRROR_CASES`), 2 % log-normal noise: |z| < 3 for >= 95 %
+    of the free parameters not on a bound. (Counting the rows below the floor as perfect
+    fits put |z| at 30-80 on the goniometer, 12 on the specular patch.)"""
     zs = []
-    for alpha in MIRROR_ALPHAS:
-        for seed in MIRROR_SEEDS:
-            table, truth = _mirror(alpha, seed)
-            result, warned = fit_quiet(table, microfit.Model())
-            assert result.converged and not warned, result.diagnostics["message"]
-            for label in result.covariance_names:
-                if label in result.diagnostics["at_bound"]:
-                    continue
-                name, _, idx = label.partition("[")
-                i = int(idx.rstrip("]")) if idx else None
-                got = result.params[name] if i is None else result.params[name][i]
-                err = result.stderr[name] if i is None else result.stderr[name][i]
-                true = truth.params[name] if i is None else truth.params[name][i]
-                zs.append((float(got) - float(true)) / float(err))
+    for alpha, geometry, options, seed in MIRROR_CASES:
+        table, truth = _mirror(alpha, seed, geometry, options)
+        result, warned = fit_quiet(table, microfit.Model())
+        assert result.converged and not warned, result.diagnostics["message"]
+        for label in result.covariance_names:
+            if label in result.diagnostics["at_bound"]:
+                continue
+            name, _, idx = label.partition("[")
+            i = int(idx.rstrip("]")) if idx else None
+            got = result.params[name] if i is None else result.params[name][i]
+            err = result.stderr[name] if i is None else result.stderr[name][i]
+            true = truth.params[name] if i is None else truth.params[name][i]
+            zs.append((float(got) - float(true)) / float(err))
     zs = np.abs(np.asarray(zs))
     assert len(zs) >= 20
     assert np.mean(zs < 3.0) >= 0.95, np.round(zs, 2)
