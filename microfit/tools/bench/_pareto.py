@@ -55,35 +55,57 @@ def pareto_front(rows, tie=0.0):
 def pareto_plot(rows, path, groups=None):
     """Wall time against parameter error, log-log, one point per row; the front joined.
 
-    ``path`` is a file name or a binary file object; the figure is written as PNG.
+    ``path`` is a file name or a binary file object; the figure is written as PNG. Each
+    point carries a number; the key beside its panel names the configuration (labels
+    written at the points overlapped wherever configurations cost the same).
     """
     import matplotlib
 
     matplotlib.use("Agg", force=True)
     import matplotlib.pyplot as plt
+    from matplotlib.lines import Line2D
+    from matplotlib.ticker import FuncFormatter, LinearLocator, NullFormatter
 
-    groups = groups or [list(range(len(rows)))]
-    fig, axes = plt.subplots(1, len(groups), figsize=(6.5 * len(groups), 5), squeeze=False)
+    groups = groups or [("all rows", list(range(len(rows))))]
+    fig, axes = plt.subplots(1, len(groups), figsize=(9.5 * len(groups), 6), squeeze=False)
     for ax, (title, idx) in zip(axes[0], groups):
         sub = [rows[i] for i in idx if not rows[i].get("error")]
         front = pareto_front(sub)
+        pts = [(r["wall_s"], max(r["rel_err"], 1e-12)) for r in sub]
         for k, r in enumerate(sub):
             marker = "*" if r.get("baseline") else ("D" if r["label"] == "default" else "o")
-            color = "C3" if k in front else "C0"
-            ax.scatter(r["wall_s"], max(r["rel_err"], 1e-12), marker=marker, color=color,
-                       s=90 if marker != "o" else 40, zorder=3)
-            ax.annotate(r["label"], (r["wall_s"], max(r["rel_err"], 1e-12)), fontsize=7,
-                        xytext=(4, 3), textcoords="offset points")
-        pts = sorted((sub[k]["wall_s"], sub[k]["rel_err"]) for k in front)
-        if pts:
-            ax.plot(*zip(*pts), color="C3", lw=1, ls="--", label="Pareto front")
+            ax.scatter(*pts[k], marker=marker, color="C3" if k in front else "C0",
+                       s=110 if marker != "o" else 40, zorder=3)
+            ax.annotate(str(k + 1), pts[k], fontsize=7, xytext=(4, 2 + 7 * (k % 2)),
+                        textcoords="offset points", annotation_clip=False)
+        key = []
+        for k, r in enumerate(sub):
+            label = f"{r['label']}, n={r['n']}" if r.get("baseline") else r["label"]
+            key.append(f"{k + 1:>2}  {label}{'  *' if k in front else ''}")
+        key = "\n".join(key)
+        ax.text(1.02, 1.0, key + "\n\n* on the Pareto front", transform=ax.transAxes,
+                va="top", ha="left", fontsize=7, family="monospace")
+        line = sorted(pts[k] for k in front)
+        if line:
+            ax.plot(*zip(*line), color="C3", lw=1, ls="--", zorder=2)
         ax.set_xscale("log")
         ax.set_yscale("log")
+        ax.margins(x=0.1, y=0.1)
+        ys = [y for _, y in pts]
+        if ys and max(ys) < 3 * min(ys):  # less than half a decade: plain numbers
+            ax.yaxis.set_major_locator(LinearLocator(5))
+            ax.yaxis.set_major_formatter(FuncFormatter(lambda v, _: f"{v:.4g}"))
+            ax.yaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("median wall time per fit (s, compile excluded)")
         ax.set_ylabel("median max relative parameter error")
-        ax.set_title(title, fontsize=9)
+        ax.set_title(title, fontsize=10)
         ax.grid(True, which="both", alpha=0.3)
-        ax.legend(fontsize=7)
+        legend = [Line2D([], [], ls="", marker="D", color="C0", label="default configuration"),
+                  Line2D([], [], ls="", marker="o", color="C0", label="one factor changed"),
+                  Line2D([], [], ls="", marker="*", color="C0", ms=10, label="baseline"),
+                  Line2D([], [], ls="--", marker="o", color="C3",
+                         label="on the Pareto front (same model and N)")]
+        ax.legend(handles=legend, fontsize=7, loc="best")
     fig.tight_layout()
-    fig.savefig(path, dpi=110, format="png")
+    fig.savefig(path, dpi=110, format="png", bbox_inches="tight")
     plt.close(fig)
