@@ -8,18 +8,34 @@ fit, fits/s, median relative alpha error, fraction converged / identifiable, and
 fraction of |z| < 2 of alpha (calibration of the stderr maps). Stderr maps and masks are
 part of every solve.
 
+Two more modes, for the claims about captures (each writes a synthetic capture with
+``data-synth capture`` into a temporary folder and runs the ``microfit fit-maps`` command):
+
+* ``--memory 128,256,512``: peak RSS of ``fit-maps`` (isotropic, float32) per capture size,
+  to extrapolate to 2048 x 2048 x 32 images;
+* ``--kill SIZE``: a run killed with SIGKILL once a third of its tiles are checkpointed,
+  then the same command again; its maps compared byte for byte with an uninterrupted run.
+
 Usage::
 
     python benchmarks/bench_maps.py --texels 4096 --samples 64 --batch-tables 256 \\
         --out benchmarks/results/maps.md
+    python benchmarks/bench_maps.py --memory 128,256,512 --kill 512
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import math
+import os
 import platform
+import signal
+import subprocess
+import sys
+import tempfile
 import time
+from pathlib import Path
 
 import jax
 import numpy as np
@@ -96,6 +112,64 @@ def bench_fit_batch(model, wi, wo, y, truth, n, repeat):
                 z2=float(np.mean(np.abs(z) < 2)), n=n)
 
 
+def _capture(folder, size):
+    from data_synth.capture import write_capture
+
+    return write_capture(Path(folder) / f"cap{size}", size, seed=0, force=True)
+
+
+def _fit_maps_cmd(manifest, out, *extra):
+    return [sys.executable, "-m", "microfit.cli", "fit-maps", str(manifest), "--out-dir",
+            str(out), "-q", *extra]
+
+
+def bench_memory(sizes, folder):
+    """Peak RSS (MiB) of one fit-maps process per capture size."""
+    rows = []
+    for size in sizes:
+        manifest = _capture(folder, size)
+        probe = ("import resource, subprocess, sys; subprocess.run(sys.argv[1:], check=True); "
+                 "print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss)")
+        t0 = time.perf_counter()
+        res = subprocess.run([sys.executable, "-c", probe,
+                              *_fit_maps_cmd(manifest, Path(folder) / f"maps{size}")],
+                             capture_output=True, text=True, check=True)
+        wall = time.perf_counter() - t0
+        rss = int(res.stdout.split()[-1]) / 1024
+        capture_mb = size * size * 32 * 3 * 4 / 2**20
+        rows.append(dict(size=size, rss_mib=rss, capture_mib=capture_mb, wall_s=wall))
+        print(rows[-1], flush=True)
+    return rows
+
+
+def bench_kill(size, folder):
+    """SIGKILL a fit-maps run a third of the way, resume it, compare with an uninterrupted one."""
+    manifest = _capture(folder, size)
+    whole, killed = Path(folder) / "whole", Path(folder) / "killed"
+    t0 = time.perf_counter()
+    subprocess.run(_fit_maps_cmd(manifest, whole), check=True)
+    wall = time.perf_counter() - t0
+    proc = subprocess.Popen(_fit_maps_cmd(manifest, killed))
+    n_tiles = -(-size // max(1, 8192 // size))
+    ckpt = killed / ".fit-maps"
+    while proc.poll() is None and len(list(ckpt.glob("tile_*.npz"))) < n_tiles // 3:
+        time.sleep(0.2)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    before = len(list(ckpt.glob("tile_*.npz")))
+    complete_before = (killed / "maps.json").exists()
+    subprocess.run(_fit_maps_cmd(manifest, killed), check=True)
+    doc = json.loads((killed / "maps.json").read_text())
+    same = all((whole / f).read_bytes() == (killed / f).read_bytes()
+               for f in (e["file"] for e in doc["files"].values()))
+    row = dict(size=size, tiles=n_tiles, tiles_before_kill=before,
+               maps_json_after_kill=complete_before,
+               refitted_texels=doc["timing"]["fitted_texels_this_run"], identical=same,
+               uninterrupted_wall_s=wall)
+    print(row, flush=True)
+    return row
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--texels", type=int, default=4096)
@@ -106,7 +180,23 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--models", default="iso,aniso")
     p.add_argument("--out", default=None, help="write a markdown table here")
+    p.add_argument("--memory", default=None, metavar="SIZES",
+                   help="comma-separated capture sizes: peak RSS of fit-maps per size")
+    p.add_argument("--kill", type=int, default=None, metavar="SIZE",
+                   help="kill -9 a fit-maps run of a SIZE x SIZE capture and resume it")
     args = p.parse_args(argv)
+    if args.memory or args.kill:
+        with tempfile.TemporaryDirectory() as folder:
+            if args.memory:
+                rows = bench_memory([int(x) for x in args.memory.split(",")], folder)
+                print("| capture | images | capture in float32 MiB | peak RSS MiB | wall s |")
+                print("|---|---|---|---|---|")
+                for r in rows:
+                    print(f"| {r['size']} x {r['size']} | 32 | {r['capture_mib']:.0f} | "
+                          f"{r['rss_mib']:.0f} | {r['wall_s']:.1f} |")
+            if args.kill:
+                bench_kill(args.kill, folder)
+        return
     rows = []
     for kind in args.models.split(","):
         model = microfit.Model(anisotropic=(kind == "aniso"))

@@ -135,12 +135,15 @@ def test_masks_flag_texels_without_a_specular_lobe():
 
 
 def test_non_finite_samples_are_dropped():
+    """(The shapes of the module's fixture: no new compilation.)"""
     rng = np.random.default_rng(7)
     model = microfit.Model()
-    wi, wo = _hemisphere(rng, 40), _hemisphere(rng, 40)
-    truth = {"alpha": np.array([0.2]), "f0": np.array([[0.5, 0.6, 0.7]])}
-    y = _texels(model, truth, wi[None], wo[None])
+    wi = np.broadcast_to(_hemisphere(rng, 48), (256, 48, 3))
+    wo = np.broadcast_to(_hemisphere(rng, 48), (256, 48, 3))
+    truth = {"alpha": np.full(256, 0.2), "f0": np.tile([0.5, 0.6, 0.7], (256, 1))}
+    y = _texels(model, truth, wi, wo)
     y[0, :5, 1] = np.nan
+    y[1, 7, :] = np.inf
     out = jax.device_get(fit_texels(y, wi, wo, config=SolverConfig(model, dtype="float64")))
-    assert out.dof[0] == 40 * 3 - 5 - 4
-    np.testing.assert_allclose(out.params["alpha"], 0.2, rtol=1e-5)
+    assert out.dof[0] == 48 * 3 - 5 - 4 and out.dof[1] == 48 * 3 - 3 - 4
+    np.testing.assert_allclose(out.params["alpha"][:2], 0.2, rtol=1e-5)
