@@ -356,3 +356,17 @@ def test_special_targets_are_refused_even_with_force(tmp_path, kind):
         atomic_write(path, "x", force=True)
     assert "\n" not in str(err.value) and not str(err.value).startswith("[Errno")
     assert sorted(tmp_path.iterdir()) == before
+
+
+def test_a_file_created_during_the_write_is_not_clobbered(tmp_path):
+    """Without force the final step is a hard link, which fails on a file that appeared after
+    the first check: that file stays, the new content is not written, no temp file remains."""
+    from microfit.io.atomic import atomic_output
+
+    path = tmp_path / "out.csv"
+    with pytest.raises(FileExistsError, match="already exists"):
+        with atomic_output(path) as f:
+            f.write("new")
+            path.write_text("someone else's")
+    assert path.read_text() == "someone else's"
+    assert [p.name for p in tmp_path.iterdir()] == ["out.csv"]
