@@ -192,9 +192,9 @@ def _angles(w):
 
 
 def _direction(theta_deg, phi_deg):
-    t, p = np.radians(theta_deg), np.radians(phi_deg)
-    t, p = np.broadcast_arrays(t, p)
-    return np.stack([np.sin(t) * np.cos(p), np.sin(t) * np.sin(p), np.cos(t)], axis=-1)
+    from .frames import spherical_to_vector
+
+    return spherical_to_vector(np.radians(theta_deg), np.radians(phi_deg), xp=np)
 
 
 def _wrap180(deg):
