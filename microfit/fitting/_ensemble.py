@@ -43,8 +43,8 @@ from ._chain import CHAIN_FORMAT, load_chain, save_chain
 from ._prior import NUISANCE_BOUNDS
 
 __all__ = ["MOVES", "Laplace", "Run", "Reduced", "RunSettings", "emcee_moves",
-           "initial_positions", "integrated_time", "laplace", "laplace_draws", "laplace_move",
-           "run_ensemble", "reduce_run"]
+           "initial_positions", "integrated_time", "laplace_approximation", "laplace_moments",
+           "laplace_move", "run_ensemble", "reduce_run"]
 
 #: Move mixtures of emcee (name -> ``[(move, weight), ...]`` built by :func:`emcee_moves`).
 MOVES = ("laplace-de", "de", "de-snooker", "stretch")
@@ -113,7 +113,7 @@ def emcee_moves(name, approx=None):
 
 
 # ---------------------------------------------------------------------- the start
-def laplace(target, fit_result):
+def laplace_moments(target, fit_result):
     """The least-squares point and covariance of the sampled entries (nuisance included)."""
     k = target.layout.size
     centre = np.empty(target.ndim)
@@ -149,9 +149,9 @@ class Laplace(NamedTuple):
     small one of their own, uncorrelated)."""
 
 
-def laplace_draws(target, fit_result):
+def laplace_approximation(target, fit_result):
     """The :class:`Laplace` approximation of ``target``'s posterior from ``fit_result``."""
-    centre, cov = laplace(target, fit_result)
+    centre, cov = laplace_moments(target, fit_result)
     width = target.hi - target.lo
     diag = np.diag(cov).copy()
     fallback = 1e-3 * np.minimum(width, np.maximum(np.abs(centre), 1e-3))
@@ -173,7 +173,7 @@ def laplace_draws(target, fit_result):
 def initial_positions(target, fit_result, walkers, rng, log_prob, init_scale):
     """Walkers drawn from the Laplace approximation, inside the prior's support, and their
     log-probabilities (``(walkers, P)``, ``(walkers,)``)."""
-    centre, chol = laplace_draws(target, fit_result)
+    centre, chol = laplace_approximation(target, fit_result)
     out, out_lp = np.empty((0, target.ndim)), np.empty(0)
     scale = float(init_scale)
     for attempt in range(200):

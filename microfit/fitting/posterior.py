@@ -91,8 +91,8 @@ from ..model import Model
 from ..params import SPECS
 from ._chain import CHAIN_FORMAT, fingerprint
 from ._derived import derived_names, derived_source, derived_values
-from ._ensemble import (MOVES, RunSettings, initial_positions, laplace_draws, reduce_run,
-                        run_ensemble)
+from ._ensemble import (MOVES, RunSettings, initial_positions, laplace_approximation,
+                        reduce_run, run_ensemble)
 from ._logprob import COMPILE_STATS, LIKELIHOODS, batched, build_target
 from ._prior import NUISANCE, PRIORS
 from ._layout import Layout, as_fixed
@@ -385,7 +385,7 @@ def sample_posterior(
         lambda: initial_positions(target, fit_result, settings.walkers, rng, log_prob,
                                   init_scale),
         target.labels, settings, fingerprint(target, table, settings.walkers, dtype),
-        approx=laplace_draws(target, fit_result))
+        approx=laplace_approximation(target, fit_result))
     reduced = reduce_run(run, target.labels, tau_factor, chain_path)
     for message in reduced.warnings:
         warnings.warn(message, ConvergenceWarning, stacklevel=2)
