@@ -30,9 +30,7 @@ TREES = ("microfit", "data_synth", "benchmarks", "examples", "scripts", "tests")
 PACKAGES = ("microfit", "data_synth")
 
 #: Reaches not fixed yet ("file: expression"), each marked with its owner. Empty is the goal.
-ALLOWED_REACHES: set[str] = {
-    "tests/test_maps_solver.py: solver._to_params",  # [scale] H8: maps/_solver.py
-}
+ALLOWED_REACHES: set[str] = set()
 
 
 # ----------------------------------------------------------------------------- the AST walk

@@ -102,7 +102,7 @@ def test_channel_structure_of_the_jacobian(model):
         colour = {"f0": jnp.asarray([0.2, 0.5, 0.8]),
                   "diffuse_albedo": jnp.asarray([0.3, 0.1, 0.6])}
         _, jac = solver.linearise(model, shared, colour, (wi, wo))
-        full = jax.jacfwd(lambda sh, col: model.eval(solver._to_params(model, sh, col),
+        full = jax.jacfwd(lambda sh, col: model.eval(solver.to_params(model, sh, col),
                                                      wi, wo), argnums=(0, 1))(shared, colour)
         for i in range(len(shared_names)):
             np.testing.assert_allclose(jac[i], full[0][:, :, i], rtol=1e-12, atol=1e-14)

@@ -45,13 +45,12 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from ..fitting.losses import residual_from_term
 from ..model import Model
 
-__all__ = ["SolverConfig", "TexelFit", "fit_texels", "free_names", "LOG_FLOOR", "Normal",
-           "solve_arrow", "inverse_diag", "linearise"]
+__all__ = ["SolverConfig", "TexelFit", "fit_texels", "free_names", "to_params", "LOG_FLOOR",
+           "Normal", "solve_arrow", "inverse_diag", "linearise"]
 
 #: Log floor relative to each texel's brightest sample per channel (as in :func:`microfit.fit`).
 LOG_FLOOR = 1e-6
@@ -274,7 +273,7 @@ def equilibrated(nrm):
 
 
 # ---------------------------------------------------------------------- the model per lane
-def _to_params(model, shared, colour):
+def to_params(model, shared, colour):
     """Model parameters from the solver variables of one lane."""
     if model.anisotropic:
         out = {"alpha_x": jnp.exp(shared[0]), "alpha_y": jnp.exp(shared[1]),
@@ -288,16 +287,17 @@ def _to_params(model, shared, colour):
 def linearise(model, shared, colour, geo):
     """BRDF values ``(M, C)`` and directional derivatives of one lane.
 
-    Returns ``f`` and ``jac`` of shape ``(s + k, M, C)``: one derivative per shared variable, then one per colour parameter with
-    the tangent 1 in every channel. Channel ``c`` depends only on its own colour value, so the
-    latter column holds ``df_c / dcolour_c`` of each channel at once.
+    Returns ``f`` and ``jac`` of shape ``(s + k, M, C)``: one derivative per shared
+    variable, then one per colour parameter with the tangent 1 in every channel. Channel
+    ``c`` depends only on its own colour value, so that column holds ``df_c / dcolour_c`` of
+    every channel at once.
     """
     wi, wo = geo
     s = shared.shape[0]
     names = free_names(model)[1]  # never dict order: pytree maps sort their keys
 
     def f(sh, col):
-        return model.eval(_to_params(model, sh, col), wi, wo)
+        return model.eval(to_params(model, sh, col), wi, wo)
 
     zero_s = jnp.zeros_like(shared)
     zero_c = {n: jnp.zeros_like(v) for n, v in colour.items()}
@@ -388,7 +388,7 @@ def _colour_start(model, shared, lane, y, n_ch):
     settings = [{n: jnp.full(n_ch, 1.0 if n == m else 0.0, dtype) for n in names}
                 for m in (None,) + names]
     stacked = {n: jnp.stack([st[n] for st in settings]) for n in names}
-    evals = jax.vmap(lambda col: model.eval(_to_params(model, shared, col), *lane.geo))(stacked)
+    evals = jax.vmap(lambda col: model.eval(to_params(model, shared, col), *lane.geo))(stacked)
     f = evals[0]
     jac = evals[1:] - evals[0]
     s = 0
@@ -530,7 +530,7 @@ def _fit_lane(y, weight, geo, cands, *, config, n_ch):
     if model.anisotropic:  # a near-isotropic texel leaves the rotation undetermined
         identifiable &= se_s[2] < MAX_ROTATION_SE
 
-    params = _to_params(model, shared, colour)
+    params = to_params(model, shared, colour)
     stderr = dict(se_c)
     if model.anisotropic:
         # One of the two equivalent solutions: (ax, ay, rot) = (ay, ax, rot + pi/2).

@@ -189,8 +189,9 @@ def _direction(vec, where, what):
         raise CaptureError(f"{where}: {what} direction is the zero vector")
     v = v / norm
     if v[2] <= 0:
-        raise CaptureError(f"{where}: {what} direction {[round(float(x), 4) for x in v]} is at or below "
-                           "the horizon (z <= 0)")
+        shown = [round(float(x), 4) for x in v]
+        raise CaptureError(f"{where}: {what} direction {shown} is at or below the horizon "
+                           "(z <= 0)")
     return v
 
 

@@ -5,7 +5,8 @@ the lane inputs are placed with ``NamedSharding(mesh, P("texels"))`` and the sol
 under ``jax.shard_map`` over that mesh, so each device runs the program of its own lanes
 with no communication; directions shared by all texels are replicated. Masks are identical
 to a one-device run; values agree to the last bits (XLA:CPU compiles the partitioned
-program differently: measured 3e-7 absolute in float32, 4e-16 in float64). On CPU, ``XLA_FLAGS=--xla_force_host_platform_device_count=N``
+program differently: measured 3e-7 absolute in float32, 4e-16 in float64). On CPU,
+``XLA_FLAGS=--xla_force_host_platform_device_count=N``
 gives ``N`` host devices (set before JAX starts). Several processes or hosts each fit their
 own tiles on their local devices (:func:`microfit.maps.fit_maps` with ``distributed=True``).
 
