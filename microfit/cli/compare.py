@@ -19,9 +19,9 @@ examples:
   microfit compare plastic.csv --fix f0=0.04 -q -o compare.json
 
 Variants are named NDF[-aniso][+diffuse][/FRESNEL]; the default set is GGX and Beckmann x
-isotropic and anisotropic x without and with a diffuse lobe (8 fits). On a 1,000-row table
-the first run compiles each variant (about 10-60 s each on a loaded 2-core machine); the
-fits themselves take well under a second together.
+isotropic and anisotropic x without and with a diffuse lobe (8 fits). Measured on a loaded
+2-core machine with 1,000-row tables: the first run compiles each variant (20-70 s each;
+the persistent cache keeps them for later runs), then the 8 fits take about 1 s together.
 """
 
 
