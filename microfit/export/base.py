@@ -41,11 +41,7 @@ def axes(model, p):
 
 def reflectance(model, p, cos_theta):
     """The fitted Fresnel curve ``F(cos_theta)`` per channel (``(C,)`` for a scalar cosine)."""
-    if model.fresnel == "schlick":
-        return _fresnel.schlick(cos_theta, p["f0"], p.get("f90", 1.0))
-    if model.fresnel == "conductor":
-        return _fresnel.conductor(cos_theta, p["eta"], p["k"])
-    return _fresnel.dielectric(cos_theta, p["eta"])
+    return _fresnel.evaluate(model.fresnel, cos_theta, p)
 
 
 def f0_f90(model, p):
