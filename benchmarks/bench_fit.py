@@ -46,6 +46,7 @@ import warnings
 import numpy as np
 
 # bench_eval sets jax_enable_x64 and sys.path on import.
+from bench_eval import RESULTS as RESULTS_DIR  # noqa: E402
 from bench_eval import markdown_table, write_result  # noqa: E402
 
 import jax  # noqa: E402
@@ -59,7 +60,9 @@ from microfit.fitting import _compile, _init, _problem, _residual, lsq  # noqa: 
 from microfit.fitting import result as mf_result  # noqa: E402
 from microfit.fitting._layout import Layout  # noqa: E402
 from microfit.fitting._problem import BATCH_AXES, prepare, prepare_stacked  # noqa: E402
+from microfit.fitting._solver import Limits  # noqa: E402
 from microfit.fitting._solver import solve as mf_solve  # noqa: E402
+from microfit.fitting._solver.lm import DAMPING  # noqa: E402
 from numpy_model import LogResidualProblem, NumpyBRDF  # noqa: E402
 
 TRUTH = dict(alpha=0.1225, f0=np.array([0.95, 0.64, 0.54]))
@@ -399,7 +402,7 @@ def _call_key(args, kwargs):
     if "solver" in static:
         extra = f", {static['solver']}, max_steps={static['max_steps']}"
     lanes = ""
-    z0 = dyn[2] if len(dyn) > 2 else None
+    z0 = dyn[1] if len(dyn) > 1 else None
     if name.startswith("solve (batched") and z0 is not None:
         lanes = f", {z0.shape[0]} lanes"
     return f"`call`: {name}{extra}{lanes}" + (f", data {tuple(n)}" if n is not None else "")
@@ -549,13 +552,15 @@ def step_costs(table, n_coarse=_problem.COARSE_SIZE, repeats=5, coarse=True):
             # run `steps` steps (lm may stop earlier once the step is negligible).
             steps = 4 if label == "full" else lsq.CHUNK_STEPS
             solvers = ("lm", "optimistix-lm") + (("gauss-newton",) if label == "full" else ())
-            tol = (jnp.asarray(0.0), jnp.asarray(0.0))
+            limits = Limits(np.float64(0.0), np.float64(0.0), np.int32(steps),
+                            np.float64(DAMPING))
             for solver in solvers:
                 static = dict(model=MODEL, layout=layout, loss="log", solver=solver,
-                              max_steps=steps, step_tol=0.0, absolute=False)
+                              max_steps=None if solver == "lm" else steps, step_tol=0.0,
+                              absolute=False)
                 call = lambda: jax.block_until_ready(  # noqa: E731
-                    _compile.call(mf_solve, static, *tol, z, args))
-                k = max(int(call()[2]), 1)
+                    _compile.call(mf_solve, static, limits, z, args))
+                k = max(int(call().steps), 1)
                 w, c = _timed_both(call, repeats)
                 extra = "initial" if solver == "lm" else "final"
                 out.append((label, tab.n_samples,
@@ -600,22 +605,21 @@ def batch_step_costs(tables, repeats):
         z = jnp.stack([layout.pack({"alpha": jnp.asarray(0.13), "f0": jnp.asarray([0.9, 0.6, 0.5])})
                        for _ in tables])
         # Tolerances and step_tol 0: no lane stops early (8 steps, unless a step is negligible).
-        tol = (jnp.asarray(0.0), jnp.asarray(0.0))
-        static = dict(model=MODEL, layout=layout, loss="log", solver="lm", max_steps=8,
-                      n_res=tables[0].n_samples * tables[0].n_channels, absolute=False,
-                      step_tol=0.0, bounded=layout.bounded)
+        limits = Limits(np.float64(0.0), np.float64(0.0), np.int32(8), np.float64(DAMPING))
+        static = dict(model=MODEL, layout=layout, loss="log", solver="lm", max_steps=None,
+                      absolute=False, step_tol=0.0, bounded=layout.bounded)
         idx = jnp.arange(lanes)
         pool = lambda: jax.block_until_ready(  # noqa: E731
-            _compile.call(mf_batch.pool_step, static, *tol, z, idx, args))
-        k_pool = int(np.max(np.asarray(pool()[0][2])))
+            _compile.call(mf_batch.pool_step, static, limits, z, idx, args))
+        k_pool = int(np.max(np.asarray(pool()[0].steps)))
         w, c = _timed_both(pool, repeats)
         rows.append((f"`pool_step`: one chunk, {lanes} lanes x {k_pool} lm steps (vmapped)",
                      w, c))
-        one = dict(model=MODEL, layout=layout, loss="log", solver="lm", max_steps=8,
+        one = dict(model=MODEL, layout=layout, loss="log", solver="lm", max_steps=None,
                    step_tol=0.0, absolute=False)
         solve = lambda: jax.block_until_ready(  # noqa: E731
-            _compile.call(mf_solve, one, *tol, z[0], one_args))
-        k_one = int(solve()[2])
+            _compile.call(mf_solve, one, limits, z[0], one_args))
+        k_one = int(solve().steps)
         w, c = _timed_both(solve, repeats * 3)
         rows.append((f"`solve`: one table x {k_one} lm steps, unbatched, times {lanes}",
                      w * lanes, c * lanes))
@@ -663,6 +667,119 @@ def _guarded(fn, *args, **kwargs):
 
 
 # ---------------------------------------------------------------------- main
+# ---------------------------------------------------------------------- latency
+def fixed_cost(fit, repeats):
+    """``(median wall s, median s inside the compiled programs, programs per fit)`` of warm
+    calls of ``fit``: the difference is the fixed cost (Python, dispatch, host syncs).
+
+    Every program runs through ``_compile.call``; here each call is timed up to the end of
+    its program (``block_until_ready``), so the inside time includes the program's own
+    dispatch and is an upper bound of its compute.
+    """
+    original = _compile.call
+    inside = []
+
+    def timed(jitted, static, *dynamic):
+        t0 = time.perf_counter()
+        out = jax.block_until_ready(original(jitted, static, *dynamic))
+        inside[-1].append(time.perf_counter() - t0)
+        return out
+
+    fit()
+    walls, sums, counts = [], [], []
+    _compile.call = timed
+    try:
+        for _ in range(repeats):
+            inside.append([])
+            t0 = time.perf_counter()
+            fit()
+            walls.append(time.perf_counter() - t0)
+            sums.append(sum(inside[-1]))
+            counts.append(len(inside[-1]))
+    finally:
+        _compile.call = original
+    return statistics.median(walls), statistics.median(sums), statistics.median(counts)
+
+
+def bench_latency(n, repeats):
+    """Warm in-process fits of ``n`` rows against scipy-lm from the same start, the fixed
+    cost per fit, and the compilations a new row count in the same bucket adds."""
+    table, wi, wo, y = make_table(n, 2024)
+    problem = problem_for(table, wi, wo, y)
+    start = grid_start(table)
+    x0 = problem.to_x(start)
+    c0 = _compile.COMPILE_STATS["count"]
+    runners = {
+        "microfit lm, init = grid start": microfit_runner(table, "lm", init=start),
+        "microfit lm (defaults: grid + multi-start)": microfit_runner(table, "lm"),
+        "scipy lm (2-point J), grid start": scipy_runner(problem, x0, "lm", False),
+        "scipy lm (analytic J), grid start": scipy_runner(problem, x0, "lm", True),
+    }
+    out = interleaved(runners, repeats)
+    first = _compile.COMPILE_STATS["count"] - c0
+    other, *_ = make_table(n + 1, 2025)
+    c1 = _compile.COMPILE_STATS["count"]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", microfit.ConvergenceWarning)
+        microfit.fit(other, MODEL, init=grid_start(other))
+        microfit.fit(other, MODEL)
+    again = _compile.COMPILE_STATS["count"] - c1
+    ref = out["scipy lm (2-point J), grid start"]
+    rows = [(name, f"{r['wall'] * 1e3:.2f}", f"{r['spread'][0] * 1e3:.2f}",
+             f"{ref['wall'] / r['wall']:.2f}x", f"{r['cpu'] * 1e3:.2f}",
+             f"{max_rel_error(r['params']):.2e}", r["steps"])
+            for name, r in out.items()]
+    costs = []
+    for label, kw in (("init = grid start", dict(init=start)), ("defaults", {})):
+        def fit(kw=kw):
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", microfit.ConvergenceWarning)
+                return microfit.fit(table, MODEL, **kw)
+        wall, inside, calls = fixed_cost(fit, repeats)
+        costs.append((label, f"{wall * 1e3:.2f}", f"{inside * 1e3:.2f}",
+                      f"{(wall - inside) * 1e3:.2f}", calls))
+    return dict(
+        ratio=ref["wall"] / out["microfit lm, init = grid start"]["wall"],
+        first=first, again=again,
+        table=markdown_table(["fit", "median wall ms", "min ms", "speed-up vs scipy lm",
+                              "median CPU ms", "max rel error", "steps / nfev"], rows),
+        costs=markdown_table(["microfit.fit", "median wall ms", "inside programs ms",
+                              "fixed cost ms", "programs per fit"], costs))
+
+
+def latency_sections(lat, n, repeats):
+    return [
+        f"Warm in-process fits of N = {n:,} rows (the fit problem above), median of "
+        f"{repeats} interleaved runs. Target ([latency] issue): microfit from the same start "
+        ">= 3x faster than scipy lm; fixed cost per fit <= 1 ms.",
+        "",
+        lat["table"],
+        "",
+        f"microfit lm from the grid start is **{lat['ratio']:.2f}x** scipy lm (2-point J).",
+        "",
+        "Fixed cost: the warm wall time minus the time inside the compiled programs (each "
+        "timed to its end; the difference is Python, argument handling and host syncs):",
+        "",
+        lat["costs"],
+        "",
+        f"Compilations: {lat['first']} for the first fits of {n:,} rows (from the grid start "
+        f"and with defaults, this process), {lat['again']} for the same two fits of a table "
+        f"of {n + 1:,} rows (same bucket).",
+    ]
+
+
+def _write(args, name, title, command, sections):
+    """Write ``results/NAME.md`` unless it exists and a short run was asked without
+    ``--force`` (then print it)."""
+    target = RESULTS_DIR / f"{name}.md"
+    if args.no_write or ((args.quick or args.latency) and target.exists() and not args.force):
+        print("\n".join(sections))
+        if not args.no_write:
+            print(f"(not written: {target} exists; --force to overwrite)")
+        return
+    print(f"wrote {write_result(name, title, command, sections)}")
+
+
 def main(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--quick", action="store_true",
@@ -674,8 +791,22 @@ def main(argv=None):
     parser.add_argument("--batch", type=int, default=None, help="number of batched fits")
     parser.add_argument("--scipy-batch", type=int, default=None,
                         help="scipy fits timed in the batch comparison (scaled to --batch)")
+    parser.add_argument("--latency", action="store_true",
+                        help="only the warm in-process latency at N = 10^3 "
+                        "(results/fit_latency.md)")
     parser.add_argument("--no-write", action="store_true")
+    parser.add_argument("--force", action="store_true",
+                        help="let --quick / --latency overwrite results/*.md")
     args = parser.parse_args(argv)
+    command = "python benchmarks/bench_fit.py" + " ".join(
+        [""] + [a for a in (argv if argv is not None else sys.argv[1:])])
+    if args.latency:
+        repeats = args.repeats or 30
+        n = int(float(args.sizes)) if args.sizes else 10**3
+        lat = bench_latency(n, repeats)
+        _write(args, "fit_latency", "Fit latency (warm, in process)", command,
+               latency_sections(lat, n, repeats))
+        return
 
     quick = args.quick
     repeats = args.repeats or 3
@@ -700,8 +831,6 @@ def main(argv=None):
                                     WHAT_IF_QUICK if quick else tuple(WHAT_IF), repeats)
     elapsed = time.perf_counter() - t_start
 
-    command = "python benchmarks/bench_fit.py" + " ".join(
-        [""] + [a for a in (argv if argv is not None else sys.argv[1:])])
     ratio_rows = []
     for n in sizes:
         by = {r["name"]: r for r in rows if r["n"] == n}
@@ -761,16 +890,16 @@ def main(argv=None):
         f"Warm wall time {prof['plain'] * 1e3:.1f} ms without timers "
         f"({prof['total'] * 1e3:.1f} ms with them; they block on every JAX result), "
         f"{prof['steps']} solver steps in all (the compile is in the table above). "
-        "Each `_call` is one compiled executable (grid init; coarse solves on the 2,000-sample "
+        "Each `call` is one compiled executable (grid init; coarse solves on the 2,000-sample "
         "subsample, in chunks of `CHUNK_STEPS`, per start; the refine on the whole table: "
         "for lm an lm solve that stops once the Gauss-Newton step is negligible, for the "
         "other solvers `refine_steps` Gauss-Newton steps). The geometry and data terms are "
-        "computed once per table, in `_data_args`.",
+        "computed once per table, in `prepare`.",
         "",
         profile_table(prof),
         "",
         "Cost of the pieces of one step (median of warm calls, float64; every piece works on "
-        "the data of `_data_args`, geometry precomputed):",
+        "the prepared problem (`prepare`), geometry precomputed):",
         "",
         markdown_table(["data", "N", "piece", "median wall ms", "median CPU ms"],
                        [(a, f"{b:,}", c, f"{d * 1e3:.2f}", f"{e * 1e3:.2f}")
@@ -791,11 +920,7 @@ def main(argv=None):
         "",
         f"Total benchmark time {elapsed:.0f} s.",
     ]
-    if not args.no_write:
-        path = write_result("fit", "Fit time and parameter error", command, sections)
-        print(f"wrote {path}")
-    else:
-        print("\n".join(sections))
+    _write(args, "fit", "Fit time and parameter error", command, sections)
 
 
 if __name__ == "__main__":

@@ -26,7 +26,7 @@ _LAZY = {
     "fit": (".fitting", "fit"),
     "compare": (".comparison", "compare"),
     "fit_batch": (".fitting", "fit_batch"),
-    "load_fit": (".io.fit_json", "load_fit"),
+    "load_fit": (".fitting.result", "load_fit"),
     "Posterior": (".fitting.posterior", "Posterior"),
     "sample_posterior": (".fitting.posterior", "sample_posterior"),
 }

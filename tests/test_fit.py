@@ -135,9 +135,10 @@ def test_model_mismatch_shows_larger_residual(case, wrong):
 def test_false_convergence_is_caught():
     """A solver that stops at its start and says "successful" is not a converged fit.
 
-    ``rtol = atol = 1e3`` makes optimistix's Cauchy termination true at the first check, so
-    the solver returns its far starting point with result "successful"; the fit's own check
-    (a Gauss-Newton step at the solution, measured in standard errors) must catch it.
+    ``atol = 1e3`` makes the default solver's gradient test (``max |J^T r| <= atol``) true
+    before its first step, so it returns its far starting point with result "successful"
+    (``rtol = 1e3`` would stop it after one step); the fit's own check (a Gauss-Newton step
+    at the solution, measured in standard errors) must catch it.
     """
     table, truth = recovery_case("ggx-iso", noise="lognormal:sigma=0.01", seed=3)
     far = {"alpha": 0.5, "f0": [0.3, 0.3, 0.3]}
@@ -333,9 +334,20 @@ def test_local_minimum_from_a_far_init_is_not_reported_converged():
     assert near.converged and abs(float(near.params["alpha"]) - 0.36) < 0.01
 
 
+#: Noise-free tables for the solver matrix: (model options, truth, rows, with sigma).
+#: An RGB isotropic GGX table (relative covariance), and a one-channel Beckmann table with a
+#: Lambertian lobe and a known sigma (absolute covariance, 3 free entries).
+SOLVER_TABLES = {
+    "ggx-rgb": (dict(), dict(alpha=0.2, f0=[0.9, 0.6, 0.3]), 600, False),
+    "beckmann-diffuse-sigma": (dict(ndf="beckmann", diffuse=True),
+                               dict(alpha=0.3, f0=[0.5], diffuse_albedo=[0.2]), 300, True),
+}
+
+
+@pytest.mark.parametrize("case", list(SOLVER_TABLES))
 @pytest.mark.parametrize("solver", lsq.SOLVERS)
-def test_every_solver_recovers_a_noise_free_table(solver):
-    """Each selectable solver reaches the truth of a noise-free table (float64) and its
+def test_every_solver_recovers_a_noise_free_table(solver, case):
+    """Each selectable solver reaches the truth of each noise-free table (float64) and its
     result validates against the JSON Schema."""
     import json
     from pathlib import Path
@@ -343,16 +355,26 @@ def test_every_solver_recovers_a_noise_free_table(solver):
     import jax
     import jsonschema
 
-    model = microfit.Model()
-    truth = model.params(alpha=0.2, f0=[0.9, 0.6, 0.3], dtype=jax.numpy.float64)
+    from microfit.fitting.result import fit_to_dict
+    from microfit.io.fit_json import fit_document_text
+
+    options, params, n, with_sigma = SOLVER_TABLES[case]
+    model = microfit.Model(**options)
+    truth = model.params(**params, dtype=jax.numpy.float64)
     rng = np.random.default_rng(11)
-    wi, wo = _hemisphere(rng, 600), _hemisphere(rng, 600)
-    table = microfit.MeasurementTable.from_arrays(wi, wo, np.asarray(model.eval(truth, wi, wo)))
+    wi, wo = _hemisphere(rng, n), _hemisphere(rng, n)
+    y = np.asarray(model.eval(truth, wi, wo))
+    table = microfit.MeasurementTable.from_arrays(wi, wo, y, sigma=0.01 * y if with_sigma
+                                                  else None)
     result = microfit.fit(table, model, solver=solver)
     assert result.converged, result.diagnostics["message"]
     assert result.diagnostics["solver"] == solver
-    assert abs(float(result.params["alpha"]) - 0.2) < 1e-6
-    assert np.max(np.abs(np.asarray(result.params["f0"]) - [0.9, 0.6, 0.3])) < 1e-6
+    # Converged means within step_tol = 0.01 standard errors of the optimum (the truth here);
+    # without sigma the noise-free standard errors vanish, so 1e-6 bounds the error.
+    for name, value in params.items():
+        got = np.asarray(result.params[name], np.float64)
+        tol = np.maximum(1e-6, 0.05 * np.asarray(result.stderr[name], np.float64))
+        assert np.all(np.abs(got - np.asarray(value)) < tol), (name, got, value, tol)
     schema = json.loads((Path(microfit.__file__).parent / "io" / "fit.schema.json").read_text())
-    doc = json.loads(json.dumps(microfit.io.fit_json.fit_to_dict(result)))
+    doc = json.loads(fit_document_text(fit_to_dict(result)))
     jsonschema.Draft202012Validator(schema).validate(doc)

@@ -12,3 +12,4 @@ from .losses import LOSSES as LOSSES
 from .posterior import Posterior as Posterior
 from .posterior import sample_posterior as sample_posterior
 from .result import FitResult as FitResult
+from .result import load_fit as load_fit

@@ -84,9 +84,22 @@ def roughness_candidates(model, fixed):
 
 
 def stack_candidates(model, fixed, dtype):
-    """:func:`roughness_candidates` as ``{name: (K,) array}``."""
-    cands = roughness_candidates(model, fixed)
-    return {k: jnp.asarray([c[k] for c in cands], dtype) for k in cands[0]}
+    """:func:`roughness_candidates` as ``{name: (K,) numpy array of dtype}`` (cached: a
+    fit's fixed cost)."""
+    key = (model, tuple((k, np.asarray(v).tobytes()) for k, v in sorted(fixed.items())),
+           np.dtype(dtype).name)
+    stacked = _CANDIDATES.get(key)
+    if stacked is None:
+        cands = roughness_candidates(model, fixed)
+        stacked = {k: np.asarray([c[k] for c in cands], np.dtype(dtype)) for k in cands[0]}
+        for v in stacked.values():
+            v.setflags(write=False)
+        _CANDIDATES[key] = stacked
+    return stacked
+
+
+#: :func:`stack_candidates` per (model, fixed values, dtype).
+_CANDIDATES = {}
 
 
 def grid_minima(model, objs):
@@ -112,14 +125,14 @@ def grid_minima(model, objs):
     return sorted(minima, key=lambda i: (objs[i], i))
 
 
-def colour_init(model, rough, fixed, geo, y):
+def colour_init(model, rough, fixed, geo, y, rows=1.0):
     """Closed-form colour parameters for one roughness candidate (relative linear LS).
 
     With Schlick Fresnel the BRDF is linear in F0 and in the diffuse albedo:
     ``f = B0 + F0 B1 + rho / pi``; ``B0`` and ``B1`` come from evaluating the model itself at
     F0 = 0 and 1, so no formula is repeated here. Residuals are weighted by ``1/y`` (close
-    to the log loss). Conductor and dielectric starts are mapped from that F0. Pure JAX:
-    vmapped over candidates (and tables, in batch fits).
+    to the log loss), and by ``rows`` (0 on padding rows). Conductor and dielectric starts
+    are mapped from that F0. Pure JAX: vmapped over candidates (and tables, in batch fits).
     """
     c_count = len(y)
     schlick = Model(ndf=model.ndf, anisotropic=model.anisotropic, masking=model.masking,
@@ -136,7 +149,7 @@ def colour_init(model, rough, fixed, geo, y):
     f0s, rhos = [], []
     for c in range(c_count):
         a1 = b1[c] - b0[c]
-        w = 1.0 / jnp.maximum(y[c], 1e-12 * jnp.max(y[c]))
+        w = rows / jnp.maximum(y[c], 1e-12 * jnp.max(y[c]))
         target = y[c] - b0[c]
         f0 = fixed["f0"][c] if not fit_f0 else None
         rho = (fixed["diffuse_albedo"][c] if (model.diffuse and not fit_rho)
@@ -178,7 +191,8 @@ def grid_starts(rough, problem, *, model, layout, loss):
     """Unconstrained starts and their objectives for a stack of roughness candidates."""
 
     def one(r):
-        params = dict(colour_init(model, r, problem.fixed, problem.geo, problem.y))
+        params = dict(colour_init(model, r, problem.fixed, problem.geo, problem.y,
+                                  problem.rows))
         params.update(problem.fixed)
         z = layout.pack(params)
         res = residual(model, layout, loss, z, problem)
@@ -205,10 +219,10 @@ def grid_problem_stacked(tables, loss, fixed, log_floor, dtype, problem=None):
     problem, when they have no more rows)."""
     rows = subsample_rows(tables[0].n_samples, BATCH_GRID_ROWS, BATCH_GRID_SEED)
     if rows is None:
-        return problem if problem is not None else prepare_stacked(tables, loss, fixed,
-                                                                   log_floor, None, dtype)
+        return problem if problem is not None else prepare_stacked(
+            tables, loss, fixed, log_floor, None, dtype, pad=True)
     return prepare_stacked([subsample(t, BATCH_GRID_ROWS, BATCH_GRID_SEED, idx=rows)
-                            for t in tables], loss, fixed, log_floor, None, dtype)
+                            for t in tables], loss, fixed, log_floor, None, dtype, pad=True)
 
 
 def best_starts_stacked(tables, model, fixed=None, loss="log", *, log_floor=None):
@@ -239,7 +253,8 @@ def best_start(table, model, fixed=None, loss="log", *, coarse=COARSE_SIZE, seed
     layout = layout_for(model, fixed, table.n_channels)
     with jax.enable_x64(True):
         stage = table if coarse is None else subsample(table, coarse, seed)
-        problem = prepare(grid_table(stage, seed), loss, fixed, log_floor, None, jnp.float64)
+        problem = prepare(grid_table(stage, seed), loss, fixed, log_floor, None, jnp.float64,
+                          pad=True)
         rough = stack_candidates(model, fixed, jnp.float64)
         zs, objs = _compile.call(grid_starts_jit, dict(model=model, layout=layout, loss=loss),
                                  rough, problem)

@@ -8,12 +8,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
 from ..params import SPECS, d_from_unconstrained, from_unconstrained, to_unconstrained
 
-__all__ = ["Layout", "as_fixed", "layout_for"]
+__all__ = ["Layout", "as_fixed", "layout_for", "pack_values", "pack_jit"]
 
 
 @dataclass(frozen=True)
@@ -76,6 +77,16 @@ class Layout:
             jnp.atleast_1d(d_from_unconstrained(name, zi)) for name, zi in self.split(z).items()
         ]
         return jnp.concatenate(parts)
+
+
+def pack_values(params, *, layout):
+    """:meth:`Layout.pack` as a program (jitted: :data:`pack_jit`; one dispatch instead of
+    one per transform)."""
+    return layout.pack(params)
+
+
+#: :func:`pack_values`, jitted (call it through :func:`._compile.call`).
+pack_jit = jax.jit(pack_values, static_argnames="layout")
 
 
 def layout_for(model, fixed, n_channels):

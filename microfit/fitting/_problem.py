@@ -22,7 +22,8 @@ from . import _compile
 from .losses import data_term
 
 __all__ = ["LOG_FLOOR", "COARSE_SIZE", "BATCH_AXES", "Problem", "prepare", "prepare_stacked",
-           "host_terms", "subsample", "subsample_rows", "to_device"]
+           "host_terms", "subsample", "subsample_rows", "to_device", "bucket_size",
+           "MIN_BUCKET"]
 
 #: Default log floor, relative to each channel's largest value.
 LOG_FLOOR = 1e-6
@@ -34,10 +35,10 @@ COARSE_SIZE = 2000
 class Problem(NamedTuple):
     """The data of one fit (or, from :func:`prepare_stacked`, of a stack of fits).
 
-    ``y``, ``term`` and ``scale`` are tuples of per-channel 1-D arrays (``scale`` and
-    ``cos_i`` are scalars when the table has no sigma and no weight, resp. the loss is not
-    the cosine loss). Stacked problems carry a leading batch axis on every field but
-    :attr:`BATCH_AXES`' ``None`` ones.
+    ``y``, ``term`` and ``scale`` are tuples of per-channel 1-D arrays (``scale``, ``cos_i``
+    and ``rows`` are scalars when the table has no sigma and no weight, resp. the loss is not
+    the cosine loss, resp. the table is not padded). Stacked problems carry a leading batch
+    axis on every field whose :data:`BATCH_AXES` entry is 0.
     """
 
     fixed: dict
@@ -57,11 +58,29 @@ class Problem(NamedTuple):
     cauchy_c: object
     """Cauchy scale of the robust loss (1 otherwise)."""
     norm: object
-    """Residual normalisation ``1/sqrt(N C)`` (1 for a log-likelihood)."""
+    """Residual normalisation ``1/sqrt(N C)`` of the table's ``N`` rows (1 for a
+    log-likelihood)."""
+    rows: object = 1.0
+    """Per row 1, and 0 for the padding rows of a padded table (:func:`bucket_size`)."""
+    n_res: object = 0.0
+    """The number of residuals ``N C`` of the table (without padding)."""
 
 
 #: vmap axes of the fields of a stacked :class:`Problem`.
-BATCH_AXES = Problem(None, 0, 0, 0, 0, 0, 0, None, None)
+BATCH_AXES = Problem(None, 0, 0, 0, 0, 0, 0, None, None, 0, None)
+
+#: The smallest row bucket of a padded problem.
+MIN_BUCKET = 64
+
+
+def bucket_size(n):
+    """The padded row count of a table of ``n`` rows: the smallest ``2^k`` or ``3 2^(k-1)``
+    that holds them (at least :data:`MIN_BUCKET`), so that a program compiled for one table
+    serves every table of a similar size, with at most a third of the rows padding."""
+    size = MIN_BUCKET
+    while size < n:
+        size = size * 3 // 2 if size & (size - 1) == 0 else size // 3 * 4
+    return size
 
 
 def host_terms(table, loss, log_floor):
@@ -88,45 +107,87 @@ def host_terms(table, loss, log_floor):
     return eps, scale
 
 
-def prepare(table, loss, fixed, log_floor, cauchy_c, dtype):
-    """The :class:`Problem` of ``table`` under ``loss`` as ``dtype`` device arrays."""
-    return _prepare([table], loss, fixed, log_floor, cauchy_c, dtype, stacked=False)
+def prepare(table, loss, fixed, log_floor, cauchy_c, dtype, *, pad=False):
+    """The :class:`Problem` of ``table`` under ``loss`` as ``dtype`` device arrays.
+
+    ``pad=True`` pads the rows to :func:`bucket_size` with copies of the first row of zero
+    weight (``rows = 0``): every sum over the rows is unchanged, and the programs that take
+    the problem depend on the bucket, not on the table's row count.
+    """
+    return _prepare([table], loss, fixed, log_floor, cauchy_c, dtype, stacked=False, pad=pad)
 
 
-def prepare_stacked(tables, loss, fixed, log_floor, cauchy_c, dtype):
+def prepare_stacked(tables, loss, fixed, log_floor, cauchy_c, dtype, *, pad=False):
     """:func:`prepare` of equally sized tables with a leading batch axis (one device transfer
     and one compiled preparation for all of them)."""
-    return _prepare(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked=True)
+    return _prepare(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked=True, pad=pad)
 
 
-def _prepare(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked):
+def _padded(x, size):
+    """``x`` with rows appended up to ``size``: copies of its first row."""
+    if len(x) == size:
+        return x
+    return np.concatenate([x, np.broadcast_to(x[:1], (size - len(x),) + x.shape[1:])])
+
+
+def _prepare(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, pad):
     n, c = tables[0].values.shape
+    size = bucket_size(n) if pad else n
     host = [host_terms(t, loss, log_floor) for t in tables]
-    eps = np.stack([e for e, _ in host])
-    to = partial(to_device, dtype=dtype)
+    npdt = np.dtype(dtype)
     stack = lambda xs: np.stack(xs) if stacked else xs[0]  # noqa: E731
-    wi, wo, y = (stack([getattr(t, k) for t in tables]) for k in ("wi", "wo", "values"))
-    prep = _device_terms_stacked if stacked else _device_terms
-    geo, y_cols, term, cos_i = _compile.call(prep, dict(loss=loss), to(wi), to(wo), to(y),
-                                             to(stack(list(eps))))
-    batch = (len(tables),) if stacked else ()
-    if all(s is None for _, s in host):
-        scale_cols = tuple(jax.numpy.ones(batch, dtype) for _ in range(c))
-    else:
-        scale = stack([np.ones((n, c)) if s is None else np.broadcast_to(s, (n, c))
-                       for _, s in host])
-        scale_cols = tuple(to(scale[..., k]) for k in range(c))
+    arrays = {k: stack([_padded(np.asarray(getattr(t, k), npdt), size) for t in tables])
+              for k in ("wi", "wo", "values")}
+    arrays["eps"] = stack([np.asarray(e, npdt) for e, _ in host])
+    if any(s is not None for _, s in host):
+        arrays["scale"] = stack([_padded(np.ones((n, c), npdt) if s is None else
+                                         np.broadcast_to(s, (n, c)).astype(npdt), size)
+                                 for _, s in host])
+    if pad:
+        rows = np.zeros(size, npdt)
+        rows[:n] = 1.0
+        arrays["rows"] = stack([rows] * len(tables))
+    shared = dict(fixed={k: np.asarray(v, npdt) for k, v in fixed.items()},
+                  cauchy_c=np.asarray(1.0 if cauchy_c is None else cauchy_c, npdt),
+                  norm=np.asarray(1.0 / math.sqrt(n * c), npdt),
+                  n_res=np.asarray(n * c, npdt))
+    arrays, shared = jax.device_put((arrays, shared))  # one transfer
+    program = _device_terms_stacked if stacked else _device_terms
+    return _compile.call(program, dict(loss=loss), arrays, shared)
+
+
+def _device_terms_impl(arrays, shared, *, loss):
+    """The :class:`Problem` from the host arrays of one table (geometry, per-channel data
+    and data terms)."""
+    wi, wo, y, eps = (arrays[k] for k in ("wi", "wo", "values", "eps"))
+    c = y.shape[-1]
+    y_cols = tuple(y[:, k] for k in range(c))
+    one = jax.numpy.ones((), y.dtype)
+    scale = arrays.get("scale")
     return Problem(
-        fixed={k: to(v) for k, v in fixed.items()},
-        geo=geo,
+        fixed=shared["fixed"],
+        geo=geometry(wi, wo),
         y=y_cols,
-        term=term,
-        eps=to(stack(list(eps))),
-        cos_i=cos_i if loss == "cosine" else jax.numpy.ones(batch, dtype),
-        scale=scale_cols,
-        cauchy_c=to(1.0 if cauchy_c is None else cauchy_c),
-        norm=to(1.0 / math.sqrt(n * c)),
+        term=tuple(data_term(loss, yc, eps[k]) for k, yc in enumerate(y_cols)),
+        eps=eps,
+        cos_i=wi[:, 2] if loss == "cosine" else one,
+        scale=tuple(one for _ in range(c)) if scale is None else
+        tuple(scale[:, k] for k in range(c)),
+        cauchy_c=shared["cauchy_c"],
+        norm=shared["norm"],
+        rows=arrays.get("rows", one),
+        n_res=shared["n_res"],
     )
+
+
+_device_terms = jax.jit(_device_terms_impl, static_argnames="loss")
+
+
+@partial(jax.jit, static_argnames="loss")
+def _device_terms_stacked(arrays, shared, *, loss):
+    """:func:`_device_terms_impl` of a stack of tables."""
+    return jax.vmap(partial(_device_terms_impl, shared=shared, loss=loss),
+                    out_axes=BATCH_AXES)(arrays)
 
 
 def to_device(x, dtype):
@@ -135,22 +196,6 @@ def to_device(x, dtype):
     if isinstance(x, jax.Array):
         return x.astype(dtype)
     return jax.device_put(np.asarray(x, dtype=np.dtype(dtype)))
-
-
-def _device_terms_impl(wi, wo, y, eps, *, loss):
-    """Geometry (:func:`microfit.model.geometry`), per-channel data and data terms."""
-    y_cols = tuple(y[:, k] for k in range(y.shape[1]))
-    term = tuple(data_term(loss, yc, eps[k]) for k, yc in enumerate(y_cols))
-    return geometry(wi, wo), y_cols, term, wi[:, 2]
-
-
-_device_terms = jax.jit(_device_terms_impl, static_argnames="loss")
-
-
-@partial(jax.jit, static_argnames="loss")
-def _device_terms_stacked(wi, wo, y, eps, *, loss):
-    """:func:`_device_terms_impl` of a stack of tables."""
-    return jax.vmap(partial(_device_terms_impl, loss=loss))(wi, wo, y, eps)
 
 
 def subsample_rows(n_samples, n, seed):

@@ -22,26 +22,27 @@ __all__ = ["model_values", "residual", "columns", "jacobian", "residual_with_jac
 def model_values(model, params, geo):
     """The BRDF of ``model`` at ``params`` on a precomputed geometry, per channel.
 
-    The one place fitting calls the model's geometry-level evaluation (``Model`` has no
-    public name for it yet).
+    The one place fitting calls the model's geometry-level evaluation
+    (:meth:`microfit.Model.traced_eval_geometry`).
     """
-    return model._eval_geometry(params, geo)
+    return model.traced_eval_geometry(params, geo)
 
 
 def _channel(model, loss, params, problem, c):
     """The residual of channel ``c`` at the constrained ``params``."""
     f = model_values(model, params, problem.geo)
     return residual_from_term(loss, f[c], problem.term[c], problem.eps[c], problem.cos_i,
-                              problem.scale[c], problem.cauchy_c) * problem.norm
+                              problem.scale[c], problem.cauchy_c) * problem.norm * problem.rows
 
 
 def residual(model, layout, loss, z, problem):
-    """The scaled residual at ``z``: a tuple of per-channel ``(N,)`` arrays."""
+    """The scaled residual at ``z``: a tuple of per-channel ``(N,)`` arrays (0 on the
+    padding rows of a padded problem)."""
     params = layout.unpack(z, problem.fixed)
     f = model_values(model, params, problem.geo)
     return tuple(
         residual_from_term(loss, f[c], problem.term[c], problem.eps[c], problem.cos_i,
-                           problem.scale[c], problem.cauchy_c) * problem.norm
+                           problem.scale[c], problem.cauchy_c) * problem.norm * problem.rows
         for c in range(len(problem.y))
     )
 

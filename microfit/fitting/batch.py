@@ -18,11 +18,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _compile
-from ._assess import assess, delta_covariance
+from ._assess import assess
 from ._init import grid_problem_stacked, grid_starts_stacked, stack_candidates
 from ._layout import as_fixed, layout_for
 from ._problem import BATCH_AXES, prepare_stacked
-from ._solver import MAX_STEPS_CODES, SOLVE_STATIC, SUCCESS, SolveOutput, solve_impl
+from ._solver import MAX_STEPS_CODES, SOLVE_STATIC, SUCCESS, Limits, solve_impl
+from ._solver.lm import DAMPING
 from ._solver.check import gauss_newton_check
 from .losses import LOSSES
 from .result import FitResult
@@ -37,16 +38,15 @@ def _converged(out, n_res, absolute, step_tol, bounded):
     return ok & solver_ok
 
 
-def _pool_step_impl(rtol, atol, z, lanes, problem, *, n_res, absolute, step_tol, bounded,
-                    **static):
+def _pool_step_impl(limits, z, lanes, problem, *, absolute, step_tol, bounded, **static):
     """One chunk of solver steps for the lanes of the pool (gathered inside the program)."""
     sub = type(problem)(*(
         a if axis is None else jax.tree_util.tree_map(lambda x: x[lanes], a)
         for a, axis in zip(problem, BATCH_AXES)
     ))
     fn = partial(solve_impl, step_tol=step_tol, absolute=absolute, **static)
-    out = jax.vmap(fn, in_axes=(None, None, 0, BATCH_AXES))(rtol, atol, z, sub)
-    conv = jax.vmap(partial(_converged, n_res=n_res, absolute=absolute, step_tol=step_tol,
+    out = jax.vmap(fn, in_axes=(None, 0, BATCH_AXES))(limits, z, sub)
+    conv = jax.vmap(partial(_converged, n_res=problem.n_res, absolute=absolute, step_tol=step_tol,
                             bounded=bounded))(out)
     return out, conv
 
@@ -54,7 +54,7 @@ def _pool_step_impl(rtol, atol, z, lanes, problem, *, n_res, absolute, step_tol,
 #: :func:`_pool_step_impl`, jitted (call it through :func:`._compile.call`).
 pool_step = jax.jit(
     _pool_step_impl,
-    static_argnames=SOLVE_STATIC + ("n_res", "bounded"),
+    static_argnames=SOLVE_STATIC + ("bounded",),
 )
 
 
@@ -109,7 +109,7 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
     jdtype = jnp.float64 if x64 else jnp.float32
     n_tables = len(tables)
     with jax.enable_x64(x64):
-        problem = prepare_stacked(tables, loss, fixed, log_floor, None, jdtype)
+        problem = prepare_stacked(tables, loss, fixed, log_floor, None, jdtype, pad=True)
         # The grid start of every table from the same subsample of rows (as in `fit`).
         grid = grid_problem_stacked(tables, loss, fixed, log_floor, jdtype, problem=problem)
         rough = stack_candidates(model, fixed, jdtype)
@@ -122,10 +122,11 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
         # one slow fit never holds the others back and the program has one shape.
         width = min(n_tables, pool)
         static = dict(model=model, layout=layout, loss=loss, solver=solver,
-                      max_steps=chunk_steps, n_res=tables[0].n_samples * tables[0].n_channels,
+                      max_steps=None if solver == "lm" else chunk_steps,
                       absolute=tables[0].sigma is not None, step_tol=float(step_tol),
                       bounded=layout.bounded)
-        tol = (jnp.asarray(rtol, jdtype), jnp.asarray(atol, jdtype))
+        limits = Limits(np.asarray(rtol, jdtype), np.asarray(atol, jdtype),
+                        np.asarray(chunk_steps, np.int32), np.asarray(DAMPING, jdtype))
         final = [None] * n_tables
         steps = np.zeros(n_tables, dtype=int)
         slots = np.arange(width)
@@ -135,45 +136,42 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
         chunks = 0
         while active.any():
             lanes = np.where(active, slots, slots[np.argmax(active)])
-            out, conv = _compile.call(pool_step, static, *tol, jnp.asarray(z_slots, jdtype),
-                                      jnp.asarray(lanes), problem)
-            out = [np.asarray(o) for o in out]
+            out, conv = _compile.call(pool_step, static, limits, np.asarray(z_slots, jdtype),
+                                      lanes, problem)
+            out = jax.tree_util.tree_map(np.asarray, out)
             conv = np.asarray(conv)
             chunks += 1
             for k in np.flatnonzero(active):
                 lane = slots[k]
-                steps[lane] += int(out[2][k])
-                code = int(out[1][k])
+                steps[lane] += int(out.steps[k])
+                code = int(out.code[k])
                 done = (conv[k] or code == SUCCESS or steps[lane] >= max_steps
                         or code not in MAX_STEPS_CODES)
                 if not done:
-                    z_slots[k] = out[0][k]
+                    z_slots[k] = out.z[k]
                     continue
-                final[lane] = SolveOutput(*(o[k] for o in out))
+                final[lane] = jax.tree_util.tree_map(lambda o, k=k: o[k], out)
                 if queue:
                     slots[k] = queue.pop(0)
                     z_slots[k] = z[slots[k]]
                 else:
                     active[k] = False
-        z_final = jnp.asarray(np.stack([f.z for f in final]))
-        values = jax.vmap(lambda zz: layout.unpack(zz, {}))(z_final)
-        values = {k: np.asarray(v) for k, v in values.items()}
     compile_s = _compile.COMPILE_STATS["seconds"] - compile_before
 
     items = []
     for lane, table in enumerate(tables):
         check = assess(final[lane], table, layout, step_tol, allow_max_steps=True)
-        with jax.enable_x64(x64):
-            cov = delta_covariance(layout, check.z, check.cov_z)
+        # The delta method (:func:`._assess.delta_covariance`) with the solver's dp/dz.
+        dpdz = np.asarray(final[lane].dpdz, np.float64)
+        cov = check.cov_z * np.outer(dpdz, dpdz)
         diag = dict(solver=solver, loss=loss, dtype=np.dtype(jdtype).name, n_free=layout.size,
                     converged=check.converged, message=check.message,
                     solver_result=int(check.code), steps=int(steps[lane]),
                     objective=float(check.rss), residual_rms=float(np.sqrt(check.rss)),
                     n_samples=table.n_samples, n_channels=table.n_channels,
                     at_bound=check.at_bound, batch=True)
-        lane_values = {k: v[lane] for k, v in values.items()}
         items.append(FitResult.build(model, layout, check.z, cov, fixed, table, diag,
-                                     values=lane_values))
+                                     values=final[lane].values))
     names = items[0].params.keys()
     params = {n: np.stack([np.asarray(r.params[n]) for r in items]) for n in names}
     stderr = {n: np.stack([np.asarray(r.stderr[n]) for r in items]) for n in names}

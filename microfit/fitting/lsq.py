@@ -32,12 +32,13 @@ import numpy as np
 from ..data import MeasurementTable
 from ..model import Model
 from . import _compile
-from ._assess import assess, delta_covariance
+from ._assess import assess
 from ._init import GRID_ALPHAS, grid_minima, grid_starts_jit, grid_table, stack_candidates
-from ._layout import Layout, as_fixed, layout_for
-from ._problem import COARSE_SIZE, LOG_FLOOR, Problem, prepare, subsample
-from ._residual import jacobian, normal_terms, objective_jit, residual
-from ._solver import MAX_STEPS_CODES, SOLVERS, SUCCESS, solve
+from ._layout import Layout, as_fixed, layout_for, pack_jit
+from ._problem import COARSE_SIZE, LOG_FLOOR, host_terms, prepare, subsample
+from ._residual import objective_jit
+from ._solver import MAX_STEPS_CODES, SOLVERS, SUCCESS, Limits, solve
+from ._solver.lm import DAMPING
 from .losses import CAUCHY_EFFICIENCY, LOSSES
 from .result import FitResult
 
@@ -180,7 +181,7 @@ def fit(
                      log_floor=log_floor, seed=seed, step_tol=step_tol)
         pred = np.asarray(model.eval(model.params(**_public(prelim.params, model)),
                                      table.wi, table.wo))
-        eps = np.asarray(prepare(table, "log", fixed, log_floor, None, jnp.float64).eps)
+        eps = host_terms(table, "log", log_floor)[0]
         res = np.log(pred + eps) - np.log(table.values + eps)
         mad = np.median(np.abs(res - np.median(res)))
         robust_scale = CAUCHY_EFFICIENCY * max(1.4826 * mad, 1e-12)
@@ -215,14 +216,23 @@ class _Solver:
         self.layout = layout
         self.options = options
         self.static = dict(model=model, layout=layout, loss=options.loss,
-                           solver=options.solver, max_steps=options.max_steps,
                            step_tol=options.step_tol, absolute=absolute)
-        self.tol = (jnp.asarray(options.rtol, options.dtype),
-                    jnp.asarray(options.atol, options.dtype))
+        self.tol = (np.asarray(options.rtol, options.dtype),
+                    np.asarray(options.atol, options.dtype))
 
-    def run(self, z0, problem, **static):
-        """One solve (``static`` overrides the configuration, e.g. ``max_steps``)."""
-        return _compile.call(solve, dict(self.static, **static), *self.tol, z0, problem)
+    def run(self, z0, problem, max_steps=None, damping=DAMPING, solver=None):
+        """One solve of at most ``max_steps`` (default the fit's) steps.
+
+        ``"lm"`` takes the step cap and the damping as arrays (one compiled program for
+        every call); the optimistix solvers take the step cap as a static argument.
+        """
+        solver = solver or self.options.solver
+        max_steps = self.options.max_steps if max_steps is None else int(max_steps)
+        static = dict(self.static, solver=solver, max_steps=None if solver == "lm" else max_steps)
+        limits = Limits(*self.tol, np.asarray(max_steps, np.int32),
+                        np.asarray(damping, self.options.dtype))
+        out = _compile.call(solve, static, limits, np.asarray(z0, self.options.dtype), problem)
+        return jax.device_get(out)  # one host transfer; everything after it reads numpy
 
     def converged(self, out, table):
         return assess(out, table, self.layout, self.options.step_tol,
@@ -253,20 +263,25 @@ class _Solver:
         return out, total
 
 
-def _starts(stage_table, model, fixed, layout, init, options, diagnostics):
-    """The grid's starts and objectives, and the candidates to solve from."""
-    grid = prepare(grid_table(stage_table, options.seed), options.loss, fixed,
-                   options.log_floor, options.cauchy_c, options.dtype)
+def _starts(stage_table, problem, model, fixed, layout, init, options, diagnostics):
+    """The grid's problem, starts and objectives, and the candidates to solve from
+    (``problem`` is the stage's: the grid's too when the stage has no more rows)."""
+    rows = grid_table(stage_table, options.seed)
+    grid = problem if rows is stage_table else prepare(
+        rows, options.loss, fixed, options.log_floor, options.cauchy_c, options.dtype,
+        pad=True)
     rough = stack_candidates(model, fixed, options.dtype)
     zs, objs = _compile.call(grid_starts_jit, dict(model=model, layout=layout,
                                                    loss=options.loss), rough, grid)
-    objs = np.nan_to_num(np.asarray(objs), nan=np.inf)
+    zs, objs = jax.device_get((zs, objs))
+    objs = np.nan_to_num(objs, nan=np.inf)
     if init is not None:
         init = dict(init)
         for name in layout.names:
             if name not in init:
                 raise ValueError(f"init is missing {name!r} (free parameters: {layout.names})")
-        candidates = [np.asarray(layout.pack(init))]
+        values = {name: np.asarray(init[name], options.dtype) for name in layout.names}
+        candidates = [np.asarray(_compile.call(pack_jit, dict(layout=layout), values))]
     else:
         # The best `starts` distinct minima of the grid (one per basin).
         minima = grid_minima(model, objs)
@@ -280,7 +295,7 @@ def _multi_start(solver, candidates, problem, stage_table, options):
     best first."""
     runs = []
     for i, cand in enumerate(candidates):
-        z0 = jnp.asarray(cand, options.dtype)
+        z0 = np.asarray(cand, options.dtype)
         if i == 0:
             out, n = solver.chunked(z0, problem, stage_table, options.max_steps)
             runs.append((float(out.rss), out, n, False))
@@ -308,7 +323,7 @@ def _refine(solver, best, table, fixed, options):
     not met after them.
     """
     problem = prepare(table, options.loss, fixed, options.log_floor, options.cauchy_c,
-                      options.dtype)
+                      options.dtype, pad=True)
     if options.solver == "lm":  # stops as soon as the Gauss-Newton step is negligible
         # Nearly undamped: the coarse solution is already in the quadratic region.
         out = solver.run(best.z, problem, damping=REFINE_DAMPING)
@@ -351,10 +366,10 @@ def _fit_impl(table, model, fixed, layout, init, options):
     use_coarse = options.coarse is not None and table.n_samples > options.coarse
     stage_table = subsample(table, options.coarse, options.seed) if use_coarse else table
 
-    grid, zs, objs, candidates = _starts(stage_table, model, fixed, layout, init, options,
-                                         diagnostics)
     problem = prepare(stage_table, options.loss, fixed, options.log_floor, options.cauchy_c,
-                      options.dtype)
+                      options.dtype, pad=True)
+    grid, zs, objs, candidates = _starts(stage_table, problem, model, fixed, layout, init,
+                                         options, diagnostics)
     solver = _Solver(model, layout, options, absolute=table.sigma is not None)
     runs = _multi_start(solver, candidates, problem, stage_table, options)
     best = runs[0][1]
@@ -379,7 +394,9 @@ def _fit_impl(table, model, fixed, layout, init, options):
         if local is not None:
             converged, message = False, local
 
-    cov = delta_covariance(layout, check.z, check.cov_z)
+    # The delta method (:func:`._assess.delta_covariance`) with the solver's dp/dz.
+    dpdz = np.asarray(best.dpdz, np.float64)
+    cov = check.cov_z * np.outer(dpdz, dpdz)
     diagnostics.update(
         converged=converged,
         message=message,
@@ -396,25 +413,5 @@ def _fit_impl(table, model, fixed, layout, init, options):
         robust_scale=None if options.cauchy_c is None else float(options.cauchy_c),
         compile_time_s=float(compile_s),
     )
-    return FitResult.build(model, layout, check.z, cov, fixed, table, diagnostics)
-
-
-# ------------------------------------------------- names other modules still import
-# posterior.py, benchmarks/bench_eval.py and tests/test_posterior.py import these old
-# private names; they are thin wrappers of the internal modules (_problem, _layout,
-# _residual) and go once those callers use the internal modules' names.
-def _residual_fn(model, layout, loss, z, args):
-    return residual(model, layout, loss, z, Problem(*args))
-
-
-def _jacobian(model, layout, loss, z, args):
-    return jacobian(model, layout, loss, z, Problem(*args))
-
-
-def _normal_terms(model, layout, loss, z, args):
-    return normal_terms(model, layout, loss, z, Problem(*args))
-
-
-_data_args = prepare
-_as_fixed = as_fixed
-_objective = objective_jit
+    return FitResult.build(model, layout, check.z, cov, fixed, table, diagnostics,
+                           values=best.values)

@@ -1,17 +1,24 @@
-"""The result of a fit: parameters, standard errors, covariance, diagnostics."""
+"""The result of a fit: parameters, standard errors, covariance, diagnostics.
+
+Also the conversion of a result to the ``microfit.fit/1`` document (a dict) and back
+(:func:`fit_to_dict`, :func:`fit_from_dict`, :func:`load_fit`); :mod:`microfit.io.fit_json`
+turns documents into JSON and back (validated), and never imports this package.
+"""
 
 from __future__ import annotations
 
 import math
+import platform
 from dataclasses import dataclass, field
+from importlib import metadata
 
 import numpy as np
 
 from ..model import Model
 from ..params import SPECS
-from ._derived import add_derived
+from ._derived import add_derived, derived_names, derived_source
 
-__all__ = ["FitResult"]
+__all__ = ["FitResult", "fit_to_dict", "fit_from_dict", "load_fit"]
 
 
 def _wrap_rotation(rot):
@@ -78,10 +85,11 @@ class FitResult:
         return self.model.eval(self.model_params(), wi, wo)
 
     def to_json(self, path, force=False):
-        """Write the documented ``microfit.fit/1`` JSON (atomically; see :mod:`microfit.io.fit_json`)."""
-        from ..io.fit_json import write_fit
+        """Write the documented ``microfit.fit/1`` JSON (atomically, never over an existing
+        file unless ``force``; see :mod:`microfit.io.fit_json`)."""
+        from ..io.fit_json import write_fit_document
 
-        write_fit(self, path, force=force)
+        write_fit_document(fit_to_dict(self), path, force=force)
 
     @classmethod
     def build(cls, model, layout, z, cov, fixed, table, diagnostics, values=None):
@@ -146,3 +154,106 @@ class FitResult:
         return report(self)
 
     report = summary
+
+
+# ---------------------------------------------------------------------- documents
+def _software():
+    """Versions of the running code (``microfit`` its own: installed metadata can be stale
+    in a source checkout)."""
+    from .. import __version__
+
+    out = {"python": platform.python_version(), "microfit": __version__}
+    for package in ("jax", "jaxlib", "optimistix", "numpy"):
+        try:
+            out[package] = metadata.version(package)
+        except metadata.PackageNotFoundError:
+            out[package] = None
+    return out
+
+
+def fit_to_dict(result):
+    """The ``microfit.fit/1`` document of ``result`` as a dict (numpy values; the writer of
+    :mod:`microfit.io.fit_json` makes it JSON)."""
+    from ..io.fit_json import CONVENTIONS, SCHEMA
+
+    model = result.model
+    derived = derived_names(model)
+    params = {}
+    for name, value in result.params.items():
+        # A derived entry is fixed when the parameter it is derived from is.
+        source = derived_source(model, name)
+        entry = {
+            "value": value,
+            "stderr": result.stderr.get(name),
+            "fixed": name in result.fixed or (source is not None and source[0] in result.fixed),
+            "derived": name in derived,
+        }
+        if not name.startswith("roughness"):
+            spec = SPECS[name if name in SPECS else "alpha"]
+            entry["lower"], entry["upper"] = spec.lower, spec.upper
+        if result.posterior and name in result.posterior:
+            entry["posterior"] = result.posterior[name]
+        params[name] = entry
+    return {
+        "schema": SCHEMA,
+        "conventions": CONVENTIONS,
+        "model": {
+            "ndf": model.ndf,
+            "anisotropic": model.anisotropic,
+            "masking": model.masking,
+            "fresnel": model.fresnel,
+            "diffuse": model.diffuse,
+            "multiscatter": model.multiscatter,
+            "roughness_convention": model.roughness_convention,
+        },
+        "parameters": params,
+        "covariance": {
+            "names": list(result.covariance_names),
+            "matrix": result.covariance,
+            "correlation": result.correlation,
+        },
+        "fit": dict(result.diagnostics),
+        "data": dict(result.data),
+        "software": _software(),
+    }
+
+
+def _number(value):
+    """A document's number or list of numbers as float / float64 array (null is NaN)."""
+    if isinstance(value, list):
+        return np.array([np.nan if v is None else v for v in value], dtype=float)
+    return np.nan if value is None else float(value)
+
+
+def fit_from_dict(doc):
+    """The :class:`FitResult` of a validated ``microfit.fit/1`` document (a dict, as
+    :func:`microfit.io.fit_json.read_fit_document` returns it)."""
+    entries = doc["parameters"]
+    cov = doc["covariance"]
+    n = len(cov["names"])
+    matrix = np.array([[np.nan if v is None else v for v in row] for row in cov["matrix"]],
+                      dtype=float).reshape(n, n)
+    posterior = {k: e["posterior"] for k, e in entries.items() if "posterior" in e}
+    return FitResult(
+        model=Model(**doc["model"]),
+        params={k: _number(e["value"]) for k, e in entries.items()},
+        stderr={k: _number(e["stderr"]) for k, e in entries.items()},
+        covariance=matrix,
+        covariance_names=tuple(cov["names"]),
+        fixed=tuple(k for k, e in entries.items() if e["fixed"] and not e["derived"]),
+        diagnostics=doc["fit"],
+        data=doc["data"],
+        posterior=posterior or None,
+    )
+
+
+def load_fit(path):
+    """Read a fit JSON back into a :class:`FitResult` (model, parameters, covariance).
+
+    The document is validated first (:func:`microfit.io.fit_json.read_fit_document`); a bad
+    one raises :class:`~microfit.io.fit_json.FitDocumentError` (a ``ValueError``) naming the
+    file and the JSON path.
+    """
+    from ..io.fit_json import read_fit_document
+
+    return fit_from_dict(read_fit_document(path))

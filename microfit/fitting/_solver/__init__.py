@@ -15,7 +15,7 @@ import jax
 
 from .._residual import normal_terms
 
-__all__ = ["SOLVERS", "SolveOutput", "SOLVE_STATIC", "solve", "solve_impl", "SUCCESS",
+__all__ = ["SOLVERS", "Limits", "SolveOutput", "SOLVE_STATIC", "solve", "solve_impl", "SUCCESS",
            "MAX_STEPS_CODES", "NONFINITE", "message"]
 
 SOLVERS = ("lm", "optimistix-lm", "gauss-newton", "dogleg", "bfgs")
@@ -38,6 +38,19 @@ _MESSAGES = {
 }
 
 
+class Limits(NamedTuple):
+    """The dynamic settings of a solve (arrays: changing them compiles nothing)."""
+
+    rtol: object
+    """Relative tolerance on the reduction of ``r^T r`` and on the step."""
+    atol: object
+    """Tolerance on the gradient ``J^T r``."""
+    max_steps: object
+    """Step cap of ``"lm"`` (the optimistix solvers take theirs as a static argument)."""
+    damping: object
+    """Initial damping of ``"lm"``."""
+
+
 class SolveOutput(NamedTuple):
     """What a solve returns (arrays; batched solves add a leading axis to each)."""
 
@@ -53,6 +66,10 @@ class SolveOutput(NamedTuple):
     """``J^T r`` at ``z``."""
     rss: object
     """``r^T r`` at ``z`` (the objective)."""
+    values: object = None
+    """The constrained free parameters at ``z`` (``{name: value}``)."""
+    dpdz: object = None
+    """``dp/dz`` of every entry at ``z`` (the delta method's diagonal Jacobian)."""
 
 
 def message(code):
@@ -64,30 +81,32 @@ def message(code):
     return optx.message(code) or f"solver result {code}"
 
 
-def solve_impl(rtol, atol, z0, problem, *, model, layout, loss, solver, max_steps,
-               step_tol=0.0, absolute=False, damping=1e-3):
-    """One solve from ``z0``; returns a :class:`SolveOutput`.
+def solve_impl(limits, z0, problem, *, model, layout, loss, solver, step_tol=0.0,
+               absolute=False, max_steps=None):
+    """One solve from ``z0`` with the :class:`Limits` ``limits``; returns a
+    :class:`SolveOutput`.
 
-    ``solver="lm"`` is :func:`.lm.solve`; the others are optimistix's. ``step_tol`` and
-    ``absolute`` configure the statistical stopping rule of ``"lm"``, ``damping`` its
-    initial damping.
+    ``solver="lm"`` is :func:`.lm.solve` (``step_tol`` and ``absolute`` configure its
+    statistical stopping rule); the others are optimistix's, with the static step cap
+    ``max_steps``.
     """
     if solver == "lm":
         from .lm import solve as lm_solve
 
-        return lm_solve(rtol, atol, z0, problem, model=model, layout=layout, loss=loss,
-                        max_steps=max_steps, step_tol=step_tol, absolute=absolute,
-                        damping=damping)
-    from . import optx
+        out = lm_solve(limits, z0, problem, model=model, layout=layout, loss=loss,
+                       step_tol=step_tol, absolute=absolute)
+    else:
+        from . import optx
 
-    z, code, steps = optx.solve(rtol, atol, z0, problem, model=model, layout=layout,
-                                loss=loss, solver=solver, max_steps=max_steps)
-    return SolveOutput(z, code, steps, *normal_terms(model, layout, loss, z, problem))
+        z, code, steps = optx.solve(limits.rtol, limits.atol, z0, problem, model=model,
+                                    layout=layout, loss=loss, solver=solver,
+                                    max_steps=max_steps)
+        out = SolveOutput(z, code, steps, *normal_terms(model, layout, loss, z, problem))
+    return out._replace(values=layout.unpack(out.z, {}), dpdz=layout.jacobian_diag(out.z))
 
 
 #: Static arguments of :data:`solve`.
-SOLVE_STATIC = ("model", "layout", "loss", "solver", "max_steps", "step_tol", "absolute",
-                "damping")
+SOLVE_STATIC = ("model", "layout", "loss", "solver", "step_tol", "absolute", "max_steps")
 
 #: :func:`solve_impl`, jitted (call it through :func:`microfit.fitting._compile.call`).
 solve = jax.jit(solve_impl, static_argnames=SOLVE_STATIC)

@@ -40,7 +40,7 @@ def gauss_newton_check(z, jtj, g, rss, *, n_res, absolute, step_tol, bounded):
     a = jnp.where(keep[:, None] & keep[None, :], jtj, jnp.eye(p, dtype=jtj.dtype))
     inv = equilibrated_inv(a)
     step = -inv @ jnp.where(keep, g, 0.0)
-    var = jnp.diag(inv) / n_res if absolute else jnp.diag(inv) * rss / max(n_res - p, 1)
+    var = jnp.diag(inv) / n_res if absolute else jnp.diag(inv) * rss / jnp.maximum(n_res - p, 1)
     sd = jnp.sqrt(jnp.maximum(var, 0.0))
     in_sd = jnp.where(keep, jnp.abs(step) / jnp.maximum(sd, 1e-300), 0.0)
     tiny = (jnp.abs(step) <= resolution(z.dtype) * (1.0 + jnp.abs(z))) | bound

@@ -12,16 +12,15 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
 from .._residual import normal_terms
 from . import MAX_STEPS_CODES, NONFINITE, SolveOutput
 from .check import equilibrated_inv, gauss_newton_check
 
-__all__ = ["solve", "LM_UNROLL", "DAMPING_FLOOR"]
+__all__ = ["solve", "DAMPING", "DAMPING_FLOOR"]
 
-#: Steps unrolled before the while loop (see :func:`solve`).
-LM_UNROLL = 2
+#: Initial damping ``mu`` of a solve from a start that is not known to be close.
+DAMPING = 1e-3
 
 #: Floor of Marquardt's diagonal scaling, relative to the largest diagonal entry of
 #: ``J^T J``: near a bound the transform's derivative vanishes, and without a floor that
@@ -29,9 +28,11 @@ LM_UNROLL = 2
 DAMPING_FLOOR = 1e-2
 
 
-def solve(rtol, atol, z0, problem, *, model, layout, loss, max_steps, step_tol, absolute,
-          damping=1e-3):
+def solve(limits, z0, problem, *, model, layout, loss, step_tol, absolute):
     """Levenberg-Marquardt from ``z0``; returns a :class:`~microfit.fitting._solver.SolveOutput`.
+
+    ``limits`` (:class:`~microfit.fitting._solver.Limits`) are arrays: the tolerances, the
+    step cap and the initial damping change nothing that is compiled.
 
     Each step solves ``(J^T J + mu diag(J^T J)) h = -J^T r`` (Marquardt's scaling, so the
     damping is invariant to the units of the parameters) and evaluates
@@ -42,9 +43,9 @@ def solve(rtol, atol, z0, problem, *, model, layout, loss, max_steps, step_tol, 
     (:func:`~.check.gauss_newton_check`), when the relative reduction of ``r^T r`` and the
     step are below ``rtol``, when the gradient is below ``atol``, or at ``max_steps``.
     """
+    rtol, atol, max_steps = limits.rtol, limits.atol, limits.max_steps
     terms = partial(normal_terms, model, layout, loss)
-    n_res = sum(int(np.prod(yc.shape)) for yc in problem.y)
-    check = partial(gauss_newton_check, n_res=n_res, absolute=absolute, step_tol=step_tol,
+    check = partial(gauss_newton_check, n_res=problem.n_res, absolute=absolute, step_tol=step_tol,
                     bounded=layout.bounded)
     dtype = z0.dtype
     p = z0.shape[0]
@@ -78,13 +79,11 @@ def solve(rtol, atol, z0, problem, *, model, layout, loss, max_steps, step_tol, 
                     nu=jnp.where(accept, 2.0, 2.0 * nu).astype(dtype), k=state["k"] + 1,
                     done=done)
 
-    state = dict(z=z0, jtj=jtj0, g=g0, rss=rss0, mu=jnp.asarray(damping, dtype),
+    state = dict(z=z0, jtj=jtj0, g=g0, rss=rss0, mu=jnp.asarray(limits.damping, dtype),
                  nu=jnp.asarray(2.0, dtype), k=jnp.asarray(0),
                  done=ok0 | (jnp.max(jnp.abs(g0)) <= atol) | (p == 0))
-    # The first steps unrolled (each skipped once done): a pass over the data runs faster
-    # outside a while loop on XLA:CPU (benchmarks/results/fit_solver_notes.md).
-    for _ in range(min(LM_UNROLL, max_steps)):
-        state = jax.lax.cond(cond(state), body, lambda st: st, state)
+    # One while loop, its body traced once: unrolling the first steps (as before 2026-12-16)
+    # cost more compile time than it saved (benchmarks/results/fit_solver_notes.md).
     state = jax.lax.while_loop(cond, body, state)
     code = jnp.where(state["done"], 0, MAX_STEPS_CODES[1])
     code = jnp.where(jnp.isfinite(state["rss"]), code, NONFINITE)
