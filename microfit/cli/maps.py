@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ._common import CLIError, Once, integer_option
+from ._common import CLIError, Once, enable_compilation_cache, integer_option
 
 EXAMPLES = """\
 examples:
@@ -104,6 +104,7 @@ def run(args):
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
         jax.distributed.initialize(args.coordinator, num_processes=args.num_processes,
                                    process_id=args.process_id)
+    enable_compilation_cache()  # a second run loads the solver instead of compiling it
     show = not args.quiet and sys.stderr.isatty()
     bar = None
     if show:
