@@ -41,7 +41,8 @@ EVIDENCE_SCALE = ((2.0, "not worth more than a bare mention"), (6.0, "positive")
 
 def variant_name(model: Model) -> str:
     """``NDF[-aniso][+diffuse][/FRESNEL]`` of a model (other options are not named)."""
-    name = model.ndf + ("-aniso" if model.anisotropic else "") + ("+diffuse" if model.diffuse else "")
+    name = model.ndf + ("-aniso" if model.anisotropic else "")
+    name += "+diffuse" if model.diffuse else ""
     return name + ("" if model.fresnel == "schlick" else f"/{model.fresnel}")
 
 

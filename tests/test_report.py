@@ -86,7 +86,8 @@ def test_anisotropic_report_degrees_fixed_line_and_dict_radians(brushed):
     text = report(result)
     rows = {line.split()[0]: line.split() for line in _rows(text, "[[Parameters]]")[1:]}
     assert rows["rotation"][4] == "deg"
-    assert float(rows["rotation"][1]) == pytest.approx(math.degrees(result.params["rotation"]), rel=1e-5)
+    rotation = math.degrees(result.params["rotation"])
+    assert float(rows["rotation"][1]) == pytest.approx(rotation, rel=1e-5)
     assert "fixed: f0 = 0.9 (all channels)" in text
     assert "0.9, 0.9, 0.9" not in text and "f0 R" not in text  # fixed: not a row per channel
     # Without sigmas: the residual RMS in the loss's units, explained; no chi-square.

@@ -72,7 +72,7 @@ def _fixes(items, variants):
 
 
 def run(args):
-    """``microfit compare``: returns the exit status (0: best fit converged, 1: not, 2: bad input)."""
+    """``microfit compare``: the exit status (0: best fit converged, 1: not, 2: bad input)."""
     from ._paths import check_distinct, check_output, expand_inputs
 
     inputs = expand_inputs([args.data])

@@ -450,7 +450,8 @@ def report(result) -> str:
         marks = [m for m, on in (("at bound", row.at_bound), ("fixed", row.fixed),
                                  ("derived", row.derived)) if on]
         if row.derived and row.name.startswith("roughness"):
-            marks[-1] = f"derived: perceptual, {_CONVENTION_WORDS[result.model.roughness_convention]}"
+            convention = _CONVENTION_WORDS[result.model.roughness_convention]
+            marks[-1] = f"derived: perceptual, {convention}"
         lines.append((line + "  " + ", ".join(marks)).rstrip())
     fixed = _fixed_summary(result, rows)
     if fixed:
