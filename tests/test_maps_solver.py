@@ -89,11 +89,10 @@ def test_arrow_solve_matches_dense(s, k):
         np.testing.assert_allclose(diag, np.diag(np.linalg.inv(dense)), rtol=1e-10)
 
 
-@pytest.mark.parametrize("model", [microfit.Model(diffuse=True),
-                                   microfit.Model(anisotropic=True, diffuse=True)],
-                         ids=["iso+diffuse", "aniso+diffuse"])
-def test_channel_structure_of_the_jacobian(model):
-    """Each colour parameter acts on its own channel: the one-tangent column equals jacfwd."""
+def test_channel_structure_of_the_jacobian():
+    """Each colour parameter acts on its own channel: the one-tangent column equals jacfwd
+    (anisotropic with diffuse: every kind of variable at once)."""
+    model = microfit.Model(anisotropic=True, diffuse=True)
     rng = np.random.default_rng(3)
     wi, wo = _hemisphere(rng, 16), _hemisphere(rng, 16)
     shared_names, colour_names = solver.free_names(model)
