@@ -88,7 +88,9 @@ def fit_maps(capture, out_dir, model=Model(), *, dtype="float32", steps=None,
     settings = {"model": asdict(model), "dtype": dtype, "steps": config.steps,
                 "step_tol": config.step_tol, "tile_rows": rows,
                 "capture": str(cap.source) if cap.source else None,
-                "size": [cap.height, cap.width], "images": cap.n_images}
+                "size": [cap.height, cap.width], "images": cap.n_images,
+                # A changed image must not resume into old tiles: size and mtime of each.
+                "image_stats": [_stat(im.file) for im in cap.images]}
     key = run_key(cap.source if cap.source and cap.source.suffix == ".json" else None,
                   settings)
     if cap.source is None or cap.source.suffix != ".json":  # arrays: key their content
@@ -160,6 +162,13 @@ def fit_maps(capture, out_dir, model=Model(), *, dtype="float32", steps=None,
                      force=True)
     checkpoint.remove()
     return MapsResult(doc)
+
+
+def _stat(path):
+    if path is None:
+        return None
+    st = Path(path).stat()
+    return [st.st_size, st.st_mtime_ns]
 
 
 def _content_digest(cap):
