@@ -369,10 +369,6 @@ class Model:
             out.append(jnp.where(valid, f, 0.0))
         return tuple(out)
 
-    #: The former private name, until microfit/fitting/_residual.py (edited to call the
-    #: public one, not yet committed) is in: remove then.
-    _eval_geometry = traced_eval_geometry
-
     def _G(self, wi, wo, ax, ay):
         if self.masking == "smith-correlated":
             return _masking.G_smith_correlated(wi, wo, ax, ay, ndf=self.ndf)
