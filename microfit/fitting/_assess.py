@@ -206,8 +206,11 @@ def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, f
     rows = None
     if model is not None and options is not None:
         rows = _row_terms(out.z, table, layout, model, fixed or {}, options)
-    weights = rows.weights if rows is not None else _floor_weights(table)
-    n_eff = float(np.sum(weights ** 2)) if not absolute else float(n_res)
+    if absolute:  # the covariance is absolute: no residual variance to estimate
+        n_eff = float(n_res)
+    else:
+        weights = rows.weights if rows is not None else _floor_weights(table)
+        n_eff = float(np.sum(weights * weights))
     dof = n_eff - n_keep
 
     ident = _identifiability(jtj, keep, labels, float32)
@@ -385,11 +388,10 @@ def _floor_weights(table, eps=None):
     ``LOG_FLOOR`` times each channel's largest value)."""
     y = np.asarray(table.values, np.float64)
     if eps is None:
-        peak = y.max(axis=0)
+        peak = np.array([y[:, k].max() for k in range(y.shape[1])])  # faster than axis=0
         eps = LOG_FLOOR * np.where(peak > 0, peak, 1.0)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        w = np.where(y > 0, y / (y + eps), 0.0)
-    return w
+    y = np.clip(y, 0.0, None)  # the reader refuses negative values; eps > 0: w in [0, 1)
+    return y / (y + np.asarray(eps, np.float64))
 
 
 def _residuals_impl(z, problem, *, model, layout, loss):
