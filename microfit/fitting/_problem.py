@@ -136,36 +136,52 @@ def _prepare(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, pad):
     host = [host_terms(t, loss, log_floor) for t in tables]
     npdt = np.dtype(dtype)
     stack = lambda xs: np.stack(xs) if stacked else xs[0]  # noqa: E731
-    arrays = {k: stack([_padded(np.asarray(getattr(t, k), npdt), size) for t in tables])
-              for k in ("wi", "wo", "values")}
-    arrays["eps"] = stack([np.asarray(e, npdt) for e, _ in host])
+    # Everything per row in one (size, K) matrix, the fixed values and scalars in one
+    # vector: three host-to-device transfers, however many fields (each costs ~50 us).
+    columns = [stack([_padded(np.asarray(getattr(t, k), npdt), size) for t in tables])
+               for k in ("wi", "wo", "values")]
+    names = ["wi", "wo", "values"]
     if any(s is not None for _, s in host):
-        arrays["scale"] = stack([_padded(np.ones((n, c), npdt) if s is None else
-                                         np.broadcast_to(s, (n, c)).astype(npdt), size)
-                                 for _, s in host])
+        columns.append(stack([_padded(np.ones((n, c), npdt) if s is None else
+                                      np.broadcast_to(s, (n, c)).astype(npdt), size)
+                              for _, s in host]))
+        names.append("scale")
     if pad:
-        rows = np.zeros(size, npdt)
+        rows = np.zeros((size, 1), npdt)
         rows[:n] = 1.0
-        arrays["rows"] = stack([rows] * len(tables))
-    shared = dict(fixed={k: np.asarray(v, npdt) for k, v in fixed.items()},
-                  cauchy_c=np.asarray(1.0 if cauchy_c is None else cauchy_c, npdt),
-                  norm=np.asarray(1.0 / math.sqrt(n * c), npdt),
-                  n_res=np.asarray(n * c, npdt))
-    arrays, shared = jax.device_put((arrays, shared))  # one transfer
+        columns.append(stack([rows] * len(tables)))
+        names.append("rows")
+    widths = [col.shape[-1] for col in columns]
+    spec = (tuple(zip(names, np.cumsum([0] + widths[:-1]).tolist(), widths)),
+            tuple((k, np.shape(v)) for k, v in fixed.items()))
+    shared = np.concatenate([np.ravel(np.asarray(v, npdt)) for v in fixed.values()]
+                            + [np.array([1.0 if cauchy_c is None else cauchy_c,
+                                         1.0 / math.sqrt(n * c), n * c], npdt)])
+    eps = stack([np.asarray(e, npdt) for e, _ in host])
+    dynamic = jax.device_put((np.concatenate(columns, axis=-1), eps, shared))
     program = _device_terms_stacked if stacked else _device_terms
-    return _compile.call(program, dict(loss=loss), arrays, shared)
+    return _compile.call(program, dict(loss=loss, spec=spec), *dynamic)
 
 
-def _device_terms_impl(arrays, shared, *, loss):
-    """The :class:`Problem` from the host arrays of one table (geometry, per-channel data
-    and data terms)."""
-    wi, wo, y, eps = (arrays[k] for k in ("wi", "wo", "values", "eps"))
+def _device_terms_impl(matrix, eps, shared, *, loss, spec):
+    """The :class:`Problem` of one table from its host data: ``matrix`` holds the per-row
+    fields (``spec[0]``: name, first column, width), ``shared`` the fixed values
+    (``spec[1]``: name, shape), the Cauchy scale, the norm and the residual count."""
+    cols, fixed_spec = spec
+    field = {name: matrix[:, start:start + width] for name, start, width in cols}
+    wi, wo, y = field["wi"], field["wo"], field["values"]
     c = y.shape[-1]
     y_cols = tuple(y[:, k] for k in range(c))
     one = jax.numpy.ones((), y.dtype)
-    scale = arrays.get("scale")
+    fixed, start = {}, 0
+    for name, shape in fixed_spec:
+        size = int(np.prod(shape))
+        fixed[name] = shared[start:start + size].reshape(shape)
+        start += size
+    cauchy_c, norm, n_res = shared[start], shared[start + 1], shared[start + 2]
+    scale = field.get("scale")
     return Problem(
-        fixed=shared["fixed"],
+        fixed=fixed,
         geo=geometry(wi, wo),
         y=y_cols,
         term=tuple(data_term(loss, yc, eps[k]) for k, yc in enumerate(y_cols)),
@@ -173,21 +189,21 @@ def _device_terms_impl(arrays, shared, *, loss):
         cos_i=wi[:, 2] if loss == "cosine" else one,
         scale=tuple(one for _ in range(c)) if scale is None else
         tuple(scale[:, k] for k in range(c)),
-        cauchy_c=shared["cauchy_c"],
-        norm=shared["norm"],
-        rows=arrays.get("rows", one),
-        n_res=shared["n_res"],
+        cauchy_c=cauchy_c,
+        norm=norm,
+        rows=field["rows"][:, 0] if "rows" in field else one,
+        n_res=n_res,
     )
 
 
-_device_terms = jax.jit(_device_terms_impl, static_argnames="loss")
+_device_terms = jax.jit(_device_terms_impl, static_argnames=("loss", "spec"))
 
 
-@partial(jax.jit, static_argnames="loss")
-def _device_terms_stacked(arrays, shared, *, loss):
+@partial(jax.jit, static_argnames=("loss", "spec"))
+def _device_terms_stacked(matrix, eps, shared, *, loss, spec):
     """:func:`_device_terms_impl` of a stack of tables."""
-    return jax.vmap(partial(_device_terms_impl, shared=shared, loss=loss),
-                    out_axes=BATCH_AXES)(arrays)
+    return jax.vmap(partial(_device_terms_impl, shared=shared, loss=loss, spec=spec),
+                    out_axes=BATCH_AXES)(matrix, eps)
 
 
 def to_device(x, dtype):
