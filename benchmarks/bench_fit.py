@@ -769,15 +769,15 @@ def latency_sections(lat, n, repeats):
 
 
 def _write(args, name, title, command, sections):
-    """Write ``results/NAME.md`` unless it exists and a short run was asked without
-    ``--force`` (then print it)."""
+    """Write ``results/NAME.md``; an existing one only with ``--force`` (else the sections
+    are printed and nothing is written)."""
     target = RESULTS_DIR / f"{name}.md"
-    if args.no_write or ((args.quick or args.latency) and target.exists() and not args.force):
+    if args.no_write or (target.exists() and not args.force):
         print("\n".join(sections))
         if not args.no_write:
             print(f"(not written: {target} exists; --force to overwrite)")
         return
-    print(f"wrote {write_result(name, title, command, sections)}")
+    print(f"wrote {write_result(name, title, command, sections, force=args.force)}")
 
 
 def main(argv=None):
@@ -796,7 +796,7 @@ def main(argv=None):
                         "(results/fit_latency.md)")
     parser.add_argument("--no-write", action="store_true")
     parser.add_argument("--force", action="store_true",
-                        help="let --quick / --latency overwrite results/*.md")
+                        help="overwrite an existing results/*.md")
     args = parser.parse_args(argv)
     command = "python benchmarks/bench_fit.py" + " ".join(
         [""] + [a for a in (argv if argv is not None else sys.argv[1:])])

@@ -10,7 +10,7 @@ whatever the table size.
 from __future__ import annotations
 
 import math
-from functools import partial
+from functools import lru_cache, partial
 from typing import NamedTuple
 
 import jax
@@ -216,10 +216,17 @@ def to_device(x, dtype):
 
 def subsample_rows(n_samples, n, seed):
     """Sorted indices of a random subsample of ``n`` of ``n_samples`` rows (``None``: all,
-    when there are no more than ``n``)."""
+    when there are no more than ``n``); read-only, cached (a fit's fixed cost)."""
     if n_samples <= n:
         return None
-    return np.sort(np.random.default_rng(seed).choice(n_samples, n, replace=False))
+    return _subsample_rows(int(n_samples), int(n), int(seed))
+
+
+@lru_cache(maxsize=64)
+def _subsample_rows(n_samples, n, seed):
+    idx = np.sort(np.random.default_rng(seed).choice(n_samples, n, replace=False))
+    idx.setflags(write=False)
+    return idx
 
 
 def subsample(table, n, seed, idx=None):
