@@ -151,7 +151,7 @@ class Comparison:
         (as in ``microfit.fit/1``), ``bic``, ``aic``, ``delta_bic``, ``delta_aic``,
         ``log_evidence``, ``statistics`` and ``fit`` (the variant's ``microfit.fit/1``
         document)."""
-        from .io.fit_json import fit_to_dict
+        from .fitting.result import fit_to_dict
 
         ranking = []
         for r in self.ranking:

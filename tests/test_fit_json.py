@@ -18,7 +18,7 @@ import pytest
 import microfit
 from fit_cases import fit_quiet, recovery_case, synth
 from microfit.fitting import lsq
-from microfit.fitting.result import FitResult
+from microfit.fitting.result import FitResult, fit_to_dict
 from microfit.io import fit_json
 
 SCHEMA = json.loads(fit_json.SCHEMA_PATH.read_text())
@@ -183,7 +183,7 @@ def test_roughness_convention_linear():
     assert result.params["alpha"] == pytest.approx(0.25, rel=1e-12)
     assert result.params["roughness"] == pytest.approx(0.25, rel=1e-12)
     assert result.stderr["roughness"] == pytest.approx(result.stderr["alpha"], rel=1e-12)
-    doc = fit_json.fit_to_dict(result)
+    doc = fit_to_dict(result)
     assert doc["model"]["roughness_convention"] == "linear"
     assert doc["parameters"]["roughness"]["value"] == doc["parameters"]["alpha"]["value"]
 
@@ -196,7 +196,7 @@ def test_derived_entries_of_a_fixed_alpha_are_fixed(tmp_path):
     z = np.asarray(layout.pack({"f0": np.array([0.9, 0.6, 0.5])}))
     result = FitResult.build(truth.model, layout, z, np.diag([1e-4] * 3),
                              {"alpha": np.asarray(0.09)}, table, _DIAGNOSTICS)
-    doc = fit_json.fit_to_dict(result)
+    doc = fit_to_dict(result)
     p = doc["parameters"]
     for name in ("alpha", "alpha_x", "alpha_y", "roughness"):
         assert p[name]["fixed"] is True and p[name]["stderr"] == 0.0, name

@@ -117,9 +117,6 @@ def test_ill_conditioned_but_finite_is_a_warning():
     assert a.warnings and "ill-determined" in a.warnings[0] and "alpha" in a.warnings[0]
 
 
-@pytest.mark.xfail(strict=True, reason="needs the one-line hook in lsq._fit_impl: "
-                   "assess(..., model=model, fixed=fixed, options=options, "
-                   "diagnostics=diagnostics)")
 def test_fit_diagnostics_carry_the_identifiability():
     table = microfit.MeasurementTable.read_csv("examples/data/gold_goniometer.csv")
     result = microfit.fit(table, microfit.Model())
@@ -208,8 +205,6 @@ def test_right_model_with_known_sigma_passes_the_chi_square():
     assert result.converged and not warned, result.diagnostics["message"]
 
 
-@pytest.mark.xfail(strict=True, reason="needs the one-line hook in lsq._fit_impl (the "
-                   "residual-structure test needs the fit's residuals)")
 def test_wrong_model_without_sigma_is_a_lack_of_fit():
     """Without sigma: the residual RMS (0.25) against the local noise from successive rows of
     the goniometer scan (0.07): far outside the noise, not converged."""

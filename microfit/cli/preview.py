@@ -36,7 +36,7 @@ def run(args):
     from ..data import MeasurementError, MeasurementTable
     from ..export import preview as pv
     from ..io.atomic import atomic_path, atomic_write, check_target
-    from ..io.fit_json import load_fit
+    from ..fitting.result import load_fit
 
     out = Path(args.output)
     if out.suffix.lower() not in (".png", ".exr"):

@@ -124,7 +124,7 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
     from .. import fit as _fit
     from ..data import MeasurementTable
     from ..io.atomic import atomic_write, check_target
-    from ..io.fit_json import load_fit
+    from ..fitting.result import load_fit
     from .fidelity import fidelity as _fidelity
     from .fidelity import hemisphere_grid
     from .uncertainty import fit_vector, propagate

@@ -403,10 +403,11 @@ _residuals_jit = jax.jit(_residuals_impl, static_argnames=("model", "layout", "l
 
 def _row_terms(z, table, layout, model, fixed, options):
     """The fit's residuals on ``table`` and the floor weights of its loss."""
+    # Padded to the fit's row bucket, so a new row count inside the bucket compiles nothing.
     problem = prepare(table, options.loss, fixed, options.log_floor, options.cauchy_c,
-                      options.dtype)
+                      options.dtype, pad=True)
     r = _compile.call(_residuals_jit, dict(model=model, layout=layout, loss=options.loss),
-                      jnp.asarray(z, options.dtype), problem)
+                      jnp.asarray(z, options.dtype), problem)[: table.n_samples]
     if options.loss in ("log", "relative", "robust"):
         w = _floor_weights(table, np.asarray(problem.eps, np.float64))
     else:

@@ -386,7 +386,8 @@ def _fit_impl(table, model, fixed, layout, init, options):
         diagnostics["refine_s"] = time.perf_counter() - t0
     diagnostics["coarse_to_fine"] = bool(use_coarse)
     compile_s = _compile.COMPILE_STATS["seconds"] - compile_before
-    check = assess(best, table, layout, options.step_tol, allow_max_steps=True)
+    check = assess(best, table, layout, options.step_tol, allow_max_steps=True,
+                   model=model, fixed=fixed, options=options, diagnostics=diagnostics)
     converged, message = check.converged, check.message
     diagnostics["at_bound"] = check.at_bound
     if converged and init is not None:

@@ -2,9 +2,8 @@
 
 This module maps a document to a ``dict`` and back, nothing more: the
 :class:`~microfit.fitting.FitResult` <-> dict conversion lives in
-:mod:`microfit.fitting.result`. (The old names ``fit_to_dict``, ``write_fit`` and
-``load_fit`` at the end of this module, the only code here that touches a FitResult, stay
-until their last callers import them from :mod:`microfit.fitting` instead.) Layout (all values in the model's units: alpha, radians, linear RGB)::
+:mod:`microfit.fitting.result`, and this module never imports :mod:`microfit.fitting`.
+Layout (all values in the model's units: alpha, radians, linear RGB)::
 
     {
       "schema": "microfit.fit/1",
@@ -48,8 +47,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import platform
-from importlib import metadata
 from pathlib import Path
 
 import numpy as np
@@ -422,112 +419,3 @@ def read_fit_document(path):
     except RecursionError:
         raise FitDocumentError(source, "", f"nested deeper than {MAX_DEPTH}") from None
     return validate_fit_document(doc, source)
-
-
-# ---------------------------------------------------------------------- FitResult (moving)
-# The FitResult <-> dict conversion lives in microfit.fitting.result; these old names remain
-# for the callers that still import them from here (microfit.export, cli/preview.py,
-# microfit.comparison, tests/test_fit.py) and go when those import microfit.fitting's.
-def _number(value):
-    """A JSON number or list of numbers as float / float64 array; null (non-finite) is NaN."""
-    if isinstance(value, list):
-        return np.array([np.nan if v is None else v for v in value], dtype=float)
-    return np.nan if value is None else float(value)
-
-
-def _versions():
-    import microfit
-
-    # The running code's own version (installed metadata can be stale in a source checkout).
-    out = {"python": platform.python_version(), "microfit": microfit.__version__}
-    for package in ("jax", "jaxlib", "optimistix", "numpy"):
-        try:
-            out[package] = metadata.version(package)
-        except metadata.PackageNotFoundError:
-            out[package] = None
-    return out
-
-
-def fit_to_dict(result):
-    """The JSON document of a :class:`~microfit.fitting.FitResult` as a dict."""
-    model = result.model
-    params = {}
-    iso_derived = () if model.anisotropic else ("alpha_x", "alpha_y")
-    # A derived entry is fixed when the parameter it is derived from is.
-    source = {"roughness_x": "alpha_x", "roughness_y": "alpha_y"}
-    source.update({n: "alpha" for n in ("alpha_x", "alpha_y", "roughness")}
-                  if not model.anisotropic else {})
-    for name, value in result.params.items():
-        base = "alpha" if name.startswith("roughness") else name.split("[")[0]
-        base = base if base in SPECS else "alpha"
-        spec = SPECS[base]
-        entry = {
-            "value": value,
-            "stderr": result.stderr.get(name),
-            "fixed": name in result.fixed or source.get(name) in result.fixed,
-            "derived": name in iso_derived or name.startswith("roughness"),
-        }
-        if not name.startswith("roughness"):
-            entry["lower"], entry["upper"] = spec.lower, spec.upper
-        if result.posterior and name in result.posterior:
-            entry["posterior"] = result.posterior[name]
-        params[name] = entry
-    doc = {
-        "schema": SCHEMA,
-        "conventions": CONVENTIONS,
-        "model": {
-            "ndf": model.ndf,
-            "anisotropic": model.anisotropic,
-            "masking": model.masking,
-            "fresnel": model.fresnel,
-            "diffuse": model.diffuse,
-            "multiscatter": model.multiscatter,
-            "roughness_convention": model.roughness_convention,
-        },
-        "parameters": params,
-        "covariance": {
-            "names": list(result.covariance_names),
-            "matrix": result.covariance,
-            "correlation": result.correlation,
-        },
-        "fit": dict(result.diagnostics),
-        "data": dict(result.data),
-        "software": _versions(),
-    }
-    return _clean(doc)
-
-
-def write_fit(result, path, force=False):
-    """Write ``result`` as ``microfit.fit/1`` JSON, atomically; never overwrites unless ``force``."""
-    write_fit_document(fit_to_dict(result), path, force=force)
-
-
-def load_fit(path):
-    """Read a fit JSON back into a :class:`~microfit.fitting.FitResult` (model + parameters).
-
-    The document is validated first (:func:`read_fit_document`); raises
-    :class:`FitDocumentError` (a ``ValueError``) naming the file and the JSON path.
-    """
-    from ..fitting.result import FitResult
-    from ..model import Model
-
-    doc = read_fit_document(path)
-    params = {name: _number(entry["value"]) for name, entry in doc["parameters"].items()}
-    stderr = {name: _number(entry["stderr"]) for name, entry in doc["parameters"].items()}
-    cov = doc["covariance"]
-    n = len(cov["names"])
-    matrix = np.array([[np.nan if v is None else v for v in row] for row in cov["matrix"]],
-                      dtype=float).reshape(n, n)
-    fixed = tuple(n for n, e in doc["parameters"].items() if e["fixed"] and not e["derived"])
-    posterior = {n: e["posterior"] for n, e in doc["parameters"].items() if "posterior" in e}
-    return FitResult(
-        model=Model(**doc["model"]),
-        params=params,
-        stderr=stderr,
-        covariance=matrix,
-        covariance_names=tuple(cov["names"]),
-        fixed=fixed,
-        diagnostics=doc["fit"],
-        data=doc["data"],
-        posterior=posterior or None,
-    )
