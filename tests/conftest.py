@@ -9,10 +9,19 @@ fitting (../shared/DESIGN.md, "dtype"); a module states its choice with
 
 Module-level code (collection) runs with float64 enabled as well, so that constants built at
 import time have the precision of the tests that use them.
+
+The suite never touches the user's cache: ``MICROFIT_CACHE_DIR`` points at a fresh temporary
+folder for the whole run (subprocesses inherit it), and microfit's persistent executable cache,
+which an in-process CLI call switches on, is switched off again after every test.
 """
+
+import os
+import tempfile
 
 import jax
 import pytest
+
+os.environ["MICROFIT_CACHE_DIR"] = tempfile.mkdtemp(prefix="microfit-test-cache-")
 
 PRECISIONS = {"float64": True, "float32": False}
 
@@ -36,3 +45,13 @@ def jax_precision(request):
         raise ValueError(f"precision marker must be one of {sorted(PRECISIONS)}, got {name!r}")
     with jax.enable_x64(PRECISIONS[name]):
         yield name
+
+
+@pytest.fixture(autouse=True)
+def no_persistent_cache_left_on():
+    """Switch microfit's persistent executable cache off after each test (an in-process CLI
+    call switches it on), so that no test depends on the order the tests run in."""
+    yield
+    from microfit.fitting import disable_persistent_cache
+
+    disable_persistent_cache()

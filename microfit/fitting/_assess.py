@@ -78,7 +78,7 @@ from ._solver import MAX_STEPS_CODES, SUCCESS, message as solver_message
 from ._solver.check import resolution
 
 __all__ = ["Assessment", "FitQualityWarning", "assess", "delta_covariance",
-           "RANK_RTOL", "RANK_RTOL_F32", "ILL_CONDITION", "LACK_OF_FIT_P",
+           "RANK_RTOL", "RANK_RTOL_F32", "ILL_CONDITION", "LACK_OF_FIT_P", "LACK_OF_FIT_MIN_RMS",
            "LACK_OF_FIT_P_FAIL", "LACK_OF_FIT_RATIO", "FLOAT32_STEP_TOL"]
 
 #: Relative eigenvalue of the equilibrated ``J^T J`` below which a direction is not
@@ -91,6 +91,12 @@ RANK_RTOL_F32 = 1e-5
 ILL_CONDITION = 1e6
 #: Lack-of-fit p-value below which the fit warns.
 LACK_OF_FIT_P = 1e-3
+
+#: Without sigma, a residual RMS below this (in the loss's units: 1e-6 is 1e-4 % in log
+#: units, far below any measurement's noise) is the solver's or rounding's, not the
+#: model's: its order along the table says nothing, and no lack-of-fit test is made
+#: (noise-free tables fitted to 1e-12 had a von Neumann ratio far from 2).
+LACK_OF_FIT_MIN_RMS = 1e-6
 #: Lack of fit that makes a fit not converged: residual RMS over the noise above
 #: ``LACK_OF_FIT_RATIO`` with a p-value below ``LACK_OF_FIT_P_FAIL``.
 LACK_OF_FIT_RATIO = 2.0
@@ -454,6 +460,8 @@ def _lack_of_fit(rss, n_res, dof, absolute, rows):
     succ = float(np.sum(np.diff(r, axis=0) ** 2))
     if not (ss > 0 and succ > 0):
         return None
+    if math.sqrt(ss / max(n_eff, 1.0)) < LACK_OF_FIT_MIN_RMS:
+        return None  # a residual at rounding level: nothing to say about the model
     eta = succ / ss
     # Under independent noise eta ~ N(2, 4 / n) (von Neumann 1941); n: effective residuals.
     zscore = (2.0 - eta) / (2.0 / math.sqrt(n_eff))
