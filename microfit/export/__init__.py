@@ -15,12 +15,9 @@ from __future__ import annotations
 
 import importlib
 import json
-import math
 import os
 from pathlib import Path
 from typing import NamedTuple
-
-import numpy as np
 
 from .base import UnsupportedExport
 
@@ -210,20 +207,6 @@ def _directions(fit, table, source):
     return None, None, None, "hemisphere-grid"
 
 
-def _clean(value):
-    if isinstance(value, dict):
-        return {str(k): _clean(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
-    if isinstance(value, np.ndarray):
-        return _clean(value.tolist())
-    if isinstance(value, (float, np.floating)):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    return value
-
-
 def _sidecar(to, fit, prop, fid, refit_info, plan):
     values = {k: {"value": prop.values[k], "stderr": prop.stderr[k]} for k in prop.values}
     doc = {
@@ -249,4 +232,6 @@ def _sidecar(to, fit, prop, fid, refit_info, plan):
             "params": {k: v for k, v in refit_info["result"].params.items()},
             "stderr": {k: v for k, v in refit_info["result"].stderr.items()},
         }
-    return _clean(doc)
+    from ..io.fit_json import json_safe
+
+    return json_safe(doc)

@@ -65,11 +65,9 @@ __all__ = [
     "SCHEMA",
     "SCHEMA_PATH",
     "fit_document_text",
-    "fit_to_dict",
-    "load_fit",
+    "json_safe",
     "read_fit_document",
     "validate_fit_document",
-    "write_fit",
     "write_fit_document",
 ]
 
@@ -124,14 +122,14 @@ class FitDocumentError(ValueError):
 
 
 # ---------------------------------------------------------------------- writing
-def _clean(value):
-    """JSON-safe: numpy to Python, non-finite floats to None."""
+def json_safe(value):
+    """``value`` made JSON-safe: numpy to Python, non-finite floats to None."""
     if isinstance(value, dict):
-        return {str(k): _clean(v) for k, v in value.items()}
+        return {str(k): json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple)):
-        return [_clean(v) for v in value]
+        return [json_safe(v) for v in value]
     if isinstance(value, np.ndarray):
-        return _clean(value.tolist())
+        return json_safe(value.tolist())
     if isinstance(value, (np.bool_, bool)):
         return bool(value)
     if isinstance(value, (np.integer, int)):
@@ -144,7 +142,7 @@ def _clean(value):
 
 def fit_document_text(doc):
     """The JSON text of the document ``doc`` (numpy values converted, non-finite as null)."""
-    return json.dumps(_clean(doc), indent=2, allow_nan=False) + "\n"
+    return json.dumps(json_safe(doc), indent=2, allow_nan=False) + "\n"
 
 
 def write_fit_document(doc, path, *, force=False):
