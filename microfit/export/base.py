@@ -24,11 +24,12 @@ class UnsupportedExport(ValueError):
 
 
 def channels(result) -> int:
-    """The channel count of a fit (1 or 3 are exportable)."""
+    """The channel count of a fit (1 or 3 are exportable); colours may carry leading texel
+    axes (``(..., C)``)."""
     n = 1
     for name in ("f0", "eta", "k", "diffuse_albedo", "f90"):
         if name in result.params:
-            n = max(n, np.atleast_1d(result.params[name]).size)
+            n = max(n, np.atleast_1d(result.params[name]).shape[-1])
     return n
 
 

@@ -38,8 +38,8 @@ from .base import Plan, UnsupportedExport, axes, channels, f0_f90, rgb, target_d
 from .fidelity import TargetModel
 from .mesh import uv_sphere
 
-__all__ = ["NAME", "SUFFIX", "plan", "convert", "target_params", "document", "glb", "write",
-           "read"]
+__all__ = ["NAME", "SUFFIX", "plan", "convert", "target_params", "material_params", "accessor",
+           "document", "glb", "write", "read"]
 
 NAME = "gltf"
 SUFFIX = ".gltf"
@@ -122,25 +122,40 @@ def convert(model, plan_, p) -> dict:
 def target_params(plan_, values) -> dict:
     """Parameters of ``plan_.target.model`` from glTF values (what a glTF viewer renders)."""
     model = plan_.target.model
-    r = values["roughnessFactor"]
-    if model.anisotropic:
+    p = material_params(values, float(values["metallicFactor"]) == 1.0, model.anisotropic,
+                        model.diffuse)
+    return target_dict(**{k: np.asarray(v, float) for k, v in p.items()})
+
+
+def material_params(values, metal, anisotropic, diffuse) -> dict:
+    """The inverse of :func:`convert`, vectorised: microfit parameters (``jnp`` arrays) of
+    glTF values that may be per texel (scalars ``(...)``, colours ``(..., 3)``).
+
+    ``metal`` (``metallic = 1``) or dielectric (``metallic = 0``) is one decision for all
+    values, as in :func:`plan`; ``ior``, ``specularFactor`` and ``specularColorFactor`` take
+    glTF's defaults (1.5, 1, white) where absent.
+    """
+    r = jnp.asarray(values["roughnessFactor"])
+    if anisotropic:
         ax, ay, rot = _roughness.gltf_to_alpha(r, values.get("anisotropyStrength", 0.0),
                                                values.get("anisotropyRotation", 0.0))
-        rough = {"alpha_x": float(ax), "alpha_y": float(ay), "rotation": float(rot)}
+        out = {"alpha_x": ax, "alpha_y": ay, "rotation": rot}
     else:
-        rough = {"alpha": float(r) ** 2}
-    base = np.asarray(values["baseColorFactor"][:3], float)
-    if float(values["metallicFactor"]) == 1.0:
-        return target_dict(**rough, f0=base, f90=1.0)
-    ior = float(values.get("ior", 1.5))
-    f0_ior = 1.0 if ior == 0.0 else float(_fresnel.f0_from_ior(ior))
-    spec = float(values.get("specularFactor", 1.0))
-    colour = np.asarray(values.get("specularColorFactor", [1.0, 1.0, 1.0]), float)
-    extra = {"diffuse_albedo": base} if model.diffuse else {}
-    return target_dict(**rough, f0=f0_ior * colour * spec, f90=spec, **extra)
+        out = {"alpha": r * r}
+    base = jnp.asarray(values["baseColorFactor"])[..., :3]
+    if metal:
+        return {**out, "f0": base, "f90": jnp.asarray(1.0)}
+    ior = jnp.asarray(values.get("ior", 1.5))
+    f0_ior = jnp.where(ior == 0.0, 1.0, _fresnel.f0_from_ior(ior))
+    spec = jnp.asarray(values.get("specularFactor", 1.0))
+    colour = jnp.asarray(values.get("specularColorFactor", [1.0, 1.0, 1.0]))
+    out.update(f0=f0_ior[..., None] * colour * spec[..., None], f90=spec)
+    if diffuse:
+        out["diffuse_albedo"] = base
+    return out
 
 
-def _accessor(doc, blob, array, kind, target=None, minmax=False):
+def accessor(doc, blob, array, kind, target=None, minmax=False):
     """Append ``array`` to the buffer ``blob`` with its bufferView and accessor; its index."""
     array = np.ascontiguousarray(array)
     while len(blob) % 4:
@@ -170,12 +185,12 @@ def document(values, name="microfit", extras=None, binary=False):
            "bufferViews": [], "accessors": []}
     blob = bytearray()
     attributes = {
-        "POSITION": _accessor(doc, blob, sphere.positions, "VEC3", 34962, minmax=True),
-        "NORMAL": _accessor(doc, blob, sphere.normals, "VEC3", 34962),
-        "TANGENT": _accessor(doc, blob, sphere.tangents, "VEC4", 34962),
-        "TEXCOORD_0": _accessor(doc, blob, sphere.uv, "VEC2", 34962),
+        "POSITION": accessor(doc, blob, sphere.positions, "VEC3", 34962, minmax=True),
+        "NORMAL": accessor(doc, blob, sphere.normals, "VEC3", 34962),
+        "TANGENT": accessor(doc, blob, sphere.tangents, "VEC4", 34962),
+        "TEXCOORD_0": accessor(doc, blob, sphere.uv, "VEC2", 34962),
     }
-    indices = _accessor(doc, blob, sphere.indices, "SCALAR", 34963)
+    indices = accessor(doc, blob, sphere.indices, "SCALAR", 34963)
     doc["meshes"] = [{"name": name, "primitives": [
         {"attributes": attributes, "indices": indices, "material": 0, "mode": 4}]}]
     while len(blob) % 4:
