@@ -20,11 +20,14 @@ import numpy as np
 from . import _compile
 from ._assess import assess
 from ._init import grid_problem_stacked, grid_starts_stacked, stack_candidates
+from ..params import SPECS
 from ._layout import as_fixed, layout_for
 from ._problem import BATCH_AXES, prepare_stacked
 from ._solver import MAX_STEPS_CODES, SOLVE_STATIC, SUCCESS, Limits, solve_impl
 from ._solver.lm import DAMPING
 from ._solver.check import gauss_newton_check
+from ._texel_batch import (ENGINES, COMPILE_SECONDS, TEXEL_ALPHA_MIN, assess_one, assess_stacked,
+                           fit_texel_batch, stack_tables, stacked_derived, unsupported)
 from .losses import LOSSES
 from .result import FitResult
 
@@ -63,7 +66,10 @@ class BatchFitResult:
     """Results of :func:`fit_batch`, as arrays with a leading batch axis.
 
     ``params``/``stderr`` map parameter names to arrays of shape ``(B,)`` or ``(B, C)``;
-    ``converged`` and ``steps`` are ``(B,)``; ``results()`` gives one :class:`FitResult` each.
+    ``converged`` and ``steps`` are ``(B,)``; ``results()`` gives one :class:`FitResult` each
+    (built on first call when the texel engine ran). ``diagnostics["engine"]`` names the
+    engine that ran (``"texels"`` or ``"general"``), ``diagnostics["engine_reason"]`` why
+    ``engine="auto"`` did not pick the texel engine (``None`` when it did or was not asked).
     """
 
     model: object
@@ -73,23 +79,36 @@ class BatchFitResult:
     steps: np.ndarray
     diagnostics: dict = field(default_factory=dict)
     _items: list = field(default_factory=list, repr=False)
+    _build: object = field(default=None, repr=False)
 
     def results(self):
+        if self._build is not None:
+            self._items, self._build = self._build(), None
         return list(self._items)
 
     def __len__(self):
-        return len(self._items)
+        return len(self.converged)
 
 
 def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float64", rtol=1e-8,
               atol=1e-10, max_steps=256, chunk_steps=8, pool=128, step_tol=0.01,
-              log_floor=None):
+              log_floor=None, engine="auto"):
     """Fit ``model`` to each of ``tables`` (equal sizes and channels), all at once.
 
     Parameters are as for :func:`microfit.fit` (no coarse-to-fine stage and one grid start
-    per table: batches are meant for many small tables). ``pool`` lanes are solved together,
-    ``chunk_steps`` solver steps at a time; a finished lane takes the next table.
-    Returns a :class:`BatchFitResult`.
+    per table: batches are meant for many small tables).
+
+    ``engine="texels"`` fits the batch with the per-texel engine of :mod:`microfit.maps`
+    (tables in vmapped lanes, a fixed number of Levenberg-Marquardt steps, the normal
+    equations solved through their structure; :mod:`._texel_batch`), and assesses every
+    table as the general engine does (covariance, convergence rule). It serves the log loss
+    with the default floor, Schlick Fresnel, no fixed parameters, no sigma or weights,
+    no multiple-scattering lobe and ``solver="lm"``; ``rtol``, ``atol``, ``max_steps``,
+    ``chunk_steps`` and ``pool`` do not apply to it. ``engine="general"`` runs microfit's
+    solvers on a pool of ``pool`` lanes, ``chunk_steps`` solver steps at a time (a finished
+    lane takes the next table). ``engine="auto"`` (the default) takes the texel engine when
+    it serves the batch, else the general one, and says why in
+    ``diagnostics["engine_reason"]``. Returns a :class:`BatchFitResult`.
     """
     tables = list(tables)
     if not tables:
@@ -101,6 +120,26 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
         raise ValueError(f"unknown loss {loss!r}; valid: {', '.join(map(repr, LOSSES))}")
     if loss == "robust":
         raise ValueError("loss='robust' is not available in fit_batch (use microfit.fit)")
+    if engine not in ENGINES:
+        raise ValueError(f"unknown engine {engine!r}; valid: {', '.join(map(repr, ENGINES))}")
+    if dtype not in ("float32", "float64"):
+        raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
+    reason = None if engine == "general" else unsupported(tables, model, loss, fix, solver,
+                                                           log_floor)
+    if engine == "texels" and reason is not None:
+        raise ValueError(f"engine='texels' cannot fit this batch: {reason}")
+    if engine != "general" and reason is None:
+        return _fit_texels(tables, model, dtype=dtype, step_tol=step_tol)
+    result = _fit_general(tables, model, loss, fix, solver=solver, dtype=dtype, rtol=rtol,
+                          atol=atol, max_steps=max_steps, chunk_steps=chunk_steps, pool=pool,
+                          step_tol=step_tol, log_floor=log_floor)
+    result.diagnostics.update(engine="general", engine_reason=reason)
+    return result
+
+
+def _fit_general(tables, model, loss, fix, *, solver, dtype, rtol, atol, max_steps,
+                 chunk_steps, pool, step_tol, log_floor):
+    """The general engine of :func:`fit_batch` (microfit's solvers on a pool of lanes)."""
     t_start = time.perf_counter()
     compile_before = _compile.COMPILE_STATS["seconds"]
     fixed = as_fixed(model, fix, tables[0].n_channels)
@@ -169,7 +208,7 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
                     solver_result=int(check.code), steps=int(steps[lane]),
                     objective=float(check.rss), residual_rms=float(np.sqrt(check.rss)),
                     n_samples=table.n_samples, n_channels=table.n_channels,
-                    at_bound=check.at_bound, batch=True)
+                    at_bound=check.at_bound, batch=True, engine="general")
         items.append(FitResult.build(model, layout, check.z, cov, fixed, table, diag,
                                      values=final[lane].values))
     names = items[0].params.keys()
@@ -185,3 +224,72 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
                          chunks=chunks, n_tables=n_tables),
         _items=items,
     )
+
+
+def _fit_texels(tables, model, *, dtype, step_tol):
+    """:func:`fit_batch` on the texel engine (:mod:`._texel_batch`)."""
+    t_start = time.perf_counter()
+    compile_before = COMPILE_SECONDS.total()
+    n_ch = tables[0].n_channels
+    layout = layout_for(model, {}, n_ch)
+    stacked = stack_tables(tables)
+    batch = fit_texel_batch(stacked, model, dtype=dtype, step_tol=step_tol)
+    values = batch.values
+    alphas = np.stack([values[n] for n in layout.names if n.startswith("alpha")], axis=1)
+    check = assess_stacked(batch, stacked.values, layout, step_tol, alphas)
+    n_tables = len(tables)
+    converged = check.converged.copy()
+    messages = np.full(n_tables, "converged", dtype=object)
+    covs = check.cov
+    # Tables that fail the rule: the general engine's own assessment, for its message.
+    for k in np.flatnonzero(~converged):
+        one, cov = assess_one(batch, k, tables[k], layout, step_tol)
+        covs[k] = cov
+        messages[k] = one.message
+        if check.texel_bound[k]:
+            messages[k] = (f"alpha on the texel engine's lower bound {TEXEL_ALPHA_MIN:g} "
+                           "(engine='general' fits below it)")
+        converged[k] = one.converged and not check.texel_bound[k]
+    sd = np.sqrt(np.clip(np.diagonal(covs, axis1=1, axis2=2), 0, None))
+    params, stderr = {}, {}
+    start = 0
+    for name, size in zip(layout.names, layout.sizes):
+        colour = SPECS[name].colour
+        params[name] = values[name]
+        err = sd[:, start:start + size]
+        stderr[name] = err if colour else err[:, 0]
+        start += size
+    if "rotation" in params:  # into (-pi/2, pi/2], as FitResult.build reports it
+        params["rotation"] = 0.5 * np.pi - np.mod(0.5 * np.pi - params["rotation"], np.pi)
+    stacked_derived(model, params, stderr)
+    labels = layout.labels
+    jdtype = np.dtype(dtype).name
+
+    def build():
+        items = []
+        for k, table in enumerate(tables):
+            at = [label for label, b in zip(labels, check.bound[k]) if b]
+            diag = dict(solver="lm", loss="log", dtype=jdtype, n_free=layout.size,
+                        converged=bool(converged[k]), message=messages[k],
+                        solver_result=SUCCESS if batch.engine_converged[k] else
+                        MAX_STEPS_CODES[0], steps=batch.steps,
+                        objective=float(batch.rss[k]),
+                        residual_rms=float(np.sqrt(batch.rss[k])),
+                        n_samples=table.n_samples, n_channels=table.n_channels,
+                        at_bound=at, batch=True, engine="texels")
+            items.append(FitResult.build(model, layout, batch.z[k], covs[k], {}, table, diag,
+                                         values={n: v[k] for n, v in values.items()}))
+        return items
+
+    return BatchFitResult(
+        model=model,
+        params=params,
+        stderr=stderr,
+        converged=converged,
+        steps=np.full(n_tables, batch.steps),
+        diagnostics=dict(wall_time_s=time.perf_counter() - t_start,
+                         compile_time_s=COMPILE_SECONDS.total() - compile_before,
+                         n_tables=n_tables, engine="texels", engine_reason=None),
+        _build=build,
+    )
+

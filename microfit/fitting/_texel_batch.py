@@ -1,0 +1,331 @@
+"""``fit_batch`` on the per-texel engine of :mod:`microfit.maps` (texels in lanes).
+
+When a batch is one the texel engine solves the same way as the general engine of
+:mod:`.batch` (equally sized tables, the log loss with the default floor, Schlick Fresnel, no
+fixed parameters, no sigma or weights, no multiple-scattering lobe, microfit's LM), the
+tables are stacked into arrays in one go and fitted by :func:`microfit.maps.fit_texels`. The
+engine gives the parameters; the assessment of every table is then the general engine's
+(:func:`._assess.assess`), computed for the whole stack at once:
+
+1. one program linearises the log residual of every table at its solution in the solver's
+   unconstrained variables ``z`` (:mod:`microfit.params`): ``J^T J``, ``J^T r`` and
+   ``r^T r``, scaled by ``1/(N C)`` as the general engine's residuals are;
+2. numpy, batched over tables: entries on a bound, the equilibrated ``J^T J``'s rank and
+   condition, the Laplace covariance ``(J^T J)^{-1} rss / dof`` (``dof`` from the floor
+   weights, as :func:`._assess.assess`), the remaining Gauss-Newton step in standard errors,
+   the convergence rule, and the delta method to the constrained parameters;
+3. tables that fail the rule are assessed again one by one with :func:`._assess.assess`
+   itself, for its message (they are few; the verdict is the same).
+
+The texel engine bounds ``alpha`` below at ``1e-3`` where the general engine allows
+``1e-4``: a table whose fitted roughness sits on that bound is reported not converged and
+says so (``engine="general"`` fits it).
+
+References
+----------
+A. Przybylski et al., "Gpufit: An open-source toolkit for GPU-accelerated curve fitting",
+Sci. Rep. 7, 2017 (many small fits in lanes). D. A. Belsley, E. Kuh, R. E. Welsch,
+*Regression Diagnostics*, 1980 (the equilibrated condition number).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ..params import SPECS, at_bound, to_unconstrained
+from . import _compile
+from ._assess import (FLOAT32_STEP_TOL, RANK_RTOL, RANK_RTOL_F32, assess, delta_covariance)
+from ._derived import derived_names, derived_source, derived_values
+from ._layout import layout_for
+from ._problem import LOG_FLOOR
+from ._solver import MAX_STEPS_CODES, SUCCESS
+from ._solver.check import resolution
+
+__all__ = ["ENGINES", "COMPILE_SECONDS", "TEXEL_ALPHA_MIN", "unsupported", "StackedTables", "stack_tables",
+           "TexelBatch", "fit_texel_batch", "StackedAssessment", "assess_stacked",
+           "stacked_derived"]
+
+#: The engines :func:`microfit.fit_batch` can run: ``auto`` picks ``texels`` when the batch
+#: allows it (:func:`unsupported`), else ``general``.
+ENGINES = ("auto", "general", "texels")
+
+class _CompileSeconds:
+    """Seconds of XLA backend compilation in this process, from jax's monitoring events
+    (the texel engine's programs are jitted by :mod:`microfit.maps`, not through
+    :mod:`._compile`); the listener is registered on first use."""
+
+    EVENT = "/jax/core/compile/backend_compile_duration"
+
+    def __init__(self):
+        self.seconds = 0.0
+        self.registered = False
+
+    def _listen(self, event, duration, **_):
+        if event == self.EVENT:
+            self.seconds += duration
+
+    def total(self):
+        if not self.registered:
+            jax.monitoring.register_event_duration_secs_listener(self._listen)
+            self.registered = True
+        return self.seconds
+
+
+#: Backend compile seconds so far (``COMPILE_SECONDS.total()``).
+COMPILE_SECONDS = _CompileSeconds()
+
+#: The texel engine's lower bound of every alpha (``microfit.maps`` solves in
+#: ``log alpha`` on ``[log 1e-3, 0]``).
+TEXEL_ALPHA_MIN = 1e-3
+
+
+def unsupported(tables, model, loss, fix, solver, log_floor):
+    """Why the texel engine cannot fit this batch as the general engine would, or ``None``.
+
+    ``tables`` are already checked to be of equal size and channels.
+    """
+    first = tables[0]
+    if loss != "log":
+        return f"loss={loss!r} (the texel engine fits the log loss)"
+    if solver != "lm":
+        return f"solver={solver!r} (the texel engine is a Levenberg-Marquardt of its own)"
+    if fix:
+        return "fixed parameters " + ", ".join(sorted(fix))
+    if log_floor is not None:
+        return "a log_floor other than the default"
+    if model.fresnel != "schlick":
+        return f"fresnel={model.fresnel!r} (the texel engine fits Schlick F0)"
+    if model.multiscatter:
+        return "multiscatter=True (its lobe is not affine in F0, as the engine's start needs)"
+    if first.n_samples * first.n_channels <= layout_for(model, {}, first.n_channels).size:
+        return "no more residuals than free parameters"
+    for i, t in enumerate(tables):
+        if t.sigma is not None:
+            return f"table {i} has sigma (the texel engine does not weight by it)"
+        if t.weight is not None and not np.all(t.weight == 1.0):
+            return f"table {i} has weights (the texel engine does not apply them)"
+    return None
+
+
+class StackedTables(NamedTuple):
+    """Equally sized tables as arrays: ``values (T, M, C)``, directions ``(M, 3)`` when every
+    table has the same (``shared``), else ``(T, M, 3)``."""
+
+    values: np.ndarray
+    wi: np.ndarray
+    wo: np.ndarray
+    shared: bool
+
+
+def stack_tables(tables):
+    """:class:`StackedTables` of ``tables`` (numpy only: one stack per field)."""
+    values = np.stack([t.values for t in tables])
+    wi = np.stack([t.wi for t in tables])
+    wo = np.stack([t.wo for t in tables])
+    shared = bool(np.array_equal(wi, np.broadcast_to(wi[:1], wi.shape))
+                  and np.array_equal(wo, np.broadcast_to(wo[:1], wo.shape)))
+    if shared:
+        wi, wo = wi[0], wo[0]
+    return StackedTables(values, wi, wo, shared)
+
+
+# ---------------------------------------------------------------------- linearisation
+def _normal_impl(z, values, wi, wo, eps, *, model, layout, shared):
+    """``J^T J``, ``J^T r``, ``r^T r`` (residuals scaled by ``1/sqrt(N C)``) and ``dp/dz``
+    of the log loss of every table at its solution ``z`` (T, P)."""
+    n, c = values.shape[1:]
+    norm = 1.0 / math.sqrt(n * c)
+
+    def lane(z, y, wi, wo, eps):
+        term = jnp.log(y + eps)
+
+        def resid(z):
+            f = model.eval(layout.unpack(z, {}), wi, wo)
+            return ((jnp.log(f + eps) - term) * norm).reshape(-1)
+
+        r = resid(z)
+        jac = jax.jacfwd(resid)(z)
+        return jac.T @ jac, jac.T @ r, r @ r, layout.jacobian_diag(z)
+
+    geo = None if shared else 0
+    return jax.vmap(lane, in_axes=(0, 0, geo, geo, 0))(z, values, wi, wo, eps)
+
+
+_normal = jax.jit(_normal_impl, static_argnames=("model", "layout", "shared"))
+
+
+class TexelBatch(NamedTuple):
+    """The texel engine's solutions and their linearisation (numpy, leading axis: tables)."""
+
+    values: dict
+    """The constrained free parameters, ``(T,)`` or ``(T, C)`` float64 arrays."""
+    z: np.ndarray
+    """Unconstrained solution (T, P), in the solve's dtype."""
+    jtj: np.ndarray
+    g: np.ndarray
+    rss: np.ndarray
+    """Objective per table (mean square of the log residual)."""
+    dpdz: np.ndarray
+    engine_converged: np.ndarray
+    """The texel engine's own convergence mask."""
+    eps: np.ndarray
+    """The log floor (T, C)."""
+    steps: int
+    """Steps the engine ran (a fixed count for every lane; converged lanes freeze)."""
+
+
+def fit_texel_batch(stacked, model, *, dtype, step_tol):
+    """Fit every table of ``stacked`` with :func:`microfit.maps.fit_texels` and linearise
+    the log loss at the solutions (:class:`TexelBatch`)."""
+    from ..maps import SolverConfig, fit_texels
+
+    n_ch = stacked.values.shape[2]
+    layout = layout_for(model, {}, n_ch)
+    config = SolverConfig(model, step_tol=float(step_tol), dtype=dtype)
+    fit = jax.device_get(fit_texels(stacked.values, stacked.wi, stacked.wo, config=config))
+    npdt = np.dtype(dtype)
+    # The solution in the general engine's variables (values clipped into their bounds).
+    cols, values = [], {}
+    for name in layout.names:
+        v = np.asarray(fit.params[name], np.float64)
+        spec = SPECS[name]
+        if name != "rotation":
+            v = np.clip(v, spec.lower, spec.upper)
+        values[name] = v
+        cols.append(to_unconstrained(name, v, xp=np).reshape(len(v), -1))
+    z = np.concatenate(cols, axis=1).astype(npdt)
+    peak = stacked.values.max(axis=1)
+    eps = LOG_FLOOR * np.where(peak > 0, peak, 1.0)
+    with jax.enable_x64(dtype == "float64"):
+        args = (z, stacked.values.astype(npdt), stacked.wi.astype(npdt),
+                stacked.wo.astype(npdt), eps.astype(npdt))
+        out = _compile.call(_normal, dict(model=model, layout=layout, shared=stacked.shared),
+                            *args)
+        jtj, g, rss, dpdz = (np.asarray(x, np.float64) for x in jax.device_get(out))
+    return TexelBatch(values=values, z=z, jtj=jtj, g=g, rss=rss, dpdz=dpdz,
+                      engine_converged=np.asarray(fit.converged, bool), eps=eps,
+                      steps=int(config.steps))
+
+
+# ---------------------------------------------------------------------- assessment
+class StackedAssessment(NamedTuple):
+    """:func:`._assess.assess` of every table at once (leading axis: tables)."""
+
+    converged: np.ndarray
+    bound: np.ndarray
+    """(T, P) entries held on a bound."""
+    cov: np.ndarray
+    """(T, P, P) covariance of the constrained free parameters (NaN where not defined)."""
+    texel_bound: np.ndarray
+    """(T,) an alpha on the texel engine's lower bound (:data:`TEXEL_ALPHA_MIN`)."""
+    rank: np.ndarray
+    condition: np.ndarray
+    dof: np.ndarray
+
+
+def assess_stacked(batch, values, layout, step_tol, alphas):
+    """The convergence rule and covariance of :func:`._assess.assess` for every table.
+
+    ``values`` are the tables' data ``(T, M, C)``; ``alphas`` the fitted alpha columns
+    ``(T, k)``. No sigma (the covariance is scaled by the residual variance) and the
+    solver's step cap accepted, as in the general engine's batches.
+    """
+    t, p = batch.z.shape
+    n_res = values.shape[1] * values.shape[2]
+    float32 = batch.z.dtype == np.float32
+    z = batch.z.astype(np.float64)
+    bound = np.zeros((t, p), bool)
+    for k, name in enumerate(layout.entry_names):
+        bound[:, k] = at_bound(name, z[:, k])
+    keep = ~bound
+    n_keep = keep.sum(axis=1)
+    # Floor weights w = y / (y + eps) and the effective degrees of freedom.
+    w = values / (values + batch.eps[:, None, :])
+    dof = np.sum(w * w, axis=(1, 2)) - n_keep
+
+    # Rank and condition of the equilibrated J^T J of the kept entries; a held entry gets an
+    # identity row and column (eigenvalue 1, between the kept block's extremes: its trace is
+    # its size), so it changes neither.
+    both = keep[:, :, None] & keep[:, None, :]
+    eye = np.broadcast_to(np.eye(p), (t, p, p))
+    a = np.where(both, batch.jtj, eye)
+    finite = np.all(np.isfinite(a), axis=(1, 2))
+    a = np.where(finite[:, None, None], a, eye)
+    diag = np.diagonal(a, axis1=1, axis2=2)
+    dead = diag <= 0
+    d = np.sqrt(np.where(dead, 1.0, diag))
+    c = a / (d[:, :, None] * d[:, None, :])
+    c = np.where(dead[:, :, None] | dead[:, None, :], 0.0, c)
+    lam = np.linalg.eigvalsh(c)
+    top = np.maximum(lam[:, -1], 0.0)
+    rtol = RANK_RTOL_F32 if float32 else RANK_RTOL
+    small = np.where(top[:, None] > 0, lam <= rtol * top[:, None], True)
+    rank = np.where(finite, p - small.sum(axis=1) - (p - n_keep), 0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        condition = np.where(small.any(axis=1) | (lam[:, 0] <= 0), np.inf,
+                             lam[:, -1] / lam[:, 0])
+    identified = (n_res >= n_keep) & (dof > 0) & (rank == n_keep) & finite
+
+    # Covariance, the remaining Gauss-Newton step, the convergence rule.
+    inv = np.full((t, p, p), np.nan)
+    ok = identified & (n_keep > 0)
+    if ok.any():
+        inv[ok] = np.linalg.inv(a[ok])
+    ok_inv = ok & np.all(np.isfinite(inv), axis=(1, 2))
+    with np.errstate(invalid="ignore"):
+        cov_z = np.where(both & ok_inv[:, None, None],
+                         inv * (batch.rss / np.where(dof > 0, dof, 1.0))[:, None, None],
+                         np.nan)
+        step = -np.einsum("tij,tj->ti", np.where(both, inv, 0.0), np.where(keep, batch.g, 0.0))
+    res = resolution(batch.z.dtype)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sd_z = np.sqrt(np.clip(np.diagonal(cov_z, axis1=1, axis2=2), 0, None))
+        step_in_sd = np.where(keep, np.abs(step) / np.maximum(sd_z, 1e-300), 0.0)
+    tiny = (np.abs(step) <= res * (1.0 + np.abs(z))) | bound
+    tol = max(step_tol, FLOAT32_STEP_TOL) if float32 else step_tol
+    step_ok = np.all((step_in_sd < tol) | tiny, axis=1)
+    texel_bound = np.any(alphas <= TEXEL_ALPHA_MIN * (1.0 + 1e-6), axis=1)
+    converged = (ok_inv & step_ok & np.isfinite(batch.rss) & ~texel_bound)
+    cov = cov_z * batch.dpdz[:, :, None] * batch.dpdz[:, None, :]
+    return StackedAssessment(converged=converged, bound=bound, cov=cov,
+                             texel_bound=texel_bound, rank=rank, condition=condition, dof=dof)
+
+
+class _Output(NamedTuple):
+    """One table's solution in the fields :func:`._assess.assess` reads."""
+
+    z: np.ndarray
+    jtj: np.ndarray
+    g: np.ndarray
+    rss: float
+    code: int
+    steps: int
+
+
+def assess_one(batch, k, table, layout, step_tol):
+    """:func:`._assess.assess` of table ``k`` of ``batch`` (its message and covariance),
+    and the constrained covariance by the delta method."""
+    code = SUCCESS if batch.engine_converged[k] else MAX_STEPS_CODES[0]
+    out = _Output(batch.z[k], batch.jtj[k], batch.g[k], batch.rss[k], code, batch.steps)
+    check = assess(out, table, layout, step_tol, allow_max_steps=True)
+    return check, delta_covariance(layout, batch.z[k].astype(np.float64), check.cov_z)
+
+
+def stacked_derived(model, params, stderr):
+    """The derived entries of :func:`._derived.add_derived` for stacked ``(T,)`` arrays (in
+    place; the same delta method)."""
+    for name in derived_names(model):
+        src, conv = derived_source(model, name)
+        a = params[src]
+        if conv is None:
+            params[name], stderr[name] = a, stderr[src]
+            continue
+        params[name] = derived_values(model, name, a)
+        with np.errstate(divide="ignore"):
+            drda = 0.5 / np.sqrt(a) if conv == "squared" else np.ones_like(a)
+        stderr[name] = stderr[src] * drda
