@@ -1,7 +1,9 @@
 """``microfit export FIT.json --to gltf|openpbr|mitsuba|blender [-o OUT] [--refit DATA.csv]``:
 write a renderer's material from a fit, its standard errors (``OUT.uncertainty.json``) and a
-fidelity statement. An unsupported combination (Beckmann to glTF without ``--refit``) or an
-existing output without ``--force`` exits with status 2 and one line.
+fidelity statement. ``microfit export MAPS_DIR|maps.json --to gltf [-o OUT.glb]``: a
+``microfit fit-maps`` folder as a textured glTF quad (:mod:`microfit.export.gltf_maps`). An
+unsupported combination (Beckmann to glTF without ``--refit``, maps to another target) or an
+existing output without ``--force`` exits with status 2 and one line, writing nothing.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ examples:
   microfit export gold_fit.json --to gltf -o gold.gltf
   microfit export brushed.json --to mitsuba -o brushed.xml
   microfit export fit.json --to openpbr --refit examples/data/gold_goniometer.csv -f
+  microfit export maps/ --to gltf -o material.glb
 """
 
 
@@ -27,6 +30,10 @@ def run(args):
     from ..data import MeasurementError
     from ..export import UnsupportedExport, export
 
+    from ..export.gltf_maps import is_maps
+
+    if is_maps(args.fit):
+        return _run_maps(args)
     if not Path(args.fit).is_file():
         raise CLIError(f"{args.fit}: no such file")
     if args.refit is not None and not Path(args.refit).is_file():
@@ -40,6 +47,28 @@ def run(args):
     except (FileExistsError, FileNotFoundError, IsADirectoryError) as err:
         raise CLIError(str(err))
     except ValueError as err:  # a fit JSON that is not microfit.fit/1
+        raise CLIError(str(err))
+    if not args.quiet:
+        print(result.summary())
+    return 0
+
+
+def _run_maps(args):
+    """A maps folder (or its ``maps.json``) to a textured glTF."""
+    from ..export import UnsupportedExport
+    from ..export.gltf_maps import MapsExportError, export_maps
+
+    if args.to != "gltf":
+        raise CLIError(f"--to {args.to}: a maps folder exports to glTF only (--to gltf)")
+    if args.refit is not None:
+        raise CLIError(f"--refit {args.refit}: not available for a maps folder ({args.fit})")
+    if args.output is not None and Path(args.output).suffix.lower() not in (".glb", ".gltf"):
+        raise CLIError(f"-o {args.output}: a glTF name ends in .glb or .gltf")
+    try:
+        result = export_maps(args.fit, args.output, force=args.force)
+    except (MapsExportError, UnsupportedExport) as err:
+        raise CLIError(str(err))
+    except OSError as err:  # the writer's: exists, no such folder, a folder or special file
         raise CLIError(str(err))
     if not args.quiet:
         print(result.summary())
@@ -60,11 +89,12 @@ def add_parser(sub):
         epilog=EXAMPLES,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("fit", help="fit JSON (microfit.fit/1)")
+    p.add_argument("fit", help="fit JSON (microfit.fit/1), or a microfit fit-maps folder / its "
+                   "maps.json (glTF only: a textured quad)")
     p.add_argument("--to", required=True, choices=tuple(TARGETS), help="target")
     p.add_argument("-o", "--output",
-                   help="output path (default: FIT's name with .gltf/.mtlx/.xml/.py; for glTF "
-                   "a .glb name writes the binary container)")
+                   help="output path (default: FIT's name with .gltf/.mtlx/.xml/.py, a maps "
+                   "folder's name with .glb; for glTF a .glb name writes the binary container)")
     p.add_argument("--refit", metavar="DATA.csv",
                    help="fit the target's own model to these data and export that")
     p.add_argument("-f", "--force", action="store_true", help="overwrite existing outputs")

@@ -1,0 +1,457 @@
+"""glTF 2.0 of a parameter-map folder (``microfit fit-maps``): a textured quad, textures embedded.
+
+The maps (:mod:`microfit.maps.writer`) are converted per texel with the conventions of
+:mod:`microfit.export.gltf` -- :func:`~microfit.export.gltf.plan` decides metal or dielectric
+for the whole material, :func:`~microfit.export.gltf.convert` gives every texel's glTF values,
+:func:`~microfit.export.gltf.material_params` reads them back -- and stored as 8-bit PNG
+textures (:mod:`microfit.export.textures`):
+
+* ``metallicRoughnessTexture`` (linear): G = roughness ``sqrt(alpha_b)``, B = metallic (1 for
+  a fit without diffuse lobe, else 0), R = 1 (unused; occlusion in an ORM packing);
+  ``roughnessFactor = metallicFactor = 1``;
+* ``baseColorTexture`` (sRGB-encoded): F0 for metals, the diffuse albedo for dielectrics;
+* ``KHR_materials_anisotropy`` (anisotropic maps): ``anisotropyTexture`` (linear) RG = the
+  direction ``(cos, sin)`` of the rotation mapped from [-1, 1] to [0, 1], B = strength ``s``
+  with ``alpha_t = mix(r^2, 1, s^2)`` (axes swapped where ``alpha_y > alpha_x``);
+  ``anisotropyStrength = 1``, ``anisotropyRotation = 0``;
+* dielectrics: ``KHR_materials_ior`` with one ``ior`` for the material (glTF has no ior
+  texture; :func:`~microfit.export.gltf.convert` over all texels takes it from the largest
+  F0 of the map) and ``KHR_materials_specular``'s ``specularColorTexture`` (sRGB-encoded)
+  ``F0 / F0(ior)`` where F0 is not grey and uniform.
+
+Orientation: texel (row ``i``, column ``j``) of the maps lies at ``u = (j + 1/2) / W``,
+``v = (i + 1/2) / H`` (row 0 at the top: glTF's UV origin is the image's top-left corner, and
+PNG stores row 0 first). The quad lies in the glTF ``xy`` plane facing ``+z``, its longer side
+1 long: ``+x`` is the maps' ``x`` axis (increasing column), ``+y`` their ``y`` (towards row 0),
+and the tangent ``(1, 0, 0, +1)`` gives the bitangent ``n x t = +y``, so the fitted rotation
+turns counter-clockwise on screen as it does in the capture's frame.
+
+8-bit quantisation: every material's ``extras.microfit.quantisation`` states, per parameter
+of the maps, the largest and the median absolute difference (and for roughness the relative
+one) between the maps and what a viewer reads back (bytes -> glTF values -> microfit
+parameters). Roughness is stored as ``r = sqrt(alpha)`` in steps of 1/255, so the relative
+error of ``alpha`` is about ``1 / (255 r)``: 0.4 % at ``alpha = 1``, 4 % at ``alpha = 0.01``
+(``r = 0.1``); the direction is stored to about ``0.5 / 127.5`` rad (0.2 degrees).
+
+References
+----------
+Khronos, glTF 2.0 specification, section 3.9 "Materials" and Appendix B; the extensions
+``KHR_materials_anisotropy``, ``KHR_materials_ior``, ``KHR_materials_specular``.
+"""
+
+from __future__ import annotations
+
+import base64
+import json
+import math
+from pathlib import Path
+from typing import NamedTuple
+
+import jax.numpy as jnp
+import numpy as np
+
+from ..io.atomic import atomic_write, check_target
+from ..io.fit_json import json_safe
+from ..maps.writer import MANIFEST_NAME, MAPS_FORMAT
+from ..model import Model
+from ..params import SPECS
+from . import gltf
+from .base import UnsupportedExport
+from .textures import dequantise, encode_png, quantise, srgb_decode, srgb_encode
+
+__all__ = ["MapsExportError", "ParameterMaps", "MapsMaterial", "MapsExport", "is_maps",
+           "read_maps", "material", "quad", "document", "export_maps"]
+
+#: Sampler: linear filtering, clamped at the edges (no wrap-around bleeding).
+_SAMPLER = {"magFilter": 9729, "minFilter": 9987, "wrapS": 33071, "wrapT": 33071}
+
+
+class MapsExportError(ValueError):
+    """A maps folder that cannot be exported; the message is one line naming the file."""
+
+
+class ParameterMaps(NamedTuple):
+    """A finished ``microfit fit-maps`` folder, read whole.
+
+    Attributes
+    ----------
+    manifest_path : pathlib.Path
+        Its ``maps.json``.
+    manifest : dict
+    model : microfit.Model
+    height, width : int
+    params : dict
+        Parameter name -> ``(H * W,)`` (scalars) or ``(H * W, 3)`` (colours) float64, texels
+        in row-major order, row 0 first.
+    """
+
+    manifest_path: Path
+    manifest: dict
+    model: Model
+    height: int
+    width: int
+    params: dict
+
+
+class MapsMaterial(NamedTuple):
+    """The glTF material of a :class:`ParameterMaps`: textures, factors and their accuracy.
+
+    Attributes
+    ----------
+    plan : microfit.export.base.Plan
+        glTF's model and the choices (metal, specular, anisotropic) for the whole material.
+    images : dict
+        Texture role (``"metallicRoughness"``, ``"baseColor"``, ``"anisotropy"``,
+        ``"specularColor"``) -> ``uint8 (H, W, 3)``.
+    factors : dict
+        Material-wide glTF values (``ior``, ``specularFactor``).
+    quantisation : dict
+        Parameter -> ``{"max_abs", "median_abs"[, "max_rel", "median_rel"]}``.
+    """
+
+    plan: object
+    images: dict
+    factors: dict
+    quantisation: dict
+
+
+class MapsExport(NamedTuple):
+    """What :func:`export_maps` wrote."""
+
+    files: list
+    maps: ParameterMaps
+    material: MapsMaterial
+
+    def summary(self):
+        m = self.maps
+        lines = [f"gltf: wrote {', '.join(str(p) for p in self.files)} ({m.height} x {m.width} "
+                 f"texels; textures {', '.join(self.material.images)})"]
+        for name, q in self.material.quantisation.items():
+            rel = f" (relative max {q['max_rel']:.2%}, median {q['median_rel']:.2%})" \
+                if "max_rel" in q else ""
+            lines.append(f"8-bit quantisation {name}: max {q['max_abs']:.3g}, median "
+                         f"{q['median_abs']:.3g}{rel}")
+        lines += [f"caveat: {c}" for c in self.material.plan.target.caveats]
+        return "\n".join(lines)
+
+
+def _manifest_path(path) -> Path:
+    path = Path(path)
+    return path / MANIFEST_NAME if path.is_dir() else path
+
+
+def is_maps(path) -> bool:
+    """Whether ``path`` is a maps folder (any folder: it is refused later if unfinished) or a
+    JSON file whose ``format`` is ``microfit.maps/1``."""
+    path = Path(path)
+    if path.is_dir():
+        return True
+    if not path.is_file() or path.suffix.lower() != ".json":
+        return False
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError):
+        return False
+    return isinstance(doc, dict) and str(doc.get("format", "")).startswith("microfit.maps/")
+
+
+def read_maps(path) -> ParameterMaps:
+    """Read a finished maps folder (or its ``maps.json``): the manifest, the model, every
+    parameter map.
+
+    Raises
+    ------
+    MapsExportError
+        No ``maps.json`` (an unfinished fit), another format, a missing or mis-sized EXR,
+        a non-finite texel; one line naming the file.
+    """
+    from ..maps.exr import ExrError, exr_info, read_exr_rows
+
+    manifest_path = _manifest_path(path)
+    if not manifest_path.is_file():
+        raise MapsExportError(f"{manifest_path}: not found; a maps folder without "
+                              f"{MANIFEST_NAME} is not a finished microfit fit-maps output")
+    try:
+        doc = json.loads(manifest_path.read_text(encoding="utf-8"))
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MapsExportError(f"{manifest_path}: not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or doc.get("format") != MAPS_FORMAT:
+        got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+        raise MapsExportError(f"{manifest_path}: format {got!r}, expected {MAPS_FORMAT!r}")
+    if doc.get("complete") is not True:
+        raise MapsExportError(f"{manifest_path}: not marked complete; the fit has not finished")
+    try:
+        height, width = int(doc["height"]), int(doc["width"])
+        spec = doc["model"]
+        model = Model(ndf=spec["ndf"], anisotropic=bool(spec["anisotropic"]),
+                      masking=spec["masking"], fresnel=spec["fresnel"],
+                      diffuse=bool(spec["diffuse"]), multiscatter=bool(spec["multiscatter"]))
+        files, channels = doc["files"], list(doc["channels"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise MapsExportError(f"{manifest_path}: bad or missing field ({exc})") from None
+    params = {}
+    for name in model.param_names:
+        if name not in files:
+            raise MapsExportError(f"{manifest_path}: no map of {name!r} in 'files'")
+        exr = manifest_path.parent / files[name]["file"]
+        names = channels if SPECS[name].colour else ["Y"]
+        try:
+            h, w, present, _ = exr_info(exr)
+        except ExrError as exc:
+            raise MapsExportError(str(exc)) from None
+        if (h, w) != (height, width):
+            raise MapsExportError(f"{exr}: {h} x {w} pixels, {manifest_path} says "
+                                  f"{height} x {width}")
+        missing = [c for c in names if c not in present]
+        if missing:
+            raise MapsExportError(f"{exr}: no channel {missing[0]!r}")
+        data = read_exr_rows(exr, names, 0, height - 1).astype(np.float64)
+        bad = ~np.isfinite(data)
+        if bad.any():
+            i, j, k = np.argwhere(bad)[0]
+            raise MapsExportError(f"{exr}: {int(bad.sum())} non-finite values (first at row "
+                                  f"{i}, column {j}, channel {names[k]})")
+        data = data.reshape(height * width, len(names))
+        if SPECS[name].colour:
+            params[name] = np.broadcast_to(data, (data.shape[0], 3)).copy() \
+                if data.shape[1] == 1 else data
+        else:
+            params[name] = data[:, 0]
+    return ParameterMaps(manifest_path, doc, model, height, width, params)
+
+
+class _MapsFit(NamedTuple):
+    """What :func:`microfit.export.gltf.plan` reads of a fit, with per-texel parameters."""
+
+    model: Model
+    params: dict
+
+
+def _canonical(model, p):
+    """``(alpha_t, alpha_b, rotation)`` with ``alpha_t >= alpha_b`` (the BRDF is pi-periodic
+    in the rotation, and ``(ax, ay, r)`` equals ``(ay, ax, r + pi/2)``)."""
+    if not model.anisotropic:
+        return {"alpha": np.asarray(p["alpha"])}
+    ax, ay, rot = (np.asarray(p[k], np.float64) for k in ("alpha_x", "alpha_y", "rotation"))
+    swap = ay > ax
+    return {"alpha_x": np.where(swap, ay, ax), "alpha_y": np.where(swap, ax, ay),
+            "rotation": rot + np.where(swap, 0.5 * math.pi, 0.0)}
+
+
+def _stats(name, got, want):
+    err = np.abs(got - want)
+    if name == "rotation":  # pi-periodic
+        err = np.abs(np.remainder(got - want + 0.5 * math.pi, math.pi) - 0.5 * math.pi)
+    out = {"max_abs": float(err.max()), "median_abs": float(np.median(err))}
+    if name.startswith("alpha"):
+        rel = err / np.maximum(np.abs(want), 1e-12)
+        out.update(max_rel=float(rel.max()), median_rel=float(np.median(rel)))
+    return out
+
+
+def material(maps: ParameterMaps) -> MapsMaterial:
+    """Convert every texel with :func:`microfit.export.gltf.convert`, quantise to 8-bit
+    textures, and measure what the quantisation changes (the round trip through the bytes).
+
+    Raises
+    ------
+    UnsupportedExport
+        A Beckmann fit (glTF is GGX only), or colours that are not 1 or 3 channels.
+    """
+    model = maps.model
+    if model.ndf != "ggx":
+        raise UnsupportedExport(f"glTF 2.0 has no {model.ndf} distribution (GGX only): fit the "
+                                "maps with --ndf ggx to export them to glTF")
+    plan = gltf.plan(_MapsFit(model, maps.params))
+    p = {k: jnp.asarray(v) for k, v in maps.params.items()}
+    values = {k: np.asarray(v, np.float64) for k, v in gltf.convert(model, plan, p).items()}
+    metal = plan.choices["metal"]
+    n = maps.height * maps.width
+    shape = (maps.height, maps.width, 3)
+    ones = np.full(n, 255, np.uint8)
+    rough_q = quantise(values["roughnessFactor"])
+    images = {"metallicRoughness": np.stack(
+        [ones, rough_q, ones if metal else np.zeros(n, np.uint8)], axis=-1).reshape(shape)}
+    base_q = quantise(srgb_encode(values["baseColorFactor"]))
+    images["baseColor"] = base_q.reshape(shape)
+    seen = {"roughnessFactor": dequantise(rough_q), "metallicFactor": float(metal),
+            "baseColorFactor": srgb_decode(dequantise(base_q))}
+    factors = {}
+    if plan.choices["anisotropic"]:
+        rot = values["anisotropyRotation"]
+        aniso_q = quantise(np.stack([0.5 * (np.cos(rot) + 1.0), 0.5 * (np.sin(rot) + 1.0),
+                                     values["anisotropyStrength"]], axis=-1))
+        images["anisotropy"] = aniso_q.reshape(shape)
+        d = 2.0 * dequantise(aniso_q[:, :2]) - 1.0
+        seen["anisotropyRotation"] = np.arctan2(d[:, 1], d[:, 0])
+        seen["anisotropyStrength"] = dequantise(aniso_q[:, 2])
+    if not metal:
+        factors["ior"] = float(values["ior"])
+        seen["ior"] = values["ior"]
+    if plan.choices["specular"]:
+        spec_q = quantise(srgb_encode(values["specularColorFactor"]))
+        images["specularColor"] = spec_q.reshape(shape)
+        factors["specularFactor"] = float(values["specularFactor"])
+        seen["specularFactor"] = values["specularFactor"]
+        seen["specularColorFactor"] = srgb_decode(dequantise(spec_q))
+    back = gltf.material_params(seen, metal, model.anisotropic, model.diffuse)
+    back = {k: np.asarray(v, np.float64) for k, v in back.items()}
+    want, got = _canonical(model, maps.params), _canonical(model, back)
+    quant = {k: _stats(k, got[k], want[k]) for k in want}
+    for k in ("f0", "diffuse_albedo"):
+        if k in maps.params:
+            quant[k] = _stats(k, np.broadcast_to(back[k], maps.params[k].shape),
+                              maps.params[k])
+    return MapsMaterial(plan, images, factors, quant)
+
+
+class Quad(NamedTuple):
+    """A textured rectangle (float32 vertex arrays, uint32 indices)."""
+
+    positions: np.ndarray  # (4, 3)
+    normals: np.ndarray  # (4, 3)
+    tangents: np.ndarray  # (4, 4)
+    uv: np.ndarray  # (4, 2)
+    indices: np.ndarray  # (6,)
+
+
+def quad(height, width) -> Quad:
+    """The quad of ``height x width`` texels in the ``xy`` plane facing ``+z``, its longer
+    side 1, UV ``(0, 0)`` at the top-left corner (see the module notes)."""
+    a = 0.5 * width / max(height, width)
+    b = 0.5 * height / max(height, width)
+    # top-left, top-right, bottom-left, bottom-right
+    uv = np.array([[0, 0], [1, 0], [0, 1], [1, 1]], np.float32)
+    positions = np.stack([-a + 2 * a * uv[:, 0], b - 2 * b * uv[:, 1], np.zeros(4)], axis=-1)
+    normals = np.tile([0.0, 0.0, 1.0], (4, 1))
+    tangents = np.tile([1.0, 0.0, 0.0, 1.0], (4, 1))
+    indices = np.array([0, 2, 1, 1, 2, 3], np.uint32)  # counter-clockwise seen from +z
+    return Quad(positions.astype(np.float32), normals.astype(np.float32),
+                tangents.astype(np.float32), uv, indices)
+
+
+def _texture(doc, blob, role, pixels):
+    """Append a PNG image, its texture and bufferView; the texture's index."""
+    png = encode_png(pixels)
+    blob.extend(b"\0" * (-len(blob) % 4))
+    doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(png)})
+    blob.extend(png)
+    doc["images"].append({"bufferView": len(doc["bufferViews"]) - 1, "mimeType": "image/png",
+                          "name": role})
+    doc["textures"].append({"sampler": 0, "source": len(doc["images"]) - 1, "name": role})
+    return {"index": len(doc["textures"]) - 1}
+
+
+def document(maps: ParameterMaps, mat: MapsMaterial, *, binary=False, extras=None):
+    """The glTF 2.0 document of the textured quad: a JSON dict with the buffer as a data URI,
+    or, with ``binary``, ``(dict without the URI, buffer bytes)`` for a ``.glb``."""
+    name = maps.manifest_path.parent.name or "microfit maps"
+    doc = {"asset": {"version": "2.0", "generator": "microfit export (maps)"}, "scene": 0,
+           "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0, "name": name}],
+           "bufferViews": [], "accessors": [], "images": [], "textures": [],
+           "samplers": [dict(_SAMPLER)]}
+    blob = bytearray()
+    q = quad(maps.height, maps.width)
+    attributes = {
+        "POSITION": gltf.accessor(doc, blob, q.positions, "VEC3", 34962, minmax=True),
+        "NORMAL": gltf.accessor(doc, blob, q.normals, "VEC3", 34962),
+        "TANGENT": gltf.accessor(doc, blob, q.tangents, "VEC4", 34962),
+        "TEXCOORD_0": gltf.accessor(doc, blob, q.uv, "VEC2", 34962),
+    }
+    indices = gltf.accessor(doc, blob, q.indices, "SCALAR", 34963)
+    doc["meshes"] = [{"name": name, "primitives": [
+        {"attributes": attributes, "indices": indices, "material": 0, "mode": 4}]}]
+    tex = {role: _texture(doc, blob, role, px) for role, px in mat.images.items()}
+    blob.extend(b"\0" * (-len(blob) % 4))
+    doc["buffers"] = [{"byteLength": len(blob)}]
+    if not binary:
+        doc["buffers"][0]["uri"] = ("data:application/octet-stream;base64,"
+                                    + base64.b64encode(bytes(blob)).decode("ascii"))
+    pbr = {"baseColorFactor": [1.0, 1.0, 1.0, 1.0], "baseColorTexture": tex["baseColor"],
+           "metallicFactor": 1.0, "roughnessFactor": 1.0,
+           "metallicRoughnessTexture": tex["metallicRoughness"]}
+    material_ = {"name": name, "pbrMetallicRoughness": pbr}
+    ext = {}
+    if "ior" in mat.factors:
+        ext["KHR_materials_ior"] = {"ior": mat.factors["ior"]}
+    if "specularColor" in tex:
+        ext["KHR_materials_specular"] = {"specularFactor": mat.factors["specularFactor"],
+                                         "specularColorFactor": [1.0, 1.0, 1.0],
+                                         "specularColorTexture": tex["specularColor"]}
+    if "anisotropy" in tex:
+        ext["KHR_materials_anisotropy"] = {"anisotropyStrength": 1.0, "anisotropyRotation": 0.0,
+                                           "anisotropyTexture": tex["anisotropy"]}
+    if ext:
+        material_["extensions"] = ext
+        doc["extensionsUsed"] = sorted(ext)
+    if extras:
+        material_["extras"] = extras
+    doc["materials"] = [material_]
+    return (doc, bytes(blob)) if binary else doc
+
+
+def _extras(maps, mat):
+    m = maps.manifest
+    return json_safe({"microfit": {
+        "source": str(maps.manifest_path), "format": MAPS_FORMAT,
+        "texels": {"height": maps.height, "width": maps.width,
+                   "layout": "texel (row i, column j) at u = (j + 0.5) / W, v = (i + 0.5) / H; "
+                             "row 0 at the top"},
+        "model": m.get("model"), "summary": m.get("summary"), "choices": mat.plan.choices,
+        "caveats": list(mat.plan.target.caveats),
+        "textures": {
+            "metallicRoughness": "linear; G = roughness sqrt(alpha_b), B = metallic",
+            "baseColor": "sRGB-encoded; " + ("F0" if mat.plan.choices["metal"]
+                                              else "diffuse albedo"),
+            "anisotropy": "linear; RG = (cos, sin) of the rotation mapped to [0, 1], "
+                          "B = strength",
+            "specularColor": "sRGB-encoded; F0 / F0(ior)"},
+        "quantisation": {
+            "method": "8-bit round trip: maps -> glTF values -> bytes -> glTF values -> "
+                      "microfit parameters, against the maps; abs = |read back - map|, "
+                      "rel = abs / map; rotation modulo pi; anisotropic axes ordered "
+                      "alpha_x >= alpha_y",
+            **mat.quantisation},
+    }})
+
+
+def export_maps(source, output=None, *, force=False) -> MapsExport:
+    """Write the glTF of a finished maps folder (or its ``maps.json``).
+
+    Parameters
+    ----------
+    source : str or os.PathLike
+        The ``--out-dir`` of ``microfit fit-maps`` or the ``maps.json`` in it.
+    output : path, optional
+        A ``.glb`` (binary container) or ``.gltf`` (JSON, buffer as a data URI) name;
+        default the folder's name with ``.glb`` in the current folder.
+    force : bool
+        Overwrite an existing output.
+
+    Returns
+    -------
+    MapsExport
+
+    Raises
+    ------
+    MapsExportError
+        The folder is not a finished, readable maps output.
+    UnsupportedExport
+        glTF cannot represent the maps (Beckmann).
+    FileExistsError, FileNotFoundError, IsADirectoryError
+        From the atomic writer (checked before anything is computed).
+    """
+    maps_path = _manifest_path(source)
+    out = Path(output) if output is not None else Path(
+        (maps_path.parent.resolve().name or "maps") + ".glb")
+    check_target(out, force=force)
+    maps = read_maps(source)
+    mat = material(maps)
+    extras = _extras(maps, mat)
+    if out.suffix.lower() == ".glb":
+        atomic_write(out, gltf.glb(*document(maps, mat, binary=True, extras=extras)),
+                     force=force)
+    else:
+        atomic_write(out, json.dumps(document(maps, mat, extras=extras), indent=1) + "\n",
+                     force=force)
+    return MapsExport([out], maps, mat)
