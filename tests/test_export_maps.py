@@ -1,0 +1,355 @@
+"""glTF of parameter maps (``microfit export MAPS_DIR --to gltf``): the Khronos validator has
+no error or warning, the PNG textures (decoded by Pillow, sRGB by colour-science) read back to
+the maps within the 8-bit error the file states, the texel orientation survives, and bad
+input exits 2 without writing."""
+
+from __future__ import annotations
+
+import base64
+import io
+import json
+import math
+import struct
+import subprocess
+
+import numpy as np
+import pytest
+
+from microfit import Model, roughness
+from microfit.export import gltf
+from microfit.export.gltf_maps import read_maps
+from microfit.maps.tiles import Tile
+from microfit.maps.writer import write_maps
+from test_export_gltf import validate
+
+H, W = 12, 16  # not square: a transposed texture would not fit
+
+
+class _Checkpoint:
+    """The arrays of one finished tile, as :func:`write_maps` loads them."""
+
+    def __init__(self, arrays):
+        self.arrays = arrays
+
+    def load(self, index, key):
+        return self.arrays[key]
+
+
+def make_maps(folder, model, params, height, width):
+    """A finished maps folder written by the real writer (``params``: name -> ``(H, W[, 3])``)."""
+    n = height * width
+    arrays = {"objective": np.ones(n), "dof": np.full(n, 20), "converged": np.ones(n),
+              "identifiable": np.ones(n), "max_vif": np.ones(n)}
+    for name, value in params.items():
+        v = np.asarray(value, np.float64)
+        v = v.reshape(n) if v.ndim == 2 else v.reshape(n, 3)
+        arrays[name] = v
+        arrays[name + ".stderr"] = np.full_like(v, 0.01)
+    folder.mkdir()
+    write_maps(folder, model, height, width, ("R", "G", "B"), [Tile(0, 0, height - 1)],
+               _Checkpoint(arrays), {"source": {"capture": "synthetic (test)"}})
+    return folder
+
+
+def halves(top_left, top_right, bottom_left, bottom_right, height=H, width=W):
+    """A map whose quadrants hold the four values (scalars or RGB)."""
+    rows = np.arange(height)[:, None] < height // 2
+    cols = np.arange(width)[None, :] < width // 2
+    out = np.empty((height, width) + np.shape(top_left))
+    for (r, c), v in {(True, True): top_left, (True, False): top_right,
+                      (False, True): bottom_left, (False, False): bottom_right}.items():
+        out[(rows == r) & (cols == c)] = v
+    return out
+
+
+def brushed_params():
+    """Anisotropic dielectric: roughness differs left/right, rotation top/bottom, a few texels
+    with alpha_y > alpha_x (glTF swaps them), coloured F0, diffuse albedo per quadrant."""
+    ramp = np.linspace(0.0, 1.0, H * W).reshape(H, W)
+    ax = halves(0.02, 0.3, 0.02, 0.3) * (1.0 + 0.5 * ramp)
+    ay = ax * halves(0.3, 0.5, 0.2, 0.8)
+    ay[-2:, -3:] = ax[-2:, -3:] * 1.7  # swapped axes
+    rot = halves(0.6, 0.6, -0.4, -0.4) + 0.05 * ramp
+    f0 = halves([0.04, 0.04, 0.04], [0.05, 0.05, 0.05], [0.10, 0.05, 0.02], [0.08, 0.06, 0.03])
+    diffuse = halves([0.6, 0.2, 0.1], [0.1, 0.3, 0.7], [0.5, 0.5, 0.5], [0.05, 0.6, 0.1])
+    return {"alpha_x": ax, "alpha_y": ay, "rotation": rot, "f0": f0, "diffuse_albedo": diffuse}
+
+
+def metal_params():
+    """Isotropic metal, alpha over the whole range (8 x 8)."""
+    alpha = np.geomspace(0.002, 0.9, 64).reshape(8, 8)
+    f0 = np.stack([np.linspace(0.6, 1.0, 64), np.linspace(0.5, 0.8, 64),
+                   np.linspace(0.2, 0.4, 64)], axis=-1).reshape(8, 8, 3)
+    return {"alpha": alpha, "f0": f0}
+
+
+CASES = {
+    "brushed": (Model(anisotropic=True, diffuse=True), brushed_params, (H, W)),
+    "metal": (Model(), metal_params, (8, 8)),
+}
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """Each case's maps folder, its parameters, and its export (.glb; the brushed case also
+    as a .gltf with the buffer as a data URI)."""
+    from microfit import cli
+
+    root = tmp_path_factory.mktemp("maps_gltf")
+    out = {}
+    for label, (model, make, (h, w)) in CASES.items():
+        # The maps hold float32: the truth of the comparisons is what they hold.
+        params = {k: v.astype(np.float32).astype(np.float64) for k, v in make().items()}
+        folder = make_maps(root / label, model, params, h, w)
+        outs = [root / f"{label}.glb"] + ([root / f"{label}.gltf"] if label == "brushed" else [])
+        for path in outs:
+            assert cli.main(["export", str(folder), "--to", "gltf", "-o", str(path),
+                             "--quiet"]) == 0
+        out[label] = {"folder": folder, "params": params, "files": outs, "shape": (h, w)}
+    return out
+
+
+def read_gltf(path):
+    """``(document, buffer bytes)`` of a .glb (GLB chunks) or a .gltf (data URI)."""
+    data = path.read_bytes()
+    if path.suffix == ".glb":
+        magic, version, total = struct.unpack_from("<4sII", data, 0)
+        assert (magic, version, total) == (b"glTF", 2, len(data))
+        n_json, kind = struct.unpack_from("<I4s", data, 12)
+        assert kind == b"JSON"
+        doc = json.loads(data[20:20 + n_json])
+        n_bin, kind = struct.unpack_from("<I4s", data, 20 + n_json)
+        assert kind == b"BIN\0"
+        return doc, data[28 + n_json:28 + n_json + n_bin]
+    doc = json.loads(data)
+    uri = doc["buffers"][0]["uri"]
+    return doc, base64.b64decode(uri.split(",", 1)[1])
+
+
+def texture(doc, blob, info):
+    """The pixels (``uint8 (H, W, C)``, row 0 first) of a material's ``textureInfo``."""
+    from PIL import Image
+
+    image = doc["images"][doc["textures"][info["index"]]["source"]]
+    view = doc["bufferViews"][image["bufferView"]]
+    png = blob[view["byteOffset"]:view["byteOffset"] + view["byteLength"]]
+    assert image["mimeType"] == "image/png"
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+
+
+def decoded(path):
+    """What a glTF viewer reads: the material's per-texel glTF values from the PNG bytes."""
+    from colour.models import eotf_sRGB
+
+    doc, blob = read_gltf(path)
+    m = doc["materials"][0]
+    pbr, ext = m["pbrMetallicRoughness"], m.get("extensions", {})
+    mr = texture(doc, blob, pbr["metallicRoughnessTexture"]) / 255.0
+    values = {"roughnessFactor": mr[..., 1] * pbr["roughnessFactor"],
+              "metallicFactor": mr[..., 2] * pbr["metallicFactor"],
+              "baseColorFactor": eotf_sRGB(texture(doc, blob, pbr["baseColorTexture"]) / 255.0)
+              * np.asarray(pbr["baseColorFactor"][:3])}
+    if "KHR_materials_anisotropy" in ext:
+        a = ext["KHR_materials_anisotropy"]
+        t = texture(doc, blob, a["anisotropyTexture"]) / 255.0
+        d = 2.0 * t[..., :2] - 1.0
+        values["anisotropyRotation"] = np.arctan2(d[..., 1], d[..., 0]) + a["anisotropyRotation"]
+        values["anisotropyStrength"] = t[..., 2] * a["anisotropyStrength"]
+    if "KHR_materials_ior" in ext:
+        values["ior"] = ext["KHR_materials_ior"]["ior"]
+    if "KHR_materials_specular" in ext:
+        s = ext["KHR_materials_specular"]
+        values["specularFactor"] = s["specularFactor"]
+        values["specularColorFactor"] = eotf_sRGB(
+            texture(doc, blob, s["specularColorTexture"]) / 255.0) * np.asarray(
+            s["specularColorFactor"])
+    return doc, values
+
+
+def canonical(p):
+    """Anisotropic axes ordered ``alpha_x >= alpha_y`` (the rotation advanced by pi/2)."""
+    if "alpha_x" not in p:
+        return dict(p)
+    swap = p["alpha_y"] > p["alpha_x"]
+    return {**p, "alpha_x": np.where(swap, p["alpha_y"], p["alpha_x"]),
+            "alpha_y": np.where(swap, p["alpha_x"], p["alpha_y"]),
+            "rotation": p["rotation"] + np.where(swap, 0.5 * math.pi, 0.0)}
+
+
+def error(name, got, want):
+    if name == "rotation":
+        return np.abs(np.remainder(got - want + 0.5 * math.pi, math.pi) - 0.5 * math.pi)
+    return np.abs(got - want)
+
+
+def test_validator_reports_no_errors_or_warnings(exported):
+    paths = [p for case in exported.values() for p in case["files"]]
+    for path, issues in zip(paths, validate(paths)):
+        codes = [m["code"] for m in issues["messages"]]
+        assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, (path.name, codes)
+
+
+@pytest.mark.parametrize("label", list(CASES))
+def test_textures_read_back_to_the_maps_within_the_stated_error(exported, label):
+    case = exported[label]
+    model = CASES[label][0]
+    want = canonical(case["params"])
+    for path in case["files"]:
+        doc, values = decoded(path)
+        metal = bool(np.all(values["metallicFactor"] == 1.0))
+        assert metal == (not model.diffuse)
+        assert np.all(values["metallicFactor"] == float(metal))
+        got = canonical({k: np.asarray(v) for k, v in gltf.material_params(
+            values, metal, model.anisotropic, model.diffuse).items()})
+        stated = doc["materials"][0]["extras"]["microfit"]["quantisation"]
+        assert set(stated) - {"method"} == set(want)
+        for name in want:
+            err = error(name, np.broadcast_to(got[name], want[name].shape), want[name])
+            # What the file states is what Pillow's decoding gives (to float rounding).
+            assert err.max() == pytest.approx(stated[name]["max_abs"], rel=1e-6, abs=1e-12)
+            assert np.median(err) == pytest.approx(stated[name]["median_abs"], rel=1e-6,
+                                                   abs=1e-12)
+        # Half a step of 1/255 on r = sqrt(alpha): |d alpha| <= r / 255 + 1 / (4 255^2).
+        key = "alpha_y" if model.anisotropic else "alpha"
+        bound = np.sqrt(want[key]) / 255.0 + 0.25 / 255.0 ** 2
+        assert np.all(error(key, got[key], want[key]) <= bound * (1 + 1e-9))
+        if model.anisotropic:  # the direction to half a step of 2/255 per component
+            assert stated["rotation"]["max_abs"] < 1.5 / 127.5
+
+
+def test_maps_keep_their_orientation(exported):
+    """Left/right (roughness, diffuse) and top/bottom (rotation, F0) halves differ: each shows
+    on its side of the textures, and the quad puts row 0 at the top (+y) and column 0 on the
+    left (-x), the capture's frame (x = increasing column, y = towards row 0)."""
+    path = exported["brushed"]["files"][0]
+    doc, values = decoded(path)
+    r = values["roughnessFactor"]
+    assert r.shape == (H, W)
+    assert r[:, : W // 2].max() < r[:, W // 2:].min()  # left smoother
+    rot = values["anisotropyRotation"]
+    top, bottom = rot[: H // 2, :-3], rot[H // 2:, :-3]  # (the swapped corner aside)
+    assert np.all(np.abs(top - 0.62) < 0.05) and np.all(np.abs(bottom + 0.38) < 0.05)
+    base = values["baseColorFactor"]
+    np.testing.assert_allclose(base[0, 0], [0.6, 0.2, 0.1], atol=0.01)  # top-left
+    np.testing.assert_allclose(base[0, -1], [0.1, 0.3, 0.7], atol=0.01)  # top-right
+    np.testing.assert_allclose(base[-1, 0], [0.5, 0.5, 0.5], atol=0.01)  # bottom-left
+    spec = values["specularColorFactor"]
+    assert np.ptp(spec[0, 0]) < 0.02 and spec[-1, 0, 0] > 1.5 * spec[-1, 0, 2]  # grey / warm
+    # The mesh: UV (0, 0) at the top-left corner; tangent +x, bitangent n x t = +y.
+    mesh = doc["meshes"][0]["primitives"][0]["attributes"]
+    _, blob = read_gltf(path)
+
+    def attribute(name, width):
+        acc = doc["accessors"][mesh[name]]
+        view = doc["bufferViews"][acc["bufferView"]]
+        return np.frombuffer(blob, np.float32, acc["count"] * width,
+                             view["byteOffset"]).reshape(-1, width)
+
+    pos, uv = attribute("POSITION", 3), attribute("TEXCOORD_0", 2)
+    tangent, normal = attribute("TANGENT", 4), attribute("NORMAL", 3)
+    x0, x1, y0, y1 = pos[:, 0].min(), pos[:, 0].max(), pos[:, 1].min(), pos[:, 1].max()
+    np.testing.assert_allclose(pos[:, 0], x0 + uv[:, 0] * (x1 - x0), atol=1e-7)
+    np.testing.assert_allclose(pos[:, 1], y1 - uv[:, 1] * (y1 - y0), atol=1e-7)
+    assert (x1 - x0) / (y1 - y0) == pytest.approx(W / H)  # square texels
+    np.testing.assert_array_equal(normal, np.tile([0, 0, 1], (4, 1)))
+    np.testing.assert_array_equal(tangent, np.tile([1, 0, 0, 1], (4, 1)))
+
+
+def test_anisotropic_axes_and_rotation_round_trip(exported):
+    """Every texel, swapped ones included, reads back as the fitted lobe: the same
+    ``(alpha_t, alpha_b)`` with the rotation modulo pi."""
+    case = exported["brushed"]
+    p = case["params"]
+    doc, values = decoded(case["files"][0])
+    stated = doc["materials"][0]["extras"]["microfit"]["quantisation"]
+    ax, ay, rot = (np.asarray(v) for v in roughness.gltf_to_alpha(
+        values["roughnessFactor"], values["anisotropyStrength"],
+        values["anisotropyRotation"]))
+    swapped = p["alpha_y"] > p["alpha_x"]
+    assert swapped.sum() == 6
+    tol = 1 + 1e-6
+    assert np.all(np.abs(ax - np.maximum(p["alpha_x"], p["alpha_y"]))
+                  <= stated["alpha_x"]["max_abs"] * tol)
+    assert np.all(np.abs(ay - np.minimum(p["alpha_x"], p["alpha_y"]))
+                  <= stated["alpha_y"]["max_abs"] * tol)
+    assert stated["alpha_x"]["max_abs"] < 0.01 and stated["alpha_y"]["max_rel"] < 0.06
+    want_rot = p["rotation"] + np.where(swapped, 0.5 * math.pi, 0.0)
+    assert error("rotation", rot, want_rot).max() <= stated["rotation"]["max_abs"] * tol
+    assert stated["rotation"]["max_abs"] < 0.01
+    maps = read_maps(case["folder"])  # the reader sees the maps as written, row 0 first
+    np.testing.assert_allclose(maps.params["alpha_x"].reshape(H, W), p["alpha_x"], rtol=1e-6)
+
+
+def _cli(argv, capsys):
+    from microfit import cli
+
+    try:
+        status = cli.main([str(a) for a in argv])
+    except SystemExit as exc:  # argparse
+        status = exc.code
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(argv, status, out, err)
+
+
+def _break(folder, how):
+    """Spoil a copy of a maps folder; the part of the message that names what is wrong."""
+    manifest = folder / "maps.json"
+    doc = json.loads(manifest.read_text())
+    if how == "no-manifest":
+        manifest.unlink()
+        return "maps.json: not found"
+    if how == "format":
+        doc["format"] = "microfit.fit/1"
+    elif how == "incomplete":
+        doc["complete"] = False
+    elif how == "beckmann":
+        doc["model"]["ndf"] = "beckmann"
+    elif how == "missing-exr":
+        (folder / "alpha_y.exr").unlink()
+        return "alpha_y.exr: image file not found"
+    elif how == "size":
+        doc["width"] = doc["width"] + 1
+    manifest.write_text(json.dumps(doc))
+    return {"format": "expected 'microfit.maps/1'", "incomplete": "not marked complete",
+            "beckmann": "no beckmann distribution", "size": "alpha_x.exr: 12 x 16 pixels"}[how]
+
+
+@pytest.mark.parametrize("how", ["no-manifest", "format", "incomplete", "beckmann",
+                                 "missing-exr", "size"])
+def test_bad_maps_exit_2_and_write_nothing(exported, tmp_path, capsys, how):
+    import shutil
+
+    folder = tmp_path / "maps"
+    shutil.copytree(exported["brushed"]["folder"], folder)
+    fragment = _break(folder, how)
+    out = tmp_path / "m.glb"
+    proc = _cli(["export", folder, "--to", "gltf", "-o", out], capsys)
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and fragment in proc.stderr, proc.stderr
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["maps"]
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--to", "mitsuba"], "--to mitsuba: a maps folder exports to glTF only"),
+    (["--to", "gltf", "--refit", "x.csv"], "--refit x.csv: not available for a maps folder"),
+    (["--to", "gltf", "-o", "{tmp}/m.png"], "-o {tmp}/m.png: a glTF name ends in .glb"),
+    (["--to", "gltf", "-o", "{tmp}/no/m.glb"], "does not exist"),
+])
+def test_bad_options_exit_2_and_write_nothing(exported, tmp_path, capsys, argv, fragment):
+    argv = [a.format(tmp=tmp_path) for a in argv]
+    proc = _cli(["export", exported["metal"]["folder"] / "maps.json"] + argv, capsys)
+    assert proc.returncode == 2
+    assert proc.stderr.count("\n") == 1 and fragment.format(tmp=tmp_path) in proc.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_existing_output_is_kept_without_force(exported, tmp_path, capsys):
+    out = tmp_path / "m.glb"
+    out.write_bytes(b"keep me")
+    folder = exported["metal"]["folder"]
+    proc = _cli(["export", folder, "--to", "gltf", "-o", out], capsys)
+    assert proc.returncode == 2 and "already exists" in proc.stderr
+    assert out.read_bytes() == b"keep me"
+    proc = _cli(["export", folder, "--to", "gltf", "-o", out, "--force"], capsys)
+    assert proc.returncode == 0 and "8-bit quantisation alpha" in proc.stdout
+    assert out.read_bytes()[:4] == b"glTF"
