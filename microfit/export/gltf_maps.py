@@ -31,7 +31,12 @@ of the maps, the largest and the median absolute difference (and for roughness t
 one) between the maps and what a viewer reads back (bytes -> glTF values -> microfit
 parameters). Roughness is stored as ``r = sqrt(alpha)`` in steps of 1/255, so the relative
 error of ``alpha`` is about ``1 / (255 r)``: 0.4 % at ``alpha = 1``, 4 % at ``alpha = 0.01``
-(``r = 0.1``); the direction is stored to about ``0.5 / 127.5`` rad (0.2 degrees).
+(``r = 0.1``); the direction's two components to half a byte each, the angle to about
+``sqrt(2) 0.5 / 127.5`` rad (0.3 degrees) at worst; colours are sRGB-encoded bytes, finer in
+linear terms near black. Measured on the synthetic 64 x 64 capture (``data-synth capture``,
+``fit-maps --anisotropic --diffuse``), max / median: alpha_x 1.7 % / 0.53 %, alpha_y 1.6 % /
+0.57 % relative; rotation 5.3e-3 / 1.9e-3 rad; F0 4.1e-3 / 1.4e-3 and diffuse albedo
+2.2e-3 / 5.2e-4 absolute.
 
 References
 ----------
