@@ -39,16 +39,16 @@ import numpy as np
 
 from ..params import SPECS, at_bound, to_unconstrained
 from . import _compile
-from ._assess import (FLOAT32_STEP_TOL, RANK_RTOL, RANK_RTOL_F32, assess, delta_covariance)
+from ._assess import FLOAT32_STEP_TOL, RANK_RTOL, RANK_RTOL_F32, assess
 from ._derived import derived_names, derived_source, derived_values
 from ._layout import layout_for
 from ._problem import LOG_FLOOR
 from ._solver import MAX_STEPS_CODES, SUCCESS
 from ._solver.check import resolution
 
-__all__ = ["ENGINES", "COMPILE_SECONDS", "TEXEL_ALPHA_MIN", "unsupported", "StackedTables", "stack_tables",
-           "TexelBatch", "fit_texel_batch", "StackedAssessment", "assess_stacked",
-           "stacked_derived"]
+__all__ = ["ENGINES", "COMPILE_SECONDS", "TEXEL_ALPHA_MIN", "unsupported", "StackedTables",
+           "stack_tables", "TexelBatch", "fit_texel_batch", "StackedAssessment",
+           "assess_stacked", "assess_one", "stacked_derived"]
 
 #: The engines :func:`microfit.fit_batch` can run: ``auto`` picks ``texels`` when the batch
 #: allows it (:func:`unsupported`), else ``general``.
@@ -313,7 +313,13 @@ def assess_one(batch, k, table, layout, step_tol):
     code = SUCCESS if batch.engine_converged[k] else MAX_STEPS_CODES[0]
     out = _Output(batch.z[k], batch.jtj[k], batch.g[k], batch.rss[k], code, batch.steps)
     check = assess(out, table, layout, step_tol, allow_max_steps=True)
-    return check, delta_covariance(layout, batch.z[k].astype(np.float64), check.cov_z)
+    # The delta method of :func:`._assess.delta_covariance`, with the dp/dz in hand.
+    dpdz = batch.dpdz[k]
+    with np.errstate(invalid="ignore"):
+        cov = check.cov_z * np.outer(dpdz, dpdz)
+    inf = np.isinf(np.diag(check.cov_z))
+    cov[inf, inf] = np.inf
+    return check, cov
 
 
 def stacked_derived(model, params, stderr):
@@ -325,7 +331,7 @@ def stacked_derived(model, params, stderr):
         if conv is None:
             params[name], stderr[name] = a, stderr[src]
             continue
-        params[name] = derived_values(model, name, a)
+        params[name] = np.array(derived_values(model, name, a))
         with np.errstate(divide="ignore"):
             drda = 0.5 / np.sqrt(a) if conv == "squared" else np.ones_like(a)
         stderr[name] = stderr[src] * drda

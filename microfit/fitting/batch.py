@@ -17,17 +17,18 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..params import SPECS
 from . import _compile
 from ._assess import assess
 from ._init import grid_problem_stacked, grid_starts_stacked, stack_candidates
-from ..params import SPECS
 from ._layout import as_fixed, layout_for
 from ._problem import BATCH_AXES, prepare_stacked
 from ._solver import MAX_STEPS_CODES, SOLVE_STATIC, SUCCESS, Limits, solve_impl
 from ._solver.lm import DAMPING
 from ._solver.check import gauss_newton_check
-from ._texel_batch import (ENGINES, COMPILE_SECONDS, TEXEL_ALPHA_MIN, assess_one, assess_stacked,
-                           fit_texel_batch, stack_tables, stacked_derived, unsupported)
+from ._texel_batch import (COMPILE_SECONDS, ENGINES, TEXEL_ALPHA_MIN, assess_one,
+                           assess_stacked, fit_texel_batch, stack_tables, stacked_derived,
+                           unsupported)
 from .losses import LOSSES
 from .result import FitResult
 
@@ -108,7 +109,9 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
     solvers on a pool of ``pool`` lanes, ``chunk_steps`` solver steps at a time (a finished
     lane takes the next table). ``engine="auto"`` (the default) takes the texel engine when
     it serves the batch, else the general one, and says why in
-    ``diagnostics["engine_reason"]``. Returns a :class:`BatchFitResult`.
+    ``diagnostics["engine_reason"]``; on the texel engine, the tables it leaves unconverged
+    are fitted again by the general engine (``diagnostics["refitted"]`` counts them; each
+    result's ``diagnostics["engine"]`` names its engine). Returns a :class:`BatchFitResult`.
     """
     tables = list(tables)
     if not tables:
@@ -122,6 +125,7 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
         raise ValueError("loss='robust' is not available in fit_batch (use microfit.fit)")
     if engine not in ENGINES:
         raise ValueError(f"unknown engine {engine!r}; valid: {', '.join(map(repr, ENGINES))}")
+    dtype = np.dtype(dtype).name
     if dtype not in ("float32", "float64"):
         raise ValueError(f"dtype must be 'float32' or 'float64', got {dtype!r}")
     reason = None if engine == "general" else unsupported(tables, model, loss, fix, solver,
@@ -129,7 +133,10 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
     if engine == "texels" and reason is not None:
         raise ValueError(f"engine='texels' cannot fit this batch: {reason}")
     if engine != "general" and reason is None:
-        return _fit_texels(tables, model, dtype=dtype, step_tol=step_tol)
+        general = dict(solver=solver, rtol=rtol, atol=atol, max_steps=max_steps,
+                       chunk_steps=chunk_steps, pool=pool)
+        return _fit_texels(tables, model, dtype=dtype, step_tol=step_tol,
+                           refit=general if engine == "auto" else None)
     result = _fit_general(tables, model, loss, fix, solver=solver, dtype=dtype, rtol=rtol,
                           atol=atol, max_steps=max_steps, chunk_steps=chunk_steps, pool=pool,
                           step_tol=step_tol, log_floor=log_floor)
@@ -226,8 +233,10 @@ def _fit_general(tables, model, loss, fix, *, solver, dtype, rtol, atol, max_ste
     )
 
 
-def _fit_texels(tables, model, *, dtype, step_tol):
-    """:func:`fit_batch` on the texel engine (:mod:`._texel_batch`)."""
+def _fit_texels(tables, model, *, dtype, step_tol, refit):
+    """:func:`fit_batch` on the texel engine (:mod:`._texel_batch`); with ``refit`` (the
+    general engine's settings), the tables it leaves unconverged are fitted again by the
+    general engine."""
     t_start = time.perf_counter()
     compile_before = COMPILE_SECONDS.total()
     n_ch = tables[0].n_channels
@@ -241,8 +250,9 @@ def _fit_texels(tables, model, *, dtype, step_tol):
     converged = check.converged.copy()
     messages = np.full(n_tables, "converged", dtype=object)
     covs = check.cov
-    # Tables that fail the rule: the general engine's own assessment, for its message.
-    for k in np.flatnonzero(~converged):
+    # Tables that fail the rule: the general engine's own assessment, for its message (or,
+    # with ``refit``, the general engine's fit).
+    for k in np.flatnonzero(~converged) if refit is None else ():
         one, cov = assess_one(batch, k, tables[k], layout, step_tol)
         covs[k] = cov
         messages[k] = one.message
@@ -254,21 +264,39 @@ def _fit_texels(tables, model, *, dtype, step_tol):
     params, stderr = {}, {}
     start = 0
     for name, size in zip(layout.names, layout.sizes):
-        colour = SPECS[name].colour
         params[name] = values[name]
         err = sd[:, start:start + size]
-        stderr[name] = err if colour else err[:, 0]
+        stderr[name] = err if SPECS[name].colour else err[:, 0]
         start += size
     if "rotation" in params:  # into (-pi/2, pi/2], as FitResult.build reports it
         params["rotation"] = 0.5 * np.pi - np.mod(0.5 * np.pi - params["rotation"], np.pi)
     stacked_derived(model, params, stderr)
+    steps = np.full(n_tables, batch.steps)
+
+    general = {}
+    fails = np.flatnonzero(~converged)
+    if refit is not None and fails.size:
+        # Padded to a power of two (repeats of the first), so few shapes are ever compiled.
+        size = 1 << int(fails.size - 1).bit_length()
+        picks = np.concatenate([fails, np.full(size - fails.size, fails[0])])
+        sub = _fit_general([tables[k] for k in picks], model, "log", None, dtype=dtype,
+                           step_tol=step_tol, log_floor=None, **refit)
+        for j, (k, item) in enumerate(zip(fails, sub.results())):
+            general[int(k)] = item
+            for name in params:
+                params[name][k] = sub.params[name][j]
+                stderr[name][k] = sub.stderr[name][j]
+            converged[k] = item.converged
+            steps[k] = sub.steps[j]
     labels = layout.labels
     jdtype = np.dtype(dtype).name
 
     def build():
         items = []
         for k, table in enumerate(tables):
-            at = [label for label, b in zip(labels, check.bound[k]) if b]
+            if k in general:
+                items.append(general[k])
+                continue
             diag = dict(solver="lm", loss="log", dtype=jdtype, n_free=layout.size,
                         converged=bool(converged[k]), message=messages[k],
                         solver_result=SUCCESS if batch.engine_converged[k] else
@@ -276,9 +304,15 @@ def _fit_texels(tables, model, *, dtype, step_tol):
                         objective=float(batch.rss[k]),
                         residual_rms=float(np.sqrt(batch.rss[k])),
                         n_samples=table.n_samples, n_channels=table.n_channels,
-                        at_bound=at, batch=True, engine="texels")
-            items.append(FitResult.build(model, layout, batch.z[k], covs[k], {}, table, diag,
-                                         values={n: v[k] for n, v in values.items()}))
+                        at_bound=[lab for lab, b in zip(labels, check.bound[k]) if b],
+                        batch=True, engine="texels")
+            items.append(FitResult(
+                model=model,
+                params={n: v[k].copy() if v.ndim > 1 else float(v[k]) for n, v in params.items()},
+                stderr={n: v[k].copy() if v.ndim > 1 else float(v[k]) for n, v in stderr.items()},
+                covariance=covs[k], covariance_names=labels, fixed=(), diagnostics=diag,
+                data={"path": table.path, "sha256": table.sha256,
+                      "n_samples": table.n_samples, "channels": list(table.channels)}))
         return items
 
     return BatchFitResult(
@@ -286,10 +320,10 @@ def _fit_texels(tables, model, *, dtype, step_tol):
         params=params,
         stderr=stderr,
         converged=converged,
-        steps=np.full(n_tables, batch.steps),
+        steps=steps,
         diagnostics=dict(wall_time_s=time.perf_counter() - t_start,
                          compile_time_s=COMPILE_SECONDS.total() - compile_before,
-                         n_tables=n_tables, engine="texels", engine_reason=None),
+                         n_tables=n_tables, engine="texels", engine_reason=None,
+                         refitted=len(general)),
         _build=build,
     )
-
