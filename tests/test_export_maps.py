@@ -353,3 +353,59 @@ def test_existing_output_is_kept_without_force(exported, tmp_path, capsys):
     proc = _cli(["export", folder, "--to", "gltf", "-o", out, "--force"], capsys)
     assert proc.returncode == 0 and "8-bit quantisation alpha" in proc.stdout
     assert out.read_bytes()[:4] == b"glTF"
+
+
+BPY_IMPORT = """
+import json, sys, bpy
+bpy.ops.wm.read_factory_settings(use_empty=True)
+bpy.ops.import_scene.gltf(filepath=sys.argv[-1])
+obj = next(o for o in bpy.data.objects if o.type == "MESH")
+uv = obj.data.uv_layers.active.data
+corners = [{"position": list(obj.matrix_world @ obj.data.vertices[loop.vertex_index].co),
+            "uv": list(uv[loop.index].uv)} for loop in obj.data.loops]
+images = {im.name: {"size": list(im.size), "colorspace": im.colorspace_settings.name,
+                    "pixels": [round(v * 255) for v in im.pixels]} for im in bpy.data.images}
+bsdf = next(n for n in bpy.data.materials[0].node_tree.nodes if n.type == "BSDF_PRINCIPLED")
+links = {s.name: [l.from_node.type + ":" + l.from_socket.name for l in s.links]
+         for s in bsdf.inputs if s.is_linked}
+print("READBACK " + json.dumps({"corners": corners, "images": images, "links": links}))
+"""
+
+
+def test_blender_imports_the_textures_in_place(exported):
+    """Blender's own glTF importer (bpy, ``.tools/bpy``) wires every texture to its
+    Principled BSDF input with the right colour space, and at each corner of the imported
+    quad samples the texel of that corner of the maps."""
+    from test_export_blender import BPY_PYTHON
+
+    if not BPY_PYTHON.exists():
+        pytest.fail("bpy is not installed: run the README's install command "
+                    "(python3 -m venv .tools/bpy && .tools/bpy/bin/pip install bpy)")
+    path = exported["brushed"]["files"][0]
+    run = subprocess.run([str(BPY_PYTHON), "-c", BPY_IMPORT, str(path)], capture_output=True,
+                         text=True, timeout=120)
+    assert run.returncode == 0, run.stderr[-2000:]
+    got = json.loads(next(x for x in run.stdout.splitlines()
+                          if x.startswith("READBACK "))[len("READBACK "):])
+    links = got["links"]
+    assert links["Base Color"] == ["TEX_IMAGE:Color"]
+    assert links["Roughness"] == ["SEPARATE_COLOR:Green"]
+    assert links["Metallic"] == ["SEPARATE_COLOR:Blue"]
+    assert "Anisotropic" in links and "Anisotropic Rotation" in links and "Tangent" in links
+    assert links["Specular Tint"] == ["TEX_IMAGE:Color"]
+    spaces = {name: im["colorspace"] for name, im in got["images"].items()}
+    assert spaces == {"baseColor": "sRGB", "specularColor": "sRGB",
+                      "metallicRoughness": "Non-Color", "anisotropy": "Non-Color"}
+    doc, blob = read_gltf(path)
+    pbr = doc["materials"][0]["pbrMetallicRoughness"]
+    png = texture(doc, blob, pbr["baseColorTexture"])
+    image = got["images"]["baseColor"]
+    w, h = image["size"]
+    assert (w, h) == (W, H)
+    pixels = np.asarray(image["pixels"]).reshape(h, w, 4)  # Blender: row 0 at the bottom
+    for corner in got["corners"]:
+        x, _, z = corner["position"]  # glTF's +y is Blender's +z
+        u, v = corner["uv"]
+        sampled = pixels[min(int(v * h), h - 1), min(int(u * w), w - 1), :3]
+        row, col = (0 if z > 0 else H - 1), (0 if x < 0 else W - 1)
+        np.testing.assert_array_equal(sampled, png[row, col])
