@@ -84,8 +84,9 @@ def add_parser(sub):
         help="write a fit as a glTF / OpenPBR (MaterialX) / Mitsuba 3 / Blender material",
         description="Convert a microfit.fit/1 JSON to a renderer's material, with the standard "
         "error of every exported value (delta method) in OUT.uncertainty.json and the "
-        "fidelity of the target's BRDF to the fit and the data. Exit status 2 for bad input "
-        "or a fit the target cannot represent.",
+        "fidelity of the target's BRDF to the fit and the data; or a microfit fit-maps folder "
+        "to a glTF quad with the maps as 8-bit textures (the quantisation error stated in the "
+        "material's extras). Exit status 2 for bad input or a fit the target cannot represent.",
         epilog=EXAMPLES,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
