@@ -196,9 +196,10 @@ def read_maps(path) -> ParameterMaps:
         raise MapsExportError(f"{manifest_path}: bad or missing field ({exc})") from None
     params = {}
     for name in model.param_names:
-        if name not in files:
-            raise MapsExportError(f"{manifest_path}: no map of {name!r} in 'files'")
-        exr = manifest_path.parent / files[name]["file"]
+        try:
+            exr = manifest_path.parent / str(files[name]["file"])
+        except (KeyError, TypeError):
+            raise MapsExportError(f"{manifest_path}: no map of {name!r} in 'files'") from None
         names = channels if SPECS[name].colour else ["Y"]
         try:
             h, w, present, _ = exr_info(exr)
