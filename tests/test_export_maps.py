@@ -280,6 +280,27 @@ def test_anisotropic_axes_and_rotation_round_trip(exported):
     np.testing.assert_allclose(maps.params["alpha_x"].reshape(H, W), p["alpha_x"], rtol=1e-6)
 
 
+def test_directions_do_not_flip_between_neighbours(tmp_path):
+    """Rotations of +-(pi/2 - 0.05) in alternate columns are one lobe turned by 0.1 rad: the
+    texture's direction vectors of neighbours agree (a positive dot product), so linear
+    filtering and mipmaps do not average them away, and they read back modulo pi."""
+    from microfit.export.gltf_maps import export_maps
+
+    n = 8
+    ax = np.full((n, n), 0.2)
+    rot = np.where(np.arange(n)[None, :] % 2 == 0, 0.5 * math.pi - 0.05,
+                   -0.5 * math.pi + 0.05) * np.ones((n, 1))
+    params = {"alpha_x": ax, "alpha_y": 0.3 * ax, "rotation": rot,
+              "f0": np.full((n, n, 3), 0.9)}
+    folder = make_maps(tmp_path / "maps", Model(anisotropic=True), params, n, n)
+    result = export_maps(folder, tmp_path / "m.glb")
+    doc, values = decoded(result.files[0])
+    d = np.stack([np.cos(values["anisotropyRotation"]), np.sin(values["anisotropyRotation"])],
+                 axis=-1)
+    assert np.all(np.sum(d[:, 1:] * d[:, :-1], axis=-1) > 0.99)
+    assert error("rotation", values["anisotropyRotation"], rot).max() < 0.01
+
+
 def _cli(argv, capsys):
     from microfit import cli
 

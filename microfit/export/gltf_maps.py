@@ -12,8 +12,9 @@ textures (:mod:`microfit.export.textures`):
 * ``baseColorTexture`` (sRGB-encoded): F0 for metals, the diffuse albedo for dielectrics;
 * ``KHR_materials_anisotropy`` (anisotropic maps): ``anisotropyTexture`` (linear) RG = the
   direction ``(cos, sin)`` of the rotation mapped from [-1, 1] to [0, 1], B = strength ``s``
-  with ``alpha_t = mix(r^2, 1, s^2)`` (axes swapped where ``alpha_y > alpha_x``);
-  ``anisotropyStrength = 1``, ``anisotropyRotation = 0``;
+  with ``alpha_t = mix(r^2, 1, s^2)`` (axes swapped where ``alpha_y > alpha_x``), the
+  rotations taken modulo pi into the half turn around their mean, so that filtering does not
+  average a direction with its opposite; ``anisotropyStrength = 1``, ``anisotropyRotation = 0``;
 * dielectrics: ``KHR_materials_ior`` with one ``ior`` for the material (glTF has no ior
   texture; :func:`~microfit.export.gltf.convert` over all texels takes it from the largest
   F0 of the map) and ``KHR_materials_specular``'s ``specularColorTexture`` (sRGB-encoded)
@@ -284,7 +285,7 @@ def material(maps: ParameterMaps) -> MapsMaterial:
             "baseColorFactor": srgb_decode(dequantise(base_q))}
     factors = {}
     if plan.choices["anisotropic"]:
-        rot = values["anisotropyRotation"]
+        rot = _half_turn(values["anisotropyRotation"], values["anisotropyStrength"])
         aniso_q = quantise(np.stack([0.5 * (np.cos(rot) + 1.0), 0.5 * (np.sin(rot) + 1.0),
                                      values["anisotropyStrength"]], axis=-1))
         images["anisotropy"] = aniso_q.reshape(shape)
@@ -309,6 +310,18 @@ def material(maps: ParameterMaps) -> MapsMaterial:
             quant[k] = _stats(k, np.broadcast_to(back[k], maps.params[k].shape),
                               maps.params[k])
     return MapsMaterial(plan, images, factors, quant)
+
+
+def _half_turn(rotation, strength):
+    """The rotations, modulo pi, in the half turn centred on their strength-weighted axial
+    mean: the lobe is pi-periodic but the texture's direction vector is not, and filtering
+    (linear, mipmaps) averages neighbouring vectors, so ``r`` and ``r + pi`` side by side
+    would cancel. Centred on the mean, a map's directions flip only where they lie about
+    pi/2 from it (Mardia & Jupp, "Directional Statistics", 2000, sec. 9.3: axial data)."""
+    w = np.asarray(strength, np.float64) ** 2
+    centre = 0.5 * math.atan2(float(np.sum(w * np.sin(2 * rotation))),
+                              float(np.sum(w * np.cos(2 * rotation))))
+    return centre + np.remainder(rotation - centre + 0.5 * math.pi, math.pi) - 0.5 * math.pi
 
 
 class Quad(NamedTuple):
