@@ -1,4 +1,4 @@
-"""Throughput of the per-texel solver (microfit.maps) against fit_batch on the same tables.
+"""Throughput of the per-texel solver (microfit.maps), fit_batch and a scipy loop, same tables.
 
 Each texel is a table of ``M`` random light/view pairs (its own geometry, as ``fit_batch``
 tables have), 5 % log-normal noise, roughness log-uniform in [0.04, 0.5], F0 uniform in
@@ -6,7 +6,18 @@ tables have), 5 % log-normal noise, roughness log-uniform in [0.04, 0.5], F0 uni
 first call (compile + run), warm wall time (median of ``--repeat``) and process CPU time per
 fit, fits/s, median relative alpha error, fraction converged / identifiable, and the
 fraction of |z| < 2 of alpha (calibration of the stderr maps). Stderr maps and masks are
-part of every solve.
+part of every solve. The engines, all warm and on the first tables of the same set:
+
+* ``maps float64`` / ``maps float32``: :func:`microfit.maps.fit_texels` on ``--texels``;
+* ``fit_batch general``: ``microfit.fit_batch(..., engine="general")`` (the engine of
+  before this session) on ``--batch-tables``, its per-table results included;
+* ``fit_batch auto``: ``microfit.fit_batch`` as it runs by default (the texel engine, the
+  tables it leaves unconverged refitted by the general engine), per-table results
+  (``results()``) included, float64 (its default) and float32;
+* ``scipy loop``: ``scipy.optimize.least_squares(method="lm")`` per table on the same log
+  residual (numpy model of ``benchmarks/numpy_model.py``, exact Jacobian), from a 5-value
+  roughness grid start of its own (timed), stderr from ``s^2 (J^T J)^{-1}`` at the
+  solution; on ``--scipy-tables`` tables (fits/s is tables over their wall time).
 
 Two more modes, for the claims about captures (each writes a synthetic capture with
 ``data-synth capture`` into a temporary folder and runs the ``microfit fit-maps`` command):
@@ -18,8 +29,8 @@ Two more modes, for the claims about captures (each writes a synthetic capture w
 
 Usage::
 
-    python benchmarks/bench_maps.py --texels 4096 --samples 64 --batch-tables 256 \\
-        --out benchmarks/results/maps.md
+    python benchmarks/bench_maps.py --texels 4096 --samples 64 --batch-tables 1000 \\
+        --scipy-tables 256 --out benchmarks/results/maps.md
     python benchmarks/bench_maps.py --memory 128,256,512 --kill 512
 """
 
@@ -85,31 +96,99 @@ def _alpha_key(model):
     return "alpha_x" if model.anisotropic else "alpha"
 
 
+#: Tables over which every row's median error is also given (the scipy loop's subset).
+COMMON = {"n": 256}
+
+
 def bench_maps(model, dtype, wi, wo, y, truth, repeat, steps):
     config = SolverConfig(model, dtype=dtype, steps=steps)
     out, first, wall, cpu = _timed(lambda: fit_texels(y, wi, wo, config=config), repeat)
     out = jax.device_get(out)
-    key = _alpha_key(model)
-    rel = np.abs(out.params[key] / truth[key] - 1)
-    z = (out.params[key] - truth[key]) / out.stderr[key]
-    t = y.shape[0]
-    return dict(engine=f"maps {dtype}", first_s=first, wall_s=wall, fits_s=t / wall,
-                cpu_us=1e6 * cpu / t, err=float(np.median(rel)),
-                converged=float(np.mean(out.converged)),
-                identifiable=float(np.mean(out.identifiable)),
-                z2=float(np.mean(np.abs(z) < 2)), n=t)
+    return _row(f"maps {dtype}", out.params, out.stderr, out.converged,
+                float(np.mean(out.identifiable)), truth, model, y.shape[0], first, wall, cpu)
 
 
-def bench_fit_batch(model, wi, wo, y, truth, n, repeat):
-    tables = [microfit.MeasurementTable.from_arrays(wi[i], wo[i], y[i]) for i in range(n)]
-    out, first, wall, cpu = _timed(lambda: microfit.fit_batch(tables, model), repeat)
+def _row(engine, out_params, out_stderr, converged, identifiable, truth, model, n, first,
+         wall, cpu):
     key = _alpha_key(model)
-    rel = np.abs(np.asarray(out.params[key]) / truth[key][:n] - 1)
-    z = (np.asarray(out.params[key]) - truth[key][:n]) / np.asarray(out.stderr[key])
-    return dict(engine="fit_batch float64", first_s=first, wall_s=wall, fits_s=n / wall,
+    est, se = np.asarray(out_params[key]), np.asarray(out_stderr[key])
+    rel = np.abs(est / truth[key][:n] - 1)
+    z = (est - truth[key][:n]) / se
+    return dict(engine=engine, first_s=first, wall_s=wall, fits_s=n / wall,
                 cpu_us=1e6 * cpu / n, err=float(np.median(rel)),
-                converged=float(np.mean(out.converged)), identifiable=float("nan"),
+                err_common=float(np.median(rel[:COMMON["n"]])),
+                converged=float(np.mean(converged)), identifiable=identifiable,
                 z2=float(np.mean(np.abs(z) < 2)), n=n)
+
+
+def bench_fit_batch(model, wi, wo, y, truth, n, repeat, engine="general", dtype="float64"):
+    """``microfit.fit_batch`` on the first ``n`` tables, its per-table results included."""
+    tables = [microfit.MeasurementTable.from_arrays(wi[i], wo[i], y[i]) for i in range(n)]
+
+    def run():
+        out = microfit.fit_batch(tables, model, engine=engine, dtype=dtype)
+        out.results()
+        return out
+
+    out, first, wall, cpu = _timed(run, repeat)
+    label = f"fit_batch {engine} {dtype}"
+    if engine == "auto":
+        label += f" ({out.diagnostics['engine']}, {out.diagnostics.get('refitted', 0)} refitted)"
+    return _row(label, out.params, out.stderr, out.converged, float("nan"), truth, model, n,
+                first, wall, cpu)
+
+
+#: Roughness values of the scipy loop's grid start (as microfit.maps' shared grid).
+SCIPY_GRID = (0.01, 0.03, 0.08, 0.2, 0.5)
+
+
+def _scipy_fit(problem, n_channels, anisotropic):
+    """One table: the best grid start by residual norm, scipy's LM, the Laplace stderr."""
+    from scipy.optimize import least_squares
+
+    best = None
+    for a in SCIPY_GRID:
+        start = ({"alpha_x": a, "alpha_y": a, "rotation": 0.0} if anisotropic else
+                 {"alpha": a})
+        start["f0"] = np.full(n_channels, 0.5)
+        x0 = problem.to_x(start)
+        r = problem.residual(x0)
+        cost = float(r @ r) if np.all(np.isfinite(r)) else np.inf
+        if best is None or cost < best[0]:
+            best = (cost, x0)
+    sol = least_squares(problem.residual, best[1], jac=problem.jacobian, method="lm")
+    jac = sol.jac
+    dof = max(jac.shape[0] - jac.shape[1], 1)
+    s2 = float(sol.fun @ sol.fun) / dof
+    with np.errstate(invalid="ignore"):
+        try:
+            cov = np.linalg.inv(jac.T @ jac) * s2
+            se_x = np.sqrt(np.clip(np.diag(cov), 0, None))
+        except np.linalg.LinAlgError:
+            se_x = np.full(jac.shape[1], np.nan)
+    params = problem.params(sol.x)
+    # x = (log alpha..., rotation, f0...): the stderr of alpha = alpha se(log alpha).
+    key = "alpha_x" if anisotropic else "alpha"
+    return params[key], params[key] * se_x[0], bool(sol.success)
+
+
+def bench_scipy(model, wi, wo, y, truth, n):
+    """A scipy loop over the first ``n`` tables (one pass: no compile, nothing to warm)."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from numpy_model import LogResidualProblem, NumpyBRDF
+
+    brdf = NumpyBRDF(model.ndf, anisotropic=model.anisotropic, diffuse=model.diffuse)
+    t0, c0 = time.perf_counter(), time.process_time()
+    est, se, ok = np.zeros(n), np.zeros(n), np.zeros(n, bool)
+    with np.errstate(invalid="ignore", divide="ignore"):  # LM's trial steps may leave [0, 1]
+        for i in range(n):
+            # The same log loss and floor as microfit (1e-6 of each channel's largest value).
+            problem = LogResidualProblem(brdf, wi[i], wo[i], y[i])
+            est[i], se[i], ok[i] = _scipy_fit(problem, y.shape[2], model.anisotropic)
+    wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    key = _alpha_key(model)
+    return _row("scipy loop (lm, exact J)", {key: est}, {key: se}, ok, float("nan"), truth,
+                model, n, wall, wall, cpu)
 
 
 def _capture(folder, size):
@@ -174,8 +253,10 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--texels", type=int, default=4096)
     p.add_argument("--samples", type=int, default=64)
-    p.add_argument("--batch-tables", type=int, default=256,
-                   help="tables given to fit_batch (0: skip it)")
+    p.add_argument("--batch-tables", type=int, default=1000,
+                   help="tables given to fit_batch (0: skip it; at most --texels)")
+    p.add_argument("--scipy-tables", type=int, default=256,
+                   help="tables fitted by the scipy loop (0: skip it; at most --texels)")
     p.add_argument("--repeat", type=int, default=3)
     p.add_argument("--steps", type=int, default=None)
     p.add_argument("--models", default="iso,aniso")
@@ -198,6 +279,7 @@ def main(argv=None):
                 bench_kill(args.kill, folder)
         return
     rows = []
+    COMMON["n"] = min(args.scipy_tables or args.batch_tables or args.texels, args.texels)
     for kind in args.models.split(","):
         model = microfit.Model(anisotropic=(kind == "aniso"))
         wi, wo, y, truth = make_tables(model, args.texels, args.samples)
@@ -205,25 +287,35 @@ def main(argv=None):
             rows.append(dict(model=kind, **bench_maps(model, dtype, wi, wo, y, truth,
                                                       args.repeat, args.steps)))
             print(rows[-1], flush=True)
-        if args.batch_tables:
-            rows.append(dict(model=kind, **bench_fit_batch(model, wi, wo, y, truth,
-                                                           args.batch_tables, 1)))
+        n_batch = min(args.batch_tables, args.texels)
+        if n_batch:
+            for engine, dtype in (("general", "float64"), ("auto", "float64"),
+                                  ("auto", "float32")):
+                rows.append(dict(model=kind, **bench_fit_batch(model, wi, wo, y, truth,
+                                                               n_batch, args.repeat,
+                                                               engine=engine, dtype=dtype)))
+                print(rows[-1], flush=True)
+        n_scipy = min(args.scipy_tables, args.texels)
+        if n_scipy:
+            rows.append(dict(model=kind, **bench_scipy(model, wi, wo, y, truth, n_scipy)))
             print(rows[-1], flush=True)
     head = ("| model | engine | tables | first call s | warm s | fits/s | CPU us/fit | "
-            "median rel alpha err | converged | identifiable | alpha abs(z) < 2 |")
-    lines = [head, "|" + "---|" * 11]
+            f"median rel alpha err | same, first {COMMON['n']} tables | converged | "
+            "identifiable | alpha abs(z) < 2 |")
+    lines = [head, "|" + "---|" * 12]
     for r in rows:
         lines.append(f"| {r['model']} | {r['engine']} | {r['n']} | {r['first_s']:.2f} | "
                      f"{r['wall_s']:.3f} | {r['fits_s']:,.0f} | {r['cpu_us']:.1f} | "
-                     f"{r['err']:.2e} | {r['converged']:.3f} | {r['identifiable']:.3f} | "
-                     f"{r['z2']:.3f} |")
+                     f"{r['err']:.2e} | {r['err_common']:.2e} | {r['converged']:.3f} | "
+                     f"{r['identifiable']:.3f} | {r['z2']:.3f} |")
     text = "\n".join(lines)
     print(text)
     if args.out:
         from microfit.io.atomic import atomic_write
 
         meta = (f"`python benchmarks/bench_maps.py --texels {args.texels} --samples "
-                f"{args.samples} --batch-tables {args.batch_tables} --repeat {args.repeat}` "
+                f"{args.samples} --batch-tables {args.batch_tables} --scipy-tables "
+                f"{args.scipy_tables} --repeat {args.repeat}` "
                 f"on {platform.machine()} ({jax.devices()[0].platform}, "
                 f"{jax.local_device_count()} device(s)), jax {jax.__version__}. "
                 "Loaded machine (other sessions running): compare rows of one run only.\n\n")
