@@ -138,8 +138,21 @@ def bench_fit_batch(model, wi, wo, y, truth, n, repeat, engine="general", dtype=
                 first, wall, cpu)
 
 
-#: Roughness values of the scipy loop's grid start (as microfit.maps' shared grid).
+#: Roughness values of the scipy loop's grid start, and the anisotropic shapes
+#: ``(alpha_x / alpha_y, rotation)`` tried at each (as microfit.maps' shared grid).
 SCIPY_GRID = (0.01, 0.03, 0.08, 0.2, 0.5)
+SCIPY_SHAPES = ((1.0, 0.0), (3.0, 0.0), (3.0, math.pi / 4), (3.0, math.pi / 2),
+                (3.0, -math.pi / 4))
+
+
+def _grid_starts(anisotropic):
+    for a in SCIPY_GRID:
+        if not anisotropic:
+            yield {"alpha": a}
+            continue
+        for ratio, rot in SCIPY_SHAPES:
+            r = math.sqrt(ratio)
+            yield {"alpha_x": min(a * r, 1.0), "alpha_y": a / r, "rotation": rot}
 
 
 def _scipy_fit(problem, n_channels, anisotropic):
@@ -147,9 +160,7 @@ def _scipy_fit(problem, n_channels, anisotropic):
     from scipy.optimize import least_squares
 
     best = None
-    for a in SCIPY_GRID:
-        start = ({"alpha_x": a, "alpha_y": a, "rotation": 0.0} if anisotropic else
-                 {"alpha": a})
+    for start in _grid_starts(anisotropic):
         start["f0"] = np.full(n_channels, 0.5)
         x0 = problem.to_x(start)
         r = problem.residual(x0)
@@ -168,8 +179,12 @@ def _scipy_fit(problem, n_channels, anisotropic):
             se_x = np.full(jac.shape[1], np.nan)
     params = problem.params(sol.x)
     # x = (log alpha..., rotation, f0...): the stderr of alpha = alpha se(log alpha).
-    key = "alpha_x" if anisotropic else "alpha"
-    return params[key], params[key] * se_x[0], bool(sol.success)
+    if not anisotropic:
+        return params["alpha"], params["alpha"] * se_x[0], bool(sol.success)
+    # (ax, ay, rot) and (ay, ax, rot + pi/2) are the same BRDF: report ax >= ay, as microfit.
+    k = 0 if params["alpha_x"] >= params["alpha_y"] else 1
+    alpha = max(params["alpha_x"], params["alpha_y"])
+    return alpha, alpha * se_x[k], bool(sol.success)
 
 
 def bench_scipy(model, wi, wo, y, truth, n):
