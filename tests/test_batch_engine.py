@@ -15,7 +15,7 @@ import microfit
 from microfit.fitting import _compile
 from microfit.fitting._layout import layout_for
 from microfit.fitting._texel_batch import (assess_one, assess_stacked, fit_texel_batch,
-                                           stack_tables, unsupported)
+                                           linearise_stacked, stack_tables, unsupported)
 
 MODEL = microfit.Model()
 N_TABLES, N_ROWS, NOISE = 128, 64, 0.05
@@ -89,19 +89,30 @@ def test_routed_batch_recovers_the_truth_calibrated(fits):
 
 
 def test_batched_assessment_is_assess_table_by_table(fits):
-    """The numpy assessment of the whole stack gives :func:`assess`'s verdict and
-    covariance for every table."""
+    """The numpy assessment of the whole stack gives :func:`assess`'s verdict, rank and
+    covariance for every table: at the engine's solutions (converged) and at solutions
+    moved off them (every other table's alpha by 10-20 %, many standard errors: not
+    converged)."""
     tables = fits[0]
     layout = layout_for(MODEL, {}, 3)
     stacked = stack_tables(tables)
     batch = fit_texel_batch(stacked, MODEL, dtype="float64", step_tol=0.01)
-    alphas = batch.values["alpha"][:, None]
-    check = assess_stacked(batch, stacked.values, layout, 0.01, alphas)
-    for k in range(0, len(tables), 8):
-        one, cov = assess_one(batch, k, tables[k], layout, 0.01)
-        assert bool(check.converged[k]) == one.converged, (k, one.message)
-        np.testing.assert_allclose(check.cov[k], cov, rtol=1e-8, atol=0)
-        assert int(check.rank[k]) == one.rank
+    z = batch.z.copy()
+    z[::2, 0] += 0.05  # alpha's unconstrained variable (arcsin of its log-scaled position)
+    moved = linearise_stacked(stacked, MODEL, z, values=batch.values,
+                              engine_converged=batch.engine_converged, steps=batch.steps)
+    verdicts = []
+    for b in (batch, moved):
+        alphas = b.values["alpha"][:, None]
+        check = assess_stacked(b, stacked.values, layout, 0.01, alphas)
+        for k in range(0, len(tables), 4):
+            one, cov = assess_one(b, k, tables[k], layout, 0.01)
+            assert bool(check.converged[k]) == one.converged, (k, one.message)
+            assert int(check.rank[k]) == one.rank
+            np.testing.assert_allclose(check.cov[k], cov, rtol=1e-8, atol=0)
+            verdicts.append(one.converged)
+    n = len(range(0, len(tables), 4))
+    assert all(verdicts[:n]) and not any(verdicts[n:])
 
 
 def test_unsupported_batches_fall_back_and_say_why(fits):

@@ -47,8 +47,8 @@ from ._solver import MAX_STEPS_CODES, SUCCESS
 from ._solver.check import resolution
 
 __all__ = ["ENGINES", "COMPILE_SECONDS", "TEXEL_ALPHA_MIN", "unsupported", "StackedTables",
-           "stack_tables", "TexelBatch", "fit_texel_batch", "StackedAssessment",
-           "assess_stacked", "assess_one", "stacked_derived"]
+           "stack_tables", "TexelBatch", "fit_texel_batch", "linearise_stacked",
+           "StackedAssessment", "assess_stacked", "assess_one", "stacked_derived"]
 
 #: The engines :func:`microfit.fit_batch` can run: ``auto`` picks ``texels`` when the batch
 #: allows it (:func:`unsupported`), else ``general``.
@@ -188,7 +188,6 @@ def fit_texel_batch(stacked, model, *, dtype, step_tol):
     layout = layout_for(model, {}, n_ch)
     config = SolverConfig(model, step_tol=float(step_tol), dtype=dtype)
     fit = jax.device_get(fit_texels(stacked.values, stacked.wi, stacked.wo, config=config))
-    npdt = np.dtype(dtype)
     # The solution in the general engine's variables (values clipped into their bounds).
     cols, values = [], {}
     for name in layout.names:
@@ -198,18 +197,27 @@ def fit_texel_batch(stacked, model, *, dtype, step_tol):
             v = np.clip(v, spec.lower, spec.upper)
         values[name] = v
         cols.append(to_unconstrained(name, v, xp=np).reshape(len(v), -1))
-    z = np.concatenate(cols, axis=1).astype(npdt)
+    z = np.concatenate(cols, axis=1).astype(np.dtype(dtype))
+    return linearise_stacked(stacked, model, z, values=values,
+                             engine_converged=np.asarray(fit.converged, bool),
+                             steps=int(config.steps))
+
+
+def linearise_stacked(stacked, model, z, *, values, engine_converged, steps):
+    """The :class:`TexelBatch` of solutions ``z`` (T, P; their dtype is the solve's) of the
+    tables ``stacked``: the log loss linearised there, in one program for all tables."""
+    npdt = z.dtype
+    layout = layout_for(model, {}, stacked.values.shape[2])
     peak = stacked.values.max(axis=1)
     eps = LOG_FLOOR * np.where(peak > 0, peak, 1.0)
-    with jax.enable_x64(dtype == "float64"):
+    with jax.enable_x64(npdt == np.float64):
         args = (z, stacked.values.astype(npdt), stacked.wi.astype(npdt),
                 stacked.wo.astype(npdt), eps.astype(npdt))
         out = _compile.call(_normal, dict(model=model, layout=layout, shared=stacked.shared),
                             *args)
         jtj, g, rss, dpdz = (np.asarray(x, np.float64) for x in jax.device_get(out))
     return TexelBatch(values=values, z=z, jtj=jtj, g=g, rss=rss, dpdz=dpdz,
-                      engine_converged=np.asarray(fit.converged, bool), eps=eps,
-                      steps=int(config.steps))
+                      engine_converged=engine_converged, eps=eps, steps=steps)
 
 
 # ---------------------------------------------------------------------- assessment
