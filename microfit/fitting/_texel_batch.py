@@ -47,7 +47,7 @@ from ._solver import MAX_STEPS_CODES, SUCCESS
 from ._solver.check import resolution
 
 __all__ = ["ENGINES", "COMPILE_SECONDS", "TEXEL_ALPHA_MIN", "unsupported", "StackedTables",
-           "stack_tables", "TexelBatch", "fit_texel_batch", "linearise_stacked",
+           "stack_tables", "TexelBatch", "fit_texel_batch", "linearise_stacked", "canonical_axes",
            "StackedAssessment", "assess_stacked", "assess_one", "stacked_derived"]
 
 #: The engines :func:`microfit.fit_batch` can run: ``auto`` picks ``texels`` when the batch
@@ -160,7 +160,7 @@ _normal = jax.jit(_normal_impl, static_argnames=("model", "layout", "shared"))
 
 
 class TexelBatch(NamedTuple):
-    """The texel engine's solutions and their linearisation (numpy, leading axis: tables)."""
+    """Solutions of a stack of tables and their linearisation (numpy, leading axis: tables)."""
 
     values: dict
     """The constrained free parameters, ``(T,)`` or ``(T, C)`` float64 arrays."""
@@ -171,12 +171,13 @@ class TexelBatch(NamedTuple):
     rss: np.ndarray
     """Objective per table (mean square of the log residual)."""
     dpdz: np.ndarray
-    engine_converged: np.ndarray
-    """The texel engine's own convergence mask."""
+    codes: np.ndarray
+    """Solver result code per table: the texel engine's lanes :data:`~._solver.SUCCESS` when
+    its own convergence mask is set, else the first of :data:`~._solver.MAX_STEPS_CODES`."""
+    steps: np.ndarray
+    """Solver steps per table (the texel engine runs a fixed count; converged lanes freeze)."""
     eps: np.ndarray
     """The log floor (T, C)."""
-    steps: int
-    """Steps the engine ran (a fixed count for every lane; converged lanes freeze)."""
 
 
 def fit_texel_batch(stacked, model, *, dtype, step_tol):
@@ -184,40 +185,50 @@ def fit_texel_batch(stacked, model, *, dtype, step_tol):
     the log loss at the solutions (:class:`TexelBatch`)."""
     from ..maps import SolverConfig, fit_texels
 
-    n_ch = stacked.values.shape[2]
-    layout = layout_for(model, {}, n_ch)
     config = SolverConfig(model, step_tol=float(step_tol), dtype=dtype)
     fit = jax.device_get(fit_texels(stacked.values, stacked.wi, stacked.wo, config=config))
-    # The solution in the general engine's variables (values clipped into their bounds).
+    t = stacked.values.shape[0]
+    codes = np.where(np.asarray(fit.converged, bool), SUCCESS, MAX_STEPS_CODES[0])
+    return linearise_stacked(stacked, model, fit.params, np.dtype(dtype), codes=codes,
+                             steps=np.full(t, int(config.steps)))
+
+
+def linearise_stacked(stacked, model, params, dtype, *, codes, steps):
+    """The :class:`TexelBatch` of the solutions ``params`` (constrained values of the free
+    parameters, ``(T,)`` / ``(T, C)`` arrays) of the tables ``stacked``: clipped into their
+    bounds, mapped to the solver's variables ``z`` (as ``dtype``), and the log loss
+    linearised there, in one program for all tables."""
+    layout = layout_for(model, {}, stacked.values.shape[2])
     cols, values = [], {}
     for name in layout.names:
-        v = np.asarray(fit.params[name], np.float64)
-        spec = SPECS[name]
+        v = np.asarray(params[name], np.float64)
         if name != "rotation":
-            v = np.clip(v, spec.lower, spec.upper)
+            v = np.clip(v, SPECS[name].lower, SPECS[name].upper)
         values[name] = v
         cols.append(to_unconstrained(name, v, xp=np).reshape(len(v), -1))
-    z = np.concatenate(cols, axis=1).astype(np.dtype(dtype))
-    return linearise_stacked(stacked, model, z, values=values,
-                             engine_converged=np.asarray(fit.converged, bool),
-                             steps=int(config.steps))
-
-
-def linearise_stacked(stacked, model, z, *, values, engine_converged, steps):
-    """The :class:`TexelBatch` of solutions ``z`` (T, P; their dtype is the solve's) of the
-    tables ``stacked``: the log loss linearised there, in one program for all tables."""
-    npdt = z.dtype
-    layout = layout_for(model, {}, stacked.values.shape[2])
+    z = np.concatenate(cols, axis=1).astype(dtype)
     peak = stacked.values.max(axis=1)
     eps = LOG_FLOOR * np.where(peak > 0, peak, 1.0)
-    with jax.enable_x64(npdt == np.float64):
-        args = (z, stacked.values.astype(npdt), stacked.wi.astype(npdt),
-                stacked.wo.astype(npdt), eps.astype(npdt))
+    with jax.enable_x64(dtype == np.float64):
+        args = (z, stacked.values.astype(dtype), stacked.wi.astype(dtype),
+                stacked.wo.astype(dtype), eps.astype(dtype))
         out = _compile.call(_normal, dict(model=model, layout=layout, shared=stacked.shared),
                             *args)
         jtj, g, rss, dpdz = (np.asarray(x, np.float64) for x in jax.device_get(out))
     return TexelBatch(values=values, z=z, jtj=jtj, g=g, rss=rss, dpdz=dpdz,
-                      engine_converged=engine_converged, eps=eps, steps=steps)
+                      codes=np.asarray(codes), steps=np.asarray(steps), eps=eps)
+
+
+def canonical_axes(params):
+    """Anisotropic solutions as :meth:`FitResult.build` reports them (in place): where
+    ``alpha_x < alpha_y``, the equivalent ``(alpha_y, alpha_x, rotation + pi/2)``."""
+    if "rotation" not in params:
+        return params
+    swap = params["alpha_x"] < params["alpha_y"]
+    ax, ay = params["alpha_x"], params["alpha_y"]
+    params["alpha_x"], params["alpha_y"] = np.where(swap, ay, ax), np.where(swap, ax, ay)
+    params["rotation"] = params["rotation"] + np.where(swap, 0.5 * np.pi, 0.0)
+    return params
 
 
 # ---------------------------------------------------------------------- assessment
@@ -229,19 +240,18 @@ class StackedAssessment(NamedTuple):
     """(T, P) entries held on a bound."""
     cov: np.ndarray
     """(T, P, P) covariance of the constrained free parameters (NaN where not defined)."""
-    texel_bound: np.ndarray
-    """(T,) an alpha on the texel engine's lower bound (:data:`TEXEL_ALPHA_MIN`)."""
     rank: np.ndarray
     condition: np.ndarray
     dof: np.ndarray
 
 
-def assess_stacked(batch, values, layout, step_tol, alphas):
+def assess_stacked(batch, values, layout, step_tol, texel_bound):
     """The convergence rule and covariance of :func:`._assess.assess` for every table.
 
-    ``values`` are the tables' data ``(T, M, C)``; ``alphas`` the fitted alpha columns
-    ``(T, k)``. No sigma (the covariance is scaled by the residual variance) and the
-    solver's step cap accepted, as in the general engine's batches.
+    ``values`` are the tables' data ``(T, M, C)``; ``texel_bound`` (T,) marks solutions on
+    the texel engine's alpha bound (never converged). No sigma (the covariance is scaled by
+    the residual variance) and the solver's step cap accepted, as in the general engine's
+    batches.
     """
     t, p = batch.z.shape
     n_res = values.shape[1] * values.shape[2]
@@ -297,11 +307,11 @@ def assess_stacked(batch, values, layout, step_tol, alphas):
     tiny = (np.abs(step) <= res * (1.0 + np.abs(z))) | bound
     tol = max(step_tol, FLOAT32_STEP_TOL) if float32 else step_tol
     step_ok = np.all((step_in_sd < tol) | tiny, axis=1)
-    texel_bound = np.any(alphas <= TEXEL_ALPHA_MIN * (1.0 + 1e-6), axis=1)
-    converged = (ok_inv & step_ok & np.isfinite(batch.rss) & ~texel_bound)
+    solver_ok = (batch.codes == SUCCESS) | np.isin(batch.codes, MAX_STEPS_CODES)
+    converged = solver_ok & ok_inv & step_ok & np.isfinite(batch.rss) & ~texel_bound
     cov = cov_z * batch.dpdz[:, :, None] * batch.dpdz[:, None, :]
-    return StackedAssessment(converged=converged, bound=bound, cov=cov,
-                             texel_bound=texel_bound, rank=rank, condition=condition, dof=dof)
+    return StackedAssessment(converged=converged, bound=bound, cov=cov, rank=rank,
+                             condition=condition, dof=dof)
 
 
 class _Output(NamedTuple):
@@ -318,8 +328,8 @@ class _Output(NamedTuple):
 def assess_one(batch, k, table, layout, step_tol):
     """:func:`._assess.assess` of table ``k`` of ``batch`` (its message and covariance),
     and the constrained covariance by the delta method."""
-    code = SUCCESS if batch.engine_converged[k] else MAX_STEPS_CODES[0]
-    out = _Output(batch.z[k], batch.jtj[k], batch.g[k], batch.rss[k], code, batch.steps)
+    out = _Output(batch.z[k], batch.jtj[k], batch.g[k], batch.rss[k], int(batch.codes[k]),
+                  int(batch.steps[k]))
     check = assess(out, table, layout, step_tol, allow_max_steps=True)
     # The delta method of :func:`._assess.delta_covariance`, with the dp/dz in hand.
     dpdz = batch.dpdz[k]

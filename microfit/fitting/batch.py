@@ -12,6 +12,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -27,8 +28,8 @@ from ._solver import MAX_STEPS_CODES, SOLVE_STATIC, SUCCESS, Limits, solve_impl
 from ._solver.lm import DAMPING
 from ._solver.check import gauss_newton_check
 from ._texel_batch import (COMPILE_SECONDS, ENGINES, TEXEL_ALPHA_MIN, assess_one,
-                           assess_stacked, fit_texel_batch, stack_tables, stacked_derived,
-                           unsupported)
+                           assess_stacked, canonical_axes, fit_texel_batch, linearise_stacked,
+                           stack_tables, stacked_derived, unsupported)
 from .losses import LOSSES
 from .result import FitResult
 
@@ -144,6 +145,15 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
     return result
 
 
+class GeneralSolve(NamedTuple):
+    """The general engine's solver outputs: one :class:`~._solver.SolveOutput` per table
+    (numpy), the steps each took, the pool chunks run."""
+
+    final: list
+    steps: np.ndarray
+    chunks: int
+
+
 def _fit_general(tables, model, loss, fix, *, solver, dtype, rtol, atol, max_steps,
                  chunk_steps, pool, step_tol, log_floor):
     """The general engine of :func:`fit_batch` (microfit's solvers on a pool of lanes)."""
@@ -151,6 +161,45 @@ def _fit_general(tables, model, loss, fix, *, solver, dtype, rtol, atol, max_ste
     compile_before = _compile.COMPILE_STATS["seconds"]
     fixed = as_fixed(model, fix, tables[0].n_channels)
     layout = layout_for(model, fixed, tables[0].n_channels)
+    n_tables = len(tables)
+    final, steps, chunks = _solve_general(tables, model, loss, fixed, layout, solver=solver,
+                                          dtype=dtype, rtol=rtol, atol=atol,
+                                          max_steps=max_steps, chunk_steps=chunk_steps,
+                                          pool=pool, step_tol=step_tol, log_floor=log_floor)
+    compile_s = _compile.COMPILE_STATS["seconds"] - compile_before
+
+    items = []
+    for lane, table in enumerate(tables):
+        check = assess(final[lane], table, layout, step_tol, allow_max_steps=True)
+        # The delta method (:func:`._assess.delta_covariance`) with the solver's dp/dz.
+        dpdz = np.asarray(final[lane].dpdz, np.float64)
+        cov = check.cov_z * np.outer(dpdz, dpdz)
+        diag = dict(solver=solver, loss=loss, dtype=dtype, n_free=layout.size,
+                    converged=check.converged, message=check.message,
+                    solver_result=int(check.code), steps=int(steps[lane]),
+                    objective=float(check.rss), residual_rms=float(np.sqrt(check.rss)),
+                    n_samples=table.n_samples, n_channels=table.n_channels,
+                    at_bound=check.at_bound, batch=True, engine="general")
+        items.append(FitResult.build(model, layout, check.z, cov, fixed, table, diag,
+                                     values=final[lane].values))
+    names = items[0].params.keys()
+    params = {n: np.stack([np.asarray(r.params[n]) for r in items]) for n in names}
+    stderr = {n: np.stack([np.asarray(r.stderr[n]) for r in items]) for n in names}
+    return BatchFitResult(
+        model=model,
+        params=params,
+        stderr=stderr,
+        converged=np.array([r.converged for r in items]),
+        steps=steps,
+        diagnostics=dict(wall_time_s=time.perf_counter() - t_start, compile_time_s=compile_s,
+                         chunks=chunks, n_tables=n_tables),
+        _items=items,
+    )
+
+
+def _solve_general(tables, model, loss, fixed, layout, *, solver, dtype, rtol, atol,
+                   max_steps, chunk_steps, pool, step_tol, log_floor):
+    """Solve every table on the general engine's pool of lanes (:class:`GeneralSolve`)."""
     x64 = dtype == "float64"
     jdtype = jnp.float64 if x64 else jnp.float32
     n_tables = len(tables)
@@ -202,110 +251,71 @@ def _fit_general(tables, model, loss, fix, *, solver, dtype, rtol, atol, max_ste
                     z_slots[k] = z[slots[k]]
                 else:
                     active[k] = False
-    compile_s = _compile.COMPILE_STATS["seconds"] - compile_before
-
-    items = []
-    for lane, table in enumerate(tables):
-        check = assess(final[lane], table, layout, step_tol, allow_max_steps=True)
-        # The delta method (:func:`._assess.delta_covariance`) with the solver's dp/dz.
-        dpdz = np.asarray(final[lane].dpdz, np.float64)
-        cov = check.cov_z * np.outer(dpdz, dpdz)
-        diag = dict(solver=solver, loss=loss, dtype=np.dtype(jdtype).name, n_free=layout.size,
-                    converged=check.converged, message=check.message,
-                    solver_result=int(check.code), steps=int(steps[lane]),
-                    objective=float(check.rss), residual_rms=float(np.sqrt(check.rss)),
-                    n_samples=table.n_samples, n_channels=table.n_channels,
-                    at_bound=check.at_bound, batch=True, engine="general")
-        items.append(FitResult.build(model, layout, check.z, cov, fixed, table, diag,
-                                     values=final[lane].values))
-    names = items[0].params.keys()
-    params = {n: np.stack([np.asarray(r.params[n]) for r in items]) for n in names}
-    stderr = {n: np.stack([np.asarray(r.stderr[n]) for r in items]) for n in names}
-    return BatchFitResult(
-        model=model,
-        params=params,
-        stderr=stderr,
-        converged=np.array([r.converged for r in items]),
-        steps=steps,
-        diagnostics=dict(wall_time_s=time.perf_counter() - t_start, compile_time_s=compile_s,
-                         chunks=chunks, n_tables=n_tables),
-        _items=items,
-    )
+    return GeneralSolve(final, steps, chunks)
 
 
 def _fit_texels(tables, model, *, dtype, step_tol, refit):
     """:func:`fit_batch` on the texel engine (:mod:`._texel_batch`); with ``refit`` (the
-    general engine's settings), the tables it leaves unconverged are fitted again by the
-    general engine."""
+    general engine's settings), the tables it leaves unconverged are solved again by the
+    general engine, and every table is assessed the same way."""
     t_start = time.perf_counter()
     compile_before = COMPILE_SECONDS.total()
     n_ch = tables[0].n_channels
     layout = layout_for(model, {}, n_ch)
     stacked = stack_tables(tables)
     batch = fit_texel_batch(stacked, model, dtype=dtype, step_tol=step_tol)
-    values = batch.values
-    alphas = np.stack([values[n] for n in layout.names if n.startswith("alpha")], axis=1)
-    check = assess_stacked(batch, stacked.values, layout, step_tol, alphas)
-    n_tables = len(tables)
+    alpha_names = [n for n in layout.names if n.startswith("alpha")]
+
+    def texel_bound(values):
+        alphas = np.stack([values[n] for n in alpha_names], axis=1)
+        return np.any(alphas <= TEXEL_ALPHA_MIN * (1.0 + 1e-6), axis=1)
+
+    on_bound = texel_bound(batch.values)
+    check = assess_stacked(batch, stacked.values, layout, step_tol, on_bound)
+    engines = np.full(len(tables), "texels", dtype=object)
+    fails = np.flatnonzero(~check.converged)
+    if refit is not None and fails.size:
+        batch = _refit_general(tables, model, batch, fails, dtype=dtype, step_tol=step_tol,
+                               options=refit)
+        engines[fails] = "general"
+        on_bound[fails] = False
+        check = assess_stacked(batch, stacked.values, layout, step_tol, on_bound)
     converged = check.converged.copy()
-    messages = np.full(n_tables, "converged", dtype=object)
+    messages = np.full(len(tables), "converged", dtype=object)
     covs = check.cov
-    # Tables that fail the rule: the general engine's own assessment, for its message (or,
-    # with ``refit``, the general engine's fit).
-    for k in np.flatnonzero(~converged) if refit is None else ():
+    # Tables that fail the rule: the general engine's own assessment, for its message.
+    for k in np.flatnonzero(~converged):
         one, cov = assess_one(batch, k, tables[k], layout, step_tol)
         covs[k] = cov
         messages[k] = one.message
-        if check.texel_bound[k]:
+        if on_bound[k]:
             messages[k] = (f"alpha on the texel engine's lower bound {TEXEL_ALPHA_MIN:g} "
                            "(engine='general' fits below it)")
-        converged[k] = one.converged and not check.texel_bound[k]
+        converged[k] = one.converged and not on_bound[k]
     sd = np.sqrt(np.clip(np.diagonal(covs, axis1=1, axis2=2), 0, None))
     params, stderr = {}, {}
     start = 0
     for name, size in zip(layout.names, layout.sizes):
-        params[name] = values[name]
+        params[name] = batch.values[name]
         err = sd[:, start:start + size]
         stderr[name] = err if SPECS[name].colour else err[:, 0]
         start += size
     if "rotation" in params:  # into (-pi/2, pi/2], as FitResult.build reports it
         params["rotation"] = 0.5 * np.pi - np.mod(0.5 * np.pi - params["rotation"], np.pi)
     stacked_derived(model, params, stderr)
-    steps = np.full(n_tables, batch.steps)
-
-    general = {}
-    fails = np.flatnonzero(~converged)
-    if refit is not None and fails.size:
-        # Padded to a power of two (repeats of the first), so few shapes are ever compiled.
-        size = 1 << int(fails.size - 1).bit_length()
-        picks = np.concatenate([fails, np.full(size - fails.size, fails[0])])
-        sub = _fit_general([tables[k] for k in picks], model, "log", None, dtype=dtype,
-                           step_tol=step_tol, log_floor=None, **refit)
-        for j, (k, item) in enumerate(zip(fails, sub.results())):
-            general[int(k)] = item
-            for name in params:
-                params[name][k] = sub.params[name][j]
-                stderr[name][k] = sub.stderr[name][j]
-            converged[k] = item.converged
-            steps[k] = sub.steps[j]
     labels = layout.labels
-    jdtype = np.dtype(dtype).name
 
     def build():
         items = []
         for k, table in enumerate(tables):
-            if k in general:
-                items.append(general[k])
-                continue
-            diag = dict(solver="lm", loss="log", dtype=jdtype, n_free=layout.size,
+            diag = dict(solver="lm", loss="log", dtype=dtype, n_free=layout.size,
                         converged=bool(converged[k]), message=messages[k],
-                        solver_result=SUCCESS if batch.engine_converged[k] else
-                        MAX_STEPS_CODES[0], steps=batch.steps,
+                        solver_result=int(batch.codes[k]), steps=int(batch.steps[k]),
                         objective=float(batch.rss[k]),
                         residual_rms=float(np.sqrt(batch.rss[k])),
                         n_samples=table.n_samples, n_channels=table.n_channels,
                         at_bound=[lab for lab, b in zip(labels, check.bound[k]) if b],
-                        batch=True, engine="texels")
+                        batch=True, engine=engines[k])
             items.append(FitResult(
                 model=model,
                 params={n: v[k].copy() if v.ndim > 1 else float(v[k]) for n, v in params.items()},
@@ -320,10 +330,40 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
         params=params,
         stderr=stderr,
         converged=converged,
-        steps=steps,
+        steps=batch.steps.copy(),
         diagnostics=dict(wall_time_s=time.perf_counter() - t_start,
                          compile_time_s=COMPILE_SECONDS.total() - compile_before,
-                         n_tables=n_tables, engine="texels", engine_reason=None,
-                         refitted=len(general)),
+                         n_tables=len(tables), engine="texels", engine_reason=None,
+                         refitted=int(fails.size) if refit is not None else 0),
         _build=build,
     )
+
+
+def _refit_general(tables, model, batch, rows, *, dtype, step_tol, options):
+    """``batch`` with the solutions of ``tables[rows]`` replaced by the general engine's,
+    linearised as the others (padded to a power of two with repeats of the first row, so
+    that few shapes are ever compiled)."""
+    size = 1 << int(rows.size - 1).bit_length()
+    picks = np.concatenate([rows, np.full(size - rows.size, rows[0])])
+    sub_tables = [tables[k] for k in picks]
+    layout = layout_for(model, {}, tables[0].n_channels)
+    solved = _solve_general(sub_tables, model, "log", {}, layout, dtype=dtype,
+                            step_tol=step_tol, log_floor=None, **options)
+    values = {name: np.stack([np.asarray(f.values[name], np.float64) for f in solved.final])
+              for name in layout.names}
+    sub = linearise_stacked(stack_tables(sub_tables), model, canonical_axes(values),
+                            np.dtype(dtype), codes=[int(f.code) for f in solved.final],
+                            steps=solved.steps)
+    n = rows.size
+    fields = {}
+    for name, full in batch._asdict().items():
+        part = getattr(sub, name)
+        if isinstance(full, dict):
+            new = {k: v.copy() for k, v in full.items()}
+            for k, v in new.items():
+                v[rows] = part[k][:n]
+        else:
+            new = full.copy()
+            new[rows] = part[:n]
+        fields[name] = new
+    return type(batch)(**fields)
