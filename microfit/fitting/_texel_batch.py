@@ -47,8 +47,9 @@ from ._solver import MAX_STEPS_CODES, SUCCESS
 from ._solver.check import resolution
 
 __all__ = ["ENGINES", "COMPILE_SECONDS", "TEXEL_ALPHA_MIN", "unsupported", "StackedTables",
-           "stack_tables", "TexelBatch", "fit_texel_batch", "linearise_stacked", "canonical_axes",
-           "StackedAssessment", "assess_stacked", "assess_one", "stacked_derived"]
+           "stack_tables", "TexelBatch", "fit_texel_batch", "linearise_stacked", "take_rows",
+           "canonical_axes", "StackedAssessment", "assess_stacked", "assess_one",
+           "stacked_derived"]
 
 #: The engines :func:`microfit.fit_batch` can run: ``auto`` picks ``texels`` when the batch
 #: allows it (:func:`unsupported`), else ``general``.
@@ -217,6 +218,15 @@ def linearise_stacked(stacked, model, params, dtype, *, codes, steps):
         jtj, g, rss, dpdz = (np.asarray(x, np.float64) for x in jax.device_get(out))
     return TexelBatch(values=values, z=z, jtj=jtj, g=g, rss=rss, dpdz=dpdz,
                       codes=np.asarray(codes), steps=np.asarray(steps), eps=eps)
+
+
+def take_rows(stack, rows):
+    """The rows ``rows`` of every field of a NamedTuple of stacked arrays (or of dicts of
+    them), as a NamedTuple of the same type."""
+    def take(x):
+        return {k: take(v) for k, v in x.items()} if isinstance(x, dict) else x[rows]
+
+    return type(stack)(*(take(x) for x in stack))
 
 
 def canonical_axes(params):

@@ -29,7 +29,7 @@ from ._solver.lm import DAMPING
 from ._solver.check import gauss_newton_check
 from ._texel_batch import (COMPILE_SECONDS, ENGINES, TEXEL_ALPHA_MIN, assess_one,
                            assess_stacked, canonical_axes, fit_texel_batch, linearise_stacked,
-                           stack_tables, stacked_derived, unsupported)
+                           stack_tables, stacked_derived, take_rows, unsupported)
 from .losses import LOSSES
 from .result import FitResult
 
@@ -279,7 +279,10 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
                                options=refit)
         engines[fails] = "general"
         on_bound[fails] = False
-        check = assess_stacked(batch, stacked.values, layout, step_tol, on_bound)
+        again = assess_stacked(take_rows(batch, fails), stacked.values[fails], layout,
+                               step_tol, on_bound[fails])
+        check = type(check)(**{name: _put_rows(full, fails, part) for (name, full), part
+                               in zip(check._asdict().items(), again)})
     converged = check.converged.copy()
     messages = np.full(len(tables), "converged", dtype=object)
     covs = check.cov
@@ -354,16 +357,14 @@ def _refit_general(tables, model, batch, rows, *, dtype, step_tol, options):
     sub = linearise_stacked(stack_tables(sub_tables), model, canonical_axes(values),
                             np.dtype(dtype), codes=[int(f.code) for f in solved.final],
                             steps=solved.steps)
-    n = rows.size
-    fields = {}
-    for name, full in batch._asdict().items():
-        part = getattr(sub, name)
-        if isinstance(full, dict):
-            new = {k: v.copy() for k, v in full.items()}
-            for k, v in new.items():
-                v[rows] = part[k][:n]
-        else:
-            new = full.copy()
-            new[rows] = part[:n]
-        fields[name] = new
-    return type(batch)(**fields)
+    return type(batch)(**{name: _put_rows(full, rows, part) for (name, full), part
+                          in zip(batch._asdict().items(), take_rows(sub, np.arange(rows.size)))})
+
+
+def _put_rows(full, rows, part):
+    """A copy of ``full`` (an array or a dict of arrays) with ``full[rows] = part``."""
+    if isinstance(full, dict):
+        return {k: _put_rows(v, rows, part[k]) for k, v in full.items()}
+    out = full.copy()
+    out[rows] = part
+    return out
