@@ -10,6 +10,7 @@ import pytest
 import microfit
 from microfit.maps import SolverConfig, fit_texels
 from microfit.maps import _solver as solver
+from microfit.model import geometry
 
 
 def _hemisphere(rng, n, min_z=0.15):
@@ -100,7 +101,7 @@ def test_channel_structure_of_the_jacobian():
         shared = jnp.asarray([math.log(0.2), math.log(0.1), 0.3][:len(shared_names)])
         colour = {"f0": jnp.asarray([0.2, 0.5, 0.8]),
                   "diffuse_albedo": jnp.asarray([0.3, 0.1, 0.6])}
-        _, jac = solver.linearise(model, shared, colour, (wi, wo))
+        _, jac = solver.linearise(model, shared, colour, geometry(wi, wo))
         full = jax.jacfwd(lambda sh, col: model.eval(solver.to_params(model, sh, col),
                                                      wi, wo), argnums=(0, 1))(shared, colour)
         for i in range(len(shared_names)):
@@ -111,6 +112,29 @@ def test_channel_structure_of_the_jacobian():
                 block, axis1=1, axis2=2), np.eye(3)), atol=1e-14)
             np.testing.assert_allclose(jac[len(shared_names) + m],
                                        np.diagonal(block, axis1=1, axis2=2), rtol=1e-12)
+
+
+@pytest.mark.parametrize("anisotropic", [False, True])
+def test_affine_colour_basis(anisotropic):
+    """Schlick and Lambert are affine in F0 and the albedo: b_0 + sum_k colour_k b_k is the
+    model in every channel, and the basis' shared-variable derivatives match jacfwd."""
+    model = microfit.Model(anisotropic=anisotropic, diffuse=True)
+    rng = np.random.default_rng(4)
+    wi, wo = _hemisphere(rng, 16), _hemisphere(rng, 16)
+    with jax.enable_x64(True):
+        shared = jnp.asarray([math.log(0.2), math.log(0.1), 0.3][:3 if anisotropic else 1])
+        colour = {"f0": jnp.asarray([0.2, 0.5, 0.8]),
+                  "diffuse_albedo": jnp.asarray([0.3, 0.1, 0.6])}
+        geo = geometry(wi, wo)
+        b = solver.basis(model, shared, geo)
+        f = model.eval(solver.to_params(model, shared, colour), wi, wo)
+        combo = b[0][:, None] + colour["f0"] * b[1][:, None] + colour["diffuse_albedo"] * b[2][:, None]
+        np.testing.assert_allclose(combo, f, rtol=1e-12, atol=1e-14)
+        db = jax.jacfwd(lambda sh: solver.basis(model, sh, geo))(shared)
+        full = jax.jacfwd(lambda sh: model.eval(solver.to_params(model, sh, colour), wi, wo))(shared)
+        combo_d = (db[0][:, None] + colour["f0"][:, None] * db[1][:, None]
+                   + colour["diffuse_albedo"][:, None] * db[2][:, None])
+        np.testing.assert_allclose(combo_d, full, rtol=1e-10, atol=1e-12)
 
 
 def test_masks_flag_texels_without_a_specular_lobe():

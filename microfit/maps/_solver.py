@@ -39,6 +39,8 @@ factors as a collinearity diagnostic).
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from functools import lru_cache, partial
 from typing import NamedTuple
@@ -47,13 +49,16 @@ import jax
 import jax.numpy as jnp
 
 from ..fitting.losses import residual_from_term
-from ..model import Model
+from ..model import Model, geometry
 
 __all__ = ["SolverConfig", "TexelFit", "fit_texels", "free_names", "to_params", "LOG_FLOOR",
            "Normal", "solve_arrow", "inverse_diag", "linearise"]
 
 #: Log floor relative to each texel's brightest sample per channel (as in :func:`microfit.fit`).
 LOG_FLOOR = 1e-6
+
+#: Lanes vmapped together inside the solver program (a chunk's intermediates stay in cache).
+LANE_CHUNK = 128
 
 #: Roughness values of the shared grid start.
 GRID_ALPHAS = (0.01, 0.03, 0.08, 0.2, 0.5)
@@ -66,7 +71,7 @@ GRID_SHAPES = ((1.0, 0.0), (3.0, 0.0), (3.0, math.pi / 4), (3.0, math.pi / 2),
 NEAR_GN_DAMPING = 0.1
 
 #: Default step count: isotropic, anisotropic (the rotation needs more; see bench_maps).
-DEFAULT_STEPS = {False: 10, True: 20}
+DEFAULT_STEPS = {False: 7, True: 20}
 
 #: Largest change of a shared variable in one step (log alpha: a factor e; rotation: rad).
 MAX_STEP = 0.5
@@ -256,22 +261,6 @@ def inverse_diag(nrm):
     return diag_s, diag_c
 
 
-def equilibrated(nrm):
-    """The normal matrix scaled to unit diagonal (its ``D`` blocks and ``A`` likewise)."""
-    tiny = jnp.finfo(nrm.A[0][0].dtype).tiny
-    inv_s = [1.0 / jnp.sqrt(jnp.maximum(nrm.A[i][i], tiny)) for i in range(len(nrm.A))]
-    out_a = [[nrm.A[i][j] * inv_s[i] * inv_s[j] for j in range(len(inv_s))]
-             for i in range(len(inv_s))]
-    out_b, out_d = [], []
-    for b, d in zip(nrm.B, nrm.D):
-        inv_c = [1.0 / jnp.sqrt(jnp.maximum(d[i][i], tiny)) for i in range(len(d))]
-        out_b.append([[b[i][m] * inv_s[i] * inv_c[m] for m in range(len(d))]
-                      for i in range(len(inv_s))])
-        out_d.append([[d[i][j] * inv_c[i] * inv_c[j] for j in range(len(d))]
-                      for i in range(len(d))])
-    return Normal(out_a, out_b, out_d, nrm.gs, nrm.gc), inv_s
-
-
 # ---------------------------------------------------------------------- the model per lane
 def to_params(model, shared, colour):
     """Model parameters from the solver variables of one lane."""
@@ -284,20 +273,43 @@ def to_params(model, shared, colour):
     return out
 
 
-def linearise(model, shared, colour, geo):
-    """BRDF values ``(M, C)`` and directional derivatives of one lane.
+def _colour_settings(names, dtype):
+    """Colour rows of the affine basis: all zero, then each colour parameter 1 alone."""
+    k = len(names)
+    return jnp.concatenate([jnp.zeros((1, k), dtype), jnp.eye(k, dtype=dtype)])
 
-    Returns ``f`` and ``jac`` of shape ``(s + k, M, C)``: one derivative per shared
-    variable, then one per colour parameter with the tangent 1 in every channel. Channel
-    ``c`` depends only on its own colour value, so that column holds ``df_c / dcolour_c`` of
-    every channel at once.
+
+def basis(model, shared, geo):
+    """The affine colour basis of one lane: ``(k + 1, M)`` single-channel values.
+
+    With Schlick's Fresnel and a Lambertian lobe (no multiple scattering) each channel is
+    ``f_c = b_0 + sum_k colour_kc b_k``, the same ``b`` in every channel; ``b_0`` is the
+    model at zero colour and ``b_k`` its change when colour ``k`` is 1 (exact for an
+    affine map; both from :meth:`microfit.Model.traced_eval_geometry`).
     """
-    wi, wo = geo
+    names = free_names(model)[1]
+    rows = _colour_settings(names, shared.dtype)
+
+    def one(values):
+        col = {n: values[i:i + 1] for i, n in enumerate(names)}
+        return model.traced_eval_geometry(to_params(model, shared, col), geo)[0]
+
+    v = jax.vmap(one)(rows)
+    return jnp.concatenate([v[:1], v[1:] - v[:1]])
+
+
+def linearise(model, shared, colour, geo):
+    """BRDF values ``(M, C)`` and directional derivatives ``(s + k, M, C)`` of one lane.
+
+    One derivative per shared variable, then one per colour parameter with the tangent 1 in
+    every channel (channel ``c`` depends only on its own colour value, so that column holds
+    ``df_c / dcolour_c`` of every channel at once). ``geo`` is :func:`microfit.model.geometry`.
+    """
     s = shared.shape[0]
-    names = free_names(model)[1]  # never dict order: pytree maps sort their keys
+    names = free_names(model)[1]
 
     def f(sh, col):
-        return model.eval(to_params(model, sh, col), wi, wo)
+        return jnp.stack(model.traced_eval_geometry(to_params(model, sh, col), geo), axis=-1)
 
     zero_s = jnp.zeros_like(shared)
     zero_c = {n: jnp.zeros_like(v) for n, v in colour.items()}
@@ -309,19 +321,38 @@ def linearise(model, shared, colour, geo):
     return primal, jac
 
 
+def _channel_columns(model, shared, colour, geo):
+    """Per channel: the values ``f_c`` (M,) and the derivative columns ``[df_c/dshared_i,
+    df_c/dcolour_k]`` (lists of (M,) arrays)."""
+    names = free_names(model)[1]
+    n_ch = colour[names[0]].shape[0]
+    s = shared.shape[0]
+    if model.multiscatter:  # not affine in the colours: the general linearisation
+        f, jac = linearise(model, shared, colour, geo)
+        return [(f[:, c], [jac[i, :, c] for i in range(s + len(names))]) for c in range(n_ch)]
+    fn = partial(basis, model, geo=geo)
+    tangents = jnp.eye(s, dtype=shared.dtype)
+    b, db = jax.vmap(lambda t: jax.jvp(fn, (shared,), (t,)), out_axes=(None, 0))(tangents)
+    out = []
+    for c in range(n_ch):
+        cv = [colour[n][c] for n in names]
+        fc = b[0] + sum(v * b[k + 1] for k, v in enumerate(cv))
+        cols = [db[i, 0] + sum(v * db[i, k + 1] for k, v in enumerate(cv)) for i in range(s)]
+        out.append((fc, cols + [b[k + 1] for k in range(len(names))]))
+    return out
+
+
 def _normal_terms(model, shared, colour, lane):
     """Residuals and arrow-structured normal equations of the log loss for one lane."""
-    f, jac = linearise(model, shared, colour, lane.geo)
     s = shared.shape[0]
     n_col = len(colour)
     rss = 0.0
     a = [[0.0] * s for _ in range(s)]
     bs, ds, gs, gcs = [], [], [0.0] * s, []
-    for c in range(lane.term.shape[0]):
-        fc = f[:, c]
+    for c, (fc, jac) in enumerate(_channel_columns(model, shared, colour, lane.geo)):
         inv = lane.weight[c] / (fc + lane.eps[c])  # d log(f + eps) / df, times the weight
         r = residual_from_term("log", fc, lane.term[c], lane.eps[c], None, lane.weight[c])
-        cols = [jac[i, :, c] * inv for i in range(s + n_col)]
+        cols = [d * inv for d in jac]
         rss = rss + jnp.sum(r * r)
         for i in range(s):
             gs[i] = gs[i] + jnp.sum(cols[i] * r)
@@ -362,66 +393,86 @@ def _take_step(model, shared, colour, d_sh, d_col):
 
 
 def _grid_candidates(model, dtype):
-    rows = []
+    """The shared grid start, shape ``(len(GRID_ALPHAS), shapes, s)`` (isotropic: 1 shape)."""
+    grid = []
     for a in GRID_ALPHAS:
         if model.anisotropic:
+            row = []
             for ratio, rot in GRID_SHAPES:
                 r = math.sqrt(ratio)
-                rows.append([math.log(min(a * r, 1.0)), math.log(a / r), rot])
+                row.append([math.log(min(a * r, 1.0)), math.log(a / r), rot])
         else:
-            rows.append([math.log(a)])
-    return jnp.asarray(rows, dtype)
+            row = [[math.log(a)]]
+        grid.append(row)
+    return jnp.asarray(grid, dtype)
+
+
+def _refine_scale(cands, objs, best_a, best_s):
+    """Parabolic refinement of the best grid point along the roughness scale.
+
+    ``objs`` (alphas, shapes): the objective of every candidate. Through the best candidate
+    and its two neighbours along the alpha axis (same shape), a parabola in ``log alpha``
+    of ``log objective``; its vertex, kept within the neighbours, shifts every log-alpha
+    variable of the best candidate by the same amount.
+    """
+    n = cands.shape[0]
+    lo = jnp.clip(best_a - 1, 0, n - 3)
+    x = jnp.log(jnp.asarray(GRID_ALPHAS, cands.dtype))
+    xs = jax.lax.dynamic_slice_in_dim(x, lo, 3)
+    o = jnp.log(jnp.maximum(jax.lax.dynamic_slice_in_dim(objs[:, best_s], lo, 3),
+                            jnp.finfo(cands.dtype).tiny))
+    d1 = (o[1] - o[0]) / (xs[1] - xs[0])
+    d2 = (o[2] - o[1]) / (xs[2] - xs[1])
+    curv = (d2 - d1) / (xs[2] - xs[0])
+    vertex = 0.5 * (xs[0] + xs[1]) - d1 / jnp.where(curv > 0, 2.0 * curv, 1.0)
+    vertex = jnp.where(curv > 0, vertex, x[best_a])  # no minimum inside: keep the best point
+    shift = jnp.clip(jnp.nan_to_num(vertex, nan=x[best_a]), xs[0], xs[2]) - x[best_a]
+    n_log = 2 if cands.shape[-1] == 3 else 1
+    lo_b, hi_b = LOG_ALPHA_BOUNDS
+    best = cands[best_a, best_s]
+    return best.at[:n_log].set(jnp.clip(best[:n_log] + shift, lo_b, hi_b))
 
 
 def _colour_start(model, shared, lane, y, n_ch):
-    """Closed-form colours for one roughness candidate, and the log-loss objective there.
+    """Closed-form colours for one roughness candidate, and their objective.
 
-    The BRDF is affine in the colours: ``f_c = b0_c + sum_k colour_k,c b_k,c``, with ``b0``
-    the model at zero colour and ``b_k`` its change when colour ``k`` is 1 (exact for an
-    affine map; both from :meth:`microfit.Model.eval`). The colours minimise the
-    relative squared error ``sum w (y - f)^2 / y^2`` per channel (close to the log loss),
-    clipped to [0, 1].
+    The colours minimise the relative squared error ``sum w (y - f)^2 / y^2`` per channel
+    (close to the log loss, and linear in the colours: the model is affine in them, see
+    :func:`basis`), clipped to [0, 1]; the objective approximates the log loss there.
     """
     names = free_names(model)[1]
     dtype = shared.dtype
-    # f at zero colour, then at each colour parameter 1 (the others 0): one vmapped eval.
-    settings = [{n: jnp.full(n_ch, 1.0 if n == m else 0.0, dtype) for n in names}
-                for m in (None,) + names]
-    stacked = {n: jnp.stack([st[n] for st in settings]) for n in names}
-    evals = jax.vmap(lambda col: model.eval(to_params(model, shared, col), *lane.geo))(stacked)
-    f = evals[0]
-    jac = evals[1:] - evals[0]
-    s = 0
+    tiny = jnp.finfo(dtype).tiny
+    b = basis(model, shared, lane.geo)
     colours = {n: [] for n in names}
     obj = 0.0
     for c in range(n_ch):
         yc = y[c]
         w = lane.weight[c] / jnp.maximum(yc, lane.eps[c]) ** 2
-        basis = [jac[s + m, :, c] for m in range(len(names))]
-        t = yc - f[:, c]
+        t = yc - b[0]
         if len(names) == 1:
-            sol = [jnp.sum(w * basis[0] * t) / jnp.maximum(jnp.sum(w * basis[0] ** 2),
-                                                            jnp.finfo(dtype).tiny)]
+            sol = [jnp.sum(w * b[1] * t) / jnp.maximum(jnp.sum(w * b[1] ** 2), tiny)]
         else:
-            m11 = jnp.sum(w * basis[0] ** 2)
-            m12 = jnp.sum(w * basis[0] * basis[1])
-            m22 = jnp.sum(w * basis[1] ** 2)
-            r1, r2 = jnp.sum(w * basis[0] * t), jnp.sum(w * basis[1] * t)
-            det = jnp.maximum(m11 * m22 - m12 * m12, jnp.finfo(dtype).tiny)
+            m11, m12, m22 = jnp.sum(w * b[1] ** 2), jnp.sum(w * b[1] * b[2]), jnp.sum(w * b[2] ** 2)
+            r1, r2 = jnp.sum(w * b[1] * t), jnp.sum(w * b[2] * t)
+            det = jnp.maximum(m11 * m22 - m12 * m12, tiny)
             sol = [(m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det]
         sol = [jnp.clip(jnp.nan_to_num(v, nan=0.5), 0.0, 1.0) for v in sol]
-        fc = f[:, c] + sum(v * b for v, b in zip(sol, basis))
-        r = residual_from_term("log", fc, lane.term[c], lane.eps[c], None, lane.weight[c])
-        obj = obj + jnp.sum(r * r)
+        fc = b[0] + sum(v * bk for v, bk in zip(sol, b[1:]))
+        # 2 (f - y) / (f + y): log(f / y) to third order, symmetric, and without a logarithm
+        # (the relative error alone favours too-narrow lobes: it never exceeds 1 below y).
+        r = 2.0 * (fc - yc) / (fc + yc + 2.0 * lane.eps[c])
+        obj = obj + jnp.sum(lane.weight[c] * r * r)
         for n, v in zip(names, sol):
             colours[n].append(v)
     return {n: jnp.stack(v) for n, v in colours.items()}, obj
 
 
-def _gn_small(nrm, s2, tol):
-    """Whether the undamped Gauss-Newton step is below ``tol`` standard errors everywhere."""
+def _gn_small(nrm, var, s2, tol):
+    """Whether the undamped Gauss-Newton step is below ``tol`` standard errors everywhere
+    (``var``: the diagonal of ``N^{-1}``, :func:`inverse_diag`)."""
     st_s, st_c = solve_arrow(nrm, jnp.zeros_like(s2))
-    var_s, var_c = inverse_diag(nrm)
+    var_s, var_c = var
     ok = jnp.asarray(True)
     for d, v in zip(st_s, var_s):
         ok &= d * d <= tol**2 * s2 * v
@@ -457,67 +508,95 @@ def _flat(sh_step, col_step, names):
                      for m, n in enumerate(names)}
 
 
-def _fit_lane(y, weight, geo, cands, *, config, n_ch):
+class _State(NamedTuple):
+    """Levenberg-Marquardt state of one lane: the accepted point (``shared``, ``colour``,
+    its ``rss`` and normal equations ``nrm``), the pending candidate, the damping, ``done``."""
+
+    shared: jax.Array
+    colour: dict
+    rss: jax.Array
+    nrm: Normal
+    cand_shared: jax.Array
+    cand_colour: dict
+    lam: jax.Array
+    done: jax.Array
+
+
+def _lane(y, weight, geo):
+    """The log data and floor of one texel (``y``, ``weight``: (C, M))."""
+    peak = jnp.max(jnp.where(weight > 0, y, 0.0), axis=1)
+    eps = LOG_FLOOR * jnp.where(peak > 0, peak, 1.0)
+    ypos = jnp.where(weight > 0, jnp.maximum(y, 0.0), 1.0)
+    return _Lane(geo, jnp.log(ypos + eps[:, None]), weight, eps), ypos
+
+
+def _dof(model, lane):
+    n_free = len(free_names(model)[0]) + len(free_names(model)[1]) * lane.term.shape[0]
+    return jnp.maximum(jnp.sum(lane.weight > 0) - n_free, 1)
+
+
+def _fit_lane(y, weight, geo, cands, *, config):
     """Fit one texel (vmapped over lanes by :func:`_fit_batch`)."""
     model = config.model
     dtype = y.dtype
     names = free_names(model)[1]
-    peak = jnp.max(jnp.where(weight > 0, y, 0.0), axis=1)
-    eps = LOG_FLOOR * jnp.where(peak > 0, peak, 1.0)
-    ypos = jnp.where(weight > 0, jnp.maximum(y, 0.0), 1.0)
-    term = jnp.log(ypos + eps[:, None])
-    lane = _Lane(geo, term, weight, eps)
+    n_ch = y.shape[0]
+    lane, ypos = _lane(y, weight, geo)
 
-    # 1. The shared grid: closed-form colours per candidate, the best candidate per lane.
-    cols, objs = jax.vmap(lambda sh: _colour_start(model, sh, lane, ypos, n_ch))(cands)
-    objs = jnp.nan_to_num(objs, nan=jnp.inf)
-    best = jnp.argmin(objs)
-    shared0 = cands[best]
-    colour0 = {n: v[best] for n, v in cols.items()}
+    # 1. The shared grid: closed-form colours per candidate, the best candidate per lane,
+    #    refined along the roughness scale.
+    flat = cands.reshape(-1, cands.shape[-1])
+    _, objs = jax.vmap(lambda sh: _colour_start(model, sh, lane, ypos, n_ch))(flat)
+    objs = jnp.nan_to_num(objs, nan=jnp.inf).reshape(cands.shape[:2])
+    best_a, best_s = jnp.unravel_index(jnp.argmin(objs), objs.shape)
+    shared0 = _refine_scale(cands, objs, best_a, best_s)
+    colour0, _ = _colour_start(model, shared0, lane, ypos, n_ch)
 
     # 2. Levenberg-Marquardt, a fixed number of steps, one linearisation each: a step
     #    evaluates the pending candidate, keeps it if the objective did not rise (else takes
-    #    it back and raises the damping), and proposes the next one. Converged lanes freeze.
-    n_free = shared0.shape[0] + len(names) * n_ch
-    n_res = jnp.sum(weight > 0)
-    dof = jnp.maximum(n_res - n_free, 1)
+    #    it back and raises the damping), and proposes the next one. A lane whose proposed
+    #    step from an accepted point is nearly undamped and below step_tol standard errors
+    #    has converged and freezes (a heavily damped step is short away from the optimum).
+    dof = _dof(model, lane)
 
-    def step(state, _):
-        shared, colour, rss, nrm, cand_sh, cand_col, st, lam, done = state
-        rss_new, nrm_new = _normal_terms(model, cand_sh, cand_col, lane)
-        better = (rss_new <= rss) & jnp.isfinite(rss_new) & ~done
+    def step(st, _):
+        rss_new, nrm_new = _normal_terms(model, st.cand_shared, st.cand_colour, lane)
+        first = ~jnp.isfinite(st.rss)
+        better = (rss_new <= st.rss) & jnp.isfinite(rss_new) & ~st.done
         pick = lambda new, old: jax.tree_util.tree_map(  # noqa: E731
             lambda a, b: jnp.where(better, a, b), new, old)
-        shared, colour, nrm = pick((cand_sh, cand_col, nrm_new), (shared, colour, nrm))
-        rss = jnp.where(better, rss_new, rss)
-        first = ~jnp.isfinite(state[2])
-        # Converged: an accepted, nearly undamped step below step_tol standard errors (a
-        # heavily damped step is short without the lane being at the optimum).
-        small = _step_small(*st, nrm, rss / dof, config.step_tol) & (lam <= NEAR_GN_DAMPING)
-        done = done | (better & ~first & small)
-        lam = jnp.where(done | first, lam, jnp.where(better, lam * 0.3, lam * 8.0))
-        done = done | (lam > 1e8)
+        shared, colour, nrm = pick((st.cand_shared, st.cand_colour, nrm_new),
+                                   (st.shared, st.colour, st.nrm))
+        rss = jnp.where(better, rss_new, st.rss)
+        lam = jnp.where(st.done | first, st.lam, jnp.where(better, st.lam * 0.3, st.lam * 8.0))
         st_s, st_c = solve_arrow(nrm, lam)
+        small = _step_small(st_s, st_c, nrm, rss / dof, config.step_tol)
+        done = st.done | (better & small & (lam <= NEAR_GN_DAMPING)) | (lam > 1e8)
         d_sh, d_col = _flat(jnp.stack(st_s), st_c, names)
         cand_sh, cand_col = _take_step(model, shared, colour, d_sh, d_col)
-        return (shared, colour, rss, nrm, cand_sh, cand_col, (st_s, st_c), lam, done), None
+        return _State(shared, colour, rss, nrm, cand_sh, cand_col, lam, done), None
 
     zeros = jax.tree_util.tree_map(jnp.zeros_like,
                                    _normal_terms_shape(shared0, n_ch, len(names), dtype))
-    st0 = ([jnp.zeros((), dtype)] * shared0.shape[0],
-           [[jnp.zeros((), dtype)] * len(names) for _ in range(n_ch)])
-    state = (shared0, colour0, jnp.asarray(jnp.inf, dtype), zeros, shared0, colour0, st0,
-             jnp.asarray(1e-3, dtype), jnp.asarray(False))
+    state = _State(shared0, colour0, jnp.asarray(jnp.inf, dtype), zeros, shared0, colour0,
+                   jnp.asarray(1e-3, dtype), jnp.asarray(False))
     state, _ = jax.lax.scan(step, state, None, length=config.steps + 1)
-    shared, colour, rss, nrm = state[:4]
+    return _finish(model, state, dof, config.step_tol)
 
-    # 3. Uncertainty, masks.
-    converged = _gn_small(nrm, rss / dof, config.step_tol) & jnp.isfinite(rss)
+
+def _finish(model, state, dof, step_tol):
+    """Parameters, standard errors and masks of a lane at its last accepted point."""
+    nrm, rss = state.nrm, state.rss
+    names = free_names(model)[1]
+    n_ch = len(nrm.D)
     s2 = rss / dof
-    var_s, var_c = inverse_diag(nrm)
-    eq, _ = equilibrated(nrm)
-    vif_s, vif_c = inverse_diag(eq)
-    vifs = jnp.stack(vif_s + [v for vc in vif_c for v in vc])
+    var = inverse_diag(nrm)
+    var_s, var_c = var
+    converged = _gn_small(nrm, var, s2, step_tol) & jnp.isfinite(rss)
+    # Variance inflation factors of the equilibrated matrix E N E (E = diag N^-1/2):
+    # (E N E)^-1_ii = N_ii (N^-1)_ii.
+    vifs = jnp.stack([v * nrm.A[i][i] for i, v in enumerate(var_s)]
+                     + [v * d[i][i] for vc, d in zip(var_c, nrm.D) for i, v in enumerate(vc)])
     max_vif = jnp.max(jnp.where(jnp.isfinite(vifs) & (vifs > 0), vifs, jnp.inf))
     se_s = jnp.sqrt(s2 * jnp.stack(var_s))
     se_c = {n: jnp.sqrt(s2 * jnp.stack([var_c[c][m] for c in range(n_ch)]))
@@ -530,7 +609,7 @@ def _fit_lane(y, weight, geo, cands, *, config, n_ch):
     if model.anisotropic:  # a near-isotropic texel leaves the rotation undetermined
         identifiable &= se_s[2] < MAX_ROTATION_SE
 
-    params = to_params(model, shared, colour)
+    params = to_params(model, state.shared, state.colour)
     stderr = dict(se_c)
     if model.anisotropic:
         # One of the two equivalent solutions: (ax, ay, rot) = (ay, ax, rot + pi/2).
@@ -553,12 +632,20 @@ def _wrap_rotation(rot):
 
 
 def _fit_batch_impl(y, weight, wi, wo, *, config, shared_geometry):
-    """``y``, ``weight``: (T, C, M); ``wi``, ``wo``: (M, 3) shared or (T, M, 3) per texel."""
+    """``y``, ``weight``: (T, C, M); ``wi``, ``wo``: (M, 3) shared or (T, M, 3) per texel.
+
+    Lanes run ``LANE_CHUNK`` at a time (``lax.map`` over chunks of vmapped lanes), so a
+    step's per-sample intermediates stay in cache instead of streaming through memory.
+    """
     dtype = y.dtype
     cands = _grid_candidates(config.model, dtype)
-    geo_axis = None if shared_geometry else 0
-    fn = partial(_fit_lane, config=config, n_ch=y.shape[1])
-    return jax.vmap(fn, in_axes=(0, 0, (geo_axis, geo_axis), None))(y, weight, (wi, wo), cands)
+    geo = geometry(wi, wo, dtype)  # once, not once per step
+    fn = partial(_fit_lane, config=config)
+    if shared_geometry:
+        return jax.lax.map(lambda a: fn(a[0], a[1], geo, cands), (y, weight),
+                           batch_size=LANE_CHUNK)
+    return jax.lax.map(lambda a: fn(a[0], a[1], a[2], cands), (y, weight, geo),
+                       batch_size=LANE_CHUNK)
 
 
 _fit_batch = jax.jit(_fit_batch_impl, static_argnames=("config", "shared_geometry"))
@@ -576,7 +663,46 @@ def _fit_sharded(config, shared_geometry, sharding):
                                  out_specs=P("texels"), check_vma=False))
 
 
-def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None):
+def cpu_workers():
+    """Host threads :func:`fit_texels` splits a CPU batch over: the cores this process may use."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except AttributeError:  # not Linux
+        return max(1, os.cpu_count() or 1)
+
+
+@lru_cache(maxsize=1)
+def _pool(n):
+    return ThreadPoolExecutor(max_workers=n, thread_name_prefix="microfit-texels")
+
+
+def _split_run(y, weight, wi, wo, *, config, shared, parts):
+    """Run :func:`_fit_batch` on ``parts`` equal slices of the lanes, one host thread each.
+
+    One XLA:CPU execution keeps about one core busy with lanes this small; slices on
+    concurrent threads use them all (the slices are padded to one shape: one program).
+    """
+    t = y.shape[0]
+    size = -(-t // parts)
+    pad = size * parts - t
+    if pad:
+        y, weight = (jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) for a in (y, weight))
+        if not shared:
+            wi, wo = (jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) for a in (wi, wo))
+    x64 = config.dtype == "float64"
+
+    def run(k):
+        sl = slice(k * size, (k + 1) * size)
+        with jax.enable_x64(x64):
+            geo = (wi, wo) if shared else (wi[sl], wo[sl])
+            return jax.block_until_ready(_fit_batch(y[sl], weight[sl], *geo, config=config,
+                                                    shared_geometry=shared))
+
+    outs = list(_pool(parts).map(run, range(parts)))
+    return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a)[:t], *outs)
+
+
+def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None, workers=None):
     """Fit ``config.model`` to every texel's samples at once.
 
     Parameters
@@ -590,6 +716,9 @@ def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None):
     config : SolverConfig
     sharding : microfit.maps.sharding.TexelSharding, optional
         Split the texels over devices (``T`` must be a multiple of the device count).
+    workers : int, optional
+        Without ``sharding``, on the CPU: host threads the lanes are split over (default
+        :func:`cpu_workers`, the usable cores; 1 runs one program on all lanes).
 
     Returns
     -------
@@ -620,4 +749,7 @@ def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None):
             geo = sharding.replicated if shared else sharding.lanes
             wi, wo = (jax.device_put(a, geo) for a in (wi, wo))
             return _fit_sharded(config, shared, sharding)(y, weight, wi, wo)
+        parts = min(workers or cpu_workers(), -(-t // LANE_CHUNK))
+        if parts > 1 and y.devices() <= set(jax.devices("cpu")):
+            return _split_run(y, weight, wi, wo, config=config, shared=shared, parts=parts)
         return _fit_batch(y, weight, wi, wo, config=config, shared_geometry=shared)
