@@ -125,3 +125,48 @@ def test_non_finite_pixels_are_dropped_and_counted(capture, tmp_path):
     assert band.dropped == {"non_finite": 4, "non_positive": 1, "below_horizon": 0}
     assert band.weight[8 + 2, 4, 0] == 0 and band.weight[8 + 2, 4, 1] == 1
     assert band.weight.sum() == band.weight.size - 5
+
+
+def test_pairs_below_a_tilted_horizon_are_dropped_and_counted():
+    """A normal tilted 80 deg: pairs below the texel's horizon are dropped as such whatever
+    their pixel holds (0 here, as a renderer writes), the others kept."""
+    lights = np.array([[0.0, 0.0, 1.0], [0.0, -0.6, 0.8], [0.0, 0.6, 0.8]])
+    views = np.array([[0.0, 0.0, 1.0], [0.0, 0.6, 0.8], [0.0, 0.6, 0.8]])
+    tilt = np.array([0.0, np.sin(1.4), np.cos(1.4)])
+    normals = np.array([[[0.0, 0.0, 1.0], tilt]])
+    pixels = np.full((3, 1, 2, 3), 0.5)
+    pixels[1, 0, 1] = 0.0  # light 1 is below the tilted texel's horizon
+    band = Capture.from_arrays(pixels, lights, views, normals=normals).read_rows(0, 0)
+    assert band.dropped == {"non_finite": 0, "non_positive": 0, "below_horizon": 3}
+    np.testing.assert_array_equal(band.weight[1, :, 0], [1, 0, 1])
+    assert band.weight[0].all()
+
+
+def test_normal_map_errors_name_the_file(capture):
+    doc = _manifest(capture, normal_map="normals/missing.exr")
+    path = capture / "with_normals.json"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(CaptureError, match=r"with_normals.json: normal map: .*missing.exr: "
+                       "image file not found"):
+        read_capture(path)
+    doc["normal_map"] = "images/img_000.exr"  # an RGB image, not X, Y, Z
+    path.write_text(json.dumps(doc))
+    with pytest.raises(CaptureError, match=r"normal map .*img_000.exr lacks channel\(s\) X, "
+                       "Y, Z"):
+        read_capture(path)
+
+
+def test_capture_options(tmp_path):
+    """--ndf, --isotropic, --no-diffuse: the manifest's truth model and the truth maps say so."""
+    out = tmp_path / "c"
+    assert synth_main(["capture", "--size", "4", "-o", str(out), "--ndf", "beckmann",
+                       "--isotropic", "--no-diffuse", "--noise", ""]) == 0
+    doc = json.loads((out / "capture.json").read_text())
+    assert doc["truth"]["model"] == {"ndf": "beckmann", "anisotropic": False,
+                                     "masking": "smith-correlated", "fresnel": "schlick",
+                                     "diffuse": False}
+    truth = np.load(out / "truth.npz")
+    assert "diffuse_albedo" not in truth.files
+    np.testing.assert_array_equal(truth["alpha"], truth["alpha_x"])
+    np.testing.assert_array_equal(truth["alpha_y"], truth["alpha_x"])
+    assert not truth["rotation"].any()

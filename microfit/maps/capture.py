@@ -19,7 +19,7 @@ with arrays ``pixels (M, H, W, C)``, ``lights (M, 3)``, ``views (M, 3)``, option
 
 Rows are read in bands (:meth:`Capture.read_rows`): the capture is never held whole. Every
 error names the file and what is wrong. Non-finite and non-positive pixels, and light/view
-pairs below a texel's horizon, are dropped per sample and counted.
+pairs below a texel's horizon (whatever their pixel), are dropped per sample and counted.
 """
 
 from __future__ import annotations
@@ -162,12 +162,15 @@ class Capture:
             cos_i = np.where(above, wi[..., 2], 1.0)
         finite = np.isfinite(pix)
         positive = finite & (pix > 0)
-        keep = positive & above[:, :, None]
+        seen = np.broadcast_to(above[:, :, None], pix.shape)
+        keep = positive & seen
         with np.errstate(invalid="ignore", divide="ignore"):
             y = np.where(keep, pix / (irr[None, :, None] * cos_i[:, :, None]), 0.0)
-        dropped = {"non_finite": int((~finite).sum()),
-                   "non_positive": int((finite & ~positive).sum()),
-                   "below_horizon": int((positive & ~above[:, :, None]).sum())}
+        # A pair below the texel's horizon counts as such whatever its pixel holds (a
+        # renderer or a camera writes 0 there); the pixel tests apply to the others.
+        dropped = {"non_finite": int((~finite & seen).sum()),
+                   "non_positive": int((finite & ~positive & seen).sum()),
+                   "below_horizon": int((~seen).sum())}
         return RowBand(y.astype(np.float32), keep.astype(np.float32), wi, wo, dropped)
 
 
