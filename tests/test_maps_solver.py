@@ -168,5 +168,7 @@ def test_non_finite_samples_are_dropped():
     y[0, :5, 1] = np.nan
     y[1, 7, :] = np.inf
     out = jax.device_get(fit_texels(y, wi, wo, config=SolverConfig(model, dtype="float64")))
-    assert out.dof[0] == 48 * 3 - 5 - 4 and out.dof[1] == 48 * 3 - 3 - 4
+    # (a sample near the log floor counts by y / (y + eps) < 1: a few grazing ones here)
+    assert out.dof[0] == pytest.approx(48 * 3 - 5 - 4, abs=0.1)
+    assert out.dof[1] == pytest.approx(48 * 3 - 3 - 4, abs=0.1)
     np.testing.assert_allclose(out.params["alpha"][:2], 0.2, rtol=1e-5)

@@ -142,8 +142,8 @@ class TexelFit(NamedTuple):
 
     ``params`` and ``stderr`` map the model's parameter names (``alpha`` or ``alpha_x``,
     ``alpha_y``, ``rotation``; ``f0``; ``diffuse_albedo``) to ``(T,)`` or ``(T, C)`` arrays.
-    ``objective`` is the sum of squared log residuals, ``dof`` the residual count minus the
-    free-parameter count, ``converged`` / ``identifiable`` the masks, ``max_vif`` the largest
+    ``objective`` is the sum of squared log residuals, ``dof`` the effective residual count
+    (samples under the log floor count by ``y / (y + eps)``) minus the free-parameter count, ``converged`` / ``identifiable`` the masks, ``max_vif`` the largest
     variance inflation factor of the equilibrated ``J^T J`` (1 = orthogonal parameters).
     """
 
@@ -530,9 +530,18 @@ def _lane(y, weight, geo):
     return _Lane(geo, jnp.log(ypos + eps[:, None]), weight, eps), ypos
 
 
-def _dof(model, lane):
+def _dof(model, lane, ypos):
+    """Effective residual degrees of freedom: ``sum w^2 - p`` with ``w = y / (y + eps)``.
+
+    A residual under the log floor is zero whatever the noise, so it counts by ``w``, as in
+    :mod:`microfit.fitting._assess` (Beckmann's exponential tail at small alpha puts most
+    random light/view pairs under the floor; counting them whole shrank every standard
+    error, 67 % of z-scores within 2 instead of 95 %). May be below 1 (nothing left to
+    estimate the noise from): :func:`_finish` then marks the texel unidentifiable.
+    """
     n_free = len(free_names(model)[0]) + len(free_names(model)[1]) * lane.term.shape[0]
-    return jnp.maximum(jnp.sum(lane.weight > 0) - n_free, 1)
+    w = jnp.where(lane.weight > 0, ypos / (ypos + lane.eps[:, None]), 0.0)
+    return jnp.sum(w * w) - n_free
 
 
 def _fit_lane(y, weight, geo, cands, *, config):
@@ -557,7 +566,8 @@ def _fit_lane(y, weight, geo, cands, *, config):
     #    it back and raises the damping), and proposes the next one. A lane whose proposed
     #    step from an accepted point is nearly undamped and below step_tol standard errors
     #    has converged and freezes (a heavily damped step is short away from the optimum).
-    dof = _dof(model, lane)
+    dof = jnp.maximum(_dof(model, lane, ypos), 1.0)
+    dof_ok = _dof(model, lane, ypos) >= 1.0
 
     def step(st, _):
         rss_new, nrm_new = _normal_terms(model, st.cand_shared, st.cand_colour, lane)
@@ -581,7 +591,8 @@ def _fit_lane(y, weight, geo, cands, *, config):
     state = _State(shared0, colour0, jnp.asarray(jnp.inf, dtype), zeros, shared0, colour0,
                    jnp.asarray(1e-3, dtype), jnp.asarray(False))
     state, _ = jax.lax.scan(step, state, None, length=config.steps + 1)
-    return _finish(model, state, dof, config.step_tol)
+    out = _finish(model, state, dof, config.step_tol)
+    return out._replace(identifiable=out.identifiable & dof_ok)
 
 
 def _finish(model, state, dof, step_tol):
