@@ -14,12 +14,15 @@ engine gives the parameters; the assessment of every table is then the general e
    condition, the Laplace covariance ``(J^T J)^{-1} rss / dof`` (``dof`` from the floor
    weights, as :func:`._assess.assess`), the remaining Gauss-Newton step in standard errors,
    the convergence rule, and the delta method to the constrained parameters;
-3. tables that fail the rule are assessed again one by one with :func:`._assess.assess`
-   itself, for its message (they are few; the verdict is the same).
+3. under ``engine="auto"``, the tables that fail the rule are solved again by the general
+   engine (:func:`microfit.fitting.batch.fit_batch`'s pool of lanes) and their solutions
+   linearised and assessed in the same way (:func:`linearise_stacked`);
+4. the tables that still fail are assessed one by one with :func:`._assess.assess` itself,
+   for its message (they are few; the verdict is the same).
 
 The texel engine bounds ``alpha`` below at ``1e-3`` where the general engine allows
-``1e-4``: a table whose fitted roughness sits on that bound is reported not converged and
-says so (``engine="general"`` fits it).
+``1e-4``: a table whose fitted roughness sits on that bound is not converged on the texel
+engine (so ``engine="auto"`` solves it again with the general engine) and says so.
 
 References
 ----------
@@ -54,6 +57,7 @@ __all__ = ["ENGINES", "COMPILE_SECONDS", "TEXEL_ALPHA_MIN", "unsupported", "Stac
 #: The engines :func:`microfit.fit_batch` can run: ``auto`` picks ``texels`` when the batch
 #: allows it (:func:`unsupported`), else ``general``.
 ENGINES = ("auto", "general", "texels")
+
 
 class _CompileSeconds:
     """Seconds of XLA backend compilation in this process, from jax's monitoring events

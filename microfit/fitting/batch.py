@@ -5,6 +5,12 @@ lane needs. Here the vmapped solve runs in chunks of a few steps; after each chu
 have converged (by the solver's criterion or the statistical check of :mod:`._assess`) leave the
 batch, and the remaining lanes are compacted into a smaller batch (padded to a power of two,
 so the number of compiled shapes stays logarithmic).
+
+That is the general engine (``engine="general"``). Batches the per-texel engine of
+:mod:`microfit.maps` serves (the log loss, Schlick Fresnel, no fixed parameters, sigma or
+weights; :func:`._texel_batch.unsupported`) run on it instead (``engine="auto"``, the default):
+texels in lanes, a fixed number of steps, every table assessed as the general engine assesses
+it, and the tables it leaves unconverged solved again by the general engine.
 """
 
 from __future__ import annotations
@@ -264,13 +270,8 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
     layout = layout_for(model, {}, n_ch)
     stacked = stack_tables(tables)
     batch = fit_texel_batch(stacked, model, dtype=dtype, step_tol=step_tol)
-    alpha_names = [n for n in layout.names if n.startswith("alpha")]
-
-    def texel_bound(values):
-        alphas = np.stack([values[n] for n in alpha_names], axis=1)
-        return np.any(alphas <= TEXEL_ALPHA_MIN * (1.0 + 1e-6), axis=1)
-
-    on_bound = texel_bound(batch.values)
+    alphas = np.stack([batch.values[n] for n in layout.names if n.startswith("alpha")], axis=1)
+    on_bound = np.any(alphas <= TEXEL_ALPHA_MIN * (1.0 + 1e-6), axis=1)
     check = assess_stacked(batch, stacked.values, layout, step_tol, on_bound)
     engines = np.full(len(tables), "texels", dtype=object)
     fails = np.flatnonzero(~check.converged)
