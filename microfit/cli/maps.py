@@ -19,8 +19,13 @@ examples:
   microfit fit-maps capture/capture.json --out-dir maps/ --anisotropic --diffuse
   microfit fit-maps scan.npz --out-dir maps/ --dtype float64 -q
   XLA_FLAGS=--xla_force_host_platform_device_count=2 microfit fit-maps ...   (2 CPU devices)
-  microfit fit-maps cap.json --out-dir maps/ --coordinator host0:4567 --num-processes 2 \
-      --process-id 0        (and --process-id 1 on the other host; a shared --out-dir)
+  microfit fit-maps cap.json --out-dir /shared/maps --coordinator host0:4567 \\
+      --num-processes 2 --process-id 0      (and --process-id 1 on the other host)
+
+devices: the texel axis of each tile is split over all local devices (every GPU of the
+machine, or the N CPU devices of the XLA_FLAGS line above). Several processes or hosts
+(--coordinator, --num-processes, --process-id, all three or none): each reads and fits its
+own tiles into the shared --out-dir; process 0 writes the maps once all are done.
 
 exit status: 0 maps written; 2 bad options or input (nothing written), or another run's
 checkpoints in DIR (use --force). An interrupted run leaves DIR/.fit-maps; run the same
@@ -50,18 +55,21 @@ def add_parser(sub):
     p.add_argument("--multiscatter", action="store_true", help="Kulla-Conty compensation")
     p.add_argument("--dtype", choices=("float32", "float64"), default="float32")
     p.add_argument("--steps", type=integer_option(1, 1000), default=None,
-                   help="solver steps per texel (default: 10 isotropic, 20 anisotropic)")
+                   help="solver steps per texel (default: the solver's, by model kind)")
     p.add_argument("--tile-texels", type=integer_option(1), default=None, metavar="N",
                    help="texels per tile, rounded to whole rows (default: 8192)")
     p.add_argument("--coordinator", metavar="HOST:PORT", default=None,
                    help="several processes or hosts: the address of process 0 "
                    "(jax.distributed.initialize); each process fits its own tiles into the "
                    "shared --out-dir, process 0 writes the maps")
-    p.add_argument("--num-processes", type=integer_option(1), default=None)
-    p.add_argument("--process-id", type=integer_option(0), default=None)
+    p.add_argument("--num-processes", type=integer_option(1), default=None, metavar="N",
+                   help="how many processes take part (with --coordinator)")
+    p.add_argument("--process-id", type=integer_option(0), default=None, metavar="I",
+                   help="this process's number, 0 .. N-1 (0 is the coordinator)")
     p.add_argument("-f", "--force", action="store_true",
                    help="overwrite finished maps / discard another run's checkpoints")
-    p.add_argument("-q", "--quiet", action="store_true", help="no progress bar, no summary")
+    p.add_argument("-q", "--quiet", action="store_true",
+                   help="no progress bar (texels/s and ETA; shown on a terminal), no summary")
     p.set_defaults(func=run)
     return p
 
