@@ -170,3 +170,23 @@ def test_capture_options(tmp_path):
     np.testing.assert_array_equal(truth["alpha"], truth["alpha_x"])
     np.testing.assert_array_equal(truth["alpha_y"], truth["alpha_x"])
     assert not truth["rotation"].any()
+
+
+def test_exr_written_by_bands_reads_as_written_whole(tmp_path):
+    """The maps writer's band-by-band EXR: the same pixels and attributes as one whole write;
+    bands that do not cover the image raise and leave no file behind."""
+    from microfit.maps.exr import exr_info, write_exr_bands
+
+    rng = np.random.default_rng(2)
+    a, b = rng.random((37, 5)), rng.random((37, 5))
+    attrs = {"microfit:parameter": "alpha"}
+    write_exr(tmp_path / "whole.exr", {"Y": a, "stderr.Y": b}, attributes=attrs)
+    write_exr_bands(tmp_path / "bands.exr", 37, 5,
+                    ({"Y": a[i:i + 16], "stderr.Y": b[i:i + 16]} for i in range(0, 37, 16)),
+                    attributes=attrs)
+    np.testing.assert_array_equal(read_exr_rows(tmp_path / "bands.exr", ["Y", "stderr.Y"], 0, 36),
+                                  read_exr_rows(tmp_path / "whole.exr", ["Y", "stderr.Y"], 0, 36))
+    assert exr_info(tmp_path / "bands.exr")[3]["microfit:parameter"] == b"alpha"
+    with pytest.raises(ValueError, match="bands cover 32 of 37 rows"):
+        write_exr_bands(tmp_path / "short.exr", 37, 5, ({"Y": a[i:i + 16]} for i in (0, 16)))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["bands.exr", "whole.exr"]

@@ -1,4 +1,4 @@
-"""OpenEXR images of captures and parameter maps: write whole, read by rows.
+"""OpenEXR images of captures and parameter maps: write whole or by bands, read by rows.
 
 Images are single-part scanline files with 32-bit float channels, ZIP-compressed (16
 scanlines per block), so a band of rows is read without decoding the rest of the file.
@@ -25,7 +25,7 @@ import OpenEXR
 
 from ..io.atomic import atomic_path
 
-__all__ = ["write_exr", "exr_info", "read_exr_rows", "ExrError"]
+__all__ = ["write_exr", "write_exr_bands", "exr_info", "read_exr_rows", "ExrError"]
 
 _FLOAT = Imath.PixelType(Imath.PixelType.FLOAT)
 
@@ -49,6 +49,47 @@ def write_exr(path, channels, *, attributes=None, force=False):
     with atomic_path(path, force=force) as tmp:
         with OpenEXR.File(header, data) as out:
             out.write(str(tmp))
+    return Path(path)
+
+
+def write_exr_bands(path, height, width, bands, *, attributes=None, force=False):
+    """Write an EXR file band by band of rows, so only one band is ever held.
+
+    ``bands`` yields dicts (channel name -> ``(rows, width)`` array), top to bottom, with the
+    same names each time and ``height`` rows in all. The file is what :func:`write_exr`
+    writes for the whole image (float32, ZIP, scanlines; ``attributes`` strings in the
+    header), through the classic scanline writer (``OutputFile.writePixels``). Atomic;
+    ``force`` as in :func:`write_exr`; a wrong band shape or row count is a ``ValueError``
+    and leaves nothing behind.
+    """
+    done = 0
+    with atomic_path(path, force=force) as tmp:
+        handle = None
+        try:
+            for band in bands:
+                data = {n: np.ascontiguousarray(a, dtype=np.float32) for n, a in band.items()}
+                shapes = {a.shape for a in data.values()}
+                rows = next(iter(shapes))[0] if len(shapes) == 1 else -1
+                if rows < 1 or shapes != {(rows, width)} or done + rows > height:
+                    raise ValueError(f"{path}: bands must be (rows, {width}) arrays of one "
+                                     f"shape covering {height} rows, got {shapes}")
+                if handle is None:
+                    header = OpenEXR.Header(width, height)
+                    header["channels"] = {n: Imath.Channel(_FLOAT) for n in data}
+                    header["compression"] = Imath.Compression(Imath.Compression.ZIP_COMPRESSION)
+                    for key, value in (attributes or {}).items():
+                        header[key] = str(value).encode()  # bytes: a string attribute
+                    names = set(data)
+                    handle = OpenEXR.OutputFile(str(tmp), header)
+                if set(data) != names:
+                    raise ValueError(f"{path}: every band needs the channels {sorted(names)}")
+                handle.writePixels({n: a.tobytes() for n, a in data.items()}, rows)
+                done += rows
+        finally:
+            if handle is not None:
+                handle.close()
+        if done != height:
+            raise ValueError(f"{path}: bands cover {done} of {height} rows")
     return Path(path)
 
 

@@ -1,8 +1,8 @@
 """Fit a whole capture: tiles streamed through the solver, checkpointed, maps written last.
 
 Memory is bounded by one tile (its samples, ``tile texels x images x channels`` floats, and
-the solver's lanes) plus one output map while the maps are assembled; the capture is never
-held whole. Each finished tile is checkpointed (:mod:`microfit.maps.tiles`); a killed run,
+the solver's lanes; while the maps are assembled, one tile's results): the capture and the
+maps are never held whole. Each finished tile is checkpointed (:mod:`microfit.maps.tiles`); a killed run,
 started again with the same command, fits only the tiles that are missing, and the maps
 and their manifest appear only once every tile is done (:mod:`microfit.maps.writer`).
 """

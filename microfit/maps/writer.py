@@ -26,7 +26,7 @@ import numpy as np
 
 from ..io.atomic import atomic_write
 from ..params import SPECS
-from .exr import write_exr
+from .exr import write_exr_bands
 
 __all__ = ["MAPS_FORMAT", "write_maps", "MANIFEST_NAME"]
 
@@ -40,41 +40,59 @@ def _param_channels(name, channels):
 
 def write_maps(out_dir, model, height, width, channels, tiles, checkpoint, info, *,
                force=False):
-    """Assemble the tiles' results into maps, one parameter at a time (bounded memory).
+    """Assemble the tiles' results into maps, band by band (memory: one tile's results).
 
-    ``tiles`` are the :class:`~microfit.maps.tiles.Tile` objects, ``checkpoint`` the
-    :class:`~microfit.maps.tiles.Checkpoint` holding them, ``info`` extra manifest fields.
-    Returns the manifest dict.
+    ``tiles`` are the :class:`~microfit.maps.tiles.Tile` objects (bands of rows, top to
+    bottom), ``checkpoint`` the :class:`~microfit.maps.tiles.Checkpoint` holding them,
+    ``info`` extra manifest fields. Each EXR file is written through
+    :func:`~microfit.maps.exr.write_exr_bands`, one tile's rows at a time. Returns the
+    manifest dict.
     """
     out = Path(out_dir)
 
-    def gather(key):
-        return np.concatenate([checkpoint.load(t.index, key)[:t.n_texels(width)]
-                               for t in tiles])
+    def band(tile, keys):
+        n = tile.n_texels(width)
+        rows = tile.last - tile.first + 1
+        return {key: np.asarray(checkpoint.load(tile.index, key))[:n].reshape(rows, width, -1)
+                for key in keys}
+
+    def write(name, make, attributes=None):
+        """``make(tile)``: the channels of one band."""
+        write_exr_bands(out / f"{name}.exr", height, width, (make(t) for t in tiles),
+                        attributes=attributes, force=force)
 
     files = {}
     for name in model.param_names:
-        value, err = gather(name), gather(name + ".stderr")
         chans = _param_channels(name, channels)
-        data = {}
-        for k, c in enumerate(chans):
-            v = value if value.ndim == 1 else value[:, k]
-            e = err if err.ndim == 1 else err[:, k]
-            data[c] = v.reshape(height, width)
-            data[f"stderr.{c}"] = e.reshape(height, width)
-        write_exr(out / f"{name}.exr", data, force=force,
-                  attributes={"microfit:parameter": name, "microfit:doc": SPECS[name].doc})
-        files[name] = {"file": f"{name}.exr", "channels": sorted(data)}
-    rss, dof = gather("objective"), gather("dof").astype(np.float64)
-    write_exr(out / "objective.exr", {"Y": (rss / dof).reshape(height, width),
-                                      "rss": rss.reshape(height, width),
-                                      "dof": dof.reshape(height, width)}, force=force)
+
+        def param_band(tile, name=name, chans=chans):
+            got = band(tile, (name, name + ".stderr"))
+            data = {}
+            for k, c in enumerate(chans):
+                data[c] = got[name][:, :, k]
+                data[f"stderr.{c}"] = got[name + ".stderr"][:, :, k]
+            return data
+
+        write(name, param_band, {"microfit:parameter": name, "microfit:doc": SPECS[name].doc})
+        files[name] = {"file": f"{name}.exr", "channels": sorted([*chans, *(
+            f"stderr.{c}" for c in chans)])}
+
+    def objective_band(tile):
+        got = band(tile, ("objective", "dof"))
+        rss, dof = got["objective"][:, :, 0], got["dof"][:, :, 0].astype(np.float64)
+        return {"Y": rss / dof, "rss": rss, "dof": dof}
+
+    write("objective", objective_band)
     files["objective"] = {"file": "objective.exr", "channels": ["Y", "dof", "rss"]}
-    conv, ident = gather("converged"), gather("identifiable")
-    write_exr(out / "masks.exr", {"converged": conv.reshape(height, width),
-                                  "identifiable": ident.reshape(height, width),
-                                  "max_vif": gather("max_vif").reshape(height, width)},
-              force=force)
+    counts = {"converged": 0, "identifiable": 0}
+
+    def mask_band(tile):
+        got = band(tile, ("converged", "identifiable", "max_vif"))
+        for key in counts:
+            counts[key] += int(got[key].sum())
+        return {key: got[key][:, :, 0] for key in ("converged", "identifiable", "max_vif")}
+
+    write("masks", mask_band)
     files["masks"] = {"file": "masks.exr", "channels": ["converged", "identifiable",
                                                         "max_vif"]}
     doc = {
@@ -94,8 +112,8 @@ def write_maps(out_dir, model, height, width, channels, tiles, checkpoint, info,
                         "stderr": "Laplace: sqrt of diag(s^2 (J^T J)^-1), s^2 = rss / dof, "
                                   "log loss"},
         "files": files,
-        "summary": {"texels": int(height * width), "converged": int(conv.sum()),
-                    "identifiable": int(ident.sum())},
+        "summary": {"texels": int(height * width), "converged": counts["converged"],
+                    "identifiable": counts["identifiable"]},
     }
     doc.update(info)
     atomic_write(out / MANIFEST_NAME, json.dumps(doc, indent=2) + "\n", force=force)
