@@ -30,7 +30,7 @@ Two more modes, for the claims about captures (each writes a synthetic capture w
 Usage::
 
     python benchmarks/bench_maps.py --texels 4096 --samples 64 --batch-tables 1000 \\
-        --scipy-tables 256 --out benchmarks/results/maps.md
+        --scipy-tables 256 --out benchmarks/results/maps.md   # its later sections are kept
     python benchmarks/bench_maps.py --memory 128,256,512 --kill 512
 """
 
@@ -294,6 +294,7 @@ def main(argv=None):
                 bench_kill(args.kill, folder)
         return
     rows = []
+    load_before = os.getloadavg()[0]
     COMMON["n"] = min(args.scipy_tables or args.batch_tables or args.texels, args.texels)
     for kind in args.models.split(","):
         model = microfit.Model(anisotropic=(kind == "aniso"))
@@ -333,8 +334,16 @@ def main(argv=None):
                 f"{args.scipy_tables} --repeat {args.repeat}` "
                 f"on {platform.machine()} ({jax.devices()[0].platform}, "
                 f"{jax.local_device_count()} device(s)), jax {jax.__version__}. "
-                "Loaded machine (other sessions running): compare rows of one run only.\n\n")
-        atomic_write(args.out, "# microfit.maps throughput\n\n" + meta + text + "\n",
+                f"Load average (1 min) {load_before:.1f} at the start, "
+                f"{os.getloadavg()[0]:.1f} at the end: compare rows of one run only.\n\n")
+        # The throughput section only: the file's later sections (## ...: memory, kill -9)
+        # are kept as they are.
+        out = Path(args.out)
+        rest = ""
+        if out.exists():
+            old = out.read_text()
+            rest = old[old.index("\n## "):] if "\n## " in old else ""
+        atomic_write(out, "# microfit.maps throughput\n\n" + meta + text + "\n" + rest,
                      force=True)
 
 

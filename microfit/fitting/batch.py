@@ -41,6 +41,10 @@ from .result import FitResult
 
 __all__ = ["fit_batch", "BatchFitResult"]
 
+#: The smallest batch the general engine re-solves for the texel engine (fewer unconverged
+#: tables are padded to it: one compiled shape for every count up to it).
+MIN_REFIT = 8
+
 def _converged(out, n_res, absolute, step_tol, bounded):
     """The statistical convergence check of :func:`._assess.assess`, in JAX, for one lane."""
     ok, _ = gauss_newton_check(out.z, out.jtj, out.g, out.rss, n_res=n_res, absolute=absolute,
@@ -345,9 +349,9 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
 
 def _refit_general(tables, model, batch, rows, *, dtype, step_tol, options):
     """``batch`` with the solutions of ``tables[rows]`` replaced by the general engine's,
-    linearised as the others (padded to a power of two with repeats of the first row, so
-    that few shapes are ever compiled)."""
-    size = 1 << int(rows.size - 1).bit_length()
+    linearised as the others (padded to a power of two, at least :data:`MIN_REFIT`, with
+    repeats of the first row, so that few shapes are ever compiled)."""
+    size = max(MIN_REFIT, 1 << int(rows.size - 1).bit_length())
     picks = np.concatenate([rows, np.full(size - rows.size, rows[0])])
     sub_tables = [tables[k] for k in picks]
     layout = layout_for(model, {}, tables[0].n_channels)
