@@ -56,9 +56,6 @@ def tilted(tmp_path_factory):
     return root, manifest, doc, truth, normals
 
 
-@pytest.mark.xfail(strict=False, reason="the default 20 anisotropic steps stop before the "
-                   "optimum in the brushed region (converged 0.73, alpha_x |z| < 2 0.72; 30 "
-                   "steps: 0.98 / 0.95): /work/coord/HC_solver_notes.md item 2, for the lead")
 def test_anisotropic_maps_recover_the_truth_within_noise(fitted):
     """Where the data identify every parameter (the brushed region) the fit converges and is
     identified; every map is within noise of the truth."""
@@ -103,9 +100,9 @@ def test_interrupted_run_resumes_to_the_same_bytes(fitted, tmp_path):
     out = tmp_path / "maps"
     calls = []
 
-    def stop_after_two(n):
+    def stop_after_two(n, resumed, total):
         calls.append(n)
-        if len(calls) == 2:
+        if len(calls) == 3:  # the start (n = 0), then two tiles
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
@@ -113,9 +110,10 @@ def test_interrupted_run_resumes_to_the_same_bytes(fitted, tmp_path):
     assert not (out / "maps.json").exists() and not list(out.glob("*.exr"))
     assert len(list((out / ".fit-maps").glob("tile_*.npz"))) == 2
     resumed = []
-    doc = fit_maps(manifest, out, MODEL, progress=resumed.append, **OPTIONS)
+    doc = fit_maps(manifest, out, MODEL, progress=lambda *a: resumed.append(a), **OPTIONS)
     assert doc["timing"]["fitted_texels_this_run"] == 2 * 256  # only the missing tiles
-    assert sum(resumed) == SIZE * SIZE
+    total = SIZE * SIZE  # the resumed tiles first, then the start, then the fitted tiles
+    assert resumed == [(256, True, total)] * 2 + [(0, False, total)] + [(256, False, total)] * 2
     for name in MAP_FILES:
         assert (out / f"{name}.exr").read_bytes() == (root / "maps" / f"{name}.exr").read_bytes()
     assert not (out / ".fit-maps").exists()
@@ -127,7 +125,7 @@ def test_other_runs_checkpoints_are_refused(fitted, tmp_path):
     root, manifest, _ = fitted
     out = tmp_path / "maps"
 
-    def stop(n):
+    def stop(*_):
         raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
@@ -166,6 +164,29 @@ def test_fit_maps_command(fitted, tmp_path, capsys, monkeypatch):
     assert not (tmp_path / "other").exists()  # nothing written
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "edited.json: image 7" in err and "gone.exr" in err
+
+
+def test_resumed_run_bar_starts_at_the_checkpointed_texels(fitted, tmp_path, capsys,
+                                                          monkeypatch):
+    """The bar of a resumed fit-maps starts at the texels already checkpointed (its rate and
+    ETA count only the texels this run fits)."""
+    from microfit.cli import main
+
+    _, manifest, _ = fitted
+    out = tmp_path / "maps"
+
+    def stop_after_one(n, resumed, total):
+        if n:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit_maps(manifest, out, MODEL, progress=stop_after_one, **OPTIONS)
+    monkeypatch.setattr(sys.stderr, "isatty", lambda: True)
+    assert main(["fit-maps", str(manifest), "--out-dir", str(out), "--anisotropic",
+                 "--diffuse", "--tile-texels", "256"]) == 0
+    err = capsys.readouterr().err
+    assert re.search(r"fit-maps:  25%.* 256/1\.02k \[00:00<\?", err), err[-500:]
+    assert "1.02k/1.02k" in err
 
 
 def _run_cli(args, env, **kw):

@@ -52,13 +52,11 @@ def test_beckmann_isotropic_maps_within_noise_of_the_truth(bare):
     assert_calibrated(z_coverage(out, truth, model, np.ones((SIZE, SIZE), bool)))
 
 
-@pytest.mark.xfail(strict=False, reason="residuals under the log floor count as degrees of "
-                   "freedom in the maps solver (s^2 = rss / dof too small): "
-                   "/work/coord/HC_solver_notes.md item 1, for the lead")
 def test_beckmann_calibrated_where_the_floor_binds(bare):
     """Beckmann's tail (exp(-tan^2 / alpha^2)) puts a smooth bare texel's far samples under
-    the log floor, where the residual is 0 whatever the noise; counted as degrees of freedom
-    they shrank the smooth region's stderr (f0 |z| < 2 for 0.86-0.88 of its texels)."""
+    the log floor, where the residual is 0 whatever the noise; counted as whole degrees of
+    freedom they shrank the smooth region's stderr (f0 |z| < 2 for 0.86-0.88 of its texels
+    before 3f019ca; now each counts by (y / (y + eps))^2)."""
     model, out, truth = bare
     rows, cols = np.indices((SIZE, SIZE))
     for region in ((rows < 16) & (cols < 16), (rows < 16) & (cols >= 16),

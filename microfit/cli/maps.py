@@ -74,6 +74,31 @@ def add_parser(sub):
     return p
 
 
+class _Bar:
+    """The progress bar (tqdm: texels, texels/s, ETA) of :func:`microfit.maps.fit_maps`'s
+    ``progress`` calls; started at the first fitted tile with the resumed texels as its
+    initial count, so its rate and ETA count only what this run fits."""
+
+    def __init__(self):
+        self.bar = None
+        self.resumed = 0
+
+    def __call__(self, n, resumed, total):
+        if resumed:
+            self.resumed += n
+            return
+        if self.bar is None:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=self.resumed, unit="texel", unit_scale=True,
+                            desc="fit-maps", file=sys.stderr)
+        self.bar.update(n)
+
+    def close(self):
+        if self.bar is not None:
+            self.bar.close()
+
+
 def run(args):
     from pathlib import Path
 
@@ -113,17 +138,11 @@ def run(args):
         jax.distributed.initialize(args.coordinator, num_processes=args.num_processes,
                                    process_id=args.process_id)
     enable_compilation_cache()  # a second run loads the solver instead of compiling it
-    show = not args.quiet and sys.stderr.isatty()
-    bar = None
-    if show:
-        from tqdm import tqdm
-
-        bar = tqdm(total=capture.height * capture.width, unit="texel", unit_scale=True,
-                   desc="fit-maps", file=sys.stderr)
+    bar = _Bar() if not args.quiet and sys.stderr.isatty() else None
     try:
         doc = fit_maps(capture, out, model, dtype=args.dtype, steps=args.steps,
                        tile_texels=args.tile_texels or DEFAULT_TILE_TEXELS, force=args.force,
-                       progress=bar.update if bar else None, distributed=distributed)
+                       progress=bar, distributed=distributed)
     except (CheckpointError, FileExistsError) as exc:
         raise CLIError(str(exc)) from None
     except (CaptureError, ExrError) as exc:

@@ -2,9 +2,10 @@
 
 Memory is bounded by one tile (its samples, ``tile texels x images x channels`` floats, and
 the solver's lanes; while the maps are assembled, one tile's results): the capture and the
-maps are never held whole. Each finished tile is checkpointed (:mod:`microfit.maps.tiles`); a killed run,
-started again with the same command, fits only the tiles that are missing, and the maps
-and their manifest appear only once every tile is done (:mod:`microfit.maps.writer`).
+maps are never held whole. Each finished tile is checkpointed (:mod:`microfit.maps.tiles`);
+a killed run, started again with the same command, fits only the tiles that are missing,
+and the maps and their manifest appear only once every tile is done
+(:mod:`microfit.maps.writer`).
 """
 
 from __future__ import annotations
@@ -61,7 +62,10 @@ def fit_maps(capture, out_dir, model=Model(), *, dtype="float32", steps=None,
     force : bool
         Overwrite finished maps, discard another run's checkpoints.
     progress : callable, optional
-        Called with the number of texels just finished (also for resumed tiles).
+        ``progress(n, resumed, total)``: ``n`` texels just finished, ``resumed`` true for
+        tiles found in the checkpoints (all reported first), then ``n = 0`` once when the
+        fitting starts; ``total`` the texels of this process's tiles (for a progress bar
+        whose rate counts only the texels fitted in this run).
     devices : sequence of jax.Device, optional
         Devices the texel axis is split over (default: all local devices).
     distributed : bool
@@ -109,12 +113,15 @@ def fit_maps(capture, out_dir, model=Model(), *, dtype="float32", steps=None,
     dropped = {}
     t_start = time.perf_counter()
     fitted = 0
-    for tile in tiles:
-        if tile.index % nproc != pid:
-            continue
+    mine = [t for t in tiles if t.index % nproc == pid]
+    total = sum(t.n_texels(cap.width) for t in mine)
+    for tile in mine:
+        if tile.index in done and progress:
+            progress(tile.n_texels(cap.width), True, total)
+    if progress and any(t.index not in done for t in mine):
+        progress(0, False, total)  # fitting starts (a bar's clock starts here)
+    for tile in mine:
         if tile.index in done:
-            if progress:
-                progress(tile.n_texels(cap.width))
             continue
         band = cap.read_rows(tile.first, tile.last)
         n = tile.n_texels(cap.width)
@@ -136,7 +143,7 @@ def fit_maps(capture, out_dir, model=Model(), *, dtype="float32", steps=None,
         checkpoint.save(tile.index, arrays)
         fitted += n
         if progress:
-            progress(n)
+            progress(n, False, total)
     if distributed:
         from jax.experimental import multihost_utils
 
