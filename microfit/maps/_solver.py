@@ -4,23 +4,36 @@ A spatially varying capture is a map of small tables (one per texel, a few dozen
 pairs each). A general solver in a while loop makes every lane wait for the slowest; a batched
 LAPACK call per step is slow on small matrices (jax#1139). Here, for each lane:
 
-1. **Grid start shared across texels.** A few roughness candidates (the same for every lane);
-   for each, the colour parameters follow in closed form, because the Schlick/Lambert BRDF is
-   affine in F0 and in the diffuse albedo (its basis comes from the model's own Jacobian at
-   zero colour, so no formula is repeated here). The best candidate per lane starts the solve.
-2. **A fixed number of Levenberg-Marquardt steps in** ``lax.scan``. Each step linearises the
-   model once (one batched ``jvp`` through :meth:`microfit.Model.eval`); a step that raised
-   the objective is taken back and the damping raised. A per-lane mask freezes a lane once its
-   Gauss-Newton step is below ``step_tol`` standard errors, so nothing waits in a while loop.
-3. **The normal equations solved through their structure.** Roughness (``alpha`` or
-   ``alpha_x, alpha_y, rotation``) couples to every channel, each colour parameter (``f0_c``,
-   ``diffuse_c``) only to its own channel: ``J^T J`` is an arrow matrix whose colour part is
-   block diagonal. The colour blocks (1 x 1 or 2 x 2) are eliminated per channel and the
-   Schur complement (1 x 1 or 3 x 3) is solved by an unrolled Cholesky on lane arrays: pure
-   elementwise arithmetic, no LAPACK call.
-4. **Uncertainty and masks per lane:** Laplace covariance ``s^2 (J^T J)^{-1}`` with
-   ``s^2 = rss / (n - p)`` (stderr maps), the variance inflation factors of the equilibrated
-   ``J^T J`` (identifiability), the convergence mask and the objective.
+1. **The affine colour basis.** With Schlick's Fresnel and a Lambertian lobe the BRDF is
+   affine in F0 and the albedo, with the same basis in every channel (:func:`basis`: the
+   model evaluated once per colour setting on one channel, from the directions'
+   :func:`microfit.model.geometry`, computed once per call). Colour derivatives are the
+   basis itself; only the roughness variables need a ``jvp``. (Multiple scattering is not
+   affine in F0: those models use the general :func:`linearise`.)
+2. **Grid start shared across texels.** A few roughness candidates (the same for every
+   lane); for each, the colours in closed form and a logarithm-free proxy of the log loss;
+   the best candidate per lane, refined by a parabola along log alpha, starts the solve.
+3. **A fixed number of Levenberg-Marquardt steps in** ``lax.scan``, one linearisation each;
+   a step that raised the objective is taken back and the damping raised. A per-lane mask
+   freezes a lane once its proposed step is below ``step_tol`` standard errors.
+   Anisotropic roughness is solved for in ``(ln alpha, d cos 2 phi, d sin 2 phi)``
+   (:func:`free_names`), which has no singularity at isotropy, from a near-isotropic
+   start: 8 steps converge 99.6 % of bench_maps' anisotropic texels, where 20 steps in
+   ``(ln alpha_x, ln alpha_y, phi)`` from a grid of shapes converged 91 %.
+4. **The normal equations solved through their structure.** The roughness variables couple
+   to every channel, each colour parameter (``f0_c``, ``diffuse_c``) only to its own
+   channel: ``J^T J`` is an arrow matrix whose colour part is block diagonal. The colour
+   blocks (1 x 1 or 2 x 2) are eliminated per channel and the Schur complement (1 x 1 or
+   3 x 3) is solved by an unrolled Cholesky on lane arrays: elementwise arithmetic, no LAPACK.
+5. **Uncertainty and masks per lane:** Laplace covariance ``s^2 (J^T J)^{-1}`` with
+   ``s^2 = rss / dof`` (:func:`_dof`: samples under the log floor count by ``y/(y+eps)``),
+   the delta method to ``(alpha_x, alpha_y, rotation)``, the variance inflation factors
+   (identifiability), the convergence mask and the objective.
+
+On the machine side: lanes run :data:`LANE_CHUNK` at a time (``lax.map`` over chunks of
+vmapped lanes), so a step's per-sample intermediates stay in cache (the unchunked program
+streamed ~300 KB per texel through memory), and a CPU batch is split over one host thread
+per core (one XLA:CPU execution of this program keeps about one core busy).
 
 The residual is the log loss of :mod:`microfit.fitting.losses` (the maximum-likelihood loss of
 multiplicative log-normal noise) with a floor of ``LOG_FLOOR`` times each texel's brightest
@@ -63,15 +76,17 @@ LANE_CHUNK = 128
 #: Roughness values of the shared grid start.
 GRID_ALPHAS = (0.01, 0.03, 0.08, 0.2, 0.5)
 
-#: Anisotropic grid shapes ``(alpha_x / alpha_y, rotation)`` added to each grid alpha.
-GRID_SHAPES = ((1.0, 0.0), (3.0, 0.0), (3.0, math.pi / 4), (3.0, math.pi / 2),
-               (3.0, -math.pi / 4))
+
+#: The "isotropic" anisotropic start: ``d = ln(alpha_x / alpha_y) / 2`` of this (not 0, where
+#: the derivatives along the anisotropy vector vanish through the polar map).
+ISOTROPIC_START = 0.02
 
 #: Largest damping of a step that may count as converged (a Gauss-Newton step within ~10 %).
 NEAR_GN_DAMPING = 0.1
 
-#: Default step count: isotropic, anisotropic (the rotation needs more; see bench_maps).
-DEFAULT_STEPS = {False: 7, True: 20}
+#: Default step count: isotropic, anisotropic (converged 99 % of benchmarks/bench_maps.py's
+#: texels of 64 random pairs; see benchmarks/results/maps.md).
+DEFAULT_STEPS = {False: 7, True: 8}
 
 #: Largest change of a shared variable in one step (log alpha: a factor e; rotation: rad).
 MAX_STEP = 0.5
@@ -102,7 +117,7 @@ class SolverConfig:
         GGX or Beckmann, isotropic or anisotropic, Schlick Fresnel, with or without diffuse.
     steps : int, optional
         Levenberg-Marquardt steps run for every lane (converged lanes are frozen); default
-        ``DEFAULT_STEPS`` of the model kind (isotropic 10, anisotropic 20).
+        ``DEFAULT_STEPS`` of the model kind (isotropic 7, anisotropic 8).
     step_tol : float
         A lane has converged when its Gauss-Newton step is below ``step_tol`` standard errors
         in every variable.
@@ -129,10 +144,14 @@ class SolverConfig:
 def free_names(model):
     """``(shared, colour)`` names of the fitted variables of ``model``.
 
-    ``shared`` act on every channel (``log_alpha``, or ``log_alpha_x``, ``log_alpha_y``,
-    ``rotation``); each ``colour`` entry has one value per channel, each acting on its own.
+    ``shared`` act on every channel: ``log_alpha`` (isotropic), or for anisotropic models
+    ``log_alpha = (ln alpha_x + ln alpha_y) / 2`` and the anisotropy vector
+    ``(aniso_u, aniso_v) = d (cos 2 phi, sin 2 phi)`` with ``d = ln(alpha_x / alpha_y) / 2``
+    and ``phi`` the rotation (:func:`to_params`). Unlike ``(alpha_x, alpha_y, rotation)``
+    these have no singularity at isotropy, where the rotation is undefined and Gauss-Newton
+    crawls. Each ``colour`` entry has one value per channel, each acting on its own.
     """
-    shared = ("log_alpha_x", "log_alpha_y", "rotation") if model.anisotropic else ("log_alpha",)
+    shared = ("log_alpha", "aniso_u", "aniso_v") if model.anisotropic else ("log_alpha",)
     colour = ("f0", "diffuse_albedo") if model.diffuse else ("f0",)
     return shared, colour
 
@@ -239,6 +258,12 @@ def solve_arrow(nrm, lam):
 
 def inverse_diag(nrm):
     """Diagonal of ``N^{-1}`` (shared part, per-channel colour parts) via the Schur complement."""
+    diag_s, diag_c, _ = inverse_parts(nrm)
+    return diag_s, diag_c
+
+
+def inverse_parts(nrm):
+    """:func:`inverse_diag` and the whole shared block of ``N^{-1}`` (nested lists)."""
     s = len(nrm.A)
     schur = [row[:] for row in nrm.A]
     parts = []
@@ -258,15 +283,24 @@ def inverse_diag(nrm):
         # (D^-1 + D^-1 B^T S^-1 B D^-1)_ii
         diag_c.append([di[i][i] + sum(dib[i][p] * s_inv[p][q] * dib[i][q]
                                       for p in range(s) for q in range(s)) for i in range(k)])
-    return diag_s, diag_c
+    return diag_s, diag_c, s_inv
 
 
 # ---------------------------------------------------------------------- the model per lane
+def _polar(u, v):
+    """``d = |(u, v)|`` and ``phi = atan2(v, u) / 2`` (0 at the origin, finite derivatives)."""
+    r2 = u * u + v * v
+    ok = r2 > jnp.finfo(r2.dtype).tiny
+    d = jnp.sqrt(jnp.where(ok, r2, 1.0))
+    return jnp.where(ok, d, 0.0), jnp.where(ok, 0.5 * jnp.arctan2(v, jnp.where(ok, u, 1.0)), 0.0)
+
+
 def to_params(model, shared, colour):
     """Model parameters from the solver variables of one lane."""
     if model.anisotropic:
-        out = {"alpha_x": jnp.exp(shared[0]), "alpha_y": jnp.exp(shared[1]),
-               "rotation": shared[2]}
+        d, rot = _polar(shared[1], shared[2])
+        out = {"alpha_x": jnp.exp(shared[0] + d), "alpha_y": jnp.exp(shared[0] - d),
+               "rotation": rot}
     else:
         out = {"alpha": jnp.exp(shared[0])}
     out.update(colour)
@@ -379,58 +413,48 @@ class _Lane(NamedTuple):
 
 
 def _take_step(model, shared, colour, d_sh, d_col):
-    """Apply a step: at most ``MAX_STEP`` per variable (log alpha, rotation; a zero rotation
-    derivative at an isotropic start must not throw the angle away), projected onto the
-    bounds, the rotation wrapped into [-pi/2, pi/2)."""
+    """Apply a step: at most ``MAX_STEP`` per shared variable, projected onto the bounds
+    (anisotropic: both ``ln alpha_x`` and ``ln alpha_y`` within them, by shortening the
+    anisotropy vector)."""
     lo, hi = LOG_ALPHA_BOUNDS
     shared = shared + jnp.clip(jnp.nan_to_num(d_sh), -MAX_STEP, MAX_STEP)
+    m = jnp.clip(shared[0], lo, hi)
     if model.anisotropic:
-        shared = jnp.concatenate([jnp.clip(shared[:2], lo, hi), _wrap_rotation(shared[2:])])
+        d, _ = _polar(shared[1], shared[2])
+        room = jnp.minimum(m - lo, hi - m)
+        scale = jnp.where(d > room, room / jnp.where(d > 0, d, 1.0), 1.0)
+        shared = jnp.stack([m, shared[1] * scale, shared[2] * scale])
     else:
-        shared = jnp.clip(shared, lo, hi)
+        shared = m[None]
     return shared, {n: jnp.clip(colour[n] + jnp.nan_to_num(d_col[n]), 0.0, 1.0)
                     for n in colour}
 
 
 def _grid_candidates(model, dtype):
-    """The shared grid start, shape ``(len(GRID_ALPHAS), shapes, s)`` (isotropic: 1 shape)."""
-    grid = []
-    for a in GRID_ALPHAS:
-        if model.anisotropic:
-            row = []
-            for ratio, rot in GRID_SHAPES:
-                r = math.sqrt(ratio)
-                row.append([math.log(min(a * r, 1.0)), math.log(a / r), rot])
-        else:
-            row = [[math.log(a)]]
-        grid.append(row)
-    return jnp.asarray(grid, dtype)
+    """The shared grid start, shape ``(len(GRID_ALPHAS), s)``: near-isotropic for anisotropic
+    models too (in the solver's variables the anisotropy grows from there without a
+    singularity; a grid of shapes and rotations converged fewer lanes, 97 % against 99 %
+    in 6 steps on bench_maps' anisotropic texels)."""
+    extra = [ISOTROPIC_START, 0.0] if model.anisotropic else []
+    return jnp.asarray([[math.log(a)] + extra for a in GRID_ALPHAS], dtype)
 
 
-def _refine_scale(cands, objs, best_a, best_s):
-    """Parabolic refinement of the best grid point along the roughness scale.
-
-    ``objs`` (alphas, shapes): the objective of every candidate. Through the best candidate
-    and its two neighbours along the alpha axis (same shape), a parabola in ``log alpha``
-    of ``log objective``; its vertex, kept within the neighbours, shifts every log-alpha
-    variable of the best candidate by the same amount.
-    """
+def _refine_scale(cands, objs, best):
+    """Parabolic refinement of the best grid point along the roughness scale: through it and
+    its two neighbours, a parabola in ``log alpha`` of ``log objective``; its vertex, kept
+    within the neighbours, replaces the candidate's (mean) log alpha."""
     n = cands.shape[0]
-    lo = jnp.clip(best_a - 1, 0, n - 3)
-    x = jnp.log(jnp.asarray(GRID_ALPHAS, cands.dtype))
+    lo = jnp.clip(best - 1, 0, n - 3)
+    x = cands[:, 0]
     xs = jax.lax.dynamic_slice_in_dim(x, lo, 3)
-    o = jnp.log(jnp.maximum(jax.lax.dynamic_slice_in_dim(objs[:, best_s], lo, 3),
+    o = jnp.log(jnp.maximum(jax.lax.dynamic_slice_in_dim(objs, lo, 3),
                             jnp.finfo(cands.dtype).tiny))
     d1 = (o[1] - o[0]) / (xs[1] - xs[0])
     d2 = (o[2] - o[1]) / (xs[2] - xs[1])
     curv = (d2 - d1) / (xs[2] - xs[0])
     vertex = 0.5 * (xs[0] + xs[1]) - d1 / jnp.where(curv > 0, 2.0 * curv, 1.0)
-    vertex = jnp.where(curv > 0, vertex, x[best_a])  # no minimum inside: keep the best point
-    shift = jnp.clip(jnp.nan_to_num(vertex, nan=x[best_a]), xs[0], xs[2]) - x[best_a]
-    n_log = 2 if cands.shape[-1] == 3 else 1
-    lo_b, hi_b = LOG_ALPHA_BOUNDS
-    best = cands[best_a, best_s]
-    return best.at[:n_log].set(jnp.clip(best[:n_log] + shift, lo_b, hi_b))
+    vertex = jnp.where(curv > 0, vertex, x[best])  # no minimum inside: keep the best point
+    return cands[best].at[0].set(jnp.clip(jnp.nan_to_num(vertex, nan=x[best]), xs[0], xs[2]))
 
 
 def _colour_start(model, shared, lane, y, n_ch):
@@ -554,11 +578,9 @@ def _fit_lane(y, weight, geo, cands, *, config):
 
     # 1. The shared grid: closed-form colours per candidate, the best candidate per lane,
     #    refined along the roughness scale.
-    flat = cands.reshape(-1, cands.shape[-1])
-    _, objs = jax.vmap(lambda sh: _colour_start(model, sh, lane, ypos, n_ch))(flat)
-    objs = jnp.nan_to_num(objs, nan=jnp.inf).reshape(cands.shape[:2])
-    best_a, best_s = jnp.unravel_index(jnp.argmin(objs), objs.shape)
-    shared0 = _refine_scale(cands, objs, best_a, best_s)
+    _, objs = jax.vmap(lambda sh: _colour_start(model, sh, lane, ypos, n_ch))(cands)
+    objs = jnp.nan_to_num(objs, nan=jnp.inf)
+    shared0 = _refine_scale(cands, objs, jnp.argmin(objs))
     colour0, _ = _colour_start(model, shared0, lane, ypos, n_ch)
 
     # 2. Levenberg-Marquardt, a fixed number of steps, one linearisation each: a step
@@ -601,39 +623,40 @@ def _finish(model, state, dof, step_tol):
     names = free_names(model)[1]
     n_ch = len(nrm.D)
     s2 = rss / dof
-    var = inverse_diag(nrm)
-    var_s, var_c = var
-    converged = _gn_small(nrm, var, s2, step_tol) & jnp.isfinite(rss)
+    var_s, var_c, shared_inv = inverse_parts(nrm)
+    converged = _gn_small(nrm, (var_s, var_c), s2, step_tol) & jnp.isfinite(rss)
     # Variance inflation factors of the equilibrated matrix E N E (E = diag N^-1/2):
     # (E N E)^-1_ii = N_ii (N^-1)_ii.
     vifs = jnp.stack([v * nrm.A[i][i] for i, v in enumerate(var_s)]
                      + [v * d[i][i] for vc, d in zip(var_c, nrm.D) for i, v in enumerate(vc)])
     max_vif = jnp.max(jnp.where(jnp.isfinite(vifs) & (vifs > 0), vifs, jnp.inf))
-    se_s = jnp.sqrt(s2 * jnp.stack(var_s))
     se_c = {n: jnp.sqrt(s2 * jnp.stack([var_c[c][m] for c in range(n_ch)]))
             for m, n in enumerate(names)}
-    n_log = 2 if model.anisotropic else 1
-    identifiable = (max_vif < MAX_VIF) & jnp.all(se_s[:n_log] < MAX_LOG_ALPHA_SE)
-    identifiable &= jnp.all(jnp.isfinite(se_s))
-    for v in se_c.values():
-        identifiable &= jnp.all(v < MAX_COLOUR_SE)
-    if model.anisotropic:  # a near-isotropic texel leaves the rotation undetermined
-        identifiable &= se_s[2] < MAX_ROTATION_SE
-
     params = to_params(model, state.shared, state.colour)
     stderr = dict(se_c)
     if model.anisotropic:
-        # One of the two equivalent solutions: (ax, ay, rot) = (ay, ax, rot + pi/2).
-        swap = params["alpha_x"] < params["alpha_y"]
-        ax, ay = params["alpha_x"], params["alpha_y"]
-        se_x, se_y = ax * se_s[0], ay * se_s[1]
-        params["alpha_x"], params["alpha_y"] = jnp.where(swap, ay, ax), jnp.where(swap, ax, ay)
-        params["rotation"] = _wrap_rotation(params["rotation"] + jnp.where(swap, 0.5 * math.pi,
-                                                                             0.0))
-        stderr.update(alpha_x=jnp.where(swap, se_y, se_x), alpha_y=jnp.where(swap, se_x, se_y),
-                      rotation=se_s[2])
+        # (ln alpha_x, ln alpha_y, rotation) from (m, u, v): the delta method with the
+        # whole shared block of the covariance (u, v are correlated through the rotation).
+        d, _ = _polar(state.shared[1], state.shared[2])
+        safe = jnp.where(d > 0, d, 1.0)
+        c, s = state.shared[1] / safe, state.shared[2] / safe
+        rows = ((1.0, c, s), (1.0, -c, -s), (0.0, -s / (2 * safe), c / (2 * safe)))
+        var_t = [sum(r[i] * shared_inv[i][j] * r[j] for i in range(3) for j in range(3))
+                 for r in rows]
+        se_t = [jnp.sqrt(s2 * v) for v in var_t]
+        se_log = jnp.stack(se_t[:2])
+        stderr.update(alpha_x=params["alpha_x"] * se_t[0], alpha_y=params["alpha_y"] * se_t[1],
+                      rotation=jnp.where(d > 0, se_t[2], jnp.inf))
+        params["rotation"] = _wrap_rotation(params["rotation"])
     else:
-        stderr["alpha"] = params["alpha"] * se_s[0]
+        se_log = jnp.sqrt(s2 * jnp.stack(var_s))
+        stderr["alpha"] = params["alpha"] * se_log[0]
+    identifiable = (max_vif < MAX_VIF) & jnp.all(se_log < MAX_LOG_ALPHA_SE)
+    identifiable &= jnp.all(jnp.isfinite(se_log))
+    for v in se_c.values():
+        identifiable &= jnp.all(v < MAX_COLOUR_SE)
+    if model.anisotropic:  # a near-isotropic texel leaves the rotation undetermined
+        identifiable &= stderr["rotation"] < MAX_ROTATION_SE
     return TexelFit(params, stderr, rss, dof, converged, identifiable, max_vif)
 
 
@@ -652,11 +675,10 @@ def _fit_batch_impl(y, weight, wi, wo, *, config, shared_geometry):
     cands = _grid_candidates(config.model, dtype)
     geo = geometry(wi, wo, dtype)  # once, not once per step
     fn = partial(_fit_lane, config=config)
+    chunk = min(LANE_CHUNK, y.shape[0])
     if shared_geometry:
-        return jax.lax.map(lambda a: fn(a[0], a[1], geo, cands), (y, weight),
-                           batch_size=LANE_CHUNK)
-    return jax.lax.map(lambda a: fn(a[0], a[1], a[2], cands), (y, weight, geo),
-                       batch_size=LANE_CHUNK)
+        return jax.lax.map(lambda a: fn(a[0], a[1], geo, cands), (y, weight), batch_size=chunk)
+    return jax.lax.map(lambda a: fn(a[0], a[1], a[2], cands), (y, weight, geo), batch_size=chunk)
 
 
 _fit_batch = jax.jit(_fit_batch_impl, static_argnames=("config", "shared_geometry"))
@@ -687,14 +709,17 @@ def _pool(n):
     return ThreadPoolExecutor(max_workers=n, thread_name_prefix="microfit-texels")
 
 
-def _split_run(y, weight, wi, wo, *, config, shared, parts):
+def _run_parts(y, weight, wi, wo, *, config, shared, parts):
     """Run :func:`_fit_batch` on ``parts`` equal slices of the lanes, one host thread each.
 
     One XLA:CPU execution keeps about one core busy with lanes this small; slices on
-    concurrent threads use them all (the slices are padded to one shape: one program).
+    concurrent threads use them all. The lanes are padded (with copies of the first) to
+    ``parts`` slices of a whole number of chunks: one program, no remainder program.
     """
     t = y.shape[0]
     size = -(-t // parts)
+    chunk = min(LANE_CHUNK, size)
+    size = -(-size // chunk) * chunk
     pad = size * parts - t
     if pad:
         y, weight = (jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) for a in (y, weight))
@@ -709,7 +734,7 @@ def _split_run(y, weight, wi, wo, *, config, shared, parts):
             return jax.block_until_ready(_fit_batch(y[sl], weight[sl], *geo, config=config,
                                                     shared_geometry=shared))
 
-    outs = list(_pool(parts).map(run, range(parts)))
+    outs = [run(0)] if parts == 1 else list(_pool(parts).map(run, range(parts)))
     return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a)[:t], *outs)
 
 
@@ -760,7 +785,7 @@ def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None, 
             geo = sharding.replicated if shared else sharding.lanes
             wi, wo = (jax.device_put(a, geo) for a in (wi, wo))
             return _fit_sharded(config, shared, sharding)(y, weight, wi, wo)
-        parts = min(workers or cpu_workers(), -(-t // LANE_CHUNK))
-        if parts > 1 and y.devices() <= set(jax.devices("cpu")):
-            return _split_run(y, weight, wi, wo, config=config, shared=shared, parts=parts)
-        return _fit_batch(y, weight, wi, wo, config=config, shared_geometry=shared)
+        parts = 1
+        if y.devices() <= set(jax.devices("cpu")):
+            parts = min(workers or cpu_workers(), -(-t // LANE_CHUNK))
+        return _run_parts(y, weight, wi, wo, config=config, shared=shared, parts=parts)
