@@ -9,7 +9,9 @@ fraction within 2 (the issue's target: >= 0.9; a Gaussian gives 0.954), their st
 deviation (1 when calibrated), the fraction within 2 per region, and the converged /
 identifiable fractions. ``--truth random`` draws every texel's parameters instead (alpha
 log-uniform in [0.02, 0.5]; anisotropic: ratio up to 4, any rotation; F0 and diffuse
-uniform), with the same light/view pairs.
+uniform), with the same light/view pairs. ``--truth tables`` fits ``bench_maps.py``'s tables
+instead (64 random light/view pairs per texel, 5 % noise, no diffuse lobe: where Beckmann's
+tail puts most samples under the log floor).
 
 Run: ``python benchmarks/bench_maps_calibration.py --size 48`` (2,304 texels per model).
 """
@@ -40,8 +42,16 @@ def capture_data(size, ndf, anisotropic, diffuse, seed, truth_kind):
     from data_synth.noise import apply_noise, parse_noise
     from microfit.maps import Capture
 
-    cap = render_capture(size, ndf=ndf, anisotropic=anisotropic, diffuse=diffuse, seed=seed)
     n = size * size
+    if truth_kind == "tables":
+        from bench_maps import make_tables
+
+        model = microfit.Model(ndf=ndf, anisotropic=anisotropic)
+        wi, wo, y, truth = make_tables(model, n, 64, seed)
+        key = "alpha_x" if anisotropic else "alpha"  # alpha_x >= alpha_y there already
+        region = np.digitize(np.log(truth[key]), np.log([0.05, 0.1, 0.2]))
+        return y, np.ones_like(y), wi, wo, truth, region
+    cap = render_capture(size, ndf=ndf, anisotropic=anisotropic, diffuse=diffuse, seed=seed)
     truth = {k: v.reshape(n, *v.shape[2:]) for k, v in cap.truth.items()}
     u = np.broadcast_to(np.linspace(0, 1, size)[None, :], (size, size))
     v = np.broadcast_to(np.linspace(0, 1, size)[:, None], (size, size))
@@ -121,7 +131,7 @@ def main(argv=None):
     p.add_argument("--models", default=",".join(MODELS))
     p.add_argument("--dtype", default="float32", choices=("float32", "float64"))
     p.add_argument("--steps", type=int, default=None)
-    p.add_argument("--truth", default="capture", choices=("capture", "random"))
+    p.add_argument("--truth", default="capture", choices=("capture", "random", "tables"))
     p.add_argument("--no-diffuse", action="store_true", help="bare metals (no diffuse lobe)")
     p.add_argument("--seed", type=int, default=0)
     args = p.parse_args(argv)
@@ -135,6 +145,8 @@ def main(argv=None):
           f"{args.truth} (steps {args.steps or 'default'}), jax {jax.__version__}")
     region_names = REGIONS if args.truth == "capture" else ("a<0.05", "a<0.1", "a<0.2",
                                                             "a>=0.2")
+    if args.truth == "tables":
+        args.no_diffuse = True
     for key in args.models.split(","):
         ndf, aniso = MODELS[key]
         diffuse = not args.no_diffuse
