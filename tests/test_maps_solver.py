@@ -172,3 +172,25 @@ def test_non_finite_samples_are_dropped():
     assert out.dof[0] == pytest.approx(48 * 3 - 5 - 4, abs=0.1)
     assert out.dof[1] == pytest.approx(48 * 3 - 3 - 4, abs=0.1)
     np.testing.assert_allclose(out.params["alpha"][:2], 0.2, rtol=1e-5)
+
+
+def test_one_compile_per_configuration_and_shape():
+    """Split over host threads and padded to whole chunks, a batch compiles one program; the
+    same call again compiles nothing (microfit's executable cache, counted)."""
+    from microfit.fitting._compile import COMPILE_STATS
+
+    rng = np.random.default_rng(9)
+    model = microfit.Model()
+    wi, wo = _hemisphere(rng, 48), _hemisphere(rng, 48)
+    truth = {"alpha": np.full(300, 0.2), "f0": np.tile([0.5, 0.6, 0.7], (300, 1))}
+    y = _texels(model, truth, np.broadcast_to(wi, (300, 48, 3)), np.broadcast_to(wo, (300, 48, 3)))
+    config = SolverConfig(model, dtype="float64")
+    before = COMPILE_STATS["count"]
+    first = jax.device_get(fit_texels(y, wi, wo, config=config, workers=2))
+    assert COMPILE_STATS["count"] == before + 1
+    again = jax.device_get(fit_texels(y, wi, wo, config=config, workers=2))
+    assert COMPILE_STATS["count"] == before + 1
+    np.testing.assert_array_equal(first.params["alpha"], again.params["alpha"])
+    one = jax.device_get(fit_texels(y, wi, wo, config=config, workers=1))
+    np.testing.assert_allclose(one.params["alpha"], first.params["alpha"], rtol=1e-12)
+    np.testing.assert_array_equal(one.converged, first.converged)

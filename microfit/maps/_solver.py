@@ -61,6 +61,7 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
+from ..fitting._compile import compiled
 from ..fitting.losses import residual_from_term
 from ..model import Model, geometry
 
@@ -725,14 +726,17 @@ def _run_parts(y, weight, wi, wo, *, config, shared, parts):
         y, weight = (jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) for a in (y, weight))
         if not shared:
             wi, wo = (jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) for a in (wi, wo))
-    x64 = config.dtype == "float64"
+
+    def args(k):
+        sl = slice(k * size, (k + 1) * size)
+        return (y[sl], weight[sl]) + ((wi, wo) if shared else (wi[sl], wo[sl]))
+
+    # Compiled here, once (microfit's executable cache: counted, and kept on disk when the
+    # persistent cache is on); the threads only run it.
+    exe = compiled(_fit_batch, dict(config=config, shared_geometry=shared), *args(0))
 
     def run(k):
-        sl = slice(k * size, (k + 1) * size)
-        with jax.enable_x64(x64):
-            geo = (wi, wo) if shared else (wi[sl], wo[sl])
-            return jax.block_until_ready(_fit_batch(y[sl], weight[sl], *geo, config=config,
-                                                    shared_geometry=shared))
+        return jax.block_until_ready(exe(*args(k)))
 
     outs = [run(0)] if parts == 1 else list(_pool(parts).map(run, range(parts)))
     return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a)[:t], *outs)
