@@ -122,24 +122,28 @@ def test_non_finite_pixels_are_dropped_and_counted(capture, tmp_path):
     rgb[0, 0, 1] = -1.0
     write_exr(img, {c: rgb[:, :, k] for k, c in enumerate("RGB")}, force=True)
     band = read_capture(folder / "capture.json").read_rows(0, 1)
-    assert band.dropped == {"non_finite": 4, "non_positive": 1, "below_horizon": 0}
+    assert band.dropped == {"non_finite": 4, "non_positive": 1, "below_horizon": 0,
+                            "bad_frame": 0}
     assert band.weight[8 + 2, 4, 0] == 0 and band.weight[8 + 2, 4, 1] == 1
     assert band.weight.sum() == band.weight.size - 5
 
 
 def test_pairs_below_a_tilted_horizon_are_dropped_and_counted():
     """A normal tilted 80 deg: pairs below the texel's horizon are dropped as such whatever
-    their pixel holds (0 here, as a renderer writes), the others kept."""
+    their pixel holds (0 here, as a renderer writes), the others kept; a zero normal gives
+    no frame: all its samples dropped and counted as such."""
     lights = np.array([[0.0, 0.0, 1.0], [0.0, -0.6, 0.8], [0.0, 0.6, 0.8]])
     views = np.array([[0.0, 0.0, 1.0], [0.0, 0.6, 0.8], [0.0, 0.6, 0.8]])
     tilt = np.array([0.0, np.sin(1.4), np.cos(1.4)])
-    normals = np.array([[[0.0, 0.0, 1.0], tilt]])
-    pixels = np.full((3, 1, 2, 3), 0.5)
+    normals = np.array([[[0.0, 0.0, 1.0], tilt, [0.0, 0.0, 0.0]]])
+    pixels = np.full((3, 1, 3, 3), 0.5)
     pixels[1, 0, 1] = 0.0  # light 1 is below the tilted texel's horizon
     band = Capture.from_arrays(pixels, lights, views, normals=normals).read_rows(0, 0)
-    assert band.dropped == {"non_finite": 0, "non_positive": 0, "below_horizon": 3}
+    assert band.dropped == {"non_finite": 0, "non_positive": 0, "below_horizon": 3,
+                            "bad_frame": 9}
     np.testing.assert_array_equal(band.weight[1, :, 0], [1, 0, 1])
-    assert band.weight[0].all()
+    assert band.weight[0].all() and not band.weight[2].any()
+    assert np.isfinite(band.y).all() and np.isfinite(band.wi).all()
 
 
 def test_normal_map_errors_name_the_file(capture):

@@ -91,7 +91,8 @@ def test_dropped_samples_are_counted(tilted):
     frames = local_frames(normals)
     below = ((frames @ lights.T)[:, 2] <= 0) | ((frames @ views.T)[:, 2] <= 0)  # (T, M)
     assert doc["source"]["dropped_samples"] == {
-        "non_finite": 3, "non_positive": 1, "below_horizon": 3 * int(below.sum())}
+        "non_finite": 3, "non_positive": 1, "below_horizon": 3 * int(below.sum()),
+        "bad_frame": 0}
     assert below.any()
 
 
@@ -132,6 +133,30 @@ def test_other_runs_checkpoints_are_refused(fitted, tmp_path):
         fit_maps(manifest, out, MODEL, progress=stop, **OPTIONS)
     with pytest.raises(CheckpointError, match="different run"):
         fit_maps(manifest, out, MODEL, steps=5, **OPTIONS)
+
+
+def test_a_changed_normal_map_is_not_resumed(tilted, tmp_path):
+    """The checkpoints are keyed by the frame maps as well as the images."""
+    import shutil
+
+    from microfit.maps import CheckpointError
+
+    root, _, _, _, normals = tilted
+    shutil.copytree(root / "capture", tmp_path / "capture")
+    manifest, out = tmp_path / "capture" / "capture.json", tmp_path / "maps"
+
+    def stop_after_one(n, resumed, total):
+        if n:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        fit_maps(manifest, out, ISO, progress=stop_after_one, **OPTIONS)
+    flat = np.zeros_like(normals)
+    flat[..., 2] = 1.0
+    write_exr(tmp_path / "capture" / "normal.exr", {c: flat[..., k] for k, c in
+                                                     enumerate("XYZ")}, force=True)
+    with pytest.raises(CheckpointError, match="different run"):
+        fit_maps(manifest, out, ISO, **OPTIONS)
 
 
 def test_fit_maps_command(fitted, tmp_path, capsys, monkeypatch):

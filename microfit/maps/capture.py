@@ -19,7 +19,8 @@ with arrays ``pixels (M, H, W, C)``, ``lights (M, 3)``, ``views (M, 3)``, option
 
 Rows are read in bands (:meth:`Capture.read_rows`): the capture is never held whole. Every
 error names the file and what is wrong. Non-finite and non-positive pixels, and light/view
-pairs below a texel's horizon (whatever their pixel), are dropped per sample and counted.
+pairs below a texel's horizon (whatever their pixel), are dropped per sample and counted,
+as are the samples of a texel whose normal map entry is zero or not finite (no frame).
 """
 
 from __future__ import annotations
@@ -151,14 +152,19 @@ class Capture:
         if normals is None:
             wi, wo = lights, views
             cos_i = np.broadcast_to(lights[:, 2], (r * w, m))
-            above = np.ones((r * w, m), bool)
+            above = framed = np.ones((r * w, m), bool)
         else:
-            n, t, b = _frames(normals.reshape(-1, 3),
-                              None if tangents is None else tangents.reshape(-1, 3))
+            with np.errstate(invalid="ignore", divide="ignore"):
+                n, t, b = _frames(normals.reshape(-1, 3),
+                                  None if tangents is None else tangents.reshape(-1, 3))
             to_local = np.stack([t, b, n], axis=1)  # (T, 3, 3): rows = local axes
+            # A zero or non-finite normal (or a tangent along it) gives no frame.
+            ok = np.all(np.isfinite(to_local), axis=(1, 2))
+            to_local = np.where(ok[:, None, None], to_local, np.eye(3))
+            framed = np.broadcast_to(ok[:, None], (r * w, m))
             wi = np.einsum("tij,mj->tmi", to_local, lights)
             wo = np.einsum("tij,mj->tmi", to_local, views)
-            above = (wi[..., 2] > 0) & (wo[..., 2] > 0)
+            above = (wi[..., 2] > 0) & (wo[..., 2] > 0) & framed
             cos_i = np.where(above, wi[..., 2], 1.0)
         finite = np.isfinite(pix)
         positive = finite & (pix > 0)
@@ -168,9 +174,11 @@ class Capture:
             y = np.where(keep, pix / (irr[None, :, None] * cos_i[:, :, None]), 0.0)
         # A pair below the texel's horizon counts as such whatever its pixel holds (a
         # renderer or a camera writes 0 there); the pixel tests apply to the others.
+        unframed = ~np.broadcast_to(framed[:, :, None], pix.shape)
         dropped = {"non_finite": int((~finite & seen).sum()),
                    "non_positive": int((finite & ~positive & seen).sum()),
-                   "below_horizon": int((~seen).sum())}
+                   "below_horizon": int((~seen & ~unframed).sum()),
+                   "bad_frame": int(unframed.sum())}
         return RowBand(y.astype(np.float32), keep.astype(np.float32), wi, wo, dropped)
 
 

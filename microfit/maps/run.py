@@ -93,8 +93,10 @@ def fit_maps(capture, out_dir, model=Model(), *, dtype="float32", steps=None,
                 "step_tol": config.step_tol, "tile_rows": rows,
                 "capture": str(cap.source) if cap.source else None,
                 "size": [cap.height, cap.width], "images": cap.n_images,
-                # A changed image must not resume into old tiles: size and mtime of each.
-                "image_stats": [_stat(im.file) for im in cap.images]}
+                # A changed image must not resume into old tiles: size and mtime of each
+                # (the frame maps too: a new normal map changes every texel it covers).
+                "image_stats": [_stat(im.file) for im in cap.images],
+                "frame_stats": [_stat(cap.normal_map), _stat(cap.tangent_map)]}
     key = run_key(cap.source if cap.source and cap.source.suffix == ".json" else None,
                   settings)
     if cap.source is None or cap.source.suffix != ".json":  # arrays: key their content
