@@ -60,6 +60,7 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..fitting._compile import compiled
 from ..fitting.losses import residual_from_term
@@ -715,17 +716,21 @@ def _run_parts(y, weight, wi, wo, *, config, shared, parts):
 
     One XLA:CPU execution keeps about one core busy with lanes this small; slices on
     concurrent threads use them all. The lanes are padded (with copies of the first) to
-    ``parts`` slices of a whole number of chunks: one program, no remainder program.
+    ``parts`` slices of a whole number of chunks: one program, no remainder program. The
+    inputs are numpy arrays (no eager JAX operation: each would compile on first use).
     """
     t = y.shape[0]
     size = -(-t // parts)
     chunk = min(LANE_CHUNK, size)
     size = -(-size // chunk) * chunk
     pad = size * parts - t
-    if pad:
-        y, weight = (jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) for a in (y, weight))
-        if not shared:
-            wi, wo = (jnp.concatenate([a, jnp.repeat(a[:1], pad, axis=0)]) for a in (wi, wo))
+
+    def padded(a):
+        return np.concatenate([a, np.repeat(a[:1], pad, axis=0)]) if pad else a
+
+    y, weight = padded(y), padded(weight)
+    if not shared:
+        wi, wo = padded(wi), padded(wo)
 
     def args(k):
         sl = slice(k * size, (k + 1) * size)
@@ -734,12 +739,16 @@ def _run_parts(y, weight, wi, wo, *, config, shared, parts):
     # Compiled here, once (microfit's executable cache: counted, and kept on disk when the
     # persistent cache is on); the threads only run it.
     exe = compiled(_fit_batch, dict(config=config, shared_geometry=shared), *args(0))
+    if parts == 1:
+        return jax.tree_util.tree_map(lambda a: a[:t], exe(*args(0)))
+    x64 = config.dtype == "float64"
 
-    def run(k):
-        return jax.block_until_ready(exe(*args(k)))
+    def run(k):  # enable_x64 is per thread
+        with jax.enable_x64(x64):
+            return jax.device_get(exe(*args(k)))
 
-    outs = [run(0)] if parts == 1 else list(_pool(parts).map(run, range(parts)))
-    return jax.tree_util.tree_map(lambda *a: jnp.concatenate(a)[:t], *outs)
+    outs = list(_pool(parts).map(run, range(parts)))
+    return jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:t], *outs)
 
 
 def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None, workers=None):
@@ -763,25 +772,25 @@ def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None, 
     Returns
     -------
     TexelFit
-        Arrays on the device (``jax.device_get`` them).
+        Arrays of ``T`` texels: numpy arrays when the CPU batch was split over threads,
+        else arrays on the device (``jax.device_get`` them either way).
     """
-    dtype = jnp.dtype(config.dtype)
+    dtype = np.dtype(config.dtype)
+    y = np.asarray(y, dtype)
+    if y.ndim != 3:
+        raise ValueError(f"y must have shape (texels, samples, channels), got {y.shape}")
+    t, m, c = y.shape
+    weight = np.ones((t, m, c), dtype) if weight is None else np.asarray(weight, dtype)
+    if weight.ndim == 2:
+        weight = np.broadcast_to(weight[:, :, None], (t, m, c))
+    finite = np.isfinite(y)
+    weight = np.where(finite, weight, 0.0).astype(dtype)
+    y = np.where(finite, y, 0.0).astype(dtype)
+    wi, wo = np.asarray(wi, dtype), np.asarray(wo, dtype)
+    shared = wi.ndim == 2
+    y, weight = np.ascontiguousarray(np.swapaxes(y, 1, 2)), np.ascontiguousarray(
+        np.swapaxes(weight, 1, 2))
     with jax.enable_x64(config.dtype == "float64"):
-        y = jnp.asarray(y, dtype)
-        if y.ndim != 3:
-            raise ValueError(f"y must have shape (texels, samples, channels), got {y.shape}")
-        t, m, c = y.shape
-        if weight is None:
-            weight = jnp.ones((t, m, c), dtype)
-        weight = jnp.asarray(weight, dtype)
-        if weight.ndim == 2:
-            weight = jnp.broadcast_to(weight[:, :, None], (t, m, c))
-        finite = jnp.isfinite(y)
-        weight = jnp.where(finite, weight, 0.0)
-        y = jnp.where(finite, y, 0.0)
-        wi, wo = jnp.asarray(wi, dtype), jnp.asarray(wo, dtype)
-        shared = wi.ndim == 2
-        y, weight = jnp.swapaxes(y, 1, 2), jnp.swapaxes(weight, 1, 2)
         if sharding is not None:
             if t % sharding.n_devices:
                 raise ValueError(f"{t} texels do not split over {sharding.n_devices} devices")
@@ -790,6 +799,6 @@ def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None, 
             wi, wo = (jax.device_put(a, geo) for a in (wi, wo))
             return _fit_sharded(config, shared, sharding)(y, weight, wi, wo)
         parts = 1
-        if y.devices() <= set(jax.devices("cpu")):
+        if jax.default_backend() == "cpu":
             parts = min(workers or cpu_workers(), -(-t // LANE_CHUNK))
         return _run_parts(y, weight, wi, wo, config=config, shared=shared, parts=parts)
