@@ -791,7 +791,7 @@ def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None, 
     y, weight = np.ascontiguousarray(np.swapaxes(y, 1, 2)), np.ascontiguousarray(
         np.swapaxes(weight, 1, 2))
     with jax.enable_x64(config.dtype == "float64"):
-        if sharding is not None:
+        if sharding is not None and sharding.n_devices > 1:  # one device: the threads below
             if t % sharding.n_devices:
                 raise ValueError(f"{t} texels do not split over {sharding.n_devices} devices")
             y, weight = (jax.device_put(a, sharding.lanes) for a in (y, weight))
