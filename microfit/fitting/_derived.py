@@ -8,7 +8,6 @@ isotropic model (equal to ``alpha``) and the perceptual roughness of every alpha
 
 from __future__ import annotations
 
-import math
 
 import jax
 import numpy as np
@@ -48,13 +47,15 @@ def derived_values(model, name, source_values):
 def add_derived(model, params, stderr):
     """Add the derived entries to ``params`` and ``stderr`` (in place; standard errors by
     the delta method: ``d sqrt(alpha)/d alpha = 1 / (2 sqrt(alpha))`` for the squared
-    convention)."""
+    convention). Scalars give floats; stacked ``(T,)`` arrays (a batch) give arrays."""
     for name in derived_names(model):
         src, conv = derived_source(model, name)
         a = params[src]
         if conv is None:
             params[name], stderr[name] = a, stderr[src]
             continue
-        params[name] = float(derived_values(model, name, a))
-        drda = 0.5 / math.sqrt(a) if conv == "squared" else 1.0
-        stderr[name] = float(stderr[src] * drda)
+        value = np.asarray(derived_values(model, name, a))
+        with np.errstate(divide="ignore"):
+            drda = 0.5 / np.sqrt(a) if conv == "squared" else np.ones_like(value)
+        err = np.asarray(stderr[src] * drda)
+        params[name], stderr[name] = (value, err) if value.ndim else (float(value), float(err))

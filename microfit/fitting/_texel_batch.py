@@ -43,7 +43,6 @@ import numpy as np
 from ..params import SPECS, at_bound, to_unconstrained
 from . import _compile
 from ._assess import FLOAT32_STEP_TOL, RANK_RTOL, RANK_RTOL_F32, assess
-from ._derived import derived_names, derived_source, derived_values
 from ._layout import layout_for
 from ._problem import LOG_FLOOR
 from ._solver import MAX_STEPS_CODES, SUCCESS
@@ -51,8 +50,7 @@ from ._solver.check import resolution
 
 __all__ = ["ENGINES", "COMPILE_SECONDS", "TEXEL_ALPHA_MIN", "unsupported", "StackedTables",
            "stack_tables", "TexelBatch", "fit_texel_batch", "linearise_stacked", "take_rows",
-           "canonical_axes", "StackedAssessment", "assess_stacked", "assess_one",
-           "stacked_derived"]
+           "canonical_axes", "StackedAssessment", "assess_stacked", "assess_one"]
 
 #: The engines :func:`microfit.fit_batch` can run: ``auto`` picks ``texels`` when the batch
 #: allows it (:func:`unsupported`), else ``general``.
@@ -352,18 +350,3 @@ def assess_one(batch, k, table, layout, step_tol):
     inf = np.isinf(np.diag(check.cov_z))
     cov[inf, inf] = np.inf
     return check, cov
-
-
-def stacked_derived(model, params, stderr):
-    """The derived entries of :func:`._derived.add_derived` for stacked ``(T,)`` arrays (in
-    place; the same delta method)."""
-    for name in derived_names(model):
-        src, conv = derived_source(model, name)
-        a = params[src]
-        if conv is None:
-            params[name], stderr[name] = a, stderr[src]
-            continue
-        params[name] = np.array(derived_values(model, name, a))
-        with np.errstate(divide="ignore"):
-            drda = 0.5 / np.sqrt(a) if conv == "squared" else np.ones_like(a)
-        stderr[name] = stderr[src] * drda

@@ -35,7 +35,8 @@ from ._solver.lm import DAMPING
 from ._solver.check import gauss_newton_check
 from ._texel_batch import (COMPILE_SECONDS, ENGINES, TEXEL_ALPHA_MIN, assess_one,
                            assess_stacked, canonical_axes, fit_texel_batch, linearise_stacked,
-                           stack_tables, stacked_derived, take_rows, unsupported)
+                           stack_tables, take_rows, unsupported)
+from ._derived import add_derived
 from .losses import LOSSES
 from .result import FitResult
 
@@ -310,7 +311,7 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
         start += size
     if "rotation" in params:  # into (-pi/2, pi/2], as FitResult.build reports it
         params["rotation"] = 0.5 * np.pi - np.mod(0.5 * np.pi - params["rotation"], np.pi)
-    stacked_derived(model, params, stderr)
+    add_derived(model, params, stderr)
     labels = layout.labels
 
     def build():
