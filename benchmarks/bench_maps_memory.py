@@ -13,7 +13,10 @@ Usage::
     python benchmarks/bench_maps_memory.py --size 2048 --folder /tmp/maps2048
     python benchmarks/bench_maps_memory.py --size 2048 --folder /tmp/maps2048 -- --diffuse
 
-(arguments after ``--`` go to ``fit-maps``). The 2048 capture takes ~1.5 GiB of disk.
+(arguments after ``--`` go to ``fit-maps``). The 2048 capture takes ~1.8 GB of disk.
+``--writer-only`` measures the map assembly alone (:func:`microfit.maps.writer.write_maps` on
+checkpoints of random values, isotropic + diffuse maps, no fit): the RSS growth while the
+maps of a ``--size`` x ``--size`` capture are written.
 """
 
 from __future__ import annotations
@@ -38,6 +41,41 @@ def _rss_mib(pid):
     return None
 
 
+def writer_only(size):
+    """RSS growth (MiB) and wall time of write_maps alone on random checkpoints."""
+    import tempfile
+
+    import numpy as np
+
+    import microfit
+    from microfit.maps.tiles import Checkpoint, plan_tiles
+    from microfit.maps.writer import write_maps
+
+    out = Path(tempfile.mkdtemp(prefix="bench-maps-writer-"))
+    checkpoint = Checkpoint(out, "bench", {})
+    checkpoint.open()
+    tiles = plan_tiles(size, max(1, 8192 // size))
+    n = tiles[0].n_texels(size)
+    rng = np.random.default_rng(0)
+    arrays = {"objective": rng.random(n, np.float32), "dof": np.full(n, 90.0, np.float32),
+              "converged": np.ones(n, np.float32), "identifiable": np.ones(n, np.float32),
+              "max_vif": rng.random(n, np.float32)}
+    for name, shape in (("alpha", (n,)), ("f0", (n, 3)), ("diffuse_albedo", (n, 3))):
+        arrays[name] = rng.random(shape, np.float32)
+        arrays[name + ".stderr"] = rng.random(shape, np.float32)
+    for tile in tiles:
+        checkpoint.save(tile.index, arrays)
+    before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+    t0 = time.perf_counter()
+    write_maps(out, microfit.Model(diffuse=True), size, size, ("R", "G", "B"), tiles,
+               checkpoint, {}, force=True)
+    wall = time.perf_counter() - t0
+    grown = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024 - before
+    shutil.rmtree(out, ignore_errors=True)
+    print(f"write_maps {size} x {size}: peak RSS grew by {grown:.0f} MiB, {wall:.1f} s")
+    return 0
+
+
 def main(argv=None):
     argv = sys.argv[1:] if argv is None else argv
     extra = []
@@ -46,9 +84,14 @@ def main(argv=None):
         argv, extra = argv[:i], argv[i + 1:]
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--size", type=int, default=2048)
-    p.add_argument("--folder", required=True)
+    p.add_argument("--folder", help="capture and maps folder (fit-maps mode)")
+    p.add_argument("--writer-only", action="store_true", help="the map assembly alone")
     p.add_argument("--keep", action="store_true", help="keep the maps (the capture is kept)")
     args = p.parse_args(argv)
+    if args.writer_only:
+        return writer_only(args.size)
+    if not args.folder:
+        p.error("--folder is required (or --writer-only)")
     folder = Path(args.folder)
     manifest = folder / "capture" / "capture.json"
     if not manifest.exists():
@@ -98,7 +141,8 @@ def main(argv=None):
     maxrss = int(stdout.split()[-1]) / 1024
     images = len(doc["images"])
     capture_mib = doc["width"] * doc["height"] * images * 3 * 4 / 2**20
-    print(f"\n`{' '.join(['microfit', 'fit-maps', str(manifest), '--out-dir', str(out), '-q', *extra])}`\n")
+    shown = ["microfit", "fit-maps", str(manifest), "--out-dir", str(out), "-q", *extra]
+    print(f"\n`{' '.join(shown)}`\n")
     print("| capture | images | capture in float32 MiB | peak RSS MiB (ru_maxrss) | fitting "
           "phase peak MiB | assembly phase peak MiB | fit s | total wall s |")
     print("|---|---|---|---|---|---|---|---|")
