@@ -52,7 +52,15 @@ def tilted(tmp_path_factory):
     rgb[20, 3, :] = np.nan  # an untilted texel: 3 samples non-finite
     rgb[20, 4, 1] = -1.0  # 1 sample non-positive
     write_exr(img, {c: rgb[:, :, k] for k, c in enumerate("RGB")}, force=True)
-    doc = fit_maps(manifest, root / "maps", ISO, **OPTIONS)
+    from microfit.fitting import disable_persistent_cache, enable_persistent_cache
+
+    # Into the suite's $MICROFIT_CACHE_DIR: the two fit-maps processes of
+    # test_two_processes_write_the_maps_of_one load this program instead of compiling it.
+    enable_persistent_cache()
+    try:
+        doc = fit_maps(manifest, root / "maps", ISO, **OPTIONS)
+    finally:
+        disable_persistent_cache()
     return root, manifest, doc, truth, normals
 
 
