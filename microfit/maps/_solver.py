@@ -86,9 +86,12 @@ ISOTROPIC_START = 0.02
 #: Largest damping of a step that may count as converged (a Gauss-Newton step within ~10 %).
 NEAR_GN_DAMPING = 0.1
 
-#: Default step count: isotropic, anisotropic (converged 99 % of benchmarks/bench_maps.py's
-#: texels of 64 random pairs; see benchmarks/results/maps.md).
-DEFAULT_STEPS = {False: 7, True: 8}
+#: Default step count by ``(ndf, anisotropic)``. GGX: 99 % of benchmarks/bench_maps.py's
+#: texels of 64 random pairs converge (benchmarks/results/maps.md). Beckmann's exponential
+#: tail converges slower on such tables (isotropic: 84 % in 7 steps, 98 % in 14; anisotropic:
+#: 63 % in 8, 83 % in 20; the unconverged texels are flagged, not wrong).
+DEFAULT_STEPS = {("ggx", False): 7, ("ggx", True): 8, ("beckmann", False): 14,
+                 ("beckmann", True): 20}
 
 #: Largest change of a shared variable in one step (log alpha: a factor e; rotation: rad).
 MAX_STEP = 0.5
@@ -119,7 +122,8 @@ class SolverConfig:
         GGX or Beckmann, isotropic or anisotropic, Schlick Fresnel, with or without diffuse.
     steps : int, optional
         Levenberg-Marquardt steps run for every lane (converged lanes are frozen); default
-        ``DEFAULT_STEPS`` of the model kind (isotropic 7, anisotropic 8).
+        ``DEFAULT_STEPS`` of the model kind (GGX: isotropic 7, anisotropic 8; Beckmann:
+        14, 20).
     step_tol : float
         A lane has converged when its Gauss-Newton step is below ``step_tol`` standard errors
         in every variable.
@@ -138,7 +142,7 @@ class SolverConfig:
         if self.dtype not in ("float32", "float64"):
             raise ValueError(f"dtype must be 'float32' or 'float64', got {self.dtype!r}")
         if self.steps is None:
-            object.__setattr__(self, "steps", DEFAULT_STEPS[bool(m.anisotropic)])
+            object.__setattr__(self, "steps", DEFAULT_STEPS[m.ndf, bool(m.anisotropic)])
         if int(self.steps) < 1:
             raise ValueError(f"steps must be >= 1, got {self.steps!r}")
 
@@ -551,7 +555,9 @@ class _State(NamedTuple):
 def _lane(y, weight, geo):
     """The log data and floor of one texel (``y``, ``weight``: (C, M))."""
     peak = jnp.max(jnp.where(weight > 0, y, 0.0), axis=1)
-    eps = LOG_FLOOR * jnp.where(peak > 0, peak, 1.0)
+    # (at least the smallest normal number: a texel whose samples all underflow must not
+    # get a floor that XLA:CPU flushes to zero, and 0 / 0 in its degrees of freedom)
+    eps = jnp.maximum(LOG_FLOOR * jnp.where(peak > 0, peak, 1.0), jnp.finfo(y.dtype).tiny)
     ypos = jnp.where(weight > 0, jnp.maximum(y, 0.0), 1.0)
     return _Lane(geo, jnp.log(ypos + eps[:, None]), weight, eps), ypos
 
