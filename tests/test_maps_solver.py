@@ -128,10 +128,12 @@ def test_affine_colour_basis(anisotropic):
         geo = geometry(wi, wo)
         b = solver.basis(model, shared, geo)
         f = model.eval(solver.to_params(model, shared, colour), wi, wo)
-        combo = b[0][:, None] + colour["f0"] * b[1][:, None] + colour["diffuse_albedo"] * b[2][:, None]
+        combo = (b[0][:, None] + colour["f0"] * b[1][:, None]
+                 + colour["diffuse_albedo"] * b[2][:, None])
         np.testing.assert_allclose(combo, f, rtol=1e-12, atol=1e-14)
         db = jax.jacfwd(lambda sh: solver.basis(model, sh, geo))(shared)
-        full = jax.jacfwd(lambda sh: model.eval(solver.to_params(model, sh, colour), wi, wo))(shared)
+        full = jax.jacfwd(lambda sh: model.eval(solver.to_params(model, sh, colour), wi,
+                                                wo))(shared)
         combo_d = (db[0][:, None] + colour["f0"][:, None] * db[1][:, None]
                    + colour["diffuse_albedo"][:, None] * db[2][:, None])
         np.testing.assert_allclose(combo_d, full, rtol=1e-10, atol=1e-12)

@@ -168,7 +168,8 @@ class TexelFit(NamedTuple):
     ``params`` and ``stderr`` map the model's parameter names (``alpha`` or ``alpha_x``,
     ``alpha_y``, ``rotation``; ``f0``; ``diffuse_albedo``) to ``(T,)`` or ``(T, C)`` arrays.
     ``objective`` is the sum of squared log residuals, ``dof`` the effective residual count
-    (samples under the log floor count by ``y / (y + eps)``) minus the free-parameter count, ``converged`` / ``identifiable`` the masks, ``max_vif`` the largest
+    (samples under the log floor count by ``y / (y + eps)``) minus the free-parameter count,
+    ``converged`` / ``identifiable`` the masks, ``max_vif`` the largest
     variance inflation factor of the equilibrated ``J^T J`` (1 = orthogonal parameters).
     """
 
@@ -483,7 +484,8 @@ def _colour_start(model, shared, lane, y, n_ch):
         if len(names) == 1:
             sol = [jnp.sum(w * b[1] * t) / jnp.maximum(jnp.sum(w * b[1] ** 2), tiny)]
         else:
-            m11, m12, m22 = jnp.sum(w * b[1] ** 2), jnp.sum(w * b[1] * b[2]), jnp.sum(w * b[2] ** 2)
+            m11, m22 = jnp.sum(w * b[1] ** 2), jnp.sum(w * b[2] ** 2)
+            m12 = jnp.sum(w * b[1] * b[2])
             r1, r2 = jnp.sum(w * b[1] * t), jnp.sum(w * b[2] * t)
             det = jnp.maximum(m11 * m22 - m12 * m12, tiny)
             sol = [(m22 * r1 - m12 * r2) / det, (m11 * r2 - m12 * r1) / det]
@@ -676,14 +678,16 @@ def _wrap_rotation(rot):
 def _fit_batch_impl(y, weight, wi, wo, *, config, shared_geometry):
     """``y``, ``weight``: (T, C, M); ``wi``, ``wo``: (M, 3) shared or (T, M, 3) per texel.
 
-    Lanes run ``LANE_CHUNK`` at a time (``lax.map`` over chunks of vmapped lanes), so a
-    step's per-sample intermediates stay in cache instead of streaming through memory.
+    On the CPU lanes run ``LANE_CHUNK`` at a time (``lax.map`` over chunks of vmapped
+    lanes), so a step's per-sample intermediates stay in cache instead of streaming
+    through memory.
     """
     dtype = y.dtype
     cands = _grid_candidates(config.model, dtype)
     geo = geometry(wi, wo, dtype)  # once, not once per step
     fn = partial(_fit_lane, config=config)
-    chunk = min(LANE_CHUNK, y.shape[0])
+    # (an accelerator runs every lane at once: chunks would only serialise its work)
+    chunk = min(LANE_CHUNK, y.shape[0]) if jax.default_backend() == "cpu" else y.shape[0]
     if shared_geometry:
         return jax.lax.map(lambda a: fn(a[0], a[1], geo, cands), (y, weight), batch_size=chunk)
     return jax.lax.map(lambda a: fn(a[0], a[1], a[2], cands), (y, weight, geo), batch_size=chunk)
