@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import itertools
 import math
+import subprocess
 from functools import lru_cache
 
 import jax.numpy as jnp
@@ -300,3 +301,16 @@ def directional_albedo(model, params, wos, alpha_x, alpha_y=None, n=32):
     f = f.reshape(h.shape[:-1] + (-1,))
     integrand = f * (np.maximum(wi[..., 2], 0.0) * 4.0 * dot * w)[..., None]
     return integrand.sum(axis=1)
+
+
+def cli_in_process(argv, capsys):
+    """``microfit.cli.main(argv)`` in this process, as a ``CompletedProcess`` (status, stdout,
+    stderr; an argparse exit is its status)."""
+    from microfit import cli
+
+    try:
+        status = cli.main([str(a) for a in argv])
+    except SystemExit as exc:  # argparse
+        status = exc.code
+    out, err = capsys.readouterr()
+    return subprocess.CompletedProcess(argv, status, out, err)

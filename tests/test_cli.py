@@ -17,6 +17,7 @@ import sys
 from pathlib import Path
 
 import pytest
+from helpers import cli_in_process
 
 ROOT = Path(__file__).resolve().parents[1]
 GOLD = ROOT / "examples" / "data" / "gold_goniometer.csv"
@@ -167,16 +168,10 @@ def _main(argv, capsys, monkeypatch):
     The persistent compilation cache is not switched on here (that would change this test
     process's JAX configuration); no case below gets as far as compiling.
     """
-    from microfit import cli
     from microfit.cli import fit as cli_fit
 
     monkeypatch.setattr(cli_fit, "enable_compilation_cache", lambda: None)
-    try:
-        status = cli.main([str(a) for a in argv])
-    except SystemExit as exc:  # argparse
-        status = exc.code
-    out, err = capsys.readouterr()
-    return subprocess.CompletedProcess(argv, status, out, err)
+    return cli_in_process(argv, capsys)
 
 
 def test_many_tables_one_bad(capsys, monkeypatch, tmp_path):

@@ -14,6 +14,7 @@ import subprocess
 
 import numpy as np
 import pytest
+from helpers import cli_in_process
 
 from microfit import Model, roughness
 from microfit.export import gltf
@@ -302,15 +303,7 @@ def test_directions_do_not_flip_between_neighbours(tmp_path):
 
 
 def _cli(argv, capsys):
-    from microfit import cli
-
-    try:
-        status = cli.main([str(a) for a in argv])
-    except SystemExit as exc:  # argparse
-        status = exc.code
-    out, err = capsys.readouterr()
-    return subprocess.CompletedProcess(argv, status, out, err)
-
+    return cli_in_process(argv, capsys)
 
 def _break(folder, how):
     """Spoil a copy of a maps folder; the part of the message that names what is wrong."""

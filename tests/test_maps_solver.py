@@ -10,6 +10,7 @@ import pytest
 import microfit
 from microfit.maps import SolverConfig, fit_texels
 from microfit.maps import _solver as solver
+from microfit.maps import arrow
 from microfit.model import geometry
 
 
@@ -64,7 +65,7 @@ def _random_arrow(rng, s, k, c):
     dense = dense_j.T @ dense_j * mask + n * np.eye(n)
     g = rng.normal(size=n)
     blk = lambda i, j: jnp.asarray(dense[i, j])  # noqa: E731
-    nrm = solver.Normal(
+    nrm = arrow.Normal(
         [[blk(i, j) for j in range(s)] for i in range(s)],
         [[[blk(i, s + ch * k + m) for m in range(k)] for i in range(s)] for ch in range(c)],
         [[[blk(s + ch * k + i, s + ch * k + j) for j in range(k)] for i in range(k)]
@@ -81,11 +82,11 @@ def test_arrow_solve_matches_dense(s, k):
     with jax.enable_x64(True):
         nrm, dense, g = _random_arrow(rng, s, k, 3)
         lam = 0.25
-        st_s, st_c = solver.solve_arrow(nrm, jnp.asarray(lam))
+        st_s, st_c = arrow.solve_arrow(nrm, jnp.asarray(lam))
         step = np.array([float(v) for v in st_s] + [float(v) for vc in st_c for v in vc])
         damped = dense + lam * np.diag(np.diag(dense))
         np.testing.assert_allclose(step, -np.linalg.solve(damped, g), rtol=1e-10)
-        var_s, var_c = solver.inverse_diag(nrm)
+        var_s, var_c = arrow.inverse_diag(nrm)
         diag = np.array([float(v) for v in var_s] + [float(v) for vc in var_c for v in vc])
         np.testing.assert_allclose(diag, np.diag(np.linalg.inv(dense)), rtol=1e-10)
 

@@ -9,7 +9,7 @@
 
 from ._solver import SolverConfig as SolverConfig
 from ._solver import TexelFit as TexelFit
-from ._solver import fit_texels as fit_texels
+from .texels import fit_texels as fit_texels
 from .capture import Capture as Capture
 from .capture import CaptureError as CaptureError
 from .capture import read_capture as read_capture

@@ -30,10 +30,11 @@ LAPACK call per step is slow on small matrices (jax#1139). Here, for each lane:
    the delta method to ``(alpha_x, alpha_y, rotation)``, the variance inflation factors
    (identifiability), the convergence mask and the objective.
 
-On the machine side: lanes run :data:`LANE_CHUNK` at a time (``lax.map`` over chunks of
-vmapped lanes), so a step's per-sample intermediates stay in cache (the unchunked program
-streamed ~300 KB per texel through memory), and a CPU batch is split over one host thread
-per core (one XLA:CPU execution of this program keeps about one core busy).
+On the machine side: on the CPU lanes run :data:`LANE_CHUNK` at a time (``lax.map`` over
+chunks of vmapped lanes), so a step's per-sample intermediates stay in cache (the unchunked
+program streamed ~300 KB per texel through memory); :func:`microfit.maps.fit_texels`
+(:mod:`microfit.maps.texels`) splits a batch over the cores. The small dense algebra is
+:mod:`microfit.maps.arrow`.
 
 The residual is the log loss of :mod:`microfit.fitting.losses` (the maximum-likelihood loss of
 multiplicative log-normal noise) with a floor of ``LOG_FLOOR`` times each texel's brightest
@@ -52,22 +53,19 @@ factors as a collinearity diagnostic).
 from __future__ import annotations
 
 import math
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
-from functools import lru_cache, partial
+from functools import partial
 from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 
-from ..fitting._compile import compiled
 from ..fitting.losses import residual_from_term
 from ..model import Model, geometry
+from .arrow import Normal, inverse_diag, inverse_parts, solve_arrow
 
-__all__ = ["SolverConfig", "TexelFit", "fit_texels", "free_names", "to_params", "LOG_FLOOR",
-           "Normal", "solve_arrow", "inverse_diag", "linearise"]
+__all__ = ["SolverConfig", "TexelFit", "free_names", "to_params", "basis", "linearise",
+           "fit_lanes", "fit_lanes_impl", "LOG_FLOOR", "LANE_CHUNK"]
 
 #: Log floor relative to each texel's brightest sample per channel (as in :func:`microfit.fit`).
 LOG_FLOOR = 1e-6
@@ -180,117 +178,6 @@ class TexelFit(NamedTuple):
     converged: jax.Array
     identifiable: jax.Array
     max_vif: jax.Array
-
-
-# ---------------------------------------------------------------------- small dense algebra
-def cholesky(a):
-    """Unrolled Cholesky factor of a small SPD matrix given as nested lists of lane scalars."""
-    n = len(a)
-    low = [[None] * n for _ in range(n)]
-    for i in range(n):
-        for j in range(i + 1):
-            s = a[i][j] - sum((low[i][k] * low[j][k] for k in range(j)), 0.0)
-            if i == j:
-                low[i][i] = jnp.sqrt(jnp.maximum(s, jnp.finfo(s.dtype).tiny))
-            else:
-                low[i][j] = s / low[j][j]
-    return low
-
-
-def cho_solve(low, b):
-    """Solve ``L L^T x = b`` (unrolled forward and back substitution)."""
-    n = len(b)
-    y = [None] * n
-    for i in range(n):
-        y[i] = (b[i] - sum((low[i][k] * y[k] for k in range(i)), 0.0)) / low[i][i]
-    x = [None] * n
-    for i in reversed(range(n)):
-        x[i] = (y[i] - sum((low[k][i] * x[k] for k in range(i + 1, n)), 0.0)) / low[i][i]
-    return x
-
-
-def inverse(a):
-    """Inverse of a small SPD matrix (nested lists) through its unrolled Cholesky factor."""
-    n = len(a)
-    low = cholesky(a)
-    one, zero = jnp.ones_like(a[0][0]), jnp.zeros_like(a[0][0])
-    cols = [cho_solve(low, [one if i == j else zero for i in range(n)]) for j in range(n)]
-    return [[cols[j][i] for j in range(n)] for i in range(n)]
-
-
-class Normal(NamedTuple):
-    """Arrow-structured normal equations of one lane: ``[[A, B], [B^T, D]]``, gradient ``g``.
-
-    ``A`` (s x s) couples the shared variables; ``B[c]`` (s x k) and ``D[c]`` (k x k) are the
-    blocks of channel ``c``; ``gs`` (s) and ``gc[c]`` (k) the halves of ``J^T r``.
-    """
-
-    A: list
-    B: list
-    D: list
-    gs: list
-    gc: list
-
-
-def solve_arrow(nrm, lam):
-    """Damped step ``-(N + lam diag N)^{-1} g`` by the Schur complement of the colour blocks."""
-    s = len(nrm.A)
-    damp = 1.0 + lam
-
-    def damped(m):
-        return [[m[i][j] * (damp if i == j else 1.0) for j in range(len(m))]
-                for i in range(len(m))]
-
-    a = damped(nrm.A)
-    schur = [row[:] for row in a]
-    rhs = list(nrm.gs)
-    d_inv, dg = [], []
-    for b, d, gc in zip(nrm.B, nrm.D, nrm.gc):
-        di = inverse(damped(d))
-        k = len(d)
-        dib = [[sum(di[i][m] * b[j][m] for m in range(k)) for j in range(s)] for i in range(k)]
-        dig = [sum(di[i][m] * gc[m] for m in range(k)) for i in range(k)]
-        for i in range(s):
-            rhs[i] = rhs[i] - sum(b[i][m] * dig[m] for m in range(k))
-            for j in range(s):
-                schur[i][j] = schur[i][j] - sum(b[i][m] * dib[m][j] for m in range(k))
-        d_inv.append(di)
-        dg.append((dib, dig))
-    step_s = cho_solve(cholesky(schur), rhs)
-    step_c = [[dig[i] - sum(dib[i][j] * step_s[j] for j in range(s)) for i in range(len(dig))]
-              for dib, dig in dg]
-    neg = lambda v: [-x for x in v]  # noqa: E731
-    return neg(step_s), [neg(v) for v in step_c]
-
-
-def inverse_diag(nrm):
-    """Diagonal of ``N^{-1}`` (shared part, per-channel colour parts) via the Schur complement."""
-    diag_s, diag_c, _ = inverse_parts(nrm)
-    return diag_s, diag_c
-
-
-def inverse_parts(nrm):
-    """:func:`inverse_diag` and the whole shared block of ``N^{-1}`` (nested lists)."""
-    s = len(nrm.A)
-    schur = [row[:] for row in nrm.A]
-    parts = []
-    for b, d in zip(nrm.B, nrm.D):
-        di = inverse(d)
-        k = len(d)
-        dib = [[sum(di[i][m] * b[j][m] for m in range(k)) for j in range(s)] for i in range(k)]
-        for i in range(s):
-            for j in range(s):
-                schur[i][j] = schur[i][j] - sum(b[i][m] * dib[m][j] for m in range(k))
-        parts.append((di, dib))
-    s_inv = inverse(schur)
-    diag_s = [s_inv[i][i] for i in range(s)]
-    diag_c = []
-    for di, dib in parts:
-        k = len(di)
-        # (D^-1 + D^-1 B^T S^-1 B D^-1)_ii
-        diag_c.append([di[i][i] + sum(dib[i][p] * s_inv[p][q] * dib[i][q]
-                                      for p in range(s) for q in range(s)) for i in range(k)])
-    return diag_s, diag_c, s_inv
 
 
 # ---------------------------------------------------------------------- the model per lane
@@ -579,7 +466,7 @@ def _dof(model, lane, ypos):
 
 
 def _fit_lane(y, weight, geo, cands, *, config):
-    """Fit one texel (vmapped over lanes by :func:`_fit_batch`)."""
+    """Fit one texel (vmapped over lanes by :func:`fit_lanes`)."""
     model = config.model
     dtype = y.dtype
     names = free_names(model)[1]
@@ -598,8 +485,8 @@ def _fit_lane(y, weight, geo, cands, *, config):
     #    it back and raises the damping), and proposes the next one. A lane whose proposed
     #    step from an accepted point is nearly undamped and below step_tol standard errors
     #    has converged and freezes (a heavily damped step is short away from the optimum).
-    dof = jnp.maximum(_dof(model, lane, ypos), 1.0)
-    dof_ok = _dof(model, lane, ypos) >= 1.0
+    dof_raw = _dof(model, lane, ypos)
+    dof = jnp.maximum(dof_raw, 1.0)
 
     def step(st, _):
         rss_new, nrm_new = _normal_terms(model, st.cand_shared, st.cand_colour, lane)
@@ -624,7 +511,7 @@ def _fit_lane(y, weight, geo, cands, *, config):
                    jnp.asarray(1e-3, dtype), jnp.asarray(False))
     state, _ = jax.lax.scan(step, state, None, length=config.steps + 1)
     out = _finish(model, state, dof, config.step_tol)
-    return out._replace(identifiable=out.identifiable & dof_ok)
+    return out._replace(identifiable=out.identifiable & (dof_raw >= 1.0))
 
 
 def _finish(model, state, dof, step_tol):
@@ -675,7 +562,7 @@ def _wrap_rotation(rot):
     return jnp.mod(rot + 0.5 * math.pi, math.pi) - 0.5 * math.pi
 
 
-def _fit_batch_impl(y, weight, wi, wo, *, config, shared_geometry):
+def fit_lanes_impl(y, weight, wi, wo, *, config, shared_geometry):
     """``y``, ``weight``: (T, C, M); ``wi``, ``wo``: (M, 3) shared or (T, M, 3) per texel.
 
     On the CPU lanes run ``LANE_CHUNK`` at a time (``lax.map`` over chunks of vmapped
@@ -693,122 +580,4 @@ def _fit_batch_impl(y, weight, wi, wo, *, config, shared_geometry):
     return jax.lax.map(lambda a: fn(a[0], a[1], a[2], cands), (y, weight, geo), batch_size=chunk)
 
 
-_fit_batch = jax.jit(_fit_batch_impl, static_argnames=("config", "shared_geometry"))
-
-
-@lru_cache(maxsize=None)
-def _fit_sharded(config, shared_geometry, sharding):
-    """The solver under ``shard_map``: each device runs the program of its own lanes."""
-    from jax.sharding import PartitionSpec as P
-
-    geo = P() if shared_geometry else P("texels")
-    fn = partial(_fit_batch_impl, config=config, shared_geometry=shared_geometry)
-    return jax.jit(jax.shard_map(fn, mesh=sharding.lanes.mesh,
-                                 in_specs=(P("texels"), P("texels"), geo, geo),
-                                 out_specs=P("texels"), check_vma=False))
-
-
-def cpu_workers():
-    """Host threads :func:`fit_texels` splits a CPU batch over: the cores this process may use."""
-    try:
-        return max(1, len(os.sched_getaffinity(0)))
-    except AttributeError:  # not Linux
-        return max(1, os.cpu_count() or 1)
-
-
-@lru_cache(maxsize=1)
-def _pool(n):
-    return ThreadPoolExecutor(max_workers=n, thread_name_prefix="microfit-texels")
-
-
-def _run_parts(y, weight, wi, wo, *, config, shared, parts):
-    """Run :func:`_fit_batch` on ``parts`` equal slices of the lanes, one host thread each.
-
-    One XLA:CPU execution keeps about one core busy with lanes this small; slices on
-    concurrent threads use them all. The lanes are padded (with copies of the first) to
-    ``parts`` slices of a whole number of chunks: one program, no remainder program. The
-    inputs are numpy arrays (no eager JAX operation: each would compile on first use).
-    """
-    t = y.shape[0]
-    size = -(-t // parts)
-    chunk = min(LANE_CHUNK, size)
-    size = -(-size // chunk) * chunk
-    pad = size * parts - t
-
-    def padded(a):
-        return np.concatenate([a, np.repeat(a[:1], pad, axis=0)]) if pad else a
-
-    y, weight = padded(y), padded(weight)
-    if not shared:
-        wi, wo = padded(wi), padded(wo)
-
-    def args(k):
-        sl = slice(k * size, (k + 1) * size)
-        return (y[sl], weight[sl]) + ((wi, wo) if shared else (wi[sl], wo[sl]))
-
-    # Compiled here, once (microfit's executable cache: counted, and kept on disk when the
-    # persistent cache is on); the threads only run it.
-    exe = compiled(_fit_batch, dict(config=config, shared_geometry=shared), *args(0))
-    if parts == 1:
-        return jax.tree_util.tree_map(lambda a: a[:t], exe(*args(0)))
-    x64 = config.dtype == "float64"
-
-    def run(k):  # enable_x64 is per thread
-        with jax.enable_x64(x64):
-            return jax.device_get(exe(*args(k)))
-
-    outs = list(_pool(parts).map(run, range(parts)))
-    return jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:t], *outs)
-
-
-def fit_texels(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None, workers=None):
-    """Fit ``config.model`` to every texel's samples at once.
-
-    Parameters
-    ----------
-    y : array_like, shape (T, M, C)
-        BRDF samples (1/sr) of ``T`` texels, ``M`` light/view pairs, ``C`` channels.
-    wi, wo : array_like, shape (M, 3) or (T, M, 3)
-        Unit directions in the local frame, shared by all texels or one set per texel.
-    weight : array_like, shape (T, M) or (T, M, C), optional
-        Per-sample weight; 0 drops a sample (a non-finite or missing pixel).
-    config : SolverConfig
-    sharding : microfit.maps.sharding.TexelSharding, optional
-        Split the texels over devices (``T`` must be a multiple of the device count).
-    workers : int, optional
-        Without ``sharding``, on the CPU: host threads the lanes are split over (default
-        :func:`cpu_workers`, the usable cores; 1 runs one program on all lanes).
-
-    Returns
-    -------
-    TexelFit
-        Arrays of ``T`` texels: numpy arrays when the CPU batch was split over threads,
-        else arrays on the device (``jax.device_get`` them either way).
-    """
-    dtype = np.dtype(config.dtype)
-    y = np.asarray(y, dtype)
-    if y.ndim != 3:
-        raise ValueError(f"y must have shape (texels, samples, channels), got {y.shape}")
-    t, m, c = y.shape
-    weight = np.ones((t, m, c), dtype) if weight is None else np.asarray(weight, dtype)
-    if weight.ndim == 2:
-        weight = np.broadcast_to(weight[:, :, None], (t, m, c))
-    finite = np.isfinite(y)
-    weight = np.where(finite, weight, 0.0).astype(dtype)
-    y = np.where(finite, y, 0.0).astype(dtype)
-    wi, wo = np.asarray(wi, dtype), np.asarray(wo, dtype)
-    shared = wi.ndim == 2
-    y, weight = np.ascontiguousarray(np.swapaxes(y, 1, 2)), np.ascontiguousarray(
-        np.swapaxes(weight, 1, 2))
-    with jax.enable_x64(config.dtype == "float64"):
-        if sharding is not None and sharding.n_devices > 1:  # one device: the threads below
-            if t % sharding.n_devices:
-                raise ValueError(f"{t} texels do not split over {sharding.n_devices} devices")
-            y, weight = (jax.device_put(a, sharding.lanes) for a in (y, weight))
-            geo = sharding.replicated if shared else sharding.lanes
-            wi, wo = (jax.device_put(a, geo) for a in (wi, wo))
-            return _fit_sharded(config, shared, sharding)(y, weight, wi, wo)
-        parts = 1
-        if jax.default_backend() == "cpu":
-            parts = min(workers or cpu_workers(), -(-t // LANE_CHUNK))
-        return _run_parts(y, weight, wi, wo, config=config, shared=shared, parts=parts)
+fit_lanes = jax.jit(fit_lanes_impl, static_argnames=("config", "shared_geometry"))

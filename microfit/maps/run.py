@@ -18,7 +18,8 @@ import jax
 import numpy as np
 
 from ..model import Model
-from ._solver import SolverConfig, fit_texels
+from ._solver import SolverConfig
+from .texels import fit_texels
 from .capture import Capture, read_capture
 from .sharding import texel_sharding
 from .tiles import Checkpoint, plan_tiles, run_key
