@@ -3,7 +3,7 @@
 Each measurement is its own process (a fresh JAX): ``fit_texels`` of ``--texels`` random
 tables of 64 pairs, timed from the call to its result. Cold: an empty cache folder;
 warm: the same folder again, where the first process left the executable
-(:func:`microfit.fitting._compile.enable_persistent_cache`, which ``microfit fit-maps``
+(:func:`microfit.cache.enable_persistent_cache`, which ``microfit fit-maps``
 switches on). Prints the first-call seconds and the compile counters of each process.
 
 Usage::
@@ -26,7 +26,7 @@ sys.path.insert(0, {bench!r})
 import jax
 from bench_maps import make_tables
 import microfit
-from microfit.fitting._compile import COMPILE_STATS, enable_persistent_cache
+from microfit.cache import COMPILE_STATS, enable_persistent_cache
 from microfit.maps import SolverConfig, fit_texels
 enable_persistent_cache({cache!r})
 model = microfit.Model(anisotropic={aniso!r})

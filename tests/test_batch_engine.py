@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 import microfit
-from microfit.fitting import _compile
+from microfit import cache as _compile
 from microfit.fitting._layout import layout_for
 from microfit.fitting._texel_batch import (assess_one, assess_stacked, fit_texel_batch,
                                            linearise_stacked, stack_tables, unsupported)

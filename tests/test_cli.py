@@ -255,7 +255,7 @@ def test_warmup_leaves_nothing_to_compile(capsys, monkeypatch):
     64-row bucket: a later fit of a 50-row table (same bucket) compiles nothing."""
     from microfit import Model, fit
     from microfit.cli import warmup
-    from microfit.fitting._compile import COMPILE_STATS
+    from microfit.cache import COMPILE_STATS
 
     monkeypatch.setattr(warmup, "enable_compilation_cache", lambda: None)
     proc = _main(["warmup", "--rows", "64"], capsys, monkeypatch)

@@ -1,4 +1,4 @@
-"""The persistent executable cache of :mod:`microfit.fitting._compile`.
+"""The persistent executable cache of :mod:`microfit.cache`.
 
 Properties: a stored executable is loaded (not compiled) by a later cache lookup and gives the
 same answer; a truncated, bit-flipped, foreign-version or garbage entry is ignored, recompiled
@@ -8,6 +8,8 @@ filling one cache folder at once leave it intact. Proven by compile/load counts,
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
 import subprocess
 import sys
@@ -20,7 +22,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from microfit.fitting import _compile
+from microfit import cache as _compile
+from microfit.cache import programs, store as entries
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -98,8 +101,8 @@ def _expected(steps=3):
 def store(tmp_path, monkeypatch):
     """A fresh cache folder, and an environment key that other sessions' edits of the
     microfit sources cannot change during the test."""
-    env = dict(_compile._environment(), microfit_sources="test")
-    monkeypatch.setattr(_compile, "_ENVIRONMENT", env)
+    env = dict(programs.environment(), microfit_sources="test")
+    monkeypatch.setattr(programs, "ENVIRONMENT", env)
     folder = _compile.enable_persistent_cache(tmp_path)
     yield folder
     _compile.disable_persistent_cache()
@@ -145,10 +148,27 @@ def test_key_separates_configurations(store):
 
 
 def _header(path):
+    """``(header, payload)`` of an entry file (its tag not checked)."""
     blob = path.read_bytes()
-    start = len(_compile._MAGIC) + _compile._HEADER_LEN_BYTES
-    size = int.from_bytes(blob[len(_compile._MAGIC):start], "little")
-    return json.loads(blob[start:start + size]), blob[:start], blob[start + size:]
+    start = len(entries.MAGIC) + entries.HEADER_LEN_BYTES + entries.TAG_BYTES
+    size = int.from_bytes(blob[len(entries.MAGIC):len(entries.MAGIC) + entries.HEADER_LEN_BYTES],
+                          "little")
+    return json.loads(blob[start:start + size]), blob[start + size:]
+
+
+def _rewrite(path, header, payload, secret):
+    """Write an entry as the store would, tagged with ``secret`` (the folder's, or a forger's
+    guess): the payload digests recomputed, so only the key and the tag can refuse it."""
+    header = dict(header, payload_bytes=len(payload),
+                  payload_sha256=hashlib.sha256(payload).hexdigest())
+    head = json.dumps(header, sort_keys=True).encode()
+    length = len(head).to_bytes(entries.HEADER_LEN_BYTES, "little")
+    tag = hmac.new(secret, entries.MAGIC + length + head + payload, hashlib.sha256).digest()
+    path.write_bytes(entries.MAGIC + length + tag + head + payload)
+
+
+def _secret(folder):
+    return (folder / entries.SECRET_NAME).read_bytes()
 
 
 def _truncate(path):
@@ -163,17 +183,15 @@ def _flip_payload(path):
 
 def _flip_header(path):
     blob = bytearray(path.read_bytes())
-    blob[len(_compile._MAGIC) + _compile._HEADER_LEN_BYTES + 5] ^= 0x01
+    blob[len(entries.MAGIC) + entries.HEADER_LEN_BYTES + entries.TAG_BYTES + 5] ^= 0x01
     path.write_bytes(bytes(blob))
 
 
 def _foreign_version(path):
-    """A well-formed entry whose key names another jax version (payload hash consistent)."""
-    header, _, payload = _header(path)
+    """An authentic entry (tagged with the folder's secret) whose key names another jax."""
+    header, payload = _header(path)
     header["key"]["environment"]["jax"] = "0.0.1"
-    head = json.dumps(header, sort_keys=True).encode()
-    path.write_bytes(_compile._MAGIC + len(head).to_bytes(_compile._HEADER_LEN_BYTES, "little")
-                     + head + payload)
+    _rewrite(path, header, payload, _secret(path.parent))
 
 
 def _garbage(path):
@@ -221,8 +239,9 @@ _WORKER = textwrap.dedent("""
     import jax, jax.numpy as jnp, numpy as np
     sys.path.insert(0, {tests!r})
     import test_compile_cache as t
-    from microfit.fitting import _compile
-    _compile._ENVIRONMENT.update(_compile._environment(), microfit_sources="test")
+    from microfit import cache as _compile
+    from microfit.cache import programs
+    programs.ENVIRONMENT.update(programs.environment(), microfit_sources="test")
     _compile.enable_persistent_cache({root!r})
     x, args = t._args()
     a = np.array([[3.0, 1.0], [1.0, 2.0]]); b = np.array([1.0, 0.0])
@@ -259,4 +278,4 @@ def test_concurrent_processes_then_fresh_process(store, tmp_path):
         np.testing.assert_allclose(result["solve"], expected_solve)
     assert results[2]["stats"] == {"count": 0, "loaded": 5}
     assert len(_entries(store)) == 5
-    assert not [p for p in store.iterdir() if p.suffix != ".xla"]  # no temporary left over
+    assert not [p for p in store.iterdir() if p.suffix == ".tmp"]  # no temporary left over

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 import microfit
-from microfit.fitting import _compile, lsq
+from microfit import cache as _compile
+from microfit.fitting import lsq
 from fit_cases import (
     RECOVERY_CASES,
     canonical_truth,

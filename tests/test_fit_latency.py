@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 import microfit
-from microfit.fitting import _compile
+from microfit import cache as _compile
 from microfit.fitting._layout import layout_for
 from microfit.fitting._problem import MIN_BUCKET, bucket_size, prepare
 from microfit.fitting._residual import normal_terms

@@ -180,7 +180,7 @@ def test_non_finite_samples_are_dropped():
 def test_one_compile_per_configuration_and_shape():
     """Split over host threads and padded to whole chunks, a batch compiles one program; the
     same call again compiles nothing (microfit's executable cache, counted)."""
-    from microfit.fitting._compile import COMPILE_STATS
+    from microfit.cache import COMPILE_STATS
 
     rng = np.random.default_rng(9)
     model = microfit.Model()

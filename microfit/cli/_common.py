@@ -69,7 +69,7 @@ def integer_option(minimum, maximum=None):
 def enable_compilation_cache():
     """microfit's persistent executable cache, so a repeated fit neither traces nor compiles.
 
-    :func:`microfit.fitting._compile.enable_persistent_cache`: traced, lowered and compiled
+    :func:`microfit.cache.enable_persistent_cache`: traced, lowered and compiled
     programs kept in ``$MICROFIT_CACHE_DIR/executables`` (default ``~/.cache/microfit``).
     JAX's own persistent compilation cache is not switched on as well: an executable that
     came out of it and was then serialised by microfit's cache crashed when loaded by a
@@ -77,7 +77,7 @@ def enable_compilation_cache():
     Returns the executables folder, or ``None`` when it cannot be created (the fit then runs
     uncached; nothing fails).
     """
-    from ..fitting._compile import enable_persistent_cache
+    from ..cache import enable_persistent_cache
 
     return enable_persistent_cache()
 

@@ -184,7 +184,7 @@ def _fit_one(job, plan, args, say):
 
     from .. import fit
     from ..data import MeasurementError
-    from ..fitting._compile import COMPILE_STATS
+    from ..cache import COMPILE_STATS
 
     path = job.data
     t_load = time.perf_counter()

@@ -118,7 +118,7 @@ def run(args):
     from tqdm import tqdm
 
     from .. import fit
-    from ..fitting._compile import COMPILE_STATS
+    from ..cache import COMPILE_STATS
 
     rows = args.rows or default_rows()
     work = list(itertools.product(zip(configs, models), rows))

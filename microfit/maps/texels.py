@@ -18,7 +18,7 @@ from functools import lru_cache, partial
 import jax
 import numpy as np
 
-from ..fitting._compile import compiled
+from ..cache import compiled
 from ._solver import LANE_CHUNK, SolverConfig, fit_lanes, fit_lanes_impl
 
 __all__ = ["fit_texels", "cpu_workers"]

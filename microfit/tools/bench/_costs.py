@@ -69,7 +69,7 @@ def skip_table(n_eval=100_000, n_fit=2_000, repeats=7, fit_seeds=3, fit=True,
         rows.append(row)
     if fit:
         from microfit.fitting import fit as fit_table
-        from microfit.fitting._compile import COMPILE_STATS
+        from microfit.cache import COMPILE_STATS
 
         fit_times = {}
         for label, cfg, truth, fix in cases:
@@ -105,7 +105,7 @@ def skip_table(n_eval=100_000, n_fit=2_000, repeats=7, fit_seeds=3, fit=True,
 
 def compile_counts(n=1_000, repeats=3):
     """COMPILE_STATS over repeated fits: the same configuration and shape, then a new shape."""
-    from microfit.fitting._compile import COMPILE_STATS
+    from microfit.cache import COMPILE_STATS
     from microfit.model import Model
 
     model = Model()
