@@ -12,8 +12,6 @@ tested by ``chmod``/``chown`` as the rule reads them, not by a permission error.
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 import threading
 from functools import partial
@@ -25,6 +23,8 @@ import pytest
 
 from microfit import cache
 from microfit.cache import programs, store as entries
+
+from cache_entries import folder_secret, read_entry, write_entry
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -189,38 +189,29 @@ def test_planted_program_with_rewritten_header_not_run(root, secret):
     """The issue's case: the ``relative`` program planted under the ``log`` key with its
     header rewritten to the log key (payload digests consistent): only the folder's secret
     makes a tag that verifies, so the log lookup compiles its own program."""
-    import test_compile_cache as t
-
     folder = cache.enable_persistent_cache(root)
     relative = _entry_of(folder, "relative")
     log = _entry_of(folder, "log")
-    log_header, _ = t._header(log)
-    header, payload = t._header(relative)
+    log_header, _ = read_entry(log)
+    header, payload = read_entry(relative)
     header["key"], header["key_sha256"] = log_header["key"], log_header["key_sha256"]
     forged = os.urandom(32) if secret == "guessed" else b""
-    t._rewrite(log, header, payload, forged)
+    write_entry(log, header, payload, forged)
     value, stats = _lookup("log")
     assert stats["count"] == 1 and stats.get("loaded", 0) == 0
     assert value == pytest.approx(EXPECTED["log"]) != EXPECTED["relative"]
     # and the same forgery with the folder's own secret is exactly what the store accepts:
     # the tag is what refused it, not some other difference.
-    t._rewrite(log, header, payload, t._secret(folder))
+    write_entry(log, header, payload, folder_secret(folder))
     value, stats = _lookup("log")
     assert stats["loaded"] == 1 and value == pytest.approx(EXPECTED["relative"])
 
 
 def test_header_nested_deeply_is_not_parsed(root):
     """A tagged header of 100,000 nested lists: refused without a RecursionError."""
-    import test_compile_cache as t
-
     folder = cache.enable_persistent_cache(root)
     path = _entry_of(folder, "log")
     head = ("[" * 100_000 + "]" * 100_000).encode()
-    length = len(head).to_bytes(entries.HEADER_LEN_BYTES, "little")
-    import hmac
-
-    tag = hmac.new(t._secret(folder), entries.MAGIC + length + head, hashlib.sha256).digest()
-    path.write_bytes(entries.MAGIC + length + tag + head)
+    write_entry(path, None, b"", folder_secret(folder), head=head)
     _, stats = _lookup("log")
     assert stats["count"] == 1
-    json.dumps(stats)

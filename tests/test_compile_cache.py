@@ -8,8 +8,6 @@ filling one cache folder at once leave it intact. Proven by compile/load counts,
 
 from __future__ import annotations
 
-import hashlib
-import hmac
 import json
 import subprocess
 import sys
@@ -24,6 +22,8 @@ import pytest
 
 from microfit import cache as _compile
 from microfit.cache import programs, store as entries
+
+from cache_entries import folder_secret, read_entry, write_entry
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 
@@ -147,30 +147,6 @@ def test_key_separates_configurations(store):
     assert len(_entries(store)) == 3
 
 
-def _header(path):
-    """``(header, payload)`` of an entry file (its tag not checked)."""
-    blob = path.read_bytes()
-    start = len(entries.MAGIC) + entries.HEADER_LEN_BYTES + entries.TAG_BYTES
-    size = int.from_bytes(blob[len(entries.MAGIC):len(entries.MAGIC) + entries.HEADER_LEN_BYTES],
-                          "little")
-    return json.loads(blob[start:start + size]), blob[start + size:]
-
-
-def _rewrite(path, header, payload, secret):
-    """Write an entry as the store would, tagged with ``secret`` (the folder's, or a forger's
-    guess): the payload digests recomputed, so only the key and the tag can refuse it."""
-    header = dict(header, payload_bytes=len(payload),
-                  payload_sha256=hashlib.sha256(payload).hexdigest())
-    head = json.dumps(header, sort_keys=True).encode()
-    length = len(head).to_bytes(entries.HEADER_LEN_BYTES, "little")
-    tag = hmac.new(secret, entries.MAGIC + length + head + payload, hashlib.sha256).digest()
-    path.write_bytes(entries.MAGIC + length + tag + head + payload)
-
-
-def _secret(folder):
-    return (folder / entries.SECRET_NAME).read_bytes()
-
-
 def _truncate(path):
     path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
 
@@ -189,9 +165,9 @@ def _flip_header(path):
 
 def _foreign_version(path):
     """An authentic entry (tagged with the folder's secret) whose key names another jax."""
-    header, payload = _header(path)
+    header, payload = read_entry(path)
     header["key"]["environment"]["jax"] = "0.0.1"
-    _rewrite(path, header, payload, _secret(path.parent))
+    write_entry(path, header, payload, folder_secret(path.parent))
 
 
 def _garbage(path):
