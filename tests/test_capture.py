@@ -87,7 +87,7 @@ def _manifest(folder, **changes):
 
 @pytest.mark.parametrize("change,message", [
     (lambda d: d["images"][3].update(file="images/nope.exr"), "nope.exr: image file not found"),
-    (lambda d: d["images"][5].update(light=[0.0, 0.3, -0.2]), "image 5 (images/img_005.exr): "
+    (lambda d: d["images"][5].update(light=[0.0, 0.3, -0.2]), "images[5].light: "
      "light direction"),
     (lambda d: d.update(width=9), "is 8 x 8, the manifest says 9 x 8"),
     (lambda d: d.update(format="something/1"), "not a capture manifest"),
@@ -150,12 +150,12 @@ def test_normal_map_errors_name_the_file(capture):
     doc = _manifest(capture, normal_map="normals/missing.exr")
     path = capture / "with_normals.json"
     path.write_text(json.dumps(doc))
-    with pytest.raises(CaptureError, match=r"with_normals.json: normal map: .*missing.exr: "
+    with pytest.raises(CaptureError, match=r"with_normals.json: normal_map: .*missing.exr: "
                        "image file not found"):
         read_capture(path)
     doc["normal_map"] = "images/img_000.exr"  # an RGB image, not X, Y, Z
     path.write_text(json.dumps(doc))
-    with pytest.raises(CaptureError, match=r"normal map .*img_000.exr lacks channel\(s\) X, "
+    with pytest.raises(CaptureError, match=r"normal_map .*img_000.exr lacks channel\(s\) X, "
                        "Y, Z"):
         read_capture(path)
 

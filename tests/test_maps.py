@@ -196,7 +196,7 @@ def test_fit_maps_command(fitted, tmp_path, capsys, monkeypatch):
     edited.unlink()
     assert not (tmp_path / "other").exists()  # nothing written
     err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "edited.json: image 7" in err and "gone.exr" in err
+    assert err.count("\n") == 1 and "edited.json: images[7]" in err and "gone.exr" in err
 
 
 def test_resumed_run_bar_starts_at_the_checkpointed_texels(fitted, tmp_path, capsys,

@@ -29,7 +29,12 @@ own tiles into the shared --out-dir; process 0 writes the maps once all are done
 
 exit status: 0 maps written; 2 bad options or input (nothing written), or another run's
 checkpoints in DIR (use --force). An interrupted run leaves DIR/.fit-maps; run the same
-command again to resume.
+command again to resume (the run is identified by the content of its inputs and options).
+
+DIR belongs to fit-maps: it may not hold the capture's inputs; files there that are not a
+fit-maps result, or a finished fit, are replaced only with --force, and only once the new
+maps are complete (they are written beside DIR and swapped in), so a failed run leaves the
+previous fit as it was.
 """
 
 
@@ -67,7 +72,8 @@ def add_parser(sub):
     p.add_argument("--process-id", type=integer_option(0), default=None, metavar="I",
                    help="this process's number, 0 .. N-1 (0 is the coordinator)")
     p.add_argument("-f", "--force", action="store_true",
-                   help="overwrite finished maps / discard another run's checkpoints")
+                   help="replace finished maps or foreign files in DIR once the new maps are "
+                   "done; discard another run's or damaged checkpoints")
     p.add_argument("-q", "--quiet", action="store_true",
                    help="no progress bar (texels/s and ETA; shown on a terminal), no summary")
     p.set_defaults(func=run)
@@ -99,6 +105,21 @@ class _Bar:
             self.bar.close()
 
 
+def _coordinator(text):
+    """``HOST:PORT`` of ``--coordinator``, checked before jax sees it (a bad one would hang
+    or raise deep inside ``jax.distributed``)."""
+    import re
+
+    host, sep, port = text.rpartition(":")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if (not sep or not port.isdigit() or not 1 <= int(port) <= 65535
+            or not re.fullmatch(r"[A-Za-z0-9._:-]+", host or "")):
+        raise CLIError(f"--coordinator {text!r}: expected HOST:PORT (a host name or address "
+                       "and a port 1-65535)")
+    return text
+
+
 def run(args):
     from pathlib import Path
 
@@ -114,47 +135,55 @@ def run(args):
     if distributed != (args.num_processes is not None) or (
             distributed != (args.process_id is not None)):
         raise CLIError("--coordinator, --num-processes and --process-id go together")
+    if distributed:
+        _coordinator(args.coordinator)
     if distributed and args.process_id >= args.num_processes:
         raise CLIError(f"--process-id {args.process_id} is not below --num-processes "
                        f"{args.num_processes}")
-    if out.exists() and not out.is_dir():
-        raise CLIError(f"--out-dir {out}: exists and is not a folder")
     from ..maps import CaptureError, CheckpointError, fit_maps, read_capture
     from ..maps.exr import ExrError
-    from ..maps.run import DEFAULT_TILE_TEXELS
+    from ..maps.run import DEFAULT_TILE_TEXELS, OutDirError, check_out_dir
 
+    bad_input = (CaptureError, CheckpointError, ExrError, OutDirError)
     try:
         capture = read_capture(args.capture)
-    except (CaptureError, ExrError) as exc:
+        # Every output-path rule of fit-maps, before any work (again inside fit_maps).
+        check_out_dir(out, capture, force=args.force)
+    except bad_input as exc:
         raise CLIError(str(exc)) from None
-    if (out / "maps.json").exists() and not args.force:
-        raise CLIError(f"{out / 'maps.json'}: a finished fit is already there (use --force "
-                       "to fit again)")
     if distributed:  # before anything starts a JAX backend
         import jax
 
         # CPU devices of several processes need a collectives implementation (the barriers).
         jax.config.update("jax_cpu_collectives_implementation", "gloo")
-        jax.distributed.initialize(args.coordinator, num_processes=args.num_processes,
-                                   process_id=args.process_id)
+        try:
+            jax.distributed.initialize(args.coordinator, num_processes=args.num_processes,
+                                       process_id=args.process_id)
+        except (RuntimeError, ValueError) as exc:
+            first = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else ""
+            raise CLIError(f"--coordinator {args.coordinator}: cannot join ({first})") from None
     enable_compilation_cache()  # a second run loads the solver instead of compiling it
     bar = _Bar() if not args.quiet and sys.stderr.isatty() else None
     try:
         doc = fit_maps(capture, out, model, dtype=args.dtype, steps=args.steps,
                        tile_texels=args.tile_texels or DEFAULT_TILE_TEXELS, force=args.force,
                        progress=bar, distributed=distributed)
-    except (CheckpointError, FileExistsError) as exc:
+    except bad_input as exc:
         raise CLIError(str(exc)) from None
-    except (CaptureError, ExrError) as exc:
-        raise CLIError(str(exc)) from None
+    except OSError as exc:  # a read-only or full out-dir, a vanished input
+        where = exc.filename or out
+        raise CLIError(f"{where}: {exc.strerror or exc}") from None
     finally:
         if bar is not None:
             bar.close()
     if doc is None:  # a process other than 0: its tiles are done, process 0 writes
         return 0
     if not args.quiet:
+        from ..errors import printable
+
         s = doc["summary"]
-        print(f"microfit fit-maps: wrote {out}/maps.json and {len(doc['files'])} EXR maps "
-              f"({capture.width} x {capture.height} texels; converged {s['converged']}, "
-              f"identifiable {s['identifiable']})")
+        print(f"microfit fit-maps: wrote {printable(out)}/maps.json and {len(doc['files'])} "
+              f"EXR maps ({capture.width} x {capture.height} texels; converged "
+              f"{s['converged']}, identifiable {s['identifiable']}"
+              + (f", unfitted {s['unfitted']}" if s.get("unfitted") else "") + ")")
     return 0

@@ -89,9 +89,9 @@ class Capture:
         """A capture held in memory: ``pixels (M, H, W, C)``, ``lights``/``views (M, 3)``."""
         where = f"{source}: " if source else ""
         pixels = np.asarray(pixels, np.float32)
-        if pixels.ndim != 4:
+        if pixels.ndim != 4 or 0 in pixels.shape:
             raise CaptureError(f"{where}pixels must have shape (images, height, width, "
-                               f"channels), got {pixels.shape}")
+                               f"channels), each at least 1, got {pixels.shape}")
         m, h, w, c = pixels.shape
         lights, views = np.asarray(lights, float), np.asarray(views, float)
         for name, arr in (("lights", lights), ("views", views)):
@@ -149,6 +149,9 @@ class Capture:
         views = np.stack([im.view for im in self.images])
         irr = np.array([im.irradiance for im in self.images])
         normals, tangents = self._frame_rows(first, last)
+        if normals is None and tangents is not None:
+            # A tangent map alone still turns every texel's frame about the base normal.
+            normals = np.broadcast_to(np.asarray([0.0, 0.0, 1.0], np.float32), tangents.shape)
         if normals is None:
             wi, wo = lights, views
             cos_i = np.broadcast_to(lights[:, 2], (r * w, m))
@@ -191,10 +194,21 @@ def _frames(normals, tangents):
     return n, t, np.cross(n, t)
 
 
+def _number(value):
+    """Whether ``value`` is a JSON number (not a bool) or a NumPy real scalar."""
+    return (isinstance(value, (int, float, np.integer, np.floating))
+            and not isinstance(value, (bool, np.bool_)))
+
+
 def _direction(vec, where, what):
-    v = np.asarray(vec, float)
-    if v.shape != (3,) or not np.all(np.isfinite(v)):
-        raise CaptureError(f"{where}: {what} direction must be 3 finite numbers, got {vec!r}")
+    if isinstance(vec, np.ndarray):
+        ok = vec.shape == (3,) and vec.dtype.kind in "iuf"
+    else:
+        ok = isinstance(vec, (list, tuple)) and len(vec) == 3 and all(map(_number, vec))
+    v = np.asarray(vec, float) if ok else None
+    if v is None or not np.all(np.isfinite(v)):
+        shown = repr(vec) if len(repr(vec)) <= 80 else repr(vec)[:77] + "..."
+        raise CaptureError(f"{where}: {what} direction must be 3 finite numbers, got {shown}")
     norm = np.linalg.norm(v)
     if norm == 0:
         raise CaptureError(f"{where}: {what} direction is the zero vector")
@@ -207,65 +221,135 @@ def _direction(vec, where, what):
 
 
 def _irradiance(value, where):
-    try:
-        e = float(value)
-    except (TypeError, ValueError):
-        raise CaptureError(f"{where}: irradiance must be a number, got {value!r}") from None
+    if not _number(value):
+        shown = repr(value) if len(repr(value)) <= 80 else repr(value)[:77] + "..."
+        raise CaptureError(f"{where}: irradiance must be a number, got {shown}")
+    e = float(value)
     if not (np.isfinite(e) and e > 0):
         raise CaptureError(f"{where}: irradiance must be finite and > 0, got {value!r}")
     return e
+
+
+#: A manifest larger than this is not one (a 4096-image manifest is about 1 MB).
+MANIFEST_MAX_BYTES = 64 << 20
+#: Captures larger than this many texels on a side are refused before anything is read.
+MAX_SIDE = 1 << 16
+
+
+def _not_regular(path):
+    """Why ``path`` is no regular file to read (links followed), or None."""
+    import os
+    import stat
+
+    try:
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        return "not found"
+    except OSError as exc:
+        return f"cannot be read ({exc.strerror})"
+    if stat.S_ISREG(mode):
+        return None
+    kind = "a folder" if stat.S_ISDIR(mode) else "a FIFO" if stat.S_ISFIFO(mode) else (
+        "a device or socket")
+    return f"is {kind}, not a regular file"
+
+
+def _read_npz(path):
+    """The arrays of an ``.npz`` capture, checked for kind, shape and dtype (no pickle)."""
+    import zipfile
+
+    if not zipfile.is_zipfile(path):
+        raise CaptureError(f"{path}: not an .npz archive (no zip directory)")
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in data.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, KeyError) as exc:
+        raise CaptureError(f"{path}: not a readable .npz file ({exc})") from None
+    missing = [k for k in ("pixels", "lights", "views") if k not in arrays]
+    if missing:
+        raise CaptureError(f"{path}: missing array(s) {', '.join(missing)}")
+    for key, arr in arrays.items():
+        if key in ("pixels", "lights", "views", "irradiance", "normals", "tangents") and (
+                arr.dtype.kind not in "iuf"):
+            raise CaptureError(f"{path}: array {key!r} must hold real numbers, got dtype "
+                               f"{arr.dtype}")
+    pixels = arrays["pixels"]
+    if pixels.ndim != 4 or 0 in pixels.shape:
+        raise CaptureError(f"{path}: 'pixels' must have shape (images, height, width, "
+                           f"channels), each at least 1, got {pixels.shape}")
+    return arrays
+
+
+def _manifest(path):
+    """The manifest document (a dict), read with a size cap and no recursion limit hit."""
+    import os
+
+    size = os.stat(path).st_size
+    if size > MANIFEST_MAX_BYTES:
+        raise CaptureError(f"{path}: {size} bytes, more than a capture manifest "
+                           f"({MANIFEST_MAX_BYTES})")
+    try:
+        with open(path, "rb") as f:
+            raw = f.read(MANIFEST_MAX_BYTES + 1)
+        doc = json.loads(raw.decode("utf-8"))
+    except UnicodeDecodeError:
+        raise CaptureError(f"{path}: not a UTF-8 JSON manifest") from None
+    except json.JSONDecodeError as exc:
+        raise CaptureError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno}, column "
+                           f"{exc.colno})") from None
+    except RecursionError:
+        raise CaptureError(f"{path}: not a capture manifest (JSON nested too deeply)") from None
+    except OSError as exc:
+        raise CaptureError(f"{path}: cannot be read ({exc.strerror})") from None
+    if not isinstance(doc, dict) or doc.get("format") != CAPTURE_FORMAT:
+        got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
+        shown = repr(got) if len(repr(got)) <= 80 else repr(got)[:77] + "..."
+        raise CaptureError(f"{path}: not a capture manifest (format {shown}, expected "
+                           f"{CAPTURE_FORMAT!r})")
+    return doc
 
 
 def read_capture(path):
     """Open a capture: a ``microfit.capture/1`` JSON manifest or an ``.npz`` array form.
 
     Only headers are read here (sizes, channels); pixels are read by bands of rows later.
-    Raises :class:`CaptureError` naming the file and the problem (missing image, size or
-    channel mismatch, a direction below the horizon, a malformed manifest).
+    Raises :class:`CaptureError` naming the file, the JSON path (``images[3].light``) and the
+    problem: a missing or special (FIFO, device) file, a wrong type or range, deep nesting, a
+    size or channel mismatch, a direction below the horizon, an NPZ that is no archive or
+    holds no images or channels.
     """
     path = Path(path)
-    if not path.is_file():
-        raise CaptureError(f"{path}: capture manifest not found")
+    why = _not_regular(path)
+    if why is not None:
+        raise CaptureError(f"{path}: capture manifest {why}")
     if path.suffix == ".npz":
-        try:
-            with np.load(path) as data:
-                arrays = {k: data[k] for k in data.files}
-        except (OSError, ValueError) as exc:
-            raise CaptureError(f"{path}: not a readable .npz file ({exc})") from None
-        missing = [k for k in ("pixels", "lights", "views") if k not in arrays]
-        if missing:
-            raise CaptureError(f"{path}: missing array(s) {', '.join(missing)}")
+        arrays = _read_npz(path)
         return Capture.from_arrays(arrays["pixels"], arrays["lights"], arrays["views"],
                                    arrays.get("irradiance"), arrays.get("normals"),
                                    arrays.get("tangents"), source=path)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except UnicodeDecodeError:
-        raise CaptureError(f"{path}: not a UTF-8 JSON manifest") from None
-    except json.JSONDecodeError as exc:
-        raise CaptureError(f"{path}: not valid JSON ({exc.msg}, line {exc.lineno}, column "
-                           f"{exc.colno})") from None
-    if not isinstance(doc, dict) or doc.get("format") != CAPTURE_FORMAT:
-        got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
-        raise CaptureError(f"{path}: not a capture manifest (format {got!r}, expected "
-                           f"{CAPTURE_FORMAT!r})")
+    doc = _manifest(path)
     size = {}
     for key in ("width", "height"):
         val = doc.get(key)
-        if not isinstance(val, int) or isinstance(val, bool) or val < 1:
-            raise CaptureError(f"{path}: {key!r} must be a positive integer, got {val!r}")
+        if not isinstance(val, int) or isinstance(val, bool) or not 1 <= val <= MAX_SIDE:
+            raise CaptureError(f"{path}: {key} must be an integer in [1, {MAX_SIDE}], got "
+                               f"{val!r}"[:200])
         size[key] = val
     channels = doc.get("channels", ["R", "G", "B"])
-    if (not isinstance(channels, list) or not channels
-            or not all(isinstance(c, str) for c in channels)):
-        raise CaptureError(f"{path}: 'channels' must be a list of channel names, got "
-                           f"{channels!r}")
+    if (not isinstance(channels, list) or not channels or len(channels) > 64
+            or not all(isinstance(c, str) and c for c in channels)
+            or len(set(channels)) != len(channels)):
+        raise CaptureError(f"{path}: channels must be a list of 1 to 64 distinct channel "
+                           f"names, got {channels!r}"[:300])
     entries = doc.get("images")
     if not isinstance(entries, list) or not entries:
-        raise CaptureError(f"{path}: 'images' must be a non-empty list")
+        raise CaptureError(f"{path}: images must be a non-empty list")
     from .exr import ExrError, exr_info
 
     def check_image(file, names, what):
+        why = _not_regular(file)
+        if why is not None:
+            raise CaptureError(f"{path}: {what}: {file}: image file {why}")
         try:
             h, w, have, _ = exr_info(file)
         except ExrError as exc:
@@ -280,17 +364,18 @@ def read_capture(path):
 
     images = []
     for k, entry in enumerate(entries):
-        what = f"image {k}"
-        if not isinstance(entry, dict) or not isinstance(entry.get("file"), str):
-            raise CaptureError(f"{path}: {what} needs a 'file' name")
+        what = f"images[{k}]"
+        if not isinstance(entry, dict) or not isinstance(entry.get("file"), str) or (
+                not entry["file"]):
+            raise CaptureError(f"{path}: {what}.file: needs a file name")
         file = path.parent / entry["file"]
         where = f"{path}: {what} ({entry['file']})"
         for key in ("light", "view"):
             if key not in entry:
                 raise CaptureError(f"{where}: missing {key!r} direction")
-        light = _direction(entry["light"], where, "light")
-        view = _direction(entry["view"], where, "view")
-        irr = _irradiance(entry.get("irradiance", 1.0), where)
+        light = _direction(entry["light"], f"{path}: {what}.light", "light")
+        view = _direction(entry["view"], f"{path}: {what}.view", "view")
+        irr = _irradiance(entry.get("irradiance", 1.0), f"{path}: {what}.irradiance")
         check_image(file, channels, what)
         images.append(ImageSpec(file, light, view, irr))
     maps = {}
@@ -299,9 +384,9 @@ def read_capture(path):
         if name is None:
             maps[key] = None
             continue
-        if not isinstance(name, str):
-            raise CaptureError(f"{path}: {key!r} must be a file name, got {name!r}")
-        check_image(path.parent / name, ("X", "Y", "Z"), key.replace("_", " "))
+        if not isinstance(name, str) or not name:
+            raise CaptureError(f"{path}: {key} must be a file name, got {name!r}"[:200])
+        check_image(path.parent / name, ("X", "Y", "Z"), key)
         maps[key] = path.parent / name
     return Capture(path, size["height"], size["width"], tuple(channels), tuple(images),
                    normal_map=maps["normal_map"], tangent_map=maps["tangent_map"])

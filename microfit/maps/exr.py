@@ -16,6 +16,11 @@ Academy Software Foundation, OpenEXR 3 Python bindings, https://openexr.com/en/l
 
 from __future__ import annotations
 
+import contextlib
+import os
+import stat
+import sys
+import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -28,6 +33,9 @@ from ..io.atomic import atomic_path
 __all__ = ["write_exr", "write_exr_bands", "exr_info", "read_exr_rows", "ExrError"]
 
 _FLOAT = Imath.PixelType(Imath.PixelType.FLOAT)
+_HALF = Imath.PixelType(Imath.PixelType.HALF)
+#: Images larger than this many pixels on a side are refused (a capture's own limit).
+MAX_SIDE = 1 << 16
 
 
 class ExrError(ValueError):
@@ -93,36 +101,112 @@ def write_exr_bands(path, height, width, bands, *, attributes=None, force=False)
     return Path(path)
 
 
-def exr_info(path):
-    """``(height, width, channel names, attributes)`` of an EXR file, from its header only."""
+@contextlib.contextmanager
+def _library_messages(sink):
+    """Catch what the OpenEXR C library prints on file descriptor 2 into ``sink`` (a list),
+    so a bad file is one line of ours, not the library's lines plus ours."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            text = tmp.read(4096).decode("utf-8", "replace")
+            sink.extend(line.strip() for line in text.splitlines() if line.strip())
+
+
+def _why(exc, said):
+    """The clearest reason of an OpenEXR failure: the library's own first line, if any."""
+    for line in said:
+        if "EXR_ERR" in line:
+            return line.split(": ", 1)[-1][:200]
+    return str(exc)[:200] or type(exc).__name__
+
+
+def _open(path):
+    """An ``OpenEXR.InputFile`` of the regular file ``path`` (ExrError otherwise)."""
     path = Path(path)
-    if not path.is_file():
-        raise ExrError(f"{path}: image file not found")
     try:
-        handle = OpenEXR.InputFile(str(path))
+        mode = os.stat(path).st_mode
+    except FileNotFoundError:
+        raise ExrError(f"{path}: image file not found") from None
+    except OSError as exc:
+        raise ExrError(f"{path}: cannot be read ({exc.strerror})") from None
+    if not stat.S_ISREG(mode):
+        raise ExrError(f"{path}: is not a regular file (a folder, FIFO or device)")
+    said = []
+    try:
+        with _library_messages(said):
+            return OpenEXR.InputFile(str(path))
     except Exception as exc:  # OpenEXR raises plain exceptions with its own text
-        raise ExrError(f"{path}: not a readable OpenEXR file ({exc})") from None
+        raise ExrError(f"{path}: not a readable OpenEXR file ({_why(exc, said)})") from None
+
+
+def _window(path, header):
+    box = header["dataWindow"]
+    width, height = box.max.x - box.min.x + 1, box.max.y - box.min.y + 1
+    if not (1 <= width <= MAX_SIDE and 1 <= height <= MAX_SIDE):
+        raise ExrError(f"{path}: image size {width} x {height} is outside [1, {MAX_SIDE}]")
+    return box, height, width
+
+
+def exr_info(path):
+    """``(height, width, channel names, attributes)`` of an EXR file, from its header only.
+
+    Raises :class:`ExrError` for a missing or special file, a file OpenEXR cannot open, a
+    size outside ``[1, MAX_SIDE]`` or channels that are not half or float pixels.
+    """
+    path = Path(path)
+    handle = _open(path)
     try:
         header = handle.header()
     finally:
         handle.close()
-    box = header["dataWindow"]
-    width, height = box.max.x - box.min.x + 1, box.max.y - box.min.y + 1
+    _, height, width = _window(path, header)
+    bad = [name for name, chan in header["channels"].items()
+           if chan.type not in (_FLOAT, _HALF)]
+    if bad:
+        raise ExrError(f"{path}: channel(s) {', '.join(sorted(bad))} hold integers, not "
+                       "half or float pixels")
     attrs = {k: v for k, v in header.items() if isinstance(v, (str, bytes))}
     return height, width, tuple(header["channels"]), attrs
 
 
 def read_exr_rows(path, names, first, last):
-    """Rows ``first..last`` (inclusive) of the channels ``names``: ``(rows, W, len(names))``."""
-    handle = OpenEXR.InputFile(str(path))
+    """Rows ``first..last`` (inclusive) of the channels ``names``: ``(rows, W, len(names))``.
+
+    A truncated file or a corrupt chunk is an :class:`ExrError` naming the file and the rows
+    (never zeros in their place).
+    """
+    path = Path(path)
+    handle = _open(path)
+    said = []
     try:
         header = handle.header()
-        box = header["dataWindow"]
-        width = box.max.x - box.min.x + 1
-        out = np.empty((last - first + 1, width, len(names)), np.float32)
+        box, height, width = _window(path, header)
+        if not 0 <= first <= last < height:
+            raise ExrError(f"{path}: rows {first}..{last} outside the image's {height} rows")
+        lacking = [n for n in names if n not in header["channels"]]
+        if lacking:
+            raise ExrError(f"{path}: lacks channel(s) {', '.join(lacking)}")
+        rows = last - first + 1
+        out = np.empty((rows, width, len(names)), np.float32)
         for k, name in enumerate(names):
-            raw = handle.channel(name, _FLOAT, box.min.y + first, box.min.y + last)
-            out[:, :, k] = np.frombuffer(raw, np.float32).reshape(last - first + 1, width)
+            with _library_messages(said):
+                raw = handle.channel(name, _FLOAT, box.min.y + first, box.min.y + last)
+            if len(raw) != rows * width * 4:
+                raise ExrError(f"{path}: channel {name} rows {first}..{last}: got {len(raw)} "
+                               f"bytes, expected {rows * width * 4}")
+            out[:, :, k] = np.frombuffer(raw, np.float32).reshape(rows, width)
+    except ExrError:
+        raise
+    except Exception as exc:  # noqa: BLE001 -- OpenEXR's plain exceptions
+        raise ExrError(f"{path}: rows {first}..{last} cannot be read, the file is truncated "
+                       f"or corrupt ({_why(exc, said)})") from None
     finally:
         handle.close()
     return out

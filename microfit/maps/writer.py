@@ -9,7 +9,9 @@ Files in the output folder (``H x W`` pixels, float32, one texel per pixel):
   from the base frame's ``x`` axis (after the per-texel tangent, if any);
 * ``objective.exr``: ``Y`` the reduced objective ``rss / dof`` (about the log-noise variance
   where the model fits), ``rss`` and ``dof``;
-* ``masks.exr``: ``converged``, ``identifiable`` (1 or 0) and ``max_vif``;
+* ``masks.exr``: ``converged``, ``identifiable`` (1 or 0) and ``max_vif``; a texel without a
+  usable sample has NaN standard errors and 0 in both masks, and is counted in the summary
+  (``unfitted``);
 * ``maps.json`` (``"format": "microfit.maps/1"``), written last: the model, conventions, the
   files and their channels, summary counts, the solver settings and the source capture. A
   folder without ``maps.json`` is not a finished fit, whatever EXR files it holds.
@@ -28,7 +30,7 @@ from ..io.atomic import atomic_write
 from ..params import SPECS
 from .exr import write_exr_bands
 
-__all__ = ["MAPS_FORMAT", "write_maps", "MANIFEST_NAME"]
+__all__ = ["MAPS_FORMAT", "write_maps", "MANIFEST_NAME", "read_manifest_files"]
 
 MAPS_FORMAT = "microfit.maps/1"
 MANIFEST_NAME = "maps.json"
@@ -84,10 +86,10 @@ def write_maps(out_dir, model, height, width, channels, tiles, checkpoint, info,
 
     write("objective", objective_band)
     files["objective"] = {"file": "objective.exr", "channels": ["Y", "dof", "rss"]}
-    counts = {"converged": 0, "identifiable": 0}
+    counts = {"converged": 0, "identifiable": 0, "unfitted": 0}
 
     def mask_band(tile):
-        got = band(tile, ("converged", "identifiable", "max_vif"))
+        got = band(tile, ("converged", "identifiable", "max_vif", "unfitted"))
         for key in counts:
             counts[key] += int(got[key].sum())
         return {key: got[key][:, :, 0] for key in ("converged", "identifiable", "max_vif")}
@@ -113,8 +115,28 @@ def write_maps(out_dir, model, height, width, channels, tiles, checkpoint, info,
                                   "log loss"},
         "files": files,
         "summary": {"texels": int(height * width), "converged": counts["converged"],
-                    "identifiable": counts["identifiable"]},
+                    "identifiable": counts["identifiable"], "unfitted": counts["unfitted"]},
     }
     doc.update(info)
     atomic_write(out / MANIFEST_NAME, json.dumps(doc, indent=2) + "\n", force=force)
     return doc
+
+
+def read_manifest_files(path):
+    """The file names a ``maps.json`` lists (empty when it is unreadable or not ours): the
+    outputs a later fit with ``--force`` may replace."""
+    try:
+        if path.stat().st_size > (1 << 24):
+            return []
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, ValueError, RecursionError):
+        return []
+    files = doc.get("files") if isinstance(doc, dict) else None
+    if not isinstance(files, dict):
+        return []
+    names = []
+    for entry in files.values():
+        name = entry.get("file") if isinstance(entry, dict) else None
+        if isinstance(name, str) and name and "/" not in name and name not in (".", ".."):
+            names.append(name)
+    return names
