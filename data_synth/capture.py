@@ -223,7 +223,7 @@ def write_capture(out_dir, size, *, ndf="ggx", anisotropic=True, diffuse=True,
     import io
 
     from microfit.io.atomic import atomic_write
-    from microfit.maps.exr import write_exr
+    from microfit.io.exr import write_exr
 
     out = Path(out_dir)
     manifest_path = out / "capture.json"

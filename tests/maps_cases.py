@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 
-from microfit.maps.exr import read_exr_rows
+from microfit.io.exr import read_exr_rows
 
 #: Tilt of the unresolved region's normal (towards +y): every light/view pair of the
 #: synthetic dome then has its half vector >= 46 deg from the texel's normal, ...

@@ -8,7 +8,7 @@ import pytest
 from data_synth.capture import capture_directions, truth_maps, write_capture
 from data_synth.cli import main as synth_main
 from microfit.maps import Capture, CaptureError, read_capture
-from microfit.maps.exr import read_exr_rows, write_exr
+from microfit.io.exr import read_exr_rows, write_exr
 
 
 @pytest.fixture(scope="module")
@@ -179,7 +179,7 @@ def test_capture_options(tmp_path):
 def test_exr_written_by_bands_reads_as_written_whole(tmp_path):
     """The maps writer's band-by-band EXR: the same pixels and attributes as one whole write;
     bands that do not cover the image raise and leave no file behind."""
-    from microfit.maps.exr import exr_info, write_exr_bands
+    from microfit.io.exr import exr_info, write_exr_bands
 
     rng = np.random.default_rng(2)
     a, b = rng.random((37, 5)), rng.random((37, 5))

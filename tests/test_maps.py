@@ -22,7 +22,7 @@ from maps_cases import (assert_calibrated, masks, tilted_truth, unresolved_regio
 import microfit
 from data_synth.capture import truth_maps, write_capture
 from microfit.maps import fit_maps
-from microfit.maps.exr import read_exr_rows, write_exr
+from microfit.io.exr import read_exr_rows, write_exr
 
 MODEL = microfit.Model(anisotropic=True, diffuse=True)
 ISO = microfit.Model(diffuse=True)

@@ -23,7 +23,7 @@ import pytest
 import microfit
 from data_synth.capture import write_capture
 from microfit.maps import Capture, CaptureError, CheckpointError, fit_maps, read_capture
-from microfit.maps.exr import ExrError, read_exr_rows, write_exr
+from microfit.io.exr import ExrError, read_exr_rows, write_exr
 from microfit.maps.run import OutDirError
 
 MODEL = microfit.Model()

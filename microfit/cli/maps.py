@@ -141,7 +141,7 @@ def run(args):
         raise CLIError(f"--process-id {args.process_id} is not below --num-processes "
                        f"{args.num_processes}")
     from ..maps import CaptureError, CheckpointError, fit_maps, read_capture
-    from ..maps.exr import ExrError
+    from ..io.exr import ExrError
     from ..maps.run import DEFAULT_TILE_TEXELS, OutDirError, check_out_dir
 
     bad_input = (CaptureError, CheckpointError, ExrError, OutDirError)

@@ -171,7 +171,7 @@ def read_maps(path) -> ParameterMaps:
         No ``maps.json`` (an unfinished fit), another format, a missing or mis-sized EXR,
         a non-finite texel; one line naming the file.
     """
-    from ..maps.exr import ExrError, exr_info, read_exr_rows
+    from ..io.exr import ExrError, exr_info, read_exr_rows
 
     manifest_path = _manifest_path(path)
     if not manifest_path.is_file():

@@ -122,14 +122,14 @@ class Capture:
         """Pixels ``(M, rows, W, C)`` of rows ``first..last`` (inclusive)."""
         if "pixels" in self.arrays:
             return self.arrays["pixels"][:, first:last + 1]
-        from .exr import read_exr_rows
+        from ..io.exr import read_exr_rows
 
         return np.stack([read_exr_rows(im.file, self.channels, first, last)
                          for im in self.images])
 
     def _frame_rows(self, first, last):
         """Normals and tangents ``(rows, W, 3)`` of the band, or ``(None, None)``."""
-        from .exr import read_exr_rows
+        from ..io.exr import read_exr_rows
 
         def rows(key, path):
             if key in self.arrays:
@@ -344,7 +344,7 @@ def read_capture(path):
     entries = doc.get("images")
     if not isinstance(entries, list) or not entries:
         raise CaptureError(f"{path}: images must be a non-empty list")
-    from .exr import ExrError, exr_info
+    from ..io.exr import ExrError, exr_info
 
     def check_image(file, names, what):
         why = _not_regular(file)

@@ -28,7 +28,7 @@ import numpy as np
 
 from ..io.atomic import atomic_write
 from ..params import SPECS
-from .exr import write_exr_bands
+from ..io.exr import write_exr_bands
 
 __all__ = ["MAPS_FORMAT", "write_maps", "MANIFEST_NAME", "read_manifest_files"]
 
@@ -47,7 +47,7 @@ def write_maps(out_dir, model, height, width, channels, tiles, checkpoint, info,
     ``tiles`` are the :class:`~microfit.maps.tiles.Tile` objects (bands of rows, top to
     bottom), ``checkpoint`` the :class:`~microfit.maps.tiles.Checkpoint` holding them,
     ``info`` extra manifest fields. Each EXR file is written through
-    :func:`~microfit.maps.exr.write_exr_bands`, one tile's rows at a time. Returns the
+    :func:`~microfit.io.exr.write_exr_bands`, one tile's rows at a time. Returns the
     manifest dict.
     """
     out = Path(out_dir)
