@@ -40,7 +40,7 @@ def make_maps(folder, model, params, height, width):
     """A finished maps folder written by the real writer (``params``: name -> ``(H, W[, 3])``)."""
     n = height * width
     arrays = {"objective": np.ones(n), "dof": np.full(n, 20), "converged": np.ones(n),
-              "identifiable": np.ones(n), "max_vif": np.ones(n)}
+              "identifiable": np.ones(n), "max_vif": np.ones(n), "unfitted": np.zeros(n)}
     for name, value in params.items():
         v = np.asarray(value, np.float64)
         v = v.reshape(n) if v.ndim == 2 else v.reshape(n, 3)

@@ -15,14 +15,13 @@ fitted once; its program goes through the suite's executable cache.
 import json
 import os
 import shutil
-import sys
 
 import numpy as np
 import pytest
 
 import microfit
 from data_synth.capture import write_capture
-from microfit.maps import Capture, CaptureError, CheckpointError, fit_maps, read_capture
+from microfit.maps import Capture, CheckpointError, fit_maps, read_capture
 from microfit.io.exr import ExrError, read_exr_rows, write_exr
 from microfit.maps.run import OutDirError
 
@@ -108,6 +107,8 @@ def test_foreign_files_replaced_only_with_force(fitted, tmp_path, capsys):
     assert status == 2 and len(err) == 1 and "not a fit-maps result" in err[0]
     assert "alpha.exr" in err[0] and (out / "alpha.exr").read_bytes() == b"somebody's image"
     assert sorted(p.name for p in out.iterdir()) == ["alpha.exr", "notes.txt"]
+    with pytest.raises(OutDirError, match="not a fit-maps result"):  # the API: the same rule
+        fit_maps(manifest, out, MODEL, **OPTIONS)
     _fit(manifest, out, MODEL, force=True)
     assert (out / "alpha.exr").read_bytes() == (root / "maps" / "alpha.exr").read_bytes()
     assert (out / "notes.txt").read_text() == "keep me"  # not an output: carried over

@@ -137,7 +137,8 @@ def run(args):
         print(f"warmed {len(configs)} configuration{'s' * (len(configs) != 1)} x "
               f"{len(rows)} row count{'s' * (len(rows) != 1)}: "
               f"{COMPILE_STATS['count'] - before} programs compiled in "
-              f"{time.perf_counter() - t0:.1f} s; cache {cache or '(none: not writable)'}")
+              f"{time.perf_counter() - t0:.1f} s; cache "
+              f"{cache or '(none: refused or not writable, see above)'}")
     return 0
 
 

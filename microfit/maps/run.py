@@ -231,6 +231,7 @@ def fit_maps(capture, out_dir, model=Model(), *, dtype="float32", steps=None,
     out = Path(out_dir)
     config = SolverConfig(model, steps=steps, dtype=dtype)
     plan = check_out_dir(out, cap, force=force)
+    out = plan.real  # a link to a folder: the folder is what gets swapped
     pid, nproc = (jax.process_index(), jax.process_count()) if distributed else (0, 1)
     sharding = texel_sharding(devices)
     rows = max(1, int(tile_texels) // cap.width)
