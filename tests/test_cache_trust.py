@@ -215,3 +215,13 @@ def test_header_nested_deeply_is_not_parsed(root):
     write_entry(path, None, b"", folder_secret(folder), head=head)
     _, stats = _lookup("log")
     assert stats["count"] == 1
+
+
+def test_unsupported_jax_keeps_the_cache_in_memory(root, monkeypatch, capsys):
+    """Outside the jax versions the private-API module was written for: one line, no store."""
+    from microfit.cache import _jax_compat
+
+    monkeypatch.setattr(_jax_compat, "SUPPORTED_JAX", ((0, 0, 0), (0, 0, 1)))
+    assert cache.enable_persistent_cache(root) is None
+    _one_line(capsys, f"jax {jax.__version__} is outside")
+    assert not root.exists()
