@@ -225,3 +225,15 @@ def test_unsupported_jax_keeps_the_cache_in_memory(root, monkeypatch, capsys):
     assert cache.enable_persistent_cache(root) is None
     _one_line(capsys, f"jax {jax.__version__} is outside")
     assert not root.exists()
+
+
+def test_many_refused_entries_are_one_line(root, capsys):
+    """An old cache written under umask 000 (every entry 0666): one line, not one an entry."""
+    folder = cache.enable_persistent_cache(root)
+    paths = [_entry_of(folder, loss) for loss in ("log", "relative")]
+    for path in paths:
+        os.chmod(path, 0o666)
+    capsys.readouterr()
+    for loss in ("log", "relative"):
+        assert _lookup(loss)[1]["count"] == 1
+    _one_line(capsys, "further refusals not shown")

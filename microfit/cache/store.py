@@ -5,8 +5,8 @@ Trust (the ssh rule for ``~/.ssh``)
 The cache folder (its real path) and its ``executables`` subfolder must be folders owned by
 the current user and not writable by group or others; an entry must be a regular file owned
 by the user, not writable by group or others, and at most :data:`ENTRY_MAX_BYTES`. What fails
-the rule is refused with one line on stderr saying why, and the program is compiled in memory
-instead (the fit itself runs). Nothing is followed through a symbolic link: entries are opened
+the rule is refused with one line on stderr saying why (one line a run, however many entries
+fail), and the program is compiled in memory instead (the fit itself runs). Nothing is followed through a symbolic link: entries are opened
 with ``O_NOFOLLOW | O_NONBLOCK`` (a FIFO planted at an entry name neither hangs nor is read)
 and checked with ``fstat`` on the open descriptor before a byte is read; the ``executables``
 subfolder itself must not be a link. New folders get mode 0700 and entries 0600, whatever
@@ -140,6 +140,13 @@ class EntryStore:
     def __init__(self, folder):
         self.folder = Path(folder)
         self._secret = None
+        self._refused = False
+
+    def _refuse(self, message):
+        """Say the first refusal of this store (one line a run, however many entries)."""
+        if not self._refused:
+            self._refused = True
+            warn_once(f"refused: {message}; compiling in memory (further refusals not shown)")
 
     def path(self, key):
         return self.folder / (key_digest(key) + ".xla")
@@ -153,10 +160,8 @@ class EntryStore:
         except FileNotFoundError:
             return None
         except OSError as exc:
-            if exc.errno == errno.ELOOP:
-                warn_once(f"refused: {path} is a symbolic link; compiling in memory")
-            else:
-                warn_once(f"{path}: {exc.strerror}; compiling in memory")
+            self._refuse(f"{path} is a symbolic link" if exc.errno == errno.ELOOP
+                         else f"{path}: {exc.strerror}")
             return None
         try:
             st = os.fstat(fd)
@@ -164,7 +169,7 @@ class EntryStore:
             if why is None and st.st_size > limit:
                 why = f"entry {path} is {st.st_size} bytes, more than {limit}"
             if why is not None:
-                warn_once(f"refused: {why}; compiling in memory")
+                self._refuse(why)
                 return None
             chunks, left = [], st.st_size + 1
             while left > 0:
