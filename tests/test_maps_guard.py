@@ -310,3 +310,15 @@ def test_texels_without_usable_samples_are_not_converged(fitted, tmp_path):
         assert masks[r, c, 0] == 0 and masks[r, c, 1] == 0 and np.isnan(err[r, c])
     assert np.isfinite(err).sum() == SIZE * SIZE - 2
     assert doc["summary"]["converged"] <= SIZE * SIZE - 2
+
+
+def test_wrote_line_escapes_the_out_dir(fitted, tmp_path, capsys):
+    """A terminal escape in --out-dir reaches stdout escaped, as ``fit`` prints it."""
+    from microfit.cli import main
+
+    _, manifest = fitted
+    out = tmp_path / "m\x1b[2Jx"
+    capsys.readouterr()
+    assert main(["fit-maps", str(manifest), "--out-dir", str(out), "--tile-texels", "32"]) == 0
+    printed = capsys.readouterr().out
+    assert "\x1b" not in printed and "\\x1b[2Jx/maps.json" in printed
