@@ -237,3 +237,15 @@ def test_many_refused_entries_are_one_line(root, capsys):
     for loss in ("log", "relative"):
         assert _lookup(loss)[1]["count"] == 1
     _one_line(capsys, "further refusals not shown")
+
+
+def test_cache_below_a_folder_others_can_write_refused(tmp_path, capsys):
+    """A parent writable by others and not sticky would let them swap the cache folder."""
+    shared = tmp_path / "shared"
+    shared.mkdir()
+    os.chmod(shared, 0o777)
+    assert cache.enable_persistent_cache(shared / "cache") is None
+    _one_line(capsys, "above the cache", "not sticky")
+    os.chmod(shared, 0o1777)  # sticky, as /tmp is: fine
+    assert cache.enable_persistent_cache(shared / "cache2") is not None
+    cache.disable_persistent_cache()

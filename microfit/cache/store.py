@@ -3,7 +3,8 @@
 Trust (the ssh rule for ``~/.ssh``)
 -----------------------------------
 The cache folder (its real path) and its ``executables`` subfolder must be folders owned by
-the current user and not writable by group or others; an entry must be a regular file owned
+the current user and not writable by group or others, and no folder above them may let
+another user swap them (owned by the user or root, not writable by others unless sticky); an entry must be a regular file owned
 by the user, not writable by group or others, and at most :data:`ENTRY_MAX_BYTES`. What fails
 the rule is refused with one line on stderr saying why (one line a run, however many entries
 fail), and the program is compiled in memory instead (the fit itself runs). Nothing is followed through a symbolic link: entries are opened
@@ -100,6 +101,22 @@ def _untrusted(st, what, folder):
     return None
 
 
+def _unsafe_parent(real):
+    """Why a folder above the cache folder ``real`` would let someone else swap it, or None.
+
+    Every parent must be owned by the user or by root, and not writable by group or others
+    unless it is sticky (``/tmp``: nobody renames another user's entries there).
+    """
+    for parent in real.parents:
+        st = os.stat(parent)
+        if hasattr(os, "geteuid") and st.st_uid not in (0, os.geteuid()):
+            return f"folder {parent} above the cache is owned by uid {st.st_uid}"
+        if st.st_mode & (stat.S_IWGRP | stat.S_IWOTH) and not st.st_mode & stat.S_ISVTX:
+            return (f"folder {parent} above the cache is writable by group or others and not "
+                    f"sticky (mode {stat.S_IMODE(st.st_mode):04o})")
+    return None
+
+
 def _make_private_folder(path):
     """Create ``path`` with mode 0700 (whatever the umask) unless it exists."""
     try:
@@ -120,7 +137,7 @@ def open_store(root):
             root.parent.mkdir(parents=True, exist_ok=True)
             _make_private_folder(root)
         real = Path(os.path.realpath(root))
-        why = _untrusted(os.stat(real), f"folder {real}", folder=True)
+        why = _untrusted(os.stat(real), f"folder {real}", folder=True) or _unsafe_parent(real)
         if why is None:
             folder = real / "executables"
             _make_private_folder(folder)
