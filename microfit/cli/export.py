@@ -11,7 +11,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from ._common import CLIError
+from ._common import CLIError, printable
+from ._paths import check_input, check_output, guarded, plan_files
 
 EXAMPLES = """\
 examples:
@@ -22,6 +23,49 @@ examples:
 """
 
 
+def _is_maps(source):
+    from ..export.gltf_maps import is_maps
+
+    return is_maps(source)
+
+
+def _check_name(args):
+    """Option checks of the names themselves (before any file is looked at)."""
+    if args.to == "mitsuba" and args.output is not None and "$" in Path(args.output).name:
+        # Mitsuba substitutes $name in scene files (the mesh is named after the output).
+        raise CLIError(f"-o {args.output}: Mitsuba reads '$' as a parameter reference in a "
+                       "scene file; choose a name without '$'")
+
+
+def file_plan(args):
+    """The checked :class:`~microfit.io.guard.FilePlan` of ``microfit export`` (every
+    target's sidecars and ``OUT.uncertainty.json`` included); nothing is written."""
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from ..export import export_files
+    from ..export.gltf_maps import default_output
+
+    _check_name(args)
+    if _is_maps(args.fit):
+        source = Path(args.fit)
+        out = args.output if args.output is not None else default_output(source)
+        return plan_files([], [check_output("-o", out, force=args.force)])
+    check_input("", args.fit, what="fit JSON")
+    if args.refit is not None:
+        check_input("--refit", args.refit, what="measurement file")
+    try:
+        with guarded():
+            return export_files(args.fit, args.to, args.output, refit=args.refit,
+                                force=args.force)
+    except ValueError as err:  # a fit JSON that is not microfit.fit/1
+        raise CLIError(str(err)) from None
+
+
+def _print(text):
+    print("\n".join(printable(line) for line in text.splitlines()))
+
+
 def run(args):
     """``microfit export``: returns the exit status."""
     import jax
@@ -30,16 +74,12 @@ def run(args):
     from ..data import MeasurementError
     from ..export import UnsupportedExport, export
 
-    from ..export.gltf_maps import is_maps
-
-    if is_maps(args.fit):
+    if _is_maps(args.fit):
         return _run_maps(args)
-    if not Path(args.fit).is_file():
-        raise CLIError(f"{args.fit}: no such file")
-    if args.refit is not None and not Path(args.refit).is_file():
-        raise CLIError(f"--refit {args.refit}: no such file")
+    file_plan(args)
     try:
-        result = export(args.fit, args.to, args.output, refit=args.refit, force=args.force)
+        with guarded():
+            result = export(args.fit, args.to, args.output, refit=args.refit, force=args.force)
     except UnsupportedExport as err:
         raise CLIError(str(err))
     except MeasurementError as err:
@@ -49,7 +89,7 @@ def run(args):
     except ValueError as err:  # a fit JSON that is not microfit.fit/1
         raise CLIError(str(err))
     if not args.quiet:
-        print(result.summary())
+        _print(result.summary())
     return 0
 
 
@@ -64,6 +104,7 @@ def _run_maps(args):
         raise CLIError(f"--refit {args.refit}: not available for a maps folder ({args.fit})")
     if args.output is not None and Path(args.output).suffix.lower() not in (".glb", ".gltf"):
         raise CLIError(f"-o {args.output}: a glTF name ends in .glb or .gltf")
+    file_plan(args)
     try:
         result = export_maps(args.fit, args.output, force=args.force)
     except (MapsExportError, UnsupportedExport) as err:
@@ -71,7 +112,7 @@ def _run_maps(args):
     except OSError as err:  # the writer's: exists, no such folder, a folder or special file
         raise CLIError(str(err))
     if not args.quiet:
-        print(result.summary())
+        _print(result.summary())
     return 0
 
 

@@ -21,7 +21,8 @@ from typing import NamedTuple
 
 from .base import UnsupportedExport
 
-__all__ = ["TARGETS", "UnsupportedExport", "ExportResult", "export", "target_module"]
+__all__ = ["TARGETS", "UnsupportedExport", "ExportResult", "export", "export_files",
+           "target_module"]
 
 #: Target name -> module (``microfit.export.<module>``).
 TARGETS = {"gltf": "gltf", "openpbr": "openpbr", "mitsuba": "mitsuba", "blender": "blender"}
@@ -87,6 +88,48 @@ def sidecar_path(out) -> Path:
     return out.with_name(out.name + ".uncertainty.json")
 
 
+def _default_output(source, module):
+    stem = Path(source).stem if isinstance(source, (str, os.PathLike)) else "fit"
+    return Path(stem + module.SUFFIX)
+
+
+def export_files(fit, to, output=None, *, refit=None, force=False, plan=None):
+    """Every file :func:`export` reads and writes, checked (:mod:`microfit.io.guard`).
+
+    The material ``output`` (default as in :func:`export`), the target's own sidecars (a
+    target module's ``outputs(out, plan)``, e.g. Mitsuba's scene dict and mesh) and
+    ``OUT.uncertainty.json``; the inputs are ``fit`` and ``refit`` where they are paths.
+
+    Returns
+    -------
+    microfit.io.guard.FilePlan
+
+    Raises
+    ------
+    microfit.io.guard.GuardError
+        An input that is not a regular file, an output that exists (without ``force``), is
+        special, is an input or another output, or whose folder is missing.
+    """
+    from ..fitting.result import load_fit
+    from ..io import guard
+
+    module = target_module(to)
+    inputs = []
+    if isinstance(fit, (str, os.PathLike)):
+        inputs.append(guard.check_input("", fit, what="fit JSON"))
+    if isinstance(refit, (str, os.PathLike)):
+        inputs.append(guard.check_input("--refit", refit, what="measurement file"))
+    out = Path(output) if output is not None else _default_output(fit, module)
+    if plan is None:
+        loaded = fit if hasattr(fit, "model") else load_fit(fit)
+        plan = module.plan(loaded, refit=refit is not None)
+    own = getattr(module, "outputs", lambda out_, plan_: [out_])(out, plan)
+    outputs = [guard.check_output("-o" if path == out else "-o (sidecar)", path, force=force)
+               for path in own]
+    outputs.append(guard.check_output("-o (sidecar)", sidecar_path(out), force=force))
+    return guard.check_plan(inputs, outputs)
+
+
 def export(fit, to, output=None, *, refit=None, force=False, directions=None) -> ExportResult:
     """Export a fit to a renderer's material, with uncertainty and a fidelity statement.
 
@@ -115,12 +158,14 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
     ------
     UnsupportedExport
         The target cannot represent the fit (e.g. Beckmann to glTF without ``refit``).
-    FileExistsError, FileNotFoundError
-        An output exists (without ``force``) or its folder does not.
+    microfit.io.guard.GuardError
+        A path the file policy refuses (:func:`export_files`; a ``ValueError``): checked
+        before anything is computed; the outputs are then written as one set.
     """
     from .. import fit as _fit
     from ..data import MeasurementTable
-    from ..io.atomic import atomic_write, check_target
+    from ..io import guard
+    from ..io.atomic import atomic_write
     from ..fitting.result import load_fit
     from .fidelity import fidelity as _fidelity
     from .fidelity import hemisphere_grid
@@ -130,14 +175,12 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
     source = fit
     if not hasattr(fit, "model"):
         fit = load_fit(fit)
-    stem = Path(source).stem if isinstance(source, (str, os.PathLike)) else "fit"
-    out = Path(output) if output is not None else Path(stem + module.SUFFIX)
+    out = Path(output) if output is not None else _default_output(source, module)
+    plan = module.plan(fit, refit=refit is not None)
+    files = export_files(source, to, out, refit=refit, force=force, plan=plan)
     table = None
     if refit is not None:
         table = refit if hasattr(refit, "wi") else MeasurementTable.read_csv(refit)
-    plan = module.plan(fit, refit=table is not None)
-    for path in (out, sidecar_path(out)):
-        check_target(path, force=force)
     if directions is None:
         directions = _directions(fit, table, source)
     wi, wo, data, where = directions if len(directions) == 4 else (*directions, "given")
@@ -171,11 +214,12 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
 
     extras = {"microfit": {"fit": str(source) if refit_info is None else "refit",
                            "fidelity": fid.as_dict()}}
-    files = module.write(out, prop.values, prop.stderr, plan, force=force, extras=extras)
     side = _sidecar(to, fit, prop, fid, refit_info, plan)
-    atomic_write(sidecar_path(out), json.dumps(side, indent=2, allow_nan=False) + "\n",
-                 force=force)
-    files = list(files) + [sidecar_path(out)]
+    with guard.write_outputs(files):
+        written = module.write(out, prop.values, prop.stderr, plan, force=force, extras=extras)
+        atomic_write(sidecar_path(out), json.dumps(side, indent=2, allow_nan=False) + "\n",
+                     force=force)
+    files = list(written) + [sidecar_path(out)]
     refit_out = None
     if refit_info is not None:
         d = refit_info["direct"]

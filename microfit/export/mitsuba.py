@@ -173,15 +173,23 @@ def _xml(node, name=None, indent=1):
     return lines
 
 
-def write(out, values, stderr, plan_, *, force=False, extras=None):
-    """Write ``OUT.xml`` (scene fragment), ``OUT.json`` (the dict) and, if anisotropic, the
-    sphere ``OUT.obj`` with rotated UVs. Returns the paths."""
+def outputs(out, plan_):
+    """The files :func:`write` writes: ``OUT.xml`` (scene fragment), ``OUT.mitsuba.json``
+    (the scene dict; not ``OUT.json``, the usual name of the fit it came from) and, if
+    anisotropic, the sphere ``OUT.obj``."""
     out = Path(out)
-    paths = [out, out.with_suffix(".json")]
-    mesh = None
+    paths = [out, out.with_name(out.stem + ".mitsuba.json")]
     if plan_.choices["anisotropic"]:
-        mesh = out.with_suffix(".obj")
-        paths.append(mesh)
+        paths.append(out.with_suffix(".obj"))
+    return paths
+
+
+def write(out, values, stderr, plan_, *, force=False, extras=None):
+    """Write the files of :func:`outputs`: the scene fragment, the dict and, if anisotropic,
+    the sphere with rotated UVs. Returns the paths."""
+    out = Path(out)
+    paths = outputs(out, plan_)
+    mesh = paths[2] if len(paths) > 2 else None
     for path in paths:
         check_target(path, force=force)
     distribution = plan_.choices["distribution"]
