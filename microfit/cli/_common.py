@@ -15,6 +15,7 @@ __all__ = [
     "check_fix_channels",
     "enable_compilation_cache",
     "integer_option",
+    "number_option",
     "load_table",
     "parse_fix",
     "printable",
@@ -62,6 +63,26 @@ def integer_option(minimum, maximum=None):
         if value < minimum or (maximum is not None and value > maximum):
             bound = f">= {minimum}" if maximum is None else f"in [{minimum}, {maximum}]"
             raise argparse.ArgumentTypeError(f"{value} is not {bound}")
+        return value
+    return parse
+
+
+def number_option(minimum=None, maximum=None):
+    """An argparse ``type``: a finite ASCII decimal number in ``[minimum, maximum]``."""
+    def parse(text):
+        try:
+            if not text.strip().isascii():
+                raise ValueError
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+        if not math.isfinite(value):
+            raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+        if (minimum is not None and value < minimum) or (maximum is not None
+                                                          and value > maximum):
+            bound = (f">= {minimum:g}" if maximum is None else f"<= {maximum:g}"
+                     if minimum is None else f"in [{minimum:g}, {maximum:g}]")
+            raise argparse.ArgumentTypeError(f"{value:g} is not {bound}")
         return value
     return parse
 

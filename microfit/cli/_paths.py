@@ -36,14 +36,14 @@ def guarded():
         raise CLIError(str(err)) from None
 
 
-def check_input(option, path, *, what="regular file") -> Input:
+def check_input(option, path, *, what="a regular file") -> Input:
     """:func:`microfit.io.guard.check_input`, refusals as :class:`CLIError`."""
     with guarded():
         return guard.check_input(option, path, what=what)
 
 
 def _check_input_file(path):
-    return check_input("", path, what="measurement file").path
+    return check_input("", path, what="a measurement file").path
 
 
 def expand_inputs(items):

@@ -12,7 +12,7 @@ import argparse
 from pathlib import Path
 
 from ._common import CLIError, printable
-from ._paths import check_input, check_output, guarded, plan_files
+from ._paths import check_input, guarded
 
 EXAMPLES = """\
 examples:
@@ -44,16 +44,18 @@ def file_plan(args):
 
     jax.config.update("jax_enable_x64", True)
     from ..export import export_files
-    from ..export.gltf_maps import default_output
+    from ..export.gltf_maps import MapsExportError, export_maps_files
 
     _check_name(args)
     if _is_maps(args.fit):
-        source = Path(args.fit)
-        out = args.output if args.output is not None else default_output(source)
-        return plan_files([], [check_output("-o", out, force=args.force)])
-    check_input("", args.fit, what="fit JSON")
+        try:
+            with guarded():
+                return export_maps_files(args.fit, args.output, force=args.force)
+        except MapsExportError as err:
+            raise CLIError(str(err)) from None
+    check_input("", args.fit, what="a fit JSON")
     if args.refit is not None:
-        check_input("--refit", args.refit, what="measurement file")
+        check_input("--refit", args.refit, what="a measurement file")
     try:
         with guarded():
             return export_files(args.fit, args.to, args.output, refit=args.refit,
@@ -106,7 +108,8 @@ def _run_maps(args):
         raise CLIError(f"-o {args.output}: a glTF name ends in .glb or .gltf")
     file_plan(args)
     try:
-        result = export_maps(args.fit, args.output, force=args.force)
+        with guarded():
+            result = export_maps(args.fit, args.output, force=args.force)
     except (MapsExportError, UnsupportedExport) as err:
         raise CLIError(str(err))
     except OSError as err:  # the writer's: exists, no such folder, a folder or special file

@@ -9,7 +9,13 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ._common import CLIError
+from ._common import CLIError, integer_option, number_option, printable
+from ._paths import check_input, check_output, plan_files
+
+#: Largest sphere image side (a 8192 x 8192 float image is 800 MB in memory).
+MAX_SIZE = 8192
+#: Most environment samples per pixel.
+MAX_SAMPLES = 4096
 
 
 def _read_env(path):
@@ -26,8 +32,24 @@ def _read_env(path):
         raise CLIError(f"--env {path}: not a readable RGB OpenEXR image ({err})")
 
 
+def file_plan(args):
+    """The checked :class:`~microfit.io.guard.FilePlan` of ``microfit preview``: the fit,
+    ``--env`` and ``--data`` as inputs (regular files, never opened to check), ``-o`` the one
+    output (not any input, whatever path names it); nothing is read or written."""
+    out = Path(args.output)
+    if out.suffix.lower() not in (".png", ".exr"):
+        raise CLIError(f"-o {out}: give a .png or .exr file name")
+    inputs = [check_input("", args.fit, what="a fit JSON")]
+    if args.env:
+        inputs.append(check_input("--env", args.env, what="an OpenEXR image"))
+    if args.data:
+        inputs.append(check_input("--data", args.data, what="a measurement file"))
+    return plan_files(inputs, [check_output("-o", out, force=args.force)])
+
+
 def run(args):
     """``microfit preview``: returns the exit status."""
+    files = file_plan(args)
     import jax
 
     jax.config.update("jax_enable_x64", True)
@@ -35,18 +57,10 @@ def run(args):
 
     from ..data import MeasurementError, MeasurementTable
     from ..export import preview as pv
-    from ..io.atomic import atomic_path, atomic_write, check_target
     from ..fitting.result import load_fit
+    from ..io.guard import write_outputs
 
     out = Path(args.output)
-    if out.suffix.lower() not in (".png", ".exr"):
-        raise CLIError(f"-o {out}: give a .png or .exr file name")
-    if not Path(args.fit).is_file():
-        raise CLIError(f"{args.fit}: no such file")
-    try:
-        check_target(out, force=args.force)
-    except OSError as err:
-        raise CLIError(str(err))
     try:
         fit = load_fit(args.fit)
     except ValueError as err:
@@ -70,21 +84,32 @@ def run(args):
         gap = np.zeros((args.size, max(args.size // 32, 2), 3))
         image = np.concatenate([measured, gap, right], axis=1)
     try:
-        if out.suffix.lower() == ".png":
-            atomic_write(out, pv.to_png_bytes(image), force=args.force)
-        else:
-            import OpenEXR
-
-            with atomic_path(out, force=args.force) as tmp:
-                header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-                with OpenEXR.File(header, {"RGB": image.astype(np.float32)}) as exr:
-                    exr.write(str(tmp))
+        with write_outputs(files):
+            _write(out, image, args.force)
     except OSError as err:
         raise CLIError(str(err))
     if not args.quiet:
         what = "measured | fitted (directional light)" if args.data else "fitted"
-        print(f"wrote {out} ({what}, {args.size} px)")
+        print(f"wrote {printable(out)} ({what}, {args.size} px)")
     return 0
+
+
+def _write(out, image, force):
+    """The image as PNG or EXR (atomic)."""
+    import numpy as np
+
+    from ..export import preview as pv
+    from ..io.atomic import atomic_path, atomic_write
+
+    if out.suffix.lower() == ".png":
+        atomic_write(out, pv.to_png_bytes(image), force=force)
+        return
+    import OpenEXR
+
+    with atomic_path(out, force=force) as tmp:
+        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
+        with OpenEXR.File(header, {"RGB": image.astype(np.float32)}) as exr:
+            exr.write(str(tmp))
 
 
 def add_parser(sub):
@@ -95,10 +120,12 @@ def add_parser(sub):
     p.add_argument("-o", "--output", required=True, help="sphere.png or sphere.exr")
     p.add_argument("--data", metavar="DATA.csv", help="also show the measured data beside it")
     p.add_argument("--env", metavar="ENV.exr", help="latitude-longitude environment (y up)")
-    p.add_argument("--env-radiance", type=float, default=0.2,
-                   help="constant environment radiance (default 0.2)")
-    p.add_argument("--size", type=int, default=256, help="pixels (default 256)")
-    p.add_argument("--samples", type=int, default=32, help="environment samples per pixel")
+    p.add_argument("--env-radiance", type=number_option(0.0), default=0.2,
+                   help="constant environment radiance, finite and >= 0 (default 0.2)")
+    p.add_argument("--size", type=integer_option(1, MAX_SIZE), default=256,
+                   help=f"pixels, 1 to {MAX_SIZE} (default 256)")
+    p.add_argument("--samples", type=integer_option(0, MAX_SAMPLES), default=32,
+                   help=f"environment samples per pixel, 0 to {MAX_SAMPLES} (default 32)")
     p.add_argument("--no-tangent", action="store_true", help="do not draw the tangent")
     p.add_argument("-f", "--force", action="store_true", help="overwrite an existing output")
     p.add_argument("--quiet", action="store_true")

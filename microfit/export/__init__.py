@@ -116,9 +116,9 @@ def export_files(fit, to, output=None, *, refit=None, force=False, plan=None):
     module = target_module(to)
     inputs = []
     if isinstance(fit, (str, os.PathLike)):
-        inputs.append(guard.check_input("", fit, what="fit JSON"))
+        inputs.append(guard.check_input("", fit, what="a fit JSON"))
     if isinstance(refit, (str, os.PathLike)):
-        inputs.append(guard.check_input("--refit", refit, what="measurement file"))
+        inputs.append(guard.check_input("--refit", refit, what="a measurement file"))
     out = Path(output) if output is not None else _default_output(fit, module)
     if plan is None:
         loaded = fit if hasattr(fit, "model") else load_fit(fit)

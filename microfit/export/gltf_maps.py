@@ -50,13 +50,14 @@ from __future__ import annotations
 import base64
 import json
 import math
+import os
 from pathlib import Path
 from typing import NamedTuple
 
 import jax.numpy as jnp
 import numpy as np
 
-from ..io.atomic import atomic_write, check_target
+from ..io.atomic import atomic_write
 from ..io.fit_json import json_safe
 from ..maps.writer import MANIFEST_NAME, MAPS_FORMAT
 from ..model import Model
@@ -146,6 +147,38 @@ def _manifest_path(path) -> Path:
     return path / MANIFEST_NAME if path.is_dir() else path
 
 
+def export_maps_files(source, output=None, *, force=False):
+    """Every file :func:`export_maps` reads and writes, checked (:mod:`microfit.io.guard`).
+
+    Inputs: the ``maps.json`` (validated: :func:`microfit.io.fit_json.read_maps_document`)
+    and every map it names; output: the glTF (default the folder's name with ``.glb``).
+
+    Raises
+    ------
+    MapsExportError
+        No readable, finished ``maps.json``.
+    microfit.io.guard.GuardError
+        A path the file policy refuses (e.g. the output is one of the maps).
+    """
+    from ..io import guard
+    from ..io.fit_json import FitDocumentError, read_maps_document
+
+    maps_path = _manifest_path(source)
+    if not os.path.lexists(maps_path):
+        raise MapsExportError(f"{maps_path}: not found; a maps folder without "
+                              f"{MANIFEST_NAME} is not a finished microfit fit-maps output")
+    inputs = [guard.check_input("", maps_path, what="a maps.json")]
+    try:
+        doc = read_maps_document(maps_path)
+    except FitDocumentError as exc:
+        raise MapsExportError(str(exc)) from None
+    inputs += [guard.check_input("", maps_path.parent / entry["file"], what="a map (EXR)")
+               for entry in doc["files"].values()]
+    out = Path(output) if output is not None else Path(
+        (maps_path.parent.resolve().name or "maps") + ".glb")
+    return guard.check_plan(inputs, [guard.check_output("-o", out, force=force)])
+
+
 def is_maps(path) -> bool:
     """Whether ``path`` is a maps folder (any folder: it is refused later if unfinished) or a
     JSON file whose ``format`` is ``microfit.maps/1``."""
@@ -177,15 +210,14 @@ def read_maps(path) -> ParameterMaps:
     if not manifest_path.is_file():
         raise MapsExportError(f"{manifest_path}: not found; a maps folder without "
                               f"{MANIFEST_NAME} is not a finished microfit fit-maps output")
+    from ..io.fit_json import FitDocumentError, read_maps_document
+
     try:
-        doc = json.loads(manifest_path.read_text(encoding="utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MapsExportError(f"{manifest_path}: not valid JSON ({exc})") from None
-    if not isinstance(doc, dict) or doc.get("format") != MAPS_FORMAT:
-        got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
-        raise MapsExportError(f"{manifest_path}: format {got!r}, expected {MAPS_FORMAT!r}")
-    if doc.get("complete") is not True:
-        raise MapsExportError(f"{manifest_path}: not marked complete; the fit has not finished")
+        doc = read_maps_document(manifest_path)
+    except FitDocumentError as exc:
+        raise MapsExportError(str(exc)) from None
+    except OSError as exc:
+        raise MapsExportError(f"{manifest_path}: cannot read ({exc.strerror or exc})") from None
     try:
         height, width = int(doc["height"]), int(doc["width"])
         spec = doc["model"]
@@ -460,17 +492,18 @@ def export_maps(source, output=None, *, force=False) -> MapsExport:
     FileExistsError, FileNotFoundError, IsADirectoryError
         From the atomic writer (checked before anything is computed).
     """
-    maps_path = _manifest_path(source)
-    out = Path(output) if output is not None else Path(
-        (maps_path.parent.resolve().name or "maps") + ".glb")
-    check_target(out, force=force)
+    from ..io import guard
+
+    files = export_maps_files(source, output, force=force)
+    out = files.outputs[0].path
     maps = read_maps(source)
     mat = material(maps)
     extras = _extras(maps, mat)
-    if out.suffix.lower() == ".glb":
-        atomic_write(out, gltf.glb(*document(maps, mat, binary=True, extras=extras)),
-                     force=force)
-    else:
-        atomic_write(out, json.dumps(document(maps, mat, extras=extras), indent=1) + "\n",
-                     force=force)
+    with guard.write_outputs(files):
+        if out.suffix.lower() == ".glb":
+            atomic_write(out, gltf.glb(*document(maps, mat, binary=True, extras=extras)),
+                         force=force)
+        else:
+            atomic_write(out, json.dumps(document(maps, mat, extras=extras), indent=1) + "\n",
+                         force=force)
     return MapsExport([out], maps, mat)

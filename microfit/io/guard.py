@@ -67,12 +67,12 @@ class Input:
     path : Path
         The path as the user gave it (for messages).
     what : str
-        What the file should be, for the message about a special file ("measurement file").
+        What the file should be, for the message about a special file ("a measurement file").
     """
 
     option: str
     path: Path
-    what: str = "regular file"
+    what: str = "a regular file"
 
     @property
     def named(self):
@@ -123,7 +123,7 @@ class FilePlan:
         return tuple(o.target for o in self.outputs)
 
 
-def check_input(option, path, *, what="regular file") -> Input:
+def check_input(option, path, *, what="a regular file") -> Input:
     """An :class:`Input` for ``path`` if it is a readable regular file; never opens it."""
     item = Input(option, Path(path), what)
     try:
@@ -133,7 +133,7 @@ def check_input(option, path, *, what="regular file") -> Input:
     except OSError as err:
         raise GuardError(f"{item.named}: cannot read ({err.strerror or err})") from None
     if not stat.S_ISREG(st.st_mode):
-        raise GuardError(f"{item.named}: is {file_kind(st.st_mode)}, not a {what}")
+        raise GuardError(f"{item.named}: is {file_kind(st.st_mode)}, not {what}")
     if not os.access(path, os.R_OK):
         raise GuardError(f"{item.named}: cannot read (permission denied)")
     return item
