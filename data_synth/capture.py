@@ -44,6 +44,8 @@ __all__ = ["FORMAT", "SyntheticCapture", "capture_directions", "truth_maps", "lo
 
 #: Manifest format name (read by :func:`microfit.maps.read_capture`).
 FORMAT = "microfit.capture/1"
+#: Largest capture side the command writes (4096 x 4096 float64 RGB is 400 MB per image).
+MAX_CAPTURE_SIZE = 4096
 
 _VIEWS = ((0.0, 0.0), (30.0, 0.0), (45.0, 120.0), (55.0, 240.0))  # (theta, phi) degrees
 _OFFSETS = ((0.0, 0.0), (4.0, 90.0), (8.0, 0.0), (12.0, 225.0), (18.0, 135.0),
@@ -272,7 +274,10 @@ def build_parser():
         prog="data-synth capture",
         description="Write a synthetic N x N spatially varying capture (EXR images, a JSON "
         "manifest, ground-truth maps) into a folder.")
-    p.add_argument("--size", "-n", type=int, required=True, help="texels per side")
+    from .cli import bounded_int
+
+    p.add_argument("--size", "-n", type=bounded_int(1, MAX_CAPTURE_SIZE), required=True,
+                   help=f"texels per side, 1 to {MAX_CAPTURE_SIZE}")
     p.add_argument("--output", "-o", required=True, help="output folder")
     p.add_argument("--noise", default="lognormal:sigma=0.02",
                    help="noise chain on the BRDF (data-synth --help lists them; '' for none)")
@@ -287,18 +292,35 @@ def build_parser():
     return p
 
 
+def file_plan(args):
+    """The checked :class:`~microfit.io.guard.FilePlan` of ``data-synth capture``: no input;
+    the folder ``-o`` (created, or an existing folder written into) and its ``capture.json``
+    (existing only with ``--force``)."""
+    from microfit.io import guard
+
+    folder = guard.check_output_directory("-o", args.output, force=args.force, resumable=True)
+    manifest = Path(args.output) / "capture.json"
+    outputs = [folder]
+    if folder.target.is_dir():
+        outputs.append(guard.check_output("-o", manifest, force=args.force))
+    return guard.check_plan([], outputs)
+
+
 def main(argv=None):
     """``data-synth capture``: returns the exit status (2 on bad input, one line)."""
+    from microfit.errors import printable
+
     parser = build_parser()
-    parser.error = lambda msg: parser.exit(2, f"data-synth capture: error: {msg}\n")
+    parser.error = lambda msg: parser.exit(2, f"data-synth capture: error: {printable(msg)}\n")
     args = parser.parse_args(argv)
     try:
+        file_plan(args)
         path = write_capture(args.output, args.size, ndf=args.ndf,
                              anisotropic=not args.isotropic, diffuse=not args.no_diffuse,
                              noise=args.noise, seed=args.seed, force=args.force)
     except (ValueError, FileExistsError, OSError) as exc:
-        sys.stderr.write(f"data-synth capture: error: {' '.join(str(exc).split())}\n")
+        sys.stderr.write(f"data-synth capture: error: {printable(' '.join(str(exc).split()))}\n")
         return 2
-    sys.stdout.write(f"data-synth capture: wrote {path} ({args.size} x {args.size} texels, "
+    sys.stdout.write(f"data-synth capture: wrote {printable(path)} ({args.size} x {args.size} texels, "
                      f"{len(capture_directions()[0])} images)\n")
     return 0

@@ -23,7 +23,25 @@ import argparse
 import json
 import sys
 
-__all__ = ["main", "build_parser", "parse_assignments"]
+__all__ = ["MAX_SAMPLES", "main", "build_parser", "file_plan", "parse_assignments"]
+
+#: Most samples a table may ask for (a larger table is refused, not allocated).
+MAX_SAMPLES = 10_000_000
+
+
+def bounded_int(minimum, maximum):
+    """An argparse ``type``: an ASCII integer in ``[minimum, maximum]``."""
+    def parse(text):
+        try:
+            if not text.strip().isascii():
+                raise ValueError
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not an integer") from None
+        if not minimum <= value <= maximum:
+            raise argparse.ArgumentTypeError(f"{value} is not in [{minimum}, {maximum}]")
+        return value
+    return parse
 
 _PRESET_LINES = (
     ("gold", "Au, GGX, alpha 0.09"),
@@ -83,8 +101,9 @@ def build_parser():
     p.add_argument("--geometry-option", "-G", nargs="+", action="extend", metavar="KEY=VALUE",
                    help="geometry options, e.g. theta_i=0,30,60 sampling=cosine "
                    "anisotropic=true (data-synth --list shows them)")
-    p.add_argument("--samples", "-n", type=int, default=None,
-                   help="target number of samples; grid geometries round it (default: 2000)")
+    p.add_argument("--samples", "-n", type=bounded_int(1, MAX_SAMPLES), default=None,
+                   help="target number of samples; grid geometries round it (default: 2000; "
+                   f"at most {MAX_SAMPLES})")
     p.add_argument("--min-elevation", type=float, default=None, metavar="DEG",
                    help="minimum elevation of both directions above the horizon, degrees "
                    "(default: 2)")
@@ -174,7 +193,28 @@ def _print_list(out):
         out.write(f"  {name:<18} {opts}\n  {'':<18} ML loss: {cls.ml_loss}\n")
 
 
+def file_plan(args):
+    """The checked :class:`~microfit.io.guard.FilePlan` of ``data-synth``: the ``@file.json``
+    parameter files in; the table ``-o`` and its truth sidecar out (:mod:`microfit.io.guard`:
+    no output an input or the other output, none existing without ``--force``)."""
+    from microfit.io import guard
+
+    from .writers import sidecar_path
+
+    inputs = [guard.check_input("--params", item.strip()[1:], what="a JSON file")
+              for item in args.params or () if item.strip().startswith("@")]
+    if not args.output:
+        return guard.check_plan(inputs, [])
+    outputs = [guard.check_output("-o", args.output, force=args.force),
+               guard.check_output("-o (truth sidecar)", sidecar_path(args.output),
+                                  force=args.force)]
+    return guard.check_plan(inputs, outputs)
+
+
 def _run(args, out):
+    from microfit.errors import printable
+    from microfit.io.guard import write_outputs
+
     from .generate import generate
     from .writers import sidecar_path
 
@@ -183,6 +223,7 @@ def _run(args, out):
         return 0
     if not args.output:
         raise ValueError("missing -o/--output")
+    files = file_plan(args)
     params = parse_assignments(args.params)
     if not args.material and not params:
         raise ValueError("give --material NAME or --params (data-synth --list shows the presets)")
@@ -202,14 +243,16 @@ def _run(args, out):
                 or args.units != "deg" or args.quantity != "brdf"):
             raise ValueError("--samples, geometry options, --directions, --units and "
                              "--quantity do not apply to a MERL .binary output (the full grid)")
-    sidecar = generate(args.material, params or None, args.output, force=args.force, **kwargs)
+    with write_outputs(files):
+        sidecar = generate(args.material, params or None, args.output, force=args.force,
+                           **kwargs)
     t = sidecar["table"]
     noise_names = "+".join(s["name"] for s in sidecar["noise"]) or "none"
     unit = "cells" if t["format"] == "merl" else "rows"
     out.write(
-        f"data-synth: wrote {args.output} ({t['n_rows']} {unit}, "
+        f"data-synth: wrote {printable(args.output)} ({t['n_rows']} {unit}, "
         f"{sidecar['truth']['name']}, {sidecar['geometry']['name']}, noise {noise_names}, "
-        f"seed {sidecar['seed']}) and its truth {sidecar_path(args.output)}\n"
+        f"seed {sidecar['seed']}) and its truth {printable(sidecar_path(args.output))}\n"
     )
     return 0
 
@@ -223,16 +266,19 @@ def main(argv=None):
         return capture_main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)
+    from microfit.errors import printable
+
     try:
         return _run(args, sys.stdout)
     except FileExistsError as exc:
-        sys.stderr.write(f"data-synth: error: {exc.args[0] if exc.args else exc}\n")
+        sys.stderr.write(f"data-synth: error: {printable(exc.args[0] if exc.args else exc)}\n")
     except OSError as exc:
         where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
-        sys.stderr.write(f"data-synth: error:{where} {exc.strerror or exc}\n")
+        sys.stderr.write(f"data-synth: error:{printable(where)} "
+                         f"{printable(exc.strerror or exc)}\n")
     except (ValueError, TypeError) as exc:
         msg = " ".join(str(exc).split())
-        sys.stderr.write(f"data-synth: error: {msg}\n")
+        sys.stderr.write(f"data-synth: error: {printable(msg)}\n")
     return 2
 
 

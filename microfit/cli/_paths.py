@@ -72,10 +72,10 @@ def check_output(option, path, *, force, resumable=False) -> Output:
         return guard.check_output(option, path, force=force, resumable=resumable)
 
 
-def check_output_directory(option, path, *, force) -> Output:
+def check_output_directory(option, path, *, force, resumable=False) -> Output:
     """:func:`microfit.io.guard.check_output_directory`, refusals as :class:`CLIError`."""
     with guarded():
-        return guard.check_output_directory(option, path, force=force)
+        return guard.check_output_directory(option, path, force=force, resumable=resumable)
 
 
 def check_distinct(inputs, outputs) -> None:

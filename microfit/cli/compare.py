@@ -9,7 +9,8 @@ import argparse
 import sys
 import warnings
 
-from ._common import CLIError, Once, enable_compilation_cache, load_table, parse_fix
+from ._common import (CLIError, Once, enable_compilation_cache, load_table, parse_fix,
+                      printable)
 
 EXAMPLES = """\
 examples:
@@ -71,15 +72,22 @@ def _fixes(items, variants):
     return {name: parse_fix(items, variants[name]) for name, items in per_variant.items()}
 
 
-def run(args):
-    """``microfit compare``: the exit status (0: best fit converged, 1: not, 2: bad input)."""
-    from ._paths import check_distinct, check_output, expand_inputs
+def file_plan(args):
+    """The checked :class:`~microfit.io.guard.FilePlan` of ``microfit compare``: one table
+    in, ``-o`` (if given) out; nothing is read or written."""
+    from ._paths import Input, check_output, expand_inputs, plan_files
 
     inputs = expand_inputs([args.data])
     if len(inputs) != 1:
         raise CLIError(f"{args.data}: compare takes one table, found {len(inputs)} files")
     outputs = [check_output("-o", args.output, force=args.force)] if args.output else []
-    check_distinct(inputs, outputs)
+    return plan_files([Input("", inputs[0], "a measurement file")], outputs)
+
+
+def run(args):
+    """``microfit compare``: the exit status (0: best fit converged, 1: not, 2: bad input)."""
+    files = file_plan(args)
+    inputs = [item.path for item in files.inputs]
     variants = _variants(args)
     fixes = _fixes(args.fix, variants)
 
@@ -120,13 +128,16 @@ def run(args):
     if args.output:
         from ..io.atomic import atomic_write
         from ..io.fit_json import fit_document_text
+        from ..io.guard import write_outputs
 
         try:
-            atomic_write(outputs[0].path, fit_document_text(result.to_dict()), force=args.force)
-        except (FileExistsError, FileNotFoundError) as err:
+            with write_outputs(files):
+                atomic_write(files.outputs[0].path, fit_document_text(result.to_dict()),
+                             force=args.force)
+        except OSError as err:
             raise CLIError(str(err)) from None
         if not args.quiet:
-            print(f"wrote {args.output}")
+            print(f"wrote {printable(args.output)}")
     return 0 if result.ranking and result.best.result.converged else 1
 
 

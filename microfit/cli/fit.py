@@ -164,6 +164,17 @@ def make_plan(args):
                 many=len(inputs) > 1 or args.out_dir is not None)
 
 
+def file_plan(args):
+    """The checked :class:`~microfit.io.guard.FilePlan` of ``microfit fit`` (from
+    :func:`make_plan`: every table in; each JSON, ``--plot`` and ``--chain`` out)."""
+    from ._paths import FilePlan, Input
+
+    plan = make_plan(args)
+    outputs = [job.output for job in plan.jobs] + [o for o in (plan.plot, plan.chain) if o]
+    return FilePlan(tuple(Input("", job.data, "a measurement file") for job in plan.jobs),
+                    tuple(outputs))
+
+
 def _check_walkers(plan, args, table):
     """emcee's ensemble needs at least two walkers per sampled entry: each free parameter
     entry, and the residual scale (a nuisance parameter) when the table has no sigma."""

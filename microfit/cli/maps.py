@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ._common import CLIError, Once, enable_compilation_cache, integer_option
+from ._common import CLIError, Once, enable_compilation_cache, integer_option, printable
 
 EXAMPLES = """\
 examples:
@@ -99,6 +99,17 @@ class _Bar:
             self.bar.close()
 
 
+def file_plan(args):
+    """The checked :class:`~microfit.io.guard.FilePlan` of ``microfit fit-maps``: the capture
+    file in, the ``--out-dir`` folder out (an existing one is resumed; ``maps.json`` in it is
+    checked by :func:`run`); nothing is read or written."""
+    from ._paths import check_input, check_output_directory, plan_files
+
+    capture = check_input("", args.capture, what="a capture manifest or NPZ file")
+    out = check_output_directory("--out-dir", args.out_dir, force=args.force, resumable=True)
+    return plan_files([capture], [out])
+
+
 def run(args):
     from pathlib import Path
 
@@ -119,6 +130,7 @@ def run(args):
                        f"{args.num_processes}")
     if out.exists() and not out.is_dir():
         raise CLIError(f"--out-dir {out}: exists and is not a folder")
+    file_plan(args)
     from ..maps import CaptureError, CheckpointError, fit_maps, read_capture
     from ..maps.exr import ExrError
     from ..maps.run import DEFAULT_TILE_TEXELS
@@ -154,7 +166,8 @@ def run(args):
         return 0
     if not args.quiet:
         s = doc["summary"]
-        print(f"microfit fit-maps: wrote {out}/maps.json and {len(doc['files'])} EXR maps "
+        print(f"microfit fit-maps: wrote {printable(out / 'maps.json')} and "
+              f"{len(doc['files'])} EXR maps "
               f"({capture.width} x {capture.height} texels; converged {s['converged']}, "
               f"identifiable {s['identifiable']})")
     return 0

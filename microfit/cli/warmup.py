@@ -98,6 +98,14 @@ def synthetic_table(model, rows, seed=0):
     return MeasurementTable.from_arrays(wi, wo, np.maximum(brdf, 1e-12))
 
 
+def file_plan(args):
+    """The :class:`~microfit.io.guard.FilePlan` of ``microfit warmup``: no file read or
+    written (its programs go to the executable cache, which checks its own entries)."""
+    from ..io.guard import FilePlan
+
+    return FilePlan()
+
+
 def run(args):
     """``microfit warmup``: returns the exit status (0, or 2 for bad options)."""
     from .. import Model

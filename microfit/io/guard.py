@@ -169,8 +169,12 @@ def check_output(option, path, *, force, resumable=False) -> Output:
     return Output(option, path, target)
 
 
-def check_output_directory(option, path, *, force) -> Output:
-    """An :class:`Output` for a folder a command creates or (with ``force``) replaces whole."""
+def check_output_directory(option, path, *, force, resumable=False) -> Output:
+    """An :class:`Output` for a folder a command creates or (with ``force``) replaces whole.
+
+    ``resumable``: an existing folder is continued (a checkpointed run), so it needs no
+    ``force``; the command checks what it finds in it.
+    """
     path = Path(path)
     target = Path(os.path.realpath(path))
     named = f"{option} {path}"
@@ -181,7 +185,7 @@ def check_output_directory(option, path, *, force) -> Output:
     if st is not None:
         if not stat.S_ISDIR(st.st_mode):
             raise GuardError(f"{named}: is {file_kind(st.st_mode)}, not a directory")
-        if not force and any(os.scandir(target)):
+        if not (force or resumable) and any(os.scandir(target)):
             raise GuardError(f"{named}: exists and is not empty (use --force to replace it)")
     if not target.parent.is_dir():
         raise GuardError(f"{named}: directory {path.parent} does not exist")
