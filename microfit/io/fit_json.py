@@ -438,7 +438,9 @@ def _expect(doc, source, parts, kind, test=None, reason=None):
     """The value at ``parts`` if it is of ``kind`` (and passes ``test``); else an error."""
     value = doc
     for i, part in enumerate(parts):
-        if not isinstance(value, dict) or part not in value:
+        present = (isinstance(value, dict) and part in value) or (
+            isinstance(value, list) and isinstance(part, int) and part < len(value))
+        if not present:
             raise FitDocumentError(source, _where(parts[:i + 1]), "missing")
         value = value[part]
     ok = isinstance(value, kind) and (kind is bool or not isinstance(value, bool))
