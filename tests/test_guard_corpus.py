@@ -237,6 +237,18 @@ def test_export_mitsuba_refuses_before_writing_any_file(case, capsys):
                 "m.obj: already exists")
 
 
+@pytest.mark.parametrize("command", ["export", "preview"])
+def test_null_parameter_value_refused_at_read(case, capsys, command):
+    """Class 5: a fit JSON with a ``null`` value (a non-finite number when written) never
+    reaches a renderer file or a shaded sphere; the message names the JSON path."""
+    doc = json.loads((case / "iso.json").read_text())
+    doc["parameters"]["f0"]["value"][1] = None
+    (case / "null.json").write_text(json.dumps(doc))
+    argv = (["export", "null.json", "--to", "gltf", "-o", "n.gltf"] if command == "export"
+            else ["preview", "null.json", "-o", "n.png"])
+    run_refused(argv, capsys, case, "parameters.f0.value[1]: null is not a number")
+
+
 def _maps_folder(root, manifest):
     folder = root / "maps"
     folder.mkdir()

@@ -39,7 +39,13 @@ def file_plan(args):
     out = Path(args.output)
     if out.suffix.lower() not in (".png", ".exr"):
         raise CLIError(f"-o {out}: give a .png or .exr file name")
+    from ..io.fit_json import read_fit_document
+
     inputs = [check_input("", args.fit, what="a fit JSON")]
+    try:
+        read_fit_document(args.fit, finite=True)  # a null value cannot be shaded
+    except (ValueError, OSError) as err:
+        raise CLIError(str(err)) from None
     if args.env:
         inputs.append(check_input("--env", args.env, what="an OpenEXR image"))
     if args.data:

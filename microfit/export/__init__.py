@@ -113,10 +113,13 @@ def export_files(fit, to, output=None, *, refit=None, force=False, plan=None):
     from ..fitting.result import load_fit
     from ..io import guard
 
+    from ..io.fit_json import read_fit_document
+
     module = target_module(to)
     inputs = []
     if isinstance(fit, (str, os.PathLike)):
         inputs.append(guard.check_input("", fit, what="a fit JSON"))
+        read_fit_document(fit, finite=True)  # a null value would reach the renderer's file
     if isinstance(refit, (str, os.PathLike)):
         inputs.append(guard.check_input("--refit", refit, what="a measurement file"))
     out = Path(output) if output is not None else _default_output(fit, module)

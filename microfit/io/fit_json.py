@@ -240,8 +240,9 @@ def _derived_value(model, name, params):
     return source, math.sqrt(a)
 
 
-def _check_values(doc, source):
-    """The checks the schema cannot make: bounds, shapes, names, consistency."""
+def _check_values(doc, source, finite=False):
+    """The checks the schema cannot make: bounds, shapes, names, consistency; with
+    ``finite``, no parameter value may be ``null`` (a non-finite number when written)."""
     from ..model import Model
 
     try:
@@ -279,6 +280,9 @@ def _check_values(doc, source):
             for i, v in enumerate(values):
                 at = f"parameters.{name}.{key}" + (f"[{i}]" if spec.colour else "")
                 if v is None:
+                    if finite and key == "value":
+                        raise FitDocumentError(source, at, "null is not a number (the fit "
+                                               "wrote a non-finite value here)")
                     continue
                 if key == "stderr" and v < 0:
                     raise FitDocumentError(source, at, f"{v!r} is negative")
@@ -352,8 +356,11 @@ def _check_covariance(doc, source, required, params, n_channels):
                                        f"variance {diagonal!r} is negative")
 
 
-def validate_fit_document(doc, source="<document>"):
+def validate_fit_document(doc, source="<document>", *, finite=False):
     """Check a parsed document (see the module notes); returns it unchanged.
+
+    ``finite``: refuse a ``null`` parameter value too (what a renderer export or a preview
+    needs; :func:`microfit.load_fit` reads one back as NaN).
 
     Raises
     ------
@@ -372,16 +379,19 @@ def validate_fit_document(doc, source="<document>"):
     error = _schema_error(doc, source)
     if error is not None:
         raise error
-    _check_values(doc, source)
+    _check_values(doc, source, finite)
     return doc
 
 
-def read_fit_document(path):
+def read_fit_document(path, *, finite=False):
     """The validated ``microfit.fit/1`` document at ``path``, as a dict.
 
     Parameters
     ----------
     path : str or os.PathLike
+    finite : bool
+        Refuse a ``null`` parameter value (``parameters.NAME.value``): for a consumer that
+        needs numbers (an export, a preview). Without it ``null`` stays ``None``.
 
     Returns
     -------
@@ -398,7 +408,7 @@ def read_fit_document(path):
         :func:`microfit.io.inputs.read_input`).
     """
     source = os.fspath(path)
-    return validate_fit_document(_read_strict_json(path, source), source)
+    return validate_fit_document(_read_strict_json(path, source), source, finite=finite)
 
 
 def _read_strict_json(path, source):
