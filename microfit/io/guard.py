@@ -19,6 +19,8 @@ A command declares its inputs and *all* its outputs (sidecars included) up front
   else by the path with links followed): refused with or without ``force``.
 - The outputs are written together: all of them or, on any error, none; a write to a file
   the plan did not declare is a program error (:class:`~microfit.io.atomic.UndeclaredOutputError`).
+  (``microfit fit`` over many tables writes each table's JSON when that table is done: the
+  tables are independent, and a table that fails does not undo the others.)
 - A command that writes a folder (``fit-maps``) fills a fresh sibling folder and swaps it in
   (:func:`replace_directory`), so a failed run leaves the previous finished folder intact.
 
