@@ -172,8 +172,11 @@ def export_maps_files(source, output=None, *, force=False):
         doc = read_maps_document(maps_path)
     except FitDocumentError as exc:
         raise MapsExportError(str(exc)) from None
-    inputs += [guard.check_input("", maps_path.parent / entry["file"], what="a map (EXR)")
-               for entry in doc["files"].values()]
+    maps = [maps_path.parent / entry["file"] for entry in doc["files"].values()]
+    # A missing map is reported by read_maps (with the EXR reader's words); the rest are
+    # inputs the output may not replace.
+    inputs += [guard.check_input("", path, what="a map (EXR)") for path in maps
+               if os.path.lexists(path)]
     out = Path(output) if output is not None else Path(
         (maps_path.parent.resolve().name or "maps") + ".glb")
     return guard.check_plan(inputs, [guard.check_output("-o", out, force=force)])

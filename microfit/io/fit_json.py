@@ -496,7 +496,8 @@ def validate_maps_document(doc, source="<document>", *, complete=True):
         raise FitDocumentError(source, "format", f"{fmt!r}, expected {MAPS_FORMAT!r}")
     done = _expect(doc, source, ("complete",), bool)
     if complete and not done:
-        raise FitDocumentError(source, "complete", "false: the fit has not finished")
+        raise FitDocumentError(source, "complete", "false: not marked complete; the fit "
+                               "has not finished")
     for key in ("width", "height"):
         _expect(doc, source, (key,), int, lambda v: 1 <= v <= MAX_MAP_SIDE,
                 f"is outside [1, {MAX_MAP_SIDE}]")
