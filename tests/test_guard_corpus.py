@@ -365,6 +365,14 @@ def test_registry_common_promises(registry_case, capsys, name):
     run_refused(_argv(name, "fifo", out, False), capsys, work, "FIFO")
 
 
+def test_fit_maps_out_dir_holding_the_capture(registry_case, capsys):
+    """Class 1: ``--out-dir`` equal to the capture's folder would let a map replace an input
+    image named like it: refused with or without --force."""
+    for force in ([], ["-f"]):
+        run_refused(["fit-maps", "capture/capture.json", "--out-dir", "capture", *force],
+                    capsys, registry_case, "holds the input capture/capture.json")
+
+
 # ------------------------------------------------------------- the writer: sets and folders
 def test_atomic_set_all_or_none(tmp_path):
     from microfit.io.atomic import atomic_set, atomic_write

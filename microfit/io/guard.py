@@ -16,7 +16,8 @@ A command declares its inputs and *all* its outputs (sidecars included) up front
   (atomically) and the link is kept; the checks apply to that file.
 - No output may be an input or another output of the same command, whatever path names it
   (a symbolic link, ``..``, a hard link: compared by device and inode where the file exists,
-  else by the path with links followed): refused with or without ``force``.
+  else by the path with links followed), and no output folder may hold an input: refused
+  with or without ``force``.
 - The outputs are written together: all of them or, on any error, none; a write to a file
   the plan did not declare is a program error (:class:`~microfit.io.atomic.UndeclaredOutputError`).
   (``microfit fit`` over many tables writes each table's JSON when that table is done: the
@@ -94,11 +95,14 @@ class Output:
         The path as the user gave it or as derived from it (for messages).
     target : Path
         The file actually written: ``path`` with symbolic links followed.
+    folder : bool
+        A folder the command fills (:func:`check_output_directory`): it may hold no input.
     """
 
     option: str
     path: Path
     target: Path
+    folder: bool = False
 
     @property
     def named(self):
@@ -193,7 +197,7 @@ def check_output_directory(option, path, *, force, resumable=False) -> Output:
         raise GuardError(f"{named}: directory {path.parent} does not exist")
     if not os.access(target.parent, os.W_OK | os.X_OK):
         raise GuardError(f"{named}: directory {path.parent} is not writable")
-    return Output(option, path, target)
+    return Output(option, path, target, folder=True)
 
 
 def _identity(path):
@@ -221,6 +225,14 @@ def check_distinct(inputs, outputs) -> None:
         for key in keys:
             seen[key] = f"input {named}"
     for out in outputs:
+        if out.folder:
+            for item in inputs:
+                path = item.path if isinstance(item, Input) else item
+                real = Path(os.path.realpath(path))
+                if out.target == real or out.target in real.parents:
+                    named = item.named if isinstance(item, Input) else f"{item}"
+                    raise GuardError(f"{out.named}: holds the input {named}; write into "
+                                     "another folder (its files could replace the input's)")
         keys = {_identity(out.target), ("path", os.path.realpath(out.target))}
         for key in keys:
             if key in seen:
