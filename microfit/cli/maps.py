@@ -105,9 +105,13 @@ def file_plan(args):
     checked by :func:`run`); nothing is read or written."""
     from ._paths import check_input, check_output_directory, plan_files
 
-    capture = check_input("", args.capture, what="a capture manifest or NPZ file")
+    import os
+
+    # A missing capture is reported by read_capture, in its own words.
+    inputs = [check_input("", args.capture, what="a capture manifest or NPZ file")] \
+        if os.path.lexists(args.capture) else []
     out = check_output_directory("--out-dir", args.out_dir, force=args.force, resumable=True)
-    return plan_files([capture], [out])
+    return plan_files(inputs, [out])
 
 
 def run(args):
