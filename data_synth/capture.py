@@ -321,6 +321,7 @@ def main(argv=None):
     except (ValueError, FileExistsError, OSError) as exc:
         sys.stderr.write(f"data-synth capture: error: {printable(' '.join(str(exc).split()))}\n")
         return 2
-    sys.stdout.write(f"data-synth capture: wrote {printable(path)} ({args.size} x {args.size} texels, "
+    sys.stdout.write(f"data-synth capture: wrote {printable(path)} "
+                     f"({args.size} x {args.size} texels, "
                      f"{len(capture_directions()[0])} images)\n")
     return 0
