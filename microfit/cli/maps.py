@@ -11,7 +11,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ._common import CLIError, Once, enable_compilation_cache, integer_option
+from ._common import CLIError, Once, enable_compilation_cache, integer_option, printable
 
 EXAMPLES = """\
 examples:
@@ -120,6 +120,21 @@ def _coordinator(text):
     return text
 
 
+def file_plan(args):
+    """The checked :class:`~microfit.io.guard.FilePlan` of ``microfit fit-maps``: the capture
+    file in, the ``--out-dir`` folder out (an existing one is resumed; ``maps.json`` in it is
+    checked by :func:`run`); nothing is read or written."""
+    from ._paths import check_input, check_output_directory, plan_files
+
+    import os
+
+    # A missing capture is reported by read_capture, in its own words.
+    inputs = [check_input("", args.capture, what="a capture manifest or NPZ file")] \
+        if os.path.lexists(args.capture) else []
+    out = check_output_directory("--out-dir", args.out_dir, force=args.force, resumable=True)
+    return plan_files(inputs, [out])
+
+
 def run(args):
     from pathlib import Path
 
@@ -140,6 +155,9 @@ def run(args):
     if distributed and args.process_id >= args.num_processes:
         raise CLIError(f"--process-id {args.process_id} is not below --num-processes "
                        f"{args.num_processes}")
+    if out.exists() and not out.is_dir():
+        raise CLIError(f"--out-dir {out}: exists and is not a folder")
+    file_plan(args)
     from ..maps import CaptureError, CheckpointError, fit_maps, read_capture
     from ..io.exr import ExrError
     from ..maps.run import DEFAULT_TILE_TEXELS, OutDirError, check_out_dir
