@@ -314,3 +314,17 @@ def cli_in_process(argv, capsys):
         status = exc.code
     out, err = capsys.readouterr()
     return subprocess.CompletedProcess(argv, status, out, err)
+
+
+def require_module(name, install):
+    """Import the optional test tool ``name`` or fail loudly (never skip): a missing renderer
+    or validator must not make its tests vanish from the run. ``install`` is the command that
+    installs it (the README's install line)."""
+    import importlib
+
+    import pytest
+
+    try:
+        return importlib.import_module(name)
+    except ImportError as exc:
+        pytest.fail(f"{name} is not installed ({exc}): {install}", pytrace=False)

@@ -212,11 +212,12 @@ TABULATED_FURNACE = [(n, a, m) for n in NDFS for a, m in
 @pytest.mark.parametrize("ndf", NDFS)
 def test_tabulated_furnace_is_one_to_four_decimals(ndf):
     """BENCHMARKS.md: "with Kulla-Conty compensation the furnace is 1.0000 +- 1e-4 on the
-    tabulated cases" (energy.md, directional_reflectance at its default order)."""
+    tabulated cases" (energy.md, directional_reflectance at its default order), asserted at
+    the claim's 1e-4 (measured worst: 7.5e-5 GGX, 9.2e-5 Beckmann)."""
     cases = [(a, m) for n, a, m in TABULATED_FURNACE if n == ndf]
     alphas, mus = (np.asarray(v) for v in zip(*cases))
     total, _ = _furnace(mus, alphas, jnp.ones(1), ndf=ndf, order=96)
-    assert np.max(np.abs(total[:, 0] - 1.0)) <= 1.5e-4, np.round(total[:, 0], 5)
+    assert np.max(np.abs(total[:, 0] - 1.0)) <= 1e-4, np.round(total[:, 0], 5)
 
 
 def test_directional_reflectance_matches_brute_force():

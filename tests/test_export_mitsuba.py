@@ -12,9 +12,10 @@ import pytest
 import microfit
 from microfit.export import mitsuba as mts
 from microfit.export.fidelity import hemisphere_grid
+from helpers import require_module
 from test_export_cases import make_fit
 
-mi = pytest.importorskip("mitsuba", reason="pip install mitsuba (README install command)")
+mi = require_module("mitsuba", "pip install -e '.[dev]' (README install command)")
 
 #: float32 inside Mitsuba; Beckmann: Mitsuba's G1 is Walter's rational approximation.
 RTOL = {"beckmann": 1e-2}

@@ -11,9 +11,10 @@ import pytest
 import microfit
 from microfit import roughness
 from microfit.export import openpbr
+from helpers import require_module
 from test_export_cases import make_fit
 
-mx = pytest.importorskip("MaterialX", reason="pip install MaterialX (README install command)")
+mx = require_module("MaterialX", "pip install -e '.[dev]' (README install command)")
 
 CASES = ["aniso-swapped", "conductor", "plastic", "plastic-coloured-f0"]
 

@@ -344,13 +344,15 @@ def test_white_furnace_without_compensation_loses_energy(ndf, masking):
 def test_white_furnace_normal_incidence_closed_form():
     """GGX, alpha = 1, wo = normal: E = integral of c/(1+c) dc over [0, 1] = 1 - ln 2.
 
-    With alpha = 1, D = 1/pi and G2 = G1(wi) = 2 cos(theta_i) / (1 + cos(theta_i)).
+    With alpha = 1, D = 1/pi and G2 = G1(wi) = 2 cos(theta_i) / (1 + cos(theta_i)). The
+    quadrature at n = 128 is 6.1e-5 above the closed form (measured, both maskings), so the
+    bound is 7e-5: a bias of twice the quadrature error fails.
     """
     for masking in ("smith-correlated", "smith-separable"):
         model = microfit.Model(masking=masking)
         albedo = directional_albedo(model, model.params(alpha=1.0, f0=1.0),
                                     np.array([[0.0, 0.0, 1.0]]), 1.0, n=128)
-        assert float(albedo[0, 0]) == pytest.approx(1.0 - math.log(2.0), abs=2e-4)
+        assert float(albedo[0, 0]) == pytest.approx(1.0 - math.log(2.0), abs=7e-5)
 
 
 #: The figures of benchmarks/results/core_furnace.md (and BENCHMARKS.md: 0.4507 / 0.3069 /
