@@ -33,6 +33,9 @@ never NaN), and :func:`pdf` is zero there too, so over the upper hemisphere it i
 the probability that a sample stays above the horizon (below 1 at grazing angles for rough
 surfaces).
 
+Length: one concern, the reflection samplers of both NDFs with their densities in two layers
+(over the sphere and for a renderer); the Beckmann visible-slope inversion is most of it.
+
 References
 ----------
 B. Walter, S. Marschner, H. Li, K. Torrance, "Microfacet Models for Refraction through Rough

@@ -4,9 +4,18 @@
   nor ``alias._name`` on an imported module or object of microfit or data_synth, anywhere in
   ``microfit/``, ``data_synth/``, ``benchmarks/``, ``examples/``, ``scripts/`` and the tests
   (a test may reach into the private helpers of the module its file is named after). A
-  private *module* (``fitting/_problem.py``) is the home of an internal API: its plain names
-  may be used anywhere, as the [house] issue intends for the benchmarks.
-* No import circle among microfit's modules (the graph of module-level imports, from the AST).
+  private *module* (``fitting/_problem.py``) is the home of its package's internal API: its
+  plain names may be used anywhere inside that package (next rule).
+* No module imports another package's private module (``microfit.fitting._compile`` from
+  ``microfit/maps/``, ``benchmarks/`` or a test): every import counts, inside functions too.
+  A private module is the home of its own package's internal API; what another package needs
+  gets a public face. Checked per importing area, so that the areas another issue is still
+  reshaping are marked ``xfail(strict=True)`` with their owner, and the lead flips them.
+* No import circle among microfit's modules (the graph of module-level imports, from the AST),
+  and none among its packages (``microfit.fitting`` <-> ``microfit.maps``), where every import
+  counts, inside functions too: a lazy import hides a circle from Python, not from a reader.
+* No file in ``microfit/`` over :data:`MAX_LINES` lines without its reason stated in its module
+  docstring (a line starting ``Length:``).
 * The core package never imports the harnesses (``microfit.tools``) and ``import microfit``
   stays without them.
 * Every file the project writes has the mode of an ordinary file: 0644 under umask 022.
@@ -253,6 +262,156 @@ def test_no_import_circle_in_microfit():
 def test_the_cycle_finder_finds_a_cycle():
     assert _cycles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
     assert _cycles({"a": {"b"}, "b": set()}) == []
+
+
+# ----------------------------------------------------------------------------- every import
+def all_imports(path: Path) -> set[str]:
+    """Absolute names of every import in the file, module level and inside functions."""
+    out = set()
+    for node in ast.walk(ast.parse(path.read_text(encoding="utf-8"))):
+        if isinstance(node, ast.Import):
+            out.update(alias.name for alias in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            source = _resolve(path, node)
+            for alias in node.names:
+                sub = f"{source}.{alias.name}"
+                out.add(sub if _module_file(sub) is not None else source)
+    return out
+
+
+def _private_module(name: str) -> tuple[str, str] | None:
+    """``(home package, private module)`` of a project name with a private segment
+    (``microfit.fitting._compile.call`` -> ``("microfit.fitting", "microfit.fitting._compile")``)."""
+    parts = name.split(".")
+    if parts[0] not in PACKAGES:
+        return None
+    for k, part in enumerate(parts):
+        if _is_private(part):
+            return ".".join(parts[:k]), ".".join(parts[: k + 1])
+    return None
+
+
+def _area(path: Path) -> str:
+    """The importing area: ``microfit.<package>`` (or ``microfit`` for the core modules),
+    ``data_synth``, or a top folder (``benchmarks``, ``tests``, ``examples``, ``scripts``)."""
+    parts = _module_name(path).split(".")
+    if parts[0] == "microfit" and len(parts) > 1:
+        sub = ROOT / "microfit" / parts[1]
+        return f"microfit.{parts[1]}" if sub.is_dir() else "microfit"
+    return parts[0]
+
+
+def private_module_imports(path: Path) -> list[str]:
+    """Every import of another package's private module in the file at ``path`` (a test may
+    import the private module its file is named after)."""
+    importer = _module_name(path)
+    rel = path.relative_to(ROOT).as_posix()
+    found = []
+    for name in sorted(all_imports(path)):
+        private = _private_module(name)
+        if private is None or _inside(importer, private[0]) or _test_may_reach(path, private[1]):
+            continue
+        found.append(f"{rel}: {private[1]}")
+    return sorted(set(found))
+
+
+AREAS = sorted({_area(p) for p in _python_files()})
+
+#: Areas that import another package's private module today, with the issue that removes the
+#: imports (the executable cache leaves fitting/_compile.py for microfit.cache: [guard-maps]
+#: 21/23; the benchmarks' and tests' fitting internals get a public face: [engine] 22).
+PRIVATE_IMPORTS_PENDING = {
+    "benchmarks": "fitting._init/_problem/_residual/_layout/_solver/_ensemble/_logprob/_compile:"
+                  " a public (unstable) internals module, [engine] issue 22",
+    "microfit.cli": "fitting._compile (the cache package, [guard-maps] issues 21/23) and "
+                    "fitting._problem in cli/warmup.py ([guard-maps])",
+    "microfit.maps": "fitting._compile in maps/texels.py (the cache package, [guard-maps] "
+                     "issues 21/23; the solver core, [engine] 22)",
+    "microfit.tools": "cli._common.Parser ([guard-cli] 21 / [instant] 26) and fitting._compile "
+                      "(the cache package, [guard-maps] 21/23)",
+    "tests": "fitting._compile/_layout/_problem/_solver/_assess/_derived/_texel_batch, "
+             "maps._solver, cli._common/_clock: each owner's test files ([engine] 22, "
+             "[guard-maps] 23, [guard-cli] 21)",
+}
+
+
+@pytest.mark.parametrize("area", [
+    pytest.param(a, marks=pytest.mark.xfail(strict=True, reason=PRIVATE_IMPORTS_PENDING[a]))
+    if a in PRIVATE_IMPORTS_PENDING else a for a in AREAS])
+def test_no_import_of_another_packages_private_module(area):
+    found = [r for p in _python_files() if _area(p) == area for r in private_module_imports(p)]
+    assert not found, "imports of another package's private module:\n" + "\n".join(found)
+
+
+def test_the_private_import_detector_finds_function_level_imports(monkeypatch):
+    sample = ROOT / "microfit" / "maps" / "_house_sample.py"
+    code = ("from ..fitting import _compile\nfrom ._solver import fit_lanes\n"
+            "def f():\n    from microfit.cli._common import Parser\n"
+            "    import microfit.fitting._problem as problem\n")
+    monkeypatch.setattr(Path, "read_text", lambda self, encoding=None: code)
+    assert private_module_imports(sample) == [
+        "microfit/maps/_house_sample.py: microfit.cli._common",
+        "microfit/maps/_house_sample.py: microfit.fitting._compile",
+        "microfit/maps/_house_sample.py: microfit.fitting._problem"]
+
+
+def package_graph(package="microfit"):
+    """Subpackage -> subpackages it imports, counting every import (inside functions too)."""
+    def home(name):
+        parts = name.split(".")
+        if len(parts) > 1 and (ROOT / parts[0] / parts[1]).is_dir():
+            return ".".join(parts[:2])
+        return None
+
+    graph = {}
+    for path in sorted((ROOT / package).rglob("*.py")):
+        source = home(_module_name(path))
+        if source is None:
+            continue
+        targets = {home(t) for t in all_imports(path) if t.startswith(package + ".")}
+        graph.setdefault(source, set()).update(t for t in targets if t and t != source)
+    return graph
+
+
+@pytest.mark.xfail(strict=True, reason="microfit.fitting <-> microfit.maps (fitting's batch "
+                   "bridge to the texel engine, maps' use of fitting's cache and layout): one "
+                   "solver core below both, [engine] issue 22")
+def test_no_import_circle_among_microfits_packages():
+    cycles = _cycles(package_graph())
+    assert not cycles, "package circles (every import):\n" + "\n".join(
+        " <-> ".join(c) for c in cycles)
+
+
+# ----------------------------------------------------------------------------- file length
+#: A module longer than this states why in its docstring (a line starting ``Length:``).
+MAX_LINES = 500
+
+LONG_FILES = sorted(p for p in (ROOT / "microfit").rglob("*.py")
+                    if len(p.read_text(encoding="utf-8").splitlines()) > MAX_LINES)
+
+#: Long files another issue is reshaping, with the owner.
+LONG_FILES_PENDING = {
+    "microfit/maps/_solver.py": "the texel engine becomes the solver core, [engine] issue 22",
+    "microfit/fitting/posterior.py": "the fitting package's split, [engine] issue 22",
+}
+
+
+def _stated_length_reason(path: Path) -> bool:
+    doc = ast.get_docstring(ast.parse(path.read_text(encoding="utf-8"))) or ""
+    return any(line.strip().startswith("Length:") for line in doc.splitlines())
+
+
+@pytest.mark.parametrize("rel", [
+    pytest.param(r, marks=pytest.mark.xfail(strict=True, reason=LONG_FILES_PENDING[r]))
+    if r in LONG_FILES_PENDING else r
+    for r in [p.relative_to(ROOT).as_posix() for p in LONG_FILES] or ["(none)"]])
+def test_no_long_file_without_a_stated_reason(rel):
+    if rel == "(none)":
+        return
+    n = len((ROOT / rel).read_text(encoding="utf-8").splitlines())
+    assert _stated_length_reason(ROOT / rel), (
+        f"{rel}: {n} lines > {MAX_LINES}: split it by concern, or state the reason in its "
+        f"docstring (a line starting 'Length:')")
 
 
 def test_the_core_never_imports_the_harnesses():
