@@ -328,3 +328,51 @@ def require_module(name, install):
         return importlib.import_module(name)
     except ImportError as exc:
         pytest.fail(f"{name} is not installed ({exc}): {install}", pytrace=False)
+
+
+# ----------------------------------------------------------------------------- import probe
+#: The steps of the suite's one import probe, in order, each a statement run in one fresh
+#: interpreter; the modules loaded are recorded after each (cumulatively, so "not loaded
+#: after step k" holds for every step up to k).
+IMPORT_PROBE_STEPS = (
+    ("data_synth", "import data_synth"),
+    ("microfit", "import microfit"),
+    ("core", "import microfit.model, microfit.data, microfit.fitting"),
+    ("lazy", "import microfit.fitting.posterior, microfit.plot"),
+    ("api", "names = ('fit', 'fit_batch', 'FitResult', 'ConvergenceWarning', 'load_fit',\n"
+            "         'Posterior', 'sample_posterior')\n"
+            "assert all(callable(getattr(microfit, n)) for n in names)\n"
+            "assert set(names) <= set(dir(microfit)) and set(names) <= set(microfit.__all__)\n"
+            "from microfit import fit, load_fit\n"
+            "assert microfit.fit is fit and callable(microfit.fit)"),
+)
+
+
+@lru_cache(maxsize=None)
+def import_probe():
+    """``{step: frozenset of modules loaded}`` after each of :data:`IMPORT_PROBE_STEPS`, from
+    one fresh interpreter for the whole session (each interpreter costs a JAX import); a
+    step that raised is recorded as ``{step: "error: ..."}`` in ``import_probe()["errors"]``."""
+    import json
+    import sys
+    from pathlib import Path
+
+    code = ["import json, sys, traceback", "out, errors = {}, {}"]
+    for name, statement in IMPORT_PROBE_STEPS:
+        code += ["try:", *("    " + line for line in statement.splitlines()),
+                 "except Exception:", f"    errors[{name!r}] = traceback.format_exc()",
+                 f"out[{name!r}] = sorted(sys.modules)"]
+    code.append("print(json.dumps(dict(steps=out, errors=errors)))")
+    proc = subprocess.run([sys.executable, "-c", "\n".join(code)], capture_output=True,
+                          text=True, check=True, cwd=Path(__file__).resolve().parents[1])
+    doc = json.loads(proc.stdout.strip().splitlines()[-1])
+    probe = {name: frozenset(mods) for name, mods in doc["steps"].items()}
+    probe["errors"] = doc["errors"]
+    return probe
+
+
+def loaded_packages(step, prefixes):
+    """The modules among ``prefixes`` (a package and its submodules) that the import probe's
+    ``step`` had loaded."""
+    return sorted(m for m in import_probe()[step]
+                  if any(m == p or m.startswith(p + ".") for p in prefixes))

@@ -27,12 +27,11 @@ import ast
 import io
 import json
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
+from helpers import loaded_packages
 
 ROOT = Path(__file__).resolve().parent.parent
 TREES = ("microfit", "data_synth", "benchmarks", "examples", "scripts", "tests")
@@ -421,11 +420,8 @@ def test_the_core_never_imports_the_harnesses():
     reach = sorted(f"{m} -> {t}" for m, ts in core.items() for t in ts
                    if _inside(t, "microfit.tools"))
     assert not reach, reach
-    code = ("import sys, microfit, microfit.model, microfit.data, microfit.fitting\n"
-            "print(sorted(m for m in sys.modules if m.startswith('microfit.tools')))\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True, cwd=ROOT)
-    assert out.stdout.strip() == "[]"
+    # The suite's one import probe: after import microfit, .model, .data, .fitting.
+    assert loaded_packages("core", ("microfit.tools",)) == []
 
 
 # ----------------------------------------------------------------------------- file modes

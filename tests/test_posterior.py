@@ -13,8 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
-import sys
 import warnings
 
 import numpy as np
@@ -26,6 +24,7 @@ from microfit import MeasurementTable
 from microfit.fitting import FitResult
 from microfit.fitting import posterior as P
 from microfit.fitting.lsq import ConvergenceWarning
+from helpers import loaded_packages
 from posterior_cases import MODEL, copper, quiet_sample, synthetic  # noqa: F401 (a fixture)
 
 
@@ -329,12 +328,9 @@ def test_calibration_fast():
 
 # ---------------------------------------------------------------------- the package
 def test_posterior_and_plot_modules_import_emcee_and_matplotlib_lazily():
-    code = ("import sys, microfit, microfit.fitting.posterior, microfit.plot\n"
-            "print(','.join(sorted(m for m in sys.modules "
-            "if m.split('.')[0] in ('emcee', 'matplotlib'))))\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         check=True)
-    assert out.stdout.strip() == ""
+    # The suite's one import probe (helpers.import_probe), after import microfit.fitting.
+    # posterior and microfit.plot.
+    assert loaded_packages("lazy", ("emcee", "matplotlib")) == []
 
 
 def test_cli_posterior_writes_a_valid_json(copper, tmp_path, monkeypatch):

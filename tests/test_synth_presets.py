@@ -15,13 +15,12 @@ agree with the luxpop / Mitsuba tables used here to 0.001.
 """
 
 import math
-import subprocess
-import sys
 
 import numpy as np
 import pytest
 
 from data_synth import presets, spectra
+from helpers import loaded_packages
 
 #: Real-Time Rendering, 4th ed., table 9.2 (linear RGB).
 PUBLISHED_F0 = {
@@ -186,6 +185,5 @@ def test_bad_truth_input_names_the_problem(material, overrides, match):
 
 
 def test_import_data_synth_does_not_import_colour():
-    code = "import sys, data_synth; print('colour' in sys.modules)"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
-    assert out.stdout.strip() == "False"
+    # The suite's one import probe (helpers.import_probe), after import data_synth.
+    assert loaded_packages("data_synth", ("colour",)) == []
