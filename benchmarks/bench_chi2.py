@@ -7,21 +7,18 @@ rejected (the suite keeps one of them). Prints a markdown table; exit status 1 i
 
 Run from the repository root::
 
-    python benchmarks/bench_chi2.py            # ~3-5 min on 2 cores
-    python benchmarks/bench_chi2.py --quick    # the suite's 10 cases and the power checks
+    PYTHONPATH=tests python -m benchmarks.bench_chi2            # ~3-5 min on 2 cores
+    PYTHONPATH=tests python -m benchmarks.bench_chi2 --quick    # the suite's 10 cases and the power checks
 """
 
 from __future__ import annotations
 
 import argparse
 import sys
-from pathlib import Path
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 import chi2  # noqa: E402
 import test_sampling as ts  # noqa: E402

@@ -11,8 +11,8 @@ times. The bar (issue #16): the generating variant ranks first in >= 90 % of see
 Truths: isotropic alpha = 0.2; anisotropic alpha_x = 0.3, alpha_y = 0.1, rotation 30 deg;
 F0 = (0.9, 0.6, 0.3); diffuse albedo (0.2, 0.1, 0.05) where the variant has the lobe.
 
-    python benchmarks/bench_compare.py --seeds 20 --force
-    python benchmarks/bench_compare.py --seeds 2 --out /tmp/compare.md   # a smoke run
+    python -m benchmarks.bench_compare --seeds 20 --force
+    python -m benchmarks.bench_compare --seeds 2 --out /tmp/compare.md   # a smoke run
 """
 
 from __future__ import annotations
@@ -131,7 +131,7 @@ def main(argv=None):
     parser.add_argument("--force", action="store_true", help="replace an existing --out")
     parser.add_argument("--quiet", action="store_true")
     args = parser.parse_args(argv)
-    command = "python benchmarks/bench_compare.py " + " ".join(argv or sys.argv[1:])
+    command = "python -m benchmarks.bench_compare " + " ".join(argv or sys.argv[1:])
     names, confusion, gaps, seconds = run(args.seeds, progress=not args.quiet)
     text = markdown(names, confusion, gaps, seconds, args.seeds, command.strip())
     atomic_write(args.out, text, force=args.force)

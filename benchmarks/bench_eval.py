@@ -23,20 +23,13 @@ Every figure is the median over ``--repeats`` calls (compiled and warmed first);
 against numpy's value evaluation in the same process. Results go to ``results/eval.md``
 (an existing one is replaced only with ``--force``; ``--no-write`` prints only).
 
-    python benchmarks/bench_eval.py --force            # full: N = 10^6, 7 repeats
-    python benchmarks/bench_eval.py --quick --force    # N = 10^6, 3 repeats, fewer variants
+    python -m benchmarks.bench_eval --force            # full: N = 10^6, 7 repeats
+    python -m benchmarks.bench_eval --quick --force    # N = 10^6, 3 repeats, fewer variants
 """
 
 from __future__ import annotations
 
 import argparse
-import datetime
-import os
-import pathlib
-import platform
-import statistics
-import subprocess
-import sys
 import time
 
 import jax
@@ -46,103 +39,13 @@ jax.config.update("jax_enable_x64", True)
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-HERE = pathlib.Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
-sys.path.insert(0, str(HERE.parent))
-
 import microfit  # noqa: E402
+from microfit.io.atomic import check_target  # noqa: E402
 from microfit.fitting import _layout, _problem, _residual  # noqa: E402
 from microfit.model import geometry  # noqa: E402
 from microfit.frames import uniform_hemisphere  # noqa: E402
-from microfit.io.atomic import atomic_write, check_target  # noqa: E402
-from numpy_model import NumpyBRDF  # noqa: E402
-
-RESULTS = HERE / "results"
-
-
-# ---------------------------------------------------------------------- shared helpers
-def machine_info():
-    """A one-paragraph description of the machine and the software versions."""
-    cpu = "unknown CPU"
-    try:
-        with open("/proc/cpuinfo") as fh:
-            for line in fh:
-                if line.startswith("model name"):
-                    cpu = line.split(":", 1)[1].strip()
-                    break
-    except OSError:
-        pass
-    try:
-        load = os.getloadavg()
-        load_s = f"load average {load[0]:.1f} / {load[1]:.1f} / {load[2]:.1f} (1/5/15 min) at start"
-    except OSError:
-        load_s = "load unknown"
-    import optimistix
-    import scipy
-
-    return (
-        f"{os.cpu_count()} CPU cores (nproc), {cpu}, {platform.system()} {platform.machine()}; "
-        f"{load_s}; Python {platform.python_version()}, jax {jax.__version__} "
-        f"({jax.devices()[0].platform}), optimistix {optimistix.__version__}, "
-        f"numpy {np.__version__}, scipy {scipy.__version__}"
-    )
-
-
-def git_revision():
-    try:
-        rev = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=HERE.parent,
-                             capture_output=True, text=True, check=True).stdout.strip()
-        dirty = subprocess.run(["git", "status", "--porcelain", "microfit"], cwd=HERE.parent,
-                               capture_output=True, text=True, check=True).stdout.strip()
-        return rev + (" + uncommitted changes under microfit/" if dirty else "")
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
-def timed(fn, repeats, warm=1):
-    """Median wall time (s) of ``fn()`` over ``repeats`` calls, after ``warm`` calls.
-
-    ``fn`` must block until its result is ready (``jax.block_until_ready``). Returns a
-    float (the median wall time) carrying ``.cpu``: the median process CPU time (all
-    threads), which a shared, overloaded machine inflates much less than the wall time.
-    """
-    for _ in range(warm):
-        fn()
-    times, cpu = [], []
-    for _ in range(repeats):
-        c0 = time.process_time()
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-    return Timing(statistics.median(times), statistics.median(cpu))
-
-
-class Timing(float):
-    """A median wall time in seconds, with the median CPU time as ``.cpu``."""
-
-    def __new__(cls, wall, cpu):
-        obj = super().__new__(cls, wall)
-        obj.cpu = cpu
-        return obj
-
-
-def markdown_table(header, rows):
-    out = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
-    out += ["| " + " | ".join(str(c) for c in row) + " |" for row in rows]
-    return "\n".join(out)
-
-
-def write_result(name, title, command, sections, force=False):
-    """Write ``results/NAME.md``: the command, the date, the machine, then ``sections``."""
-    now = datetime.datetime.now().astimezone().strftime("%Y-%m-%d %H:%M %Z")
-    text = [f"# {title}", "", f"Command: `{command}`  ", f"Date: {now}  ",
-            f"Revision: {git_revision()}  ", f"Machine: {machine_info()}", ""]
-    text += sections
-    path = RESULTS / f"{name}.md"
-    atomic_write(path, "\n".join(text).rstrip() + "\n", force=force)
-    return path
-
+from benchmarks.common import RESULTS, markdown_table, timed, write_result  # noqa: E402,F401
+from benchmarks.numpy_model import NumpyBRDF  # noqa: E402
 
 # ---------------------------------------------------------------------- the cases
 CASES = {
@@ -313,7 +216,7 @@ def main(argv=None):
           f"{r['ratio']:.2f}x", f"{r['cpu'] * 1e3:.1f}", f"{args.n / r['cpu'] / 1e6:.1f}",
           f"{r['ratio_cpu']:.2f}x") for r in all_rows],
     )
-    command = "python benchmarks/bench_eval.py --force" + (" --quick" if args.quick else "") + (
+    command = "python -m benchmarks.bench_eval --force" + (" --quick" if args.quick else "") + (
         f" -n {args.n}" if args.n != 10**6 else "") + (
         f" --repeats {args.repeats}" if args.repeats else "")
     notes = [

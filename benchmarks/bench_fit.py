@@ -30,8 +30,8 @@ Timings are medians over ``--repeats`` runs, interleaved (microfit and scipy alt
 every repeat), so machine load affects both alike; quote the ratios. Results go to
 ``results/fit.md``.
 
-    python benchmarks/bench_fit.py             # full run
-    python benchmarks/bench_fit.py --quick     # a couple of minutes
+    python -m benchmarks.bench_fit             # full run
+    python -m benchmarks.bench_fit --quick     # a couple of minutes
 """
 
 from __future__ import annotations
@@ -45,11 +45,13 @@ import warnings
 
 import numpy as np
 
-# bench_eval sets jax_enable_x64 and sys.path on import.
-from bench_eval import RESULTS as RESULTS_DIR  # noqa: E402
-from bench_eval import markdown_table, write_result  # noqa: E402
+import jax
 
-import jax  # noqa: E402
+jax.config.update("jax_enable_x64", True)
+
+from benchmarks.common import RESULTS as RESULTS_DIR  # noqa: E402
+from benchmarks.common import markdown_table, write_result  # noqa: E402
+
 import jax.numpy as jnp  # noqa: E402
 from scipy.optimize import least_squares  # noqa: E402
 
@@ -63,7 +65,7 @@ from microfit.fitting._problem import BATCH_AXES, prepare, prepare_stacked  # no
 from microfit.fitting._solver import Limits  # noqa: E402
 from microfit.fitting._solver import solve as mf_solve  # noqa: E402
 from microfit.fitting._solver.lm import DAMPING  # noqa: E402
-from numpy_model import LogResidualProblem, NumpyBRDF  # noqa: E402
+from benchmarks.numpy_model import LogResidualProblem, NumpyBRDF  # noqa: E402
 
 TRUTH = dict(alpha=0.1225, f0=np.array([0.95, 0.64, 0.54]))
 FAR_START = dict(alpha=0.4, f0=np.array([0.5, 0.5, 0.5]))
@@ -798,7 +800,7 @@ def main(argv=None):
     parser.add_argument("--force", action="store_true",
                         help="overwrite an existing results/*.md")
     args = parser.parse_args(argv)
-    command = "python benchmarks/bench_fit.py" + " ".join(
+    command = "python -m benchmarks.bench_fit" + " ".join(
         [""] + [a for a in (argv if argv is not None else sys.argv[1:])])
     if args.latency:
         repeats = args.repeats or 30

@@ -7,20 +7,16 @@ slope-space quadrature of ``tests/helpers.py`` with 2 x 256 x 256 nodes.
 
 Run from the repository root::
 
-    python benchmarks/bench_furnace.py
+    PYTHONPATH=tests python -m benchmarks.bench_furnace
 """
 
 from __future__ import annotations
 
 import math
-import sys
-from pathlib import Path
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 import numpy as np  # noqa: E402
 

@@ -29,9 +29,9 @@ Two more modes, for the claims about captures (each writes a synthetic capture w
 
 Usage::
 
-    python benchmarks/bench_maps.py --texels 4096 --samples 64 --batch-tables 1000 \\
+    python -m benchmarks.bench_maps --texels 4096 --samples 64 --batch-tables 1000 \\
         --scipy-tables 256 --out benchmarks/results/maps.md   # its later sections are kept
-    python benchmarks/bench_maps.py --memory 128,256,512 --kill 512
+    python -m benchmarks.bench_maps --memory 128,256,512 --kill 512
 """
 
 from __future__ import annotations
@@ -189,8 +189,7 @@ def _scipy_fit(problem, n_channels, anisotropic):
 
 def bench_scipy(model, wi, wo, y, truth, n):
     """A scipy loop over the first ``n`` tables (one pass: no compile, nothing to warm)."""
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from numpy_model import LogResidualProblem, NumpyBRDF
+    from benchmarks.numpy_model import LogResidualProblem, NumpyBRDF
 
     brdf = NumpyBRDF(model.ndf, anisotropic=model.anisotropic, diffuse=model.diffuse)
     t0, c0 = time.perf_counter(), time.process_time()
@@ -329,7 +328,7 @@ def main(argv=None):
     if args.out:
         from microfit.io.atomic import atomic_write
 
-        meta = (f"`python benchmarks/bench_maps.py --texels {args.texels} --samples "
+        meta = (f"`python -m benchmarks.bench_maps --texels {args.texels} --samples "
                 f"{args.samples} --batch-tables {args.batch_tables} --scipy-tables "
                 f"{args.scipy_tables} --repeat {args.repeat}` "
                 f"on {platform.machine()} ({jax.devices()[0].platform}, "

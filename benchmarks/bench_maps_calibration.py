@@ -13,7 +13,7 @@ uniform), with the same light/view pairs. ``--truth tables`` fits ``bench_maps.p
 instead (64 random light/view pairs per texel, 5 % noise, no diffuse lobe: where Beckmann's
 tail puts most samples under the log floor).
 
-Run: ``python benchmarks/bench_maps_calibration.py --size 48`` (2,304 texels per model).
+Run: ``python -m benchmarks.bench_maps_calibration --size 48`` (2,304 texels per model).
 """
 
 from __future__ import annotations
@@ -22,11 +22,8 @@ import argparse
 import math
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 MODELS = {"ggx-iso": ("ggx", False), "ggx-aniso": ("ggx", True),
           "beckmann-iso": ("beckmann", False), "beckmann-aniso": ("beckmann", True)}
@@ -44,7 +41,7 @@ def capture_data(size, ndf, anisotropic, diffuse, seed, truth_kind):
 
     n = size * size
     if truth_kind == "tables":
-        from bench_maps import make_tables
+        from benchmarks.bench_maps import make_tables
 
         model = microfit.Model(ndf=ndf, anisotropic=anisotropic)
         wi, wo, y, truth = make_tables(model, n, 64, seed)

@@ -8,7 +8,7 @@ switches on). Prints the first-call seconds and the compile counters of each pro
 
 Usage::
 
-    python benchmarks/bench_maps_first_call.py --models iso,aniso --dtype float64
+    python -m benchmarks.bench_maps_first_call --models iso,aniso --dtype float64
 """
 
 from __future__ import annotations
@@ -22,9 +22,8 @@ from pathlib import Path
 
 CHILD = """
 import json, sys, time
-sys.path.insert(0, {bench!r})
 import jax
-from bench_maps import make_tables
+from benchmarks.bench_maps import make_tables
 import microfit
 from microfit.fitting._compile import COMPILE_STATS, enable_persistent_cache
 from microfit.maps import SolverConfig, fit_texels
@@ -43,14 +42,15 @@ def main(argv=None):
     p.add_argument("--dtype", default="float64")
     p.add_argument("--texels", type=int, default=4096)
     args = p.parse_args(argv)
-    bench = str(Path(__file__).resolve().parent)
+    root = str(Path(__file__).resolve().parents[1])
     for kind in args.models.split(","):
         with tempfile.TemporaryDirectory() as cache:
             for run in ("cold", "warm cache"):
-                code = CHILD.format(bench=bench, cache=cache, aniso=kind == "aniso",
+                code = CHILD.format(cache=cache, aniso=kind == "aniso",
                                     texels=args.texels, dtype=args.dtype)
-                out = subprocess.run([sys.executable, "-c", code], capture_output=True,
-                                     text=True, check=True).stdout.strip().splitlines()[-1]
+                proc = subprocess.run([sys.executable, "-c", code], capture_output=True,
+                                      text=True, check=True, cwd=root)
+                out = proc.stdout.strip().splitlines()[-1]
                 r = json.loads(out)
                 print(f"{kind} {args.dtype} {run}: first call {r['first_s']:.2f} s "
                       f"(compiled {r['count']}, {r['seconds']:.2f} s; loaded {r['loaded']}, "

@@ -10,8 +10,8 @@ last tile's checkpoint: the maps written one parameter at a time). The kernel's 
 
 Usage::
 
-    python benchmarks/bench_maps_memory.py --size 2048 --folder /tmp/maps2048
-    python benchmarks/bench_maps_memory.py --size 2048 --folder /tmp/maps2048 -- --diffuse
+    python -m benchmarks.bench_maps_memory --size 2048 --folder /tmp/maps2048
+    python -m benchmarks.bench_maps_memory --size 2048 --folder /tmp/maps2048 -- --diffuse
 
 (arguments after ``--`` go to ``fit-maps``). The 2048 capture takes ~1.8 GB of disk.
 ``--writer-only`` measures the map assembly alone (:func:`microfit.maps.writer.write_maps` on

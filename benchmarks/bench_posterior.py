@@ -36,13 +36,13 @@
 Results are written (not asserted) to ``benchmarks/results/posterior.md``, each section with
 the command that produced it::
 
-    python benchmarks/bench_posterior.py speed
-    python benchmarks/bench_posterior.py kernels
-    python benchmarks/bench_posterior.py calibration
-    python benchmarks/bench_posterior.py latency
-    python benchmarks/bench_posterior.py gaussian
-    python benchmarks/bench_posterior.py calibration --tables 10 --cases brushed   # small
-    python benchmarks/bench_posterior.py speed --steps 200 --quick   # a smoke run
+    python -m benchmarks.bench_posterior speed
+    python -m benchmarks.bench_posterior kernels
+    python -m benchmarks.bench_posterior calibration
+    python -m benchmarks.bench_posterior latency
+    python -m benchmarks.bench_posterior gaussian
+    python -m benchmarks.bench_posterior calibration --tables 10 --cases brushed   # small
+    python -m benchmarks.bench_posterior speed --steps 200 --quick   # a smoke run
 
 References
 ----------
@@ -529,7 +529,7 @@ def main(argv=None):
         p.add_argument("--no-write", action="store_true", help="print, do not write results")
         p.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args(argv)
-    command = "python benchmarks/bench_posterior.py " + " ".join(
+    command = "python -m benchmarks.bench_posterior " + " ".join(
         a for a in (argv if argv is not None else sys.argv[1:]) if a not in ("-v", "--verbose"))
     t0 = time.perf_counter()
     text = {"speed": speed, "kernels": kernels, "calibration": calibration,

@@ -6,8 +6,8 @@ process; reported: total wall and CPU time, rows per second. The files are made 
 temporary folder first (not timed). Results go to ``results/read.md`` (replaced only with
 ``--force``).
 
-    python benchmarks/bench_read.py --force
-    python benchmarks/bench_read.py --no-write      # print only
+    python -m benchmarks.bench_read --force
+    python -m benchmarks.bench_read --no-write      # print only
 """
 
 from __future__ import annotations
@@ -72,7 +72,7 @@ def main(argv=None):
             f"(median of {args.repeats} passes; {rows / wall / 1e6:.2f} M rows/s wall)")
     print(line)
     if not args.no_write:
-        command = "python benchmarks/bench_read.py --force" + (
+        command = "python -m benchmarks.bench_read --force" + (
             f" --files {args.files}" if args.files != 100 else "")
         text = ("# Reading measurement CSV files\n\n"
                 f"Command: `{command}`\n\n{line}.\n\n"

@@ -8,20 +8,17 @@ misses ``REL_TOL``.
 
 Run from the repository root::
 
-    python benchmarks/bench_recovery.py      # ~2-3 min on a quiet 2-core machine
+    PYTHONPATH=tests python -m benchmarks.bench_recovery      # ~2-3 min on a quiet 2-core machine
 """
 
 from __future__ import annotations
 
 import sys
 import time
-from pathlib import Path
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 import test_recovery as tr  # noqa: E402
 from fit_cases import fit_quiet  # noqa: E402

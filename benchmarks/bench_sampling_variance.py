@@ -12,8 +12,8 @@ copied into ``benchmarks/results/energy.md``), not asserted: the tests assert.
 
 Usage::
 
-    python benchmarks/bench_sampling_variance.py            # ~1-2 min on 2 cores
-    python benchmarks/bench_sampling_variance.py --n 200000 # quicker
+    python -m benchmarks.bench_sampling_variance            # ~1-2 min on 2 cores
+    python -m benchmarks.bench_sampling_variance --n 200000 # quicker
 """
 
 from __future__ import annotations

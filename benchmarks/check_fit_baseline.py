@@ -8,7 +8,7 @@ and compares every parameter with the baseline JSON of the same name in ``BASELI
 ``|new - old| <= tol * stderr_old`` (default ``tol = 1e-3``; an exactly fixed or zero-error
 entry must match to 1e-12 relative). Prints one line per table; exit status 1 on a mismatch.
 
-Usage: ``python benchmarks/check_fit_baseline.py BASELINE_DIR [--tol 1e-3]``
+Usage: ``python -m benchmarks.check_fit_baseline BASELINE_DIR [--tol 1e-3]``
 """
 
 from __future__ import annotations

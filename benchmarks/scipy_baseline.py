@@ -9,15 +9,12 @@ only, which favours scipy). Isotropic GGX with Schlick RGB F0 (the bench's ``iso
 
 from __future__ import annotations
 
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 from scipy.optimize import least_squares
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-from numpy_model import LogResidualProblem, NumpyBRDF  # noqa: E402
+from benchmarks.numpy_model import LogResidualProblem, NumpyBRDF  # noqa: E402
 
 from microfit import Model  # noqa: E402
 from microfit.fitting._init import best_start  # noqa: E402

@@ -6,7 +6,7 @@ of the smooth region lie under the log floor.
 Captures of 32 x 32 texels rendered in memory (``data_synth.capture.render_capture``, the
 pixels ``data-synth capture --ndf beckmann`` writes), fitted by :func:`microfit.maps.fit_maps`
 in tiles of 256 texels (one compiled shape per model). Figures per map and region over 2,304
-texels: ``python benchmarks/bench_maps_calibration.py``.
+texels: ``python -m benchmarks.bench_maps_calibration``.
 """
 
 import numpy as np

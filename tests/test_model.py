@@ -377,7 +377,7 @@ FURNACE_FIGURES = {
 def test_furnace_figures_of_the_docs(ndf):
     """The documented single-scattering albedos, to their 4 decimals: |E - figure| <= 5e-5
     (rounding) + 2e-5 (the 256-node quadrature's error: 1.5e-5 against 1 - ln 2 at GGX,
-    alpha = 1, normal incidence). The table itself: ``python benchmarks/bench_furnace.py``."""
+    alpha = 1, normal incidence). The table itself: ``PYTHONPATH=tests python -m benchmarks.bench_furnace``."""
     mus = np.array([0.5, 1.0])
     wos = sph(np.arccos(mus), 0.0)
     for masking in ("smith-correlated", "smith-separable"):

@@ -7,7 +7,7 @@ which every pair of option values that can occur together does (checked by
 :func:`test_pairwise_array_covers_every_pair`). Each configuration compiles its own fit
 (~10 s on a quiet 2-core machine), so the suite fits :data:`SUITE_ROWS`, 4 rows of the array
 in which every value of every option occurs at least once, and
-``python benchmarks/bench_recovery.py`` fits all 13.
+``PYTHONPATH=tests python -m benchmarks.bench_recovery`` fits all 13.
 
 Tables: 300 monochrome samples, directions uniform in solid angle with cos(theta) >= 0.1,
 values from the truth model in float64 (noise-free: a perfect fit exists). Every free
