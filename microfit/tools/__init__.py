@@ -1,6 +1,25 @@
-"""Harnesses that measure microfit: ``microfit bench`` and ``microfit stress``.
+"""Harnesses that measure microfit: ``microfit bench`` and ``microfit stress`` (public face).
 
-They live beside the library, not in it: nothing in the core package imports
-``microfit.tools`` (a test checks it), and the harnesses use the library only through its
-public names. :mod:`microfit.tools.progress` is their shared progress bar.
+They ship with the package because the ``microfit`` command delegates ``bench`` and
+``stress`` to them (an installed user runs them without a checkout), but they are not part of
+the library: nothing in the core package imports ``microfit.tools`` and ``import microfit``
+stays without it (``tests/test_house.py`` checks both). What they use of the library is its
+public names, except the lines listed below, which wait for the public faces being built
+([guard-cli] issue 21: the CLI's ``Parser``; [guard-maps] issues 21/23: the executable cache's
+compile counter).
+
+Public names
+------------
+:mod:`microfit.tools.bench`
+    its ``__all__``: ``run_bench``, ``main``, ``add_arguments``, ``default_matrix``,
+    ``quick_matrix``, ``pareto_front``, ``pareto_by_problem``, ``write_outputs``,
+    ``skip_table``, ``import_table``, ``load_baseline``, ``DEFAULT``.
+:mod:`microfit.tools.stress`
+    its ``__all__``: ``run_stress``, ``main``, ``add_arguments``, ``format_report``,
+    ``judge_fit``, ``truth_table``, ``canonical_truth``, ``jsonable``, ``SECTIONS``,
+    ``FALSE_SE``.
+:mod:`microfit.tools.progress`
+    ``Progress``, the harnesses' shared progress bar.
+
+Everything else (the underscore modules of ``bench/`` and ``stress/``) is the harnesses' own.
 """

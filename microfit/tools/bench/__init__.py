@@ -22,7 +22,7 @@ The skip table
 --------------
 Eval cost (``Model.eval``, jitted, median of interleaved repeats) and fit cost of: iso vs
 aniso, diffuse off/on, multiscatter off/on, free vs fixed F0, monochrome vs RGB; compile
-counts of repeated fits (``COMPILE_STATS`` of :mod:`microfit.fitting._compile`); ``import microfit`` and
+counts of repeated fits (the executable cache's ``COMPILE_STATS``); ``import microfit`` and
 CLI start-up time, and which optional packages (emcee, OpenEXR, matplotlib, colour) each
 path imports (a fresh subprocess per path, ``sys.modules``).
 
