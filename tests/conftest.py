@@ -1,18 +1,24 @@
-"""Precision of the test suite, explicit per test.
+"""Precision and executable cache of the test suite, explicit per test.
 
-Every test runs inside ``jax.enable_x64(...)`` chosen by its ``precision`` marker:
+Precision: every test runs inside ``jax.enable_x64(...)`` chosen by its ``precision`` marker:
 ``@pytest.mark.precision("float32")`` runs it with JAX's 32-bit defaults (the float32 lane,
 ``tests/test_float32.py``), ``@pytest.mark.precision("float64")`` (or no marker) with 64-bit
 ones. The unmarked default is float64 because that is the library's documented dtype for
 fitting (../shared/DESIGN.md, "dtype"); a module states its choice with
-``pytestmark = pytest.mark.precision(...)``.
+``pytestmark = pytest.mark.precision(...)``. Module-level code (collection) runs with float64
+enabled as well, so that constants built at import time have the precision of the tests that
+use them.
 
-Module-level code (collection) runs with float64 enabled as well, so that constants built at
-import time have the precision of the tests that use them.
-
-The suite never touches the user's cache: ``MICROFIT_CACHE_DIR`` points at a fresh temporary
-folder for the whole run (subprocesses inherit it), and microfit's persistent executable cache,
-which an in-process CLI call switches on, is switched off again after every test.
+Executable cache: the suite never touches the user's cache. ``MICROFIT_CACHE_DIR`` points at
+one fresh temporary folder for the whole run (subprocesses inherit it), and microfit's
+persistent executable cache is switched on in that folder for every test: a program one test
+compiles, in this process or in a CLI subprocess, is loaded by every later test and process
+instead of traced and compiled again. A test that must see a cold path (it counts
+compilations from nothing, or checks that the cache is off by default) is marked
+``@pytest.mark.cold_cache`` (or named in :data:`COLD_CACHE`): it runs with the persistent
+cache off (in-memory only), and manages its own folder if it needs one. After every test the
+session's cache is switched on again, whatever the test or an in-process CLI call did, so no
+test depends on the order the tests run in.
 """
 
 import os
@@ -21,9 +27,19 @@ import tempfile
 import jax
 import pytest
 
-os.environ["MICROFIT_CACHE_DIR"] = tempfile.mkdtemp(prefix="microfit-test-cache-")
+SESSION_CACHE_DIR = tempfile.mkdtemp(prefix="microfit-test-cache-")
+os.environ["MICROFIT_CACHE_DIR"] = SESSION_CACHE_DIR
 
 PRECISIONS = {"float64": True, "float32": False}
+
+#: Tests (node-id prefixes, relative to the repository) that count compilations from a cold
+#: start or read the cache's default state, in files whose owners did not mark them; a test
+#: file may instead carry ``pytest.mark.cold_cache`` itself.
+COLD_CACHE = (
+    "tests/test_compile_cache.py",  # its own folders; the default-off state
+    "tests/test_posterior.py::test_one_compilation_one_call_per_half_ensemble",
+    "tests/test_maps_solver.py::test_one_compile_per_configuration_and_shape",
+)
 
 jax.config.update("jax_enable_x64", True)
 
@@ -34,6 +50,17 @@ def pytest_configure(config):
         "precision(name): run the test under jax.enable_x64 for 'float64' (default) or with "
         "32-bit defaults for 'float32'",
     )
+    config.addinivalue_line(
+        "markers",
+        "cold_cache: run the test with microfit's persistent executable cache off (it counts "
+        "compilations from a cold start or checks the default state)",
+    )
+
+
+def pytest_collection_modifyitems(config, items):
+    for item in items:
+        if item.nodeid.startswith(COLD_CACHE):
+            item.add_marker(pytest.mark.cold_cache)
 
 
 @pytest.fixture(autouse=True)
@@ -48,10 +75,27 @@ def jax_precision(request):
 
 
 @pytest.fixture(autouse=True)
-def no_persistent_cache_left_on():
-    """Switch microfit's persistent executable cache off after each test (an in-process CLI
-    call switches it on), so that no test depends on the order the tests run in."""
-    yield
-    from microfit.fitting import disable_persistent_cache
+def session_executable_cache(request):
+    """The session's persistent executable cache, on for the test (off for a ``cold_cache``
+    test), and on again after it whatever the test switched."""
+    from microfit.fitting import disable_persistent_cache, enable_persistent_cache
 
-    disable_persistent_cache()
+    if request.node.get_closest_marker("cold_cache"):
+        disable_persistent_cache()
+    else:
+        enable_persistent_cache(SESSION_CACHE_DIR)
+    yield
+    enable_persistent_cache(SESSION_CACHE_DIR)
+
+
+def pytest_terminal_summary(terminalreporter):
+    """This process's compilations and executables loaded from the session's cache."""
+    import sys
+
+    compile_module = sys.modules.get("microfit.fitting._compile")
+    if compile_module is not None:
+        stats = compile_module.COMPILE_STATS
+        terminalreporter.write_line(
+            f"microfit executables: {stats['count']} compiled ({stats['seconds']:.1f} s), "
+            f"{stats.get('loaded', 0)} loaded from {SESSION_CACHE_DIR} "
+            f"({stats.get('load_seconds', 0.0):.1f} s)")
