@@ -21,10 +21,9 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.common import RESULTS, write_result
 from microfit import MeasurementTable
-from microfit.io.atomic import atomic_write, check_target
-
-RESULTS = Path(__file__).resolve().parent / "results"
+from microfit.io.atomic import check_target
 
 
 def make_files(folder, n_files, seed=0):
@@ -74,11 +73,10 @@ def main(argv=None):
     if not args.no_write:
         command = "python -m benchmarks.bench_read --force" + (
             f" --files {args.files}" if args.files != 100 else "")
-        text = ("# Reading measurement CSV files\n\n"
-                f"Command: `{command}`\n\n{line}.\n\n"
-                "CPU time is the process's (all threads); on a shared machine the wall time "
-                "includes waiting for a core.\n")
-        atomic_write(out_path, text, force=args.force)
+        write_result("read", "Reading measurement CSV files", command,
+                     [f"{line}.", "", "CPU time is the process's (all threads); on a shared "
+                      "machine the wall time includes waiting for a core."],
+                     force=args.force, path=out_path)
         print(f"wrote {out_path}")
     return 0
 
