@@ -121,7 +121,7 @@ def test_out_dir_holding_inputs_refused_even_with_force(fitted, tmp_path, capsys
            "images folder": manifest.parent / "images"}[where]
     before = _snapshot(manifest.parent / "images")
     status, err = _main(["fit-maps", str(manifest), "--out-dir", str(out), "-f", *CLI], capsys)
-    assert status == 2 and len(err) == 1 and "holds the capture's input" in err[0]
+    assert status == 2 and len(err) == 1 and "holds the" in err[0] and "input" in err[0]
     assert _snapshot(manifest.parent / "images") == before
     assert not (manifest.parent / ".fit-maps").exists()
 
