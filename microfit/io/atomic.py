@@ -52,7 +52,7 @@ from typing import NamedTuple
 from ..errors import SpecialFileError, file_kind, os_error, printable
 
 __all__ = ["UndeclaredOutputError", "atomic_directory", "atomic_output", "atomic_path",
-           "atomic_set", "atomic_write", "check_target"]
+           "atomic_set", "atomic_write", "check_target", "exchange_directories"]
 
 #: Permission bits asked for a new file; the kernel takes the umask off, as for ``open``.
 _NEW_FILE_MODE = 0o666
@@ -291,6 +291,38 @@ def _check_directory_target(path, force):
     return real, st is not None
 
 
+def exchange_directories(a, b):
+    """Swap the folders ``a`` and ``b``: afterwards ``a`` holds what ``b`` held and back.
+
+    Atomic where the system has ``renameat2(RENAME_EXCHANGE)`` (Linux): a reader of ``b``
+    sees the old folder or the new one, never neither. Elsewhere three renames (``b`` briefly
+    absent). The one folder swap of microfit (:func:`atomic_directory`, ``fit-maps``).
+    """
+    a, b = Path(a), Path(b)
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        renameat2 = libc.renameat2
+    except (OSError, AttributeError):
+        renameat2 = None
+    if renameat2 is not None:
+        at_fdcwd, rename_exchange = -100, 2
+        if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
+            return
+        code = ctypes.get_errno()
+        if code not in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP):
+            raise OSError(code, os.strerror(code), str(b))
+    aside = b.parent / f".{b.name}.{secrets.token_hex(8)}.old"
+    os.rename(b, aside)
+    try:
+        os.rename(a, b)
+    except BaseException:
+        os.rename(aside, b)
+        raise
+    os.rename(aside, a)
+
+
 @contextlib.contextmanager
 def atomic_directory(path, *, force=False):
     """A fresh sibling folder to fill; on success it takes the place of the folder ``path``.
@@ -336,14 +368,8 @@ def atomic_directory(path, *, force=False):
     try:
         yield fresh
         if exists:
-            old = real.parent / f".{real.name}.{secrets.token_hex(8)}.old"
-            os.rename(real, old)
-            try:
-                os.rename(fresh, real)
-            except BaseException:
-                os.rename(old, real)
-                raise
-            shutil.rmtree(old, ignore_errors=True)
+            exchange_directories(fresh, real)  # ``fresh`` now holds the old folder
+            shutil.rmtree(fresh, ignore_errors=True)
         else:
             os.rename(fresh, real)  # fails if a non-empty folder appeared meanwhile
         _fsync_dir(real.parent)

@@ -16,7 +16,6 @@ interrupted run -- with ``force`` too -- leaves the previous finished fit as it 
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import os
 import secrets
@@ -29,6 +28,7 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
+from ..io.atomic import exchange_directories
 from ..model import Model
 from ._solver import SolverConfig
 from .texels import fit_texels
@@ -146,33 +146,10 @@ def _layout(model, channels):
     return TileLayout(arrays)
 
 
-def _exchange(a, b):
-    """Swap the folders ``a`` and ``b`` atomically (Linux ``renameat2``), else by two
-    renames (``b`` briefly absent); afterwards ``a`` holds what ``b`` held."""
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        renameat2 = libc.renameat2
-    except (OSError, AttributeError):
-        renameat2 = None
-    if renameat2 is not None:
-        at_fdcwd, rename_exchange = -100, 2
-        if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
-            return
-        code = ctypes.get_errno()
-        if code not in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP):
-            raise OSError(code, os.strerror(code), str(b))
-    aside = b.parent / f".{b.name}.old-{secrets.token_hex(4)}"
-    os.rename(b, aside)
-    os.rename(a, b)
-    os.rename(aside, a)
-
-
 def _swap_in(stage, out, plan, written):
     """Make ``stage`` the output folder; carry over the old folder's files that are neither
     the previous fit's nor this one's (only there with ``force``); drop the old folder."""
-    _exchange(stage, out)
+    exchange_directories(stage, out)
     old = stage  # now the previous folder
     for entry in old.iterdir():
         name = entry.name
