@@ -1,26 +1,32 @@
 """microfit: fit microfacet BRDF models to measured reflectance, with uncertainty.
 
-``import microfit`` stays light: it never imports emcee, OpenEXR, matplotlib or colour.
+``import microfit`` is light: it imports nothing but this file. Every public name below is
+loaded on first use (PEP 562), so that the ``microfit`` command answers ``--version``,
+``--help`` and usage errors without JAX or numpy, a module of the core --
+``microfit.io.atomic``, ``microfit.frames`` (what data_synth uses) -- does not load the
+solvers (optimistix, lineax), and emcee, OpenEXR, matplotlib or colour are never imported
+by ``import microfit``.
 """
 
-from . import energy as energy
-from . import fresnel as fresnel
-from . import frames as frames
-from . import masking as masking
-from . import ndf as ndf
-from . import roughness as roughness
-from . import sampling as sampling
-from .data import MeasurementError as MeasurementError
-from .data import MeasurementTable as MeasurementTable
-from .export import export as export  # the function; targets import their tools on use
-from .model import Model as Model
+import importlib as _importlib
+import sys as _sys
+import types as _types
 
 __version__ = "0.1.0"
 
-#: The fitting API, imported on first use (PEP 562) so that a module of the core --
-#: ``microfit.io.atomic``, ``microfit.frames`` (what data_synth uses) -- does not load the
-#: solvers (optimistix, lineax): public name -> (module, attribute).
+#: Every public name, loaded on first use: name -> (module, attribute; None for the module).
 _LAZY = {
+    "energy": (".energy", None),
+    "fresnel": (".fresnel", None),
+    "frames": (".frames", None),
+    "masking": (".masking", None),
+    "ndf": (".ndf", None),
+    "roughness": (".roughness", None),
+    "sampling": (".sampling", None),
+    "MeasurementError": (".data", "MeasurementError"),
+    "MeasurementTable": (".data", "MeasurementTable"),
+    "export": (".export", "export"),  # the function; targets import their tools on use
+    "Model": (".model", "Model"),
     "ConvergenceWarning": (".fitting", "ConvergenceWarning"),
     "FitResult": (".fitting", "FitResult"),
     "fit": (".fitting", "fit"),
@@ -35,16 +41,29 @@ _LAZY = {
 def __getattr__(name):
     if name not in _LAZY:
         raise AttributeError(f"module 'microfit' has no attribute {name!r}")
-    import importlib
-
     module, attribute = _LAZY[name]
-    value = getattr(importlib.import_module(module, __name__), attribute)
+    value = _importlib.import_module(module, __name__)
+    if attribute is not None:
+        value = getattr(value, attribute)
     globals()[name] = value
     return value
 
 
 def __dir__():
     return sorted(set(globals()) | set(_LAZY))
+
+
+class _Face(_types.ModuleType):
+    """The package module: ``microfit.export`` stays the function once the subpackage
+    ``microfit.export`` is imported (the import system would bind the module there)."""
+
+    def __setattr__(self, name, value):
+        if name == "export" and isinstance(value, _types.ModuleType):
+            return
+        super().__setattr__(name, value)
+
+
+_sys.modules[__name__].__class__ = _Face
 
 __all__ = [
     "ConvergenceWarning",

@@ -18,6 +18,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 
 from ._numerics import safe_div, safe_sqrt
+from .choices import FRESNELS as FRESNELS  # the valid names (one home, import-free)
 
 __all__ = [
     "FRESNELS",
@@ -29,9 +30,6 @@ __all__ = [
     "f0_from_conductor",
     "evaluate",
 ]
-
-#: The valid Fresnel names of :class:`microfit.Model`.
-FRESNELS = ("schlick", "conductor", "dielectric")
 
 
 def schlick(cos_theta, f0, f90=1.0):

@@ -21,6 +21,7 @@ from __future__ import annotations
 from . import ndf as _ndf
 from ._numerics import clamp_cos
 from .frames import components
+from .choices import MASKINGS as MASKINGS  # the valid names (one home, import-free)
 
 __all__ = [
     "MASKINGS",
@@ -30,9 +31,6 @@ __all__ = [
     "schlick_k",
     "G_schlick",
 ]
-
-#: The valid masking names of :class:`microfit.Model`.
-MASKINGS = ("smith-correlated", "smith-separable", "schlick-direct", "schlick-ibl")
 
 
 def G_smith_separable(wi, wo, alpha_x, alpha_y=None, *, ndf="ggx"):

@@ -27,6 +27,7 @@ from jax.scipy.special import erfc
 
 from ._numerics import COS_MIN, clamp_alpha, clamp_cos
 from .frames import components
+from .choices import NDFS as NDFS  # the valid names (one home, import-free)
 
 __all__ = [
     "NDFS",
@@ -41,8 +42,6 @@ __all__ = [
     "projected_alpha_sq_tan_sq",
 ]
 
-#: The valid NDF names.
-NDFS = ("ggx", "beckmann")
 
 _INV_SQRT_PI = 1.0 / math.sqrt(math.pi)
 

@@ -24,6 +24,8 @@ import math
 
 import jax.numpy as jnp
 
+from .choices import CONVENTIONS as CONVENTIONS  # the valid names (one home, import-free)
+
 __all__ = [
     "CONVENTIONS",
     "roughness_to_alpha",
@@ -37,9 +39,6 @@ __all__ = [
     "kulla_to_alpha",
     "alpha_to_kulla",
 ]
-
-#: Perceptual-roughness conventions: ``"squared"`` (alpha = r^2, the default), ``"linear"``.
-CONVENTIONS = ("squared", "linear")
 
 
 def _check_convention(convention):

@@ -132,9 +132,7 @@ def run(args):
 
 def add_parser(sub):
     """Register ``microfit compare`` on the subparsers ``sub``."""
-    from ..fitting import LOSSES
-    from ..masking import MASKINGS
-    from ..roughness import CONVENTIONS
+    from ..choices import CONVENTIONS, LOSSES, MASKINGS
 
     p = sub.add_parser(
         "compare",

@@ -77,7 +77,7 @@ def _run_maps(args):
 
 def add_parser(sub):
     """Register ``microfit export`` on the subparsers ``sub``."""
-    from ..export import TARGETS
+    from ..choices import EXPORT_TARGETS as TARGETS
 
     p = sub.add_parser(
         "export",

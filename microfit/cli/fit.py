@@ -339,11 +339,7 @@ def _run_one(plan, args):
 
 def add_parser(sub):
     """Register ``microfit fit`` on the subparsers ``sub``."""
-    from ..fitting import LOSSES, SOLVERS
-    from ..fresnel import FRESNELS
-    from ..masking import MASKINGS
-    from ..ndf import NDFS
-    from ..roughness import CONVENTIONS
+    from ..choices import CONVENTIONS, FRESNELS, LOSSES, MASKINGS, NDFS, SOLVERS
 
     p = sub.add_parser(
         "fit",

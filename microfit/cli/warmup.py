@@ -143,10 +143,7 @@ def run(args):
 
 def add_parser(sub):
     """Register ``microfit warmup`` on the subparsers ``sub``."""
-    from ..fitting import LOSSES, SOLVERS
-    from ..fresnel import FRESNELS
-    from ..masking import MASKINGS
-    from ..ndf import NDFS
+    from ..choices import FRESNELS, LOSSES, MASKINGS, NDFS, SOLVERS
 
     p = sub.add_parser(
         "warmup",

@@ -20,11 +20,12 @@ from pathlib import Path
 from typing import NamedTuple
 
 from .base import UnsupportedExport
+from ..choices import EXPORT_TARGETS
 
 __all__ = ["TARGETS", "UnsupportedExport", "ExportResult", "export", "target_module"]
 
 #: Target name -> module (``microfit.export.<module>``).
-TARGETS = {"gltf": "gltf", "openpbr": "openpbr", "mitsuba": "mitsuba", "blender": "blender"}
+TARGETS = {name: name for name in EXPORT_TARGETS}
 
 #: Conventions written into every sidecar, so a reader never has to guess.
 CONVENTIONS = {

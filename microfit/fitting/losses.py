@@ -40,9 +40,10 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
+from ..choices import LOSSES as LOSSES  # the valid names (one home, import-free)
+
 __all__ = ["LOSSES", "residual"]
 
-LOSSES = ("log", "relative", "cosine", "sigma", "robust")
 
 #: Cauchy scale as a multiple of the robust standard deviation (95 % efficiency).
 CAUCHY_EFFICIENCY = 2.385

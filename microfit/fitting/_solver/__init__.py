@@ -14,11 +14,11 @@ from typing import NamedTuple
 import jax
 
 from .._residual import normal_terms
+from ...choices import SOLVERS as SOLVERS  # the valid names (one home, import-free)
 
 __all__ = ["SOLVERS", "Limits", "SolveOutput", "SOLVE_STATIC", "solve", "solve_impl", "SUCCESS",
            "MAX_STEPS_CODES", "NONFINITE", "message"]
 
-SOLVERS = ("lm", "optimistix-lm", "gauss-newton", "dogleg", "bfgs")
 
 #: Result codes (the values of ``optimistix.RESULTS``: one numbering for every solver).
 SUCCESS = 0
