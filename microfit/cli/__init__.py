@@ -1,7 +1,11 @@
 """The ``microfit`` command: one module per subcommand, imported only when it runs.
 
 Each subcommand module defines ``add_parser(subparsers)`` (which sets ``func`` to the function
-that runs it and returns the exit status); heavy imports live inside those functions.
+that runs it and returns the exit status); heavy imports live inside those functions, so
+``--version``, ``--help`` and every usage error are answered without JAX or numpy. When a
+``microfit serve`` server of this version and source is running, the command (as a process,
+``main()`` without arguments) runs in it (:mod:`microfit.cli.serve`); ``MICROFIT_SERVER=auto``
+starts one on the first call, ``MICROFIT_SERVER=off`` never uses one.
 """
 
 from __future__ import annotations
@@ -22,6 +26,7 @@ COMMANDS = {
     "preview": "microfit.cli.preview",
     "warmup": "microfit.cli.warmup",
     "fit-maps": "microfit.cli.maps",
+    "serve": "microfit.cli.serve",
 }
 
 #: Subcommands that parse their own arguments (imported only when run): name -> (module, help).
@@ -53,11 +58,19 @@ def main(argv=None):
 
     Every user-facing failure is one line on stderr, escaped for the terminal (exit 2).
     """
+    entry = argv is None  # the process itself, not a caller in Python: it may be served
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv and argv[0] in _DELEGATED:
+        served = _served(argv) if entry else None
+        if served is not None:
+            return served
         return importlib.import_module(_DELEGATED[argv[0]][0]).main(argv[1:])
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parser.parse_args(argv)  # usage errors and --help answered here, never served
+    if entry and args.command != "serve":
+        served = _served(argv)
+        if served is not None:
+            return served
     try:
         return args.func(args)
     except CLIError as err:
@@ -66,6 +79,23 @@ def main(argv=None):
     except KeyboardInterrupt:
         print("microfit: interrupted", file=sys.stderr)
         return 130
+
+
+def _served(argv):
+    """The exit status of ``argv`` run by a ``microfit serve`` server, or ``None`` to run it
+    here (``MICROFIT_SERVER``: unset to use a running one, ``auto``, ``off``)."""
+    import os
+
+    mode = os.environ.get("MICROFIT_SERVER", "")
+    if mode == "off":
+        return None
+    from . import _client
+
+    if mode not in _client.MODES:
+        print(f"microfit: error: MICROFIT_SERVER={printable(mode)!r}: give auto, off or leave "
+              "it unset", file=sys.stderr)
+        return 2
+    return _client.run_served(argv, auto=mode == "auto")
 
 
 if __name__ == "__main__":

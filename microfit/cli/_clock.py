@@ -11,11 +11,16 @@ from __future__ import annotations
 
 import os
 import time
+from contextlib import contextmanager
 from typing import NamedTuple
 
-__all__ = ["Elapsed", "since_start"]
+__all__ = ["Elapsed", "measured_from", "since_start"]
 
 _IMPORTED = time.perf_counter()
+
+#: The process whose start :func:`since_start` counts from: this one, or the client's while
+#: ``microfit serve`` runs its request (the user has waited since the client started).
+_FROM = ["self"]
 
 
 class Elapsed(NamedTuple):
@@ -25,8 +30,18 @@ class Elapsed(NamedTuple):
     from_process_start: bool
 
 
+@contextmanager
+def measured_from(pid):
+    """Within the block, :func:`since_start` counts from the start of process ``pid``."""
+    _FROM.append(int(pid))
+    try:
+        yield
+    finally:
+        _FROM.pop()
+
+
 def _proc_start_ticks():
-    with open("/proc/self/stat") as f:
+    with open(f"/proc/{_FROM[-1]}/stat") as f:
         stat = f.read()
     # Fields after the command name (which may hold spaces and parentheses): field 3 first.
     fields = stat[stat.rindex(")") + 2:].split()
