@@ -88,12 +88,32 @@ def stop():
     answer = _ask("stop")
     if answer is None:
         if os.path.lexists(path):
-            return f"no microfit server answers at {path} (a crashed server's socket)"
+            return _remove_stale(path)
         return "no microfit server is running"
     deadline = time.monotonic() + 60
     while os.path.lexists(path) and time.monotonic() < deadline:
         time.sleep(0.02)
     return f"microfit server pid {answer.get('pid')} stopped"
+
+
+def _remove_stale(path):
+    """Remove the socket of a crashed server (when no server holds the lock)."""
+    import fcntl
+
+    try:
+        _wire.check_private(path.parent, kind="folder")
+        lock = os.open(path.parent / "server.lock", os.O_RDWR | os.O_NOFOLLOW)
+    except (OSError, _wire.NotPrivate) as err:
+        return f"no microfit server answers at {path} (a crashed server's socket; left: {err})"
+    try:
+        fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except OSError:
+        return f"a microfit server holds {path.parent / 'server.lock'} but does not answer"
+    else:
+        os.unlink(path)
+    finally:
+        os.close(lock)
+    return f"no microfit server answers at {path} (a crashed server's socket): removed it"
 
 
 def start(*, idle_timeout=None):

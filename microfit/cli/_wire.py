@@ -112,15 +112,22 @@ def check_peer(sock: socket.socket) -> int:
 
 
 def source_digest() -> str:
-    """SHA-256 (first 16 hex digits) over the path and bytes of every ``.py`` file of the
-    microfit and data_synth packages, found next to this file: the server's source."""
-    root = Path(__file__).resolve().parents[2]
-    h = hashlib.sha256()
+    """SHA-256 (first 16 hex digits) over the path, size and modification time of every
+    ``.py`` file of the microfit and data_synth packages found next to this file: the
+    server's source. A stat per file, not a read (the client pays it on every call); an edit
+    changes the size or the time, and a touch that changes neither byte only costs a restart.
+    """
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
+    entries = []
     for package in _PACKAGES:
-        for path in sorted((root / package).rglob("*.py")):
-            h.update(str(path.relative_to(root)).encode() + b"\0")
-            h.update(path.read_bytes() + b"\0")
-    return h.hexdigest()[:16]
+        for folder, dirs, files in os.walk(os.path.join(root, package)):
+            dirs[:] = [d for d in dirs if d != "__pycache__"]
+            for name in files:
+                if name.endswith(".py"):
+                    info = os.stat(os.path.join(folder, name))
+                    entries.append((os.path.relpath(os.path.join(folder, name), root),
+                                    info.st_size, info.st_mtime_ns))
+    return hashlib.sha256(json.dumps(sorted(entries)).encode()).hexdigest()[:16]
 
 
 def _startup_env(environ) -> str:

@@ -1,0 +1,269 @@
+"""``microfit serve``: a served command is the in-process command, faster.
+
+One server for the module (its own runtime folder, the suite's executable cache); every
+command runs as a user runs it, ``python -m microfit.cli`` in a subprocess, and is compared
+with the same command under ``MICROFIT_SERVER=off`` in a twin folder (same relative names, so
+the outputs must be the same bytes). Tables are small (240 rows, one row count: the programs
+compile once). A run the server answered is told apart by the server's request count.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import socket
+import stat
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+CMD = [sys.executable, "-m", "microfit.cli"]
+ROWS = 240
+
+#: Lines (and JSON fields) that hold a wall time or say where the programs came from (a warm
+#: server holds them; a process loads them from the executable cache): the only bytes that
+#: may differ.
+TIME_LINE = re.compile(r"^\s*time\s+=.*$|\(\d+\.\d+ s end to end[^)]*\)", re.M)
+TIME_KEYS = {"compile_time_s", "wall_time_s", "load_time_s", "fit_time_s", "end_to_end_s",
+             "compiles", "executables_loaded"}
+
+
+def _table(path, seed, preset="gold"):
+    from data_synth.generate import generate
+
+    generate(preset, None, path, force=True, geometry="random", samples=ROWS,
+             noise="lognormal:sigma=0.02", seed=seed)
+    return path
+
+
+def _env(runtime, **extra):
+    env = dict(os.environ)
+    env.pop("MICROFIT_SERVER", None)
+    env["XDG_RUNTIME_DIR"] = str(runtime)
+    env.update(extra)
+    return env
+
+
+def _run(args, env, cwd, **kwargs):
+    return subprocess.run(CMD + [str(a) for a in args], capture_output=True, text=True,
+                          env=env, cwd=cwd, timeout=600, **kwargs)
+
+
+def _served_count(env):
+    out = _run(["serve", "--status"], env, "/")
+    match = re.search(r"(\d+) requests served", out.stdout)
+    return int(match.group(1)) if match else None
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    runtime = tmp_path_factory.mktemp("runtime")
+    os.chmod(runtime, 0o700)
+    env = _env(runtime)
+    started = _run(["serve", "--detach", "--idle-timeout", "600"], env, "/")
+    assert started.returncode == 0, started.stderr
+    assert "started" in started.stdout, started.stdout
+    yield env
+    _run(["serve", "--stop"], env, "/")
+
+
+@pytest.fixture(scope="module")
+def twins(tmp_path_factory):
+    """Two folders with the same table under the same name: served in A, in-process in B."""
+    a, b = tmp_path_factory.mktemp("served"), tmp_path_factory.mktemp("inproc")
+    for folder in (a, b):
+        _table(folder / "t.csv", seed=3)
+    return a, b
+
+
+def _strip_times(value):
+    if isinstance(value, dict):
+        return {k: _strip_times(v) for k, v in value.items() if k not in TIME_KEYS}
+    if isinstance(value, list):
+        return [_strip_times(v) for v in value]
+    return value
+
+
+def _both(args, server, twins):
+    a, b = twins
+    before = _served_count(server)
+    served = _run(args, server, a)
+    assert _served_count(server) == before + 1, "the server did not answer"
+    local = _run(args, dict(server, MICROFIT_SERVER="off"), b)
+    return served, local
+
+
+def test_entry_point_imports_no_jax_or_numpy():
+    """--version, --help (top level and every subcommand) and usage errors, and the client
+    module, in a fresh interpreter: neither JAX nor numpy is imported."""
+    code = (
+        "import sys\n"
+        "from microfit import cli\n"
+        "import microfit.cli._client\n"
+        "cases = [['--version'], ['--help'], ['fit'], ['fit', 'x.csv', '--bogus'], ['nosuch'],\n"
+        "         ['fit', 'x.csv', '--ndf', 'phong']]\n"
+        "cases += [[name, '--help'] for name in cli.COMMANDS]\n"
+        "codes = []\n"
+        "for argv in cases:\n"
+        "    try:\n"
+        "        codes.append(cli.main(argv))\n"
+        "    except SystemExit as exc:\n"
+        "        codes.append(exc.code)\n"
+        "heavy = sorted(m for m in sys.modules if m.split('.')[0] in ('jax', 'jaxlib', 'numpy'))\n"
+        "print('CODES', codes, 'HEAVY', heavy, file=sys.stderr)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120)
+    line = out.stderr.strip().splitlines()[-1]
+    assert line.endswith("HEAVY []"), line
+    codes = eval(line.split("CODES ")[1].split(" HEAVY")[0])  # a list of small ints
+    assert codes[:6] == [0, 0, 2, 2, 2, 2] and set(codes[6:]) == {0}, codes
+
+
+def test_folder_and_socket_are_private(server):
+    folder = Path(server["XDG_RUNTIME_DIR"]) / "microfit"
+    assert stat.S_IMODE(os.lstat(folder).st_mode) == 0o700
+    info = os.lstat(folder / "server.sock")
+    assert stat.S_ISSOCK(info.st_mode) and stat.S_IMODE(info.st_mode) == 0o600
+    assert info.st_uid == os.getuid()
+
+
+def test_fit_served_is_the_in_process_fit(server, twins):
+    """Same status, same stdout and stderr but for the wall times, same JSON but for them."""
+    served, local = _both(["fit", "t.csv", "-o", "fit.json"], server, twins)
+    assert served.returncode == local.returncode == 0, (served.stderr, local.stderr)
+    assert TIME_LINE.sub("", served.stdout) == TIME_LINE.sub("", local.stdout)
+    assert served.stderr == local.stderr
+    a, b = twins
+    assert (_strip_times(json.loads((a / "fit.json").read_text()))
+            == _strip_times(json.loads((b / "fit.json").read_text())))
+
+
+def test_export_served_is_the_same_bytes(server, twins):
+    args = ["export", "fit.json", "--to", "gltf", "-o", "m.gltf"]
+    served, local = _both(args, server, twins)
+    assert (served.returncode, served.stdout, served.stderr) == \
+        (local.returncode, local.stdout, local.stderr)
+    a, b = twins
+    names = sorted(p.name for p in a.iterdir())
+    assert names == sorted(p.name for p in b.iterdir())
+    for name in names:
+        if name.endswith((".gltf", ".bin", ".uncertainty.json")):
+            assert (a / name).read_bytes() == (b / name).read_bytes(), name
+
+
+def test_path_errors_are_the_same_line(server, twins):
+    """The path guard resolves relative paths against the client's folder: an existing
+    output without --force gives the in-process line and status, and changes nothing."""
+    a, _ = twins
+    before = (a / "fit.json").read_bytes()
+    served, local = _both(["fit", "t.csv", "-o", "fit.json"], server, twins)
+    assert served.returncode == local.returncode == 2
+    assert (served.stdout, served.stderr) == (local.stdout, local.stderr)
+    assert len(served.stderr.splitlines()) == 1 and "fit.json" in served.stderr
+    assert (a / "fit.json").read_bytes() == before
+
+
+def test_two_concurrent_clients_in_their_own_folders(server, tmp_path):
+    folders = [tmp_path / "one", tmp_path / "two"]
+    for seed, folder in enumerate(folders):
+        folder.mkdir()
+        _table(folder / "t.csv", seed=10 + seed, preset="gold" if seed == 0 else "copper")
+    before = _served_count(server)
+    procs = [subprocess.Popen(CMD + ["fit", "t.csv", "-o", "out.json", "-q"], cwd=folder,
+                              env=server, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+             for folder in folders]
+    for proc in procs:
+        assert proc.wait(timeout=600) == 0, proc.stderr.read()
+    assert _served_count(server) == before + 2
+    f0 = [json.loads((f / "out.json").read_text())["parameters"]["f0"]["value"] for f in folders]
+    assert f0[0] != f0[1]  # each fitted its own folder's table
+    assert sorted(p.name for p in folders[0].iterdir()) == ["out.json", "t.csv", "t.json"]
+
+
+def test_another_version_is_refused_and_runs_in_process(server, twins):
+    code = ("import sys, microfit\nmicrofit.__version__ = '0.0.0-other'\n"
+            "from microfit.cli import main\nsys.argv[1:] = ['fit', 'missing.csv', '-o', 'x.json']\n"
+            "sys.exit(main())\n")
+    before = _served_count(server)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         env=server, cwd=twins[0], timeout=600)
+    lines = out.stderr.splitlines()
+    assert len(lines) == 2, out.stderr
+    assert "not this microfit" in lines[0] and "version 0.1" in lines[0], lines[0]
+    assert lines[1].startswith("microfit: error:") and out.returncode == 2
+    assert _served_count(server) == before
+
+
+def test_a_stale_socket_or_a_public_folder_falls_back(tmp_path, twins):
+    """A socket nobody listens on (a killed server's), and a folder others may enter: one
+    line each, then the in-process run."""
+    runtime = tmp_path / "rt"
+    folder = runtime / "microfit"
+    folder.mkdir(parents=True)
+    os.chmod(runtime, 0o700)
+    dead = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
+    dead.bind(str(folder / "server.sock"))
+    dead.close()  # the file stays, nothing listens
+    os.chmod(folder / "server.sock", 0o600)
+    env = _env(runtime)
+    for mode, words in ((0o755, "has mode 0755"), (0o700, "no server answers")):
+        os.chmod(folder, mode)
+        out = _run(["fit", "missing.csv", "-o", "x.json"], env, twins[0])
+        lines = out.stderr.splitlines()
+        assert len(lines) == 2 and words in lines[0], out.stderr
+        assert lines[1].startswith("microfit: error:") and out.returncode == 2
+    os.chmod(folder, 0o755)
+    refused = _run(["serve"], env, "/")  # a server will not use a public folder either
+    assert refused.returncode == 2 and "has mode 0755" in refused.stderr
+    assert len(refused.stderr.splitlines()) == 1
+
+
+def test_interrupted_client_leaves_only_whole_files(server, tmp_path):
+    """Ctrl-C in the client mid-run: status 130, the in-process message, every JSON written
+    is whole, no temporary file; the server serves the next request."""
+    for i in range(40):
+        _table(tmp_path / f"t{i:02d}.csv", seed=100 + i)
+    client = subprocess.Popen(CMD + ["fit", ".", "--out-dir", "out", "-q"], cwd=tmp_path,
+                              env=server, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    out = tmp_path / "out"
+    deadline = time.monotonic() + 300
+    while time.monotonic() < deadline and not (out.is_dir() and any(out.iterdir())):
+        time.sleep(0.02)
+    client.send_signal(signal.SIGINT)
+    assert client.wait(timeout=120) == 130
+    assert client.stderr.read().decode().strip().endswith("microfit: interrupted")
+    written = sorted(out.iterdir())
+    assert 0 < len(written) < 40
+    for path in written:
+        assert path.suffix == ".json", path
+        json.loads(path.read_text())
+    assert _served_count(server) is not None
+    again = _run(["fit", "t00.csv", "-o", "again.json", "-q"], server, tmp_path)
+    assert again.returncode == 0, again.stderr
+
+
+def test_killed_server_then_stop_cleans_up(server, twins):
+    """Last: kill the module's server (SIGKILL); the next call says so in one line and runs
+    in-process; ``serve --stop`` removes the dead socket."""
+    pid = int(re.search(r"pid (\d+)", _run(["serve", "--status"], server, "/").stdout).group(1))
+    os.kill(pid, signal.SIGKILL)
+    sock = Path(server["XDG_RUNTIME_DIR"]) / "microfit" / "server.sock"
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            break
+        time.sleep(0.02)
+    assert sock.exists()
+    out = _run(["fit", "missing.csv", "-o", "x.json"], server, twins[0])
+    lines = out.stderr.splitlines()
+    assert len(lines) == 2 and "no server answers" in lines[0], out.stderr
+    assert out.returncode == 2
+    assert "crashed" in _run(["serve", "--stop"], server, "/").stdout
