@@ -16,7 +16,6 @@ import sys
 
 from .. import __version__
 from ._common import CLIError, Parser, printable
-from .fit import EXAMPLES
 
 #: Subcommands with their own parser module: name -> module.
 COMMANDS = {
@@ -38,6 +37,8 @@ _DELEGATED = {
 
 def build_parser():
     """The top-level parser with every subcommand registered."""
+    from .fit import EXAMPLES
+
     parser = Parser(
         prog="microfit",
         description="Fit microfacet BRDF models to measured reflectance, with uncertainty.",
@@ -60,6 +61,9 @@ def main(argv=None):
     """
     entry = argv is None  # the process itself, not a caller in Python: it may be served
     argv = list(sys.argv[1:] if argv is None else argv)
+    if argv == ["--version"]:  # what the parser's version action prints, without building it
+        print(f"microfit {__version__}")
+        return 0
     if argv and argv[0] in _DELEGATED:
         served = _served(argv) if entry else None
         if served is not None:
