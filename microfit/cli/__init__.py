@@ -71,7 +71,7 @@ def main(argv=None):
         return importlib.import_module(_DELEGATED[argv[0]][0]).main(argv[1:])
     parser = build_parser()
     args = parser.parse_args(argv)  # usage errors and --help answered here, never served
-    if entry and args.command != "serve":
+    if entry and _servable(args):
         served = _served(argv)
         if served is not None:
             return served
@@ -83,6 +83,12 @@ def main(argv=None):
     except KeyboardInterrupt:
         print("microfit: interrupted", file=sys.stderr)
         return 130
+
+
+def _servable(args):
+    """Whether a server may run this command: not ``serve`` itself, nor a ``fit-maps`` with
+    ``--coordinator`` (JAX's distributed runtime starts once, before a process computes)."""
+    return args.command != "serve" and getattr(args, "coordinator", None) is None
 
 
 def _served(argv):

@@ -10,9 +10,8 @@ to the latency wall that Julia's DaemonMode.jl, mypy's dmypy, Gradle and Bazel g
 Requests run one at a time in the server's main thread, never in a forked child: a fork of a
 process whose XLA thread pools are running deadlocks (measured: 5 of 5 children of a process
 that had run one jitted function hung in their first JAX call). Between requests the server
-restores its working directory, environment, umask, standard streams, ``sys.argv`` and warning
-filters, so one
-request cannot change another's. A client that is interrupted (Ctrl-C) or goes away cancels
+restores its working directory, environment, umask, standard streams, ``sys.argv``, warning
+filters and JAX's configuration, so one request cannot change another's. A client that is interrupted (Ctrl-C) or goes away cancels
 its request: the command gets the ``KeyboardInterrupt`` an in-process run would get, and its
 outputs, written atomically, are left as they were.
 
@@ -24,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import fcntl
+import gc
 import os
 import queue
 import signal
@@ -38,6 +38,9 @@ from ._common import CLIError, integer_option
 
 #: Seconds without a request after which the server exits.
 DEFAULT_IDLE = 900
+
+#: Seconds between repeats of a cancelled request's interrupt (see :meth:`Server._watch`).
+RESEND = 1.0
 
 #: How long ``--detach`` (and ``MICROFIT_SERVER=auto``) wait for a new server to answer.
 START_TIMEOUT = 120.0
@@ -115,6 +118,7 @@ class _Request:
     fds: list
     pid: int
     cancelled: threading.Event = field(default_factory=threading.Event)
+    done: threading.Event = field(default_factory=threading.Event)
 
 
 class _Cancel(KeyboardInterrupt):
@@ -174,18 +178,26 @@ class Server:
         self.lock, self.listener, self.path = lock, listener, path
 
     def _warm(self):
-        """The heavy imports, once: JAX (float64 on, as every command sets it) and the
-        modules the commands run."""
-        import jax
-
-        jax.config.update("jax_enable_x64", True)
+        """The heavy imports and JAX's backend, once; JAX's configuration as a fresh process
+        has it, restored after every request (:meth:`_restore_jax`): a command that sets
+        ``jax_enable_x64`` leaves it set for itself only, as in its own process."""
         import importlib
 
+        import jax
+
+        jax.devices()
+        self.jax_config = dict(jax.config.values)
         from . import COMMANDS
 
-        for module in COMMANDS.values():
+        for module in (*COMMANDS.values(), "microfit.fitting", "microfit.export"):
             importlib.import_module(module)
-        import microfit.fitting  # noqa: F401  (the solvers and the executable cache)
+
+    def _restore_jax(self):
+        import jax
+
+        for name, value in self.jax_config.items():
+            if jax.config.values.get(name) != value:
+                jax.config.update(name, value)
 
     def serve(self):
         """Listen until stopped, idle for ``idle_timeout`` seconds, or the source changes."""
@@ -270,10 +282,15 @@ class Server:
             data = request.conn.recv(1)
         except OSError:
             data = b""
-        if data in (b"c", b""):
-            request.cancelled.set()
+        if data not in (b"c", b""):
+            return
+        request.cancelled.set()
+        # Until the request ends: an interrupt raised where Python ignores exceptions (a
+        # garbage-collector callback, a __del__) is lost, so it is sent again.
+        while not request.done.is_set():
             if self.current is request:
                 signal.pthread_kill(threading.main_thread().ident, signal.SIGUSR1)
+            request.done.wait(RESEND)
 
     def _status(self):
         return {"pid": os.getpid(), **self.identity._asdict(), "socket": str(self.path),
@@ -289,8 +306,13 @@ class Server:
     # -- the main thread ------------------------------------------------------------------
 
     def _on_cancel(self, signum, frame):
-        if self.in_request and self.current is not None and self.current.cancelled.is_set():
-            raise _Cancel()
+        if not (self.in_request and self.current is not None
+                and self.current.cancelled.is_set()):
+            return
+        if frame is not None and any(frame.f_code is getattr(cb, "__code__", None)
+                                     for cb in gc.callbacks):
+            return  # an exception here would be ignored (and printed): wait for the resend
+        raise _Cancel()
 
     def _loop(self):
         while True:
@@ -319,6 +341,7 @@ class Server:
             else:
                 status = self._run(request, argv)
         finally:
+            request.done.set()
             for fd in request.fds:
                 os.close(fd)
             try:
@@ -399,6 +422,7 @@ class Server:
             os.environ.update(saved_env)
             os.umask(saved_mask)
             sys.argv = saved_argv
+            self._restore_jax()
 
 
 def _exit_status(exc):
