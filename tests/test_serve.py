@@ -202,7 +202,7 @@ def test_another_version_is_refused_and_runs_in_process(server, twins):
 
 def test_a_stale_socket_or_a_public_folder_falls_back(tmp_path, twins):
     """A socket nobody listens on (a killed server's), and a folder others may enter: one
-    line each, then the in-process run."""
+    line each, then the in-process run; with MICROFIT_SERVER=auto a new server answers."""
     runtime = tmp_path / "rt"
     folder = runtime / "microfit"
     folder.mkdir(parents=True)
@@ -222,6 +222,18 @@ def test_a_stale_socket_or_a_public_folder_falls_back(tmp_path, twins):
     refused = _run(["serve"], env, "/")  # a server will not use a public folder either
     assert refused.returncode == 2 and "has mode 0755" in refused.stderr
     assert len(refused.stderr.splitlines()) == 1
+    # MICROFIT_SERVER=auto: the crashed server's socket is replaced by a new server that
+    # answers this very call (one line says so).
+    os.chmod(folder, 0o700)
+    auto = _run(["fit", "missing.csv", "-o", "x.json"], dict(env, MICROFIT_SERVER="auto"),
+                twins[0])
+    lines = auto.stderr.splitlines()
+    try:
+        assert len(lines) == 2 and "did not answer" in lines[0] and "started" in lines[0], lines
+        assert lines[1].startswith("microfit: error:") and auto.returncode == 2
+        assert _served_count(env) == 1
+    finally:
+        assert "stopped" in _run(["serve", "--stop"], env, "/").stdout
 
 
 def test_interrupted_client_leaves_only_whole_files(server, tmp_path):
