@@ -140,7 +140,7 @@ class Server:
         self.served = 0
         self.started = time.time()
         self.last = time.monotonic()
-        self.log = sys.stderr
+        self.saved_stderr = None
 
     # -- start-up -------------------------------------------------------------------------
 
@@ -301,7 +301,8 @@ class Server:
         os.write(self._log_fd(), f"microfit serve: {line}\n".encode())
 
     def _log_fd(self):
-        return getattr(self, "saved_stderr", 2) if self.in_request else 2
+        """The server's own stderr, also while a request's streams are on 0, 1 and 2."""
+        return self.saved_stderr if self.saved_stderr is not None else 2
 
     # -- the main thread ------------------------------------------------------------------
 
@@ -360,7 +361,7 @@ class Server:
         message = request.message
         streams = dict(zip(message.get("streams", []), request.fds))
         saved = {fd: os.dup(fd) for fd in (0, 1, 2)}
-        self.saved_stderr = saved[2]
+        self.saved_stderr = saved[2]  # before the client's streams take 0, 1 and 2
         saved_env, saved_cwd = dict(os.environ), os.getcwd()
         saved_argv = sys.argv[:]
         saved_mask = os.umask(0o077)
@@ -414,6 +415,8 @@ class Server:
                 pass
             for fd, copy in saved.items():
                 os.dup2(copy, fd)
+            self.saved_stderr = None
+            for copy in saved.values():
                 os.close(copy)
             os.close(null)
             sys.stdout.reconfigure(line_buffering=os.isatty(1))
