@@ -245,8 +245,9 @@ def test_interrupted_client_leaves_only_whole_files(server, tmp_path):
                               env=server, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     out = tmp_path / "out"
     deadline = time.monotonic() + 300
-    while time.monotonic() < deadline and not (out.is_dir() and any(out.iterdir())):
-        time.sleep(0.02)
+    while time.monotonic() < deadline and not (
+            out.is_dir() and any(not p.name.startswith(".") for p in out.iterdir())):
+        time.sleep(0.02)  # until a first JSON is whole (a temporary file is ".NAME...tmp")
     client.send_signal(signal.SIGINT)
     assert client.wait(timeout=120) == 130
     assert client.stderr.read().decode().strip().endswith("microfit: interrupted")
