@@ -15,6 +15,7 @@ import microfit
 from microfit import roughness
 from microfit.export import blender
 from test_export_cases import make_fit
+from testtools import tool
 
 ROOT = Path(__file__).resolve().parents[1]
 BPY_PYTHON = ROOT / ".tools" / "bpy" / "bin" / "python"
@@ -36,10 +37,7 @@ CASES = ["aniso-swapped", "plastic-coloured-f0", "multiscatter"]
 
 @pytest.fixture(scope="module")
 def bpy_python():
-    if not BPY_PYTHON.exists():
-        pytest.fail("bpy is not installed: run the README's install command "
-                    "(python3 -m venv .tools/bpy && .tools/bpy/bin/pip install bpy)")
-    return BPY_PYTHON
+    return tool("bpy", BPY_PYTHON)
 
 
 @pytest.mark.parametrize("label", CASES)

@@ -16,6 +16,7 @@ import microfit
 from microfit import roughness
 from microfit.export import gltf
 from test_export_cases import CASES, make_fit
+from testtools import tool
 
 ROOT = Path(__file__).resolve().parents[1]
 VALIDATOR = ROOT / ".tools" / "node_modules" / "gltf-validator"
@@ -34,9 +35,9 @@ GGX_CASES = [c for c in CASES if CASES[c][0].get("ndf", "ggx") == "ggx"]
 
 def validate(paths):
     """The validator's issue summaries of ``paths`` (one node process for all)."""
-    if shutil.which("node") is None or not VALIDATOR.is_dir():
-        pytest.fail("the Khronos glTF validator is not installed: run the README's install "
-                    "command (npm install --prefix .tools gltf-validator)")
+    tool("gltf-validator", VALIDATOR)
+    if shutil.which("node") is None:
+        pytest.fail("node is not on PATH (the glTF validator runs in it)")
     run = subprocess.run(["node", "-e", RUNNER, str(VALIDATOR), *map(str, paths)],
                          capture_output=True, text=True, timeout=60, check=True)
     return json.loads(run.stdout)

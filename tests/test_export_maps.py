@@ -391,10 +391,9 @@ def test_blender_imports_the_textures_in_place(exported):
     Principled BSDF input with the right colour space, and at each corner of the imported
     quad samples the texel of that corner of the maps."""
     from test_export_blender import BPY_PYTHON
+    from testtools import tool
 
-    if not BPY_PYTHON.exists():
-        pytest.fail("bpy is not installed: run the README's install command "
-                    "(python3 -m venv .tools/bpy && .tools/bpy/bin/pip install bpy)")
+    tool("bpy", BPY_PYTHON)
     path = exported["brushed"]["files"][0]
     run = subprocess.run([str(BPY_PYTHON), "-c", BPY_IMPORT, str(path)], capture_output=True,
                          text=True, timeout=120)
