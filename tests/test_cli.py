@@ -56,9 +56,10 @@ def test_fit_gold_cold_then_warm(env, tmp_path):
     """Fit the bundled gold table twice: the summary is printed, the JSON is written, and
     the second process compiles nothing (every program comes from the persistent cache)."""
     runs = []
-    for name in ("cold.json", "warm.json"):
+    figure = tmp_path / "warm.png"
+    for name, more in (("cold.json", []), ("warm.json", ["--plot", figure])):
         out = tmp_path / name
-        proc = _run(["fit", GOLD, "-o", out], env)
+        proc = _run(["fit", GOLD, "-o", out] + more, env)
         assert proc.returncode == 0, proc.stderr
         assert "Traceback" not in proc.stderr
         runs.append((proc, json.loads(out.read_text())))
@@ -71,7 +72,10 @@ def test_fit_gold_cold_then_warm(env, tmp_path):
         assert name in rows, warm.stdout
     assert "= True (converged)" in warm.stdout
     assert "reduced chi-square" in warm.stdout and "time" in warm.stdout
-    assert lines[-1].startswith("wrote ") and "end to end, from process start" in lines[-1]
+    # Every file written is named, then the time of the whole run (the figure included).
+    assert lines[-3] == f"wrote {tmp_path / 'warm.json'}" and lines[-2] == f"wrote {figure}"
+    assert lines[-1].endswith(" s end to end, from process start"), lines[-1]
+    assert figure.stat().st_size > 0
     # The JSON: same data, same result; gold's alpha is 0.09 (roughness 0.3).
     assert doc_cold["data"]["path"].endswith("gold_goniometer.csv")
     assert doc_cold["data"]["n_samples"] == doc_warm["data"]["n_samples"] == 1950

@@ -202,8 +202,9 @@ def _fit_one(job, plan, args, say):
     check_fix_channels(plan.fixed, table.n_channels, path)
     if args.posterior:
         _check_walkers(plan, args, table)
+    where = f"{path}: " if plan.many else ""  # in a run of many tables, name the table
     for warning in load_warnings:
-        say(f"warning: {warning.message}")
+        say(f"{where}warning: {warning.message}")
     if table.n_dropped and not load_warnings:
         say(f"dropped {table.n_dropped} invalid rows of {path}")
     stats_before = dict(COMPILE_STATS)
@@ -237,7 +238,7 @@ def _fit_one(job, plan, args, say):
     diag["executables_loaded"] = COMPILE_STATS.get("loaded", 0) - stats_before.get("loaded", 0)
     elapsed = since_start()
     diag["end_to_end_s"] = elapsed.seconds
-    diag["end_to_end_from"] = "process start" if elapsed.from_process_start else "cli import"
+    diag["end_to_end_from"] = elapsed.since
     try:
         result.to_json(job.output.target, force=args.force)
     except (FileExistsError, FileNotFoundError) as err:
@@ -252,7 +253,7 @@ def _fit_one(job, plan, args, say):
         except (OSError, ValueError) as err:
             raise CLIError(f"--plot {plan.plot.path}: cannot write ({err})") from None
     for warning in caught:
-        say(f"warning: {warning.message}")
+        say(f"{where}warning: {warning.message}")
     return result, post
 
 
@@ -312,11 +313,16 @@ def run(args):
     if not args.quiet:
         print(_summary_table(outcomes))
         ok = sum(o.result is not None for o in outcomes)
-        print(f"fitted {ok} of {len(outcomes)} tables "
-              f"({since_start().seconds:.2f} s end to end, from process start)")
+        print(f"fitted {ok} of {len(outcomes)} tables ({_end_to_end()})")
     if any(o.result is None for o in outcomes):
         return 2
     return 0 if all(o.result.converged for o in outcomes) else 1
+
+
+def _end_to_end():
+    """The closing time line: everything this run did (fits, files, the figure) included."""
+    elapsed = since_start()
+    return f"{elapsed.seconds:.2f} s end to end, from {elapsed.since}"
 
 
 def _run_one(plan, args):
@@ -331,8 +337,10 @@ def _run_one(plan, args):
     result, post = _fit_one(job, plan, args, say)
     if not quiet:
         print("\n".join(printable(line) for line in result.summary().splitlines()))
-        print(f"wrote {printable(job.output.path)} "
-              f"({result.diagnostics['end_to_end_s']:.2f} s end to end, from process start)")
+        print(f"wrote {printable(job.output.path)}")
+        if plan.plot is not None:
+            print(f"wrote {printable(plan.plot.path)}")
+        print(_end_to_end())
     ok = result.converged and (post is None or post.converged)
     return 0 if ok else 1
 
