@@ -141,6 +141,29 @@ def test_robust_loss_beats_log_loss_with_outliers():
         assert abs(value - entry(want, label)) < 5 * err, (label, value, err)
 
 
+@pytest.mark.parametrize("with_sigma", [True, False], ids=["sigma-columns", "no-sigma"])
+def test_robust_loss_recovers_gold_with_outliers(with_sigma):
+    """data-synth's gold with its ``outliers`` noise model (3 %, factors 3-30 either way): the
+    robust loss puts the truth within 3 standard errors whether or not the table carries
+    sigma columns (with them, a scale from a non-robust preliminary fit kept the outliers:
+    alpha 0.196 at 2 %), and counts about as many outliers as were drawn."""
+    from data_synth.generate import synthesize
+
+    tb = synthesize("gold", geometry="goniometer", samples=600,
+                    noise="lognormal:sigma=0.03+outliers:fraction=0.03", seed=5)
+    table = microfit.MeasurementTable.from_arrays(tb.wi, tb.wo, tb.values,
+                                                  sigma=tb.sigma if with_sigma else None)
+    result, _ = fit_quiet(table, microfit.Model(), loss="robust")
+    assert result.converged, result.diagnostics["message"]
+    alpha, se = float(result.params["alpha"]), float(result.stderr["alpha"])
+    assert abs(alpha - 0.09) < 3 * se, (alpha, se)
+    f0_truth = np.array([1.0, 0.782478510371, 0.343417190692])
+    f0_se = np.nan_to_num(np.asarray(result.stderr["f0"]), nan=0.0)  # F0 R = 1: on its bound
+    assert np.all(np.abs(np.asarray(result.params["f0"]) - f0_truth) < 3 * f0_se + 1e-3)
+    expected = 0.03 * table.n_samples
+    assert 0.5 * expected <= result.diagnostics["robust_downweighted"] <= 2 * expected
+
+
 # --------------------------------------------------------------------------- residuals
 
 

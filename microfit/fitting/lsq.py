@@ -39,7 +39,7 @@ from ._problem import COARSE_SIZE, LOG_FLOOR, host_terms, prepare, subsample
 from ._residual import objective_jit
 from ._solver import MAX_STEPS_CODES, SOLVERS, SUCCESS, Limits, solve
 from ._solver.lm import DAMPING
-from .losses import CAUCHY_EFFICIENCY, LOSSES
+from .losses import LOSSES, downweighted, robust_start
 from .result import FitResult
 
 __all__ = ["fit", "SOLVERS", "ConvergenceWarning", "Layout", "COARSE_SIZE", "LOG_FLOOR",
@@ -175,17 +175,15 @@ def fit(
     if layout.size == 0:
         raise ValueError("every parameter is fixed: nothing to fit")
 
-    if loss == "robust" and robust_scale is None:
-        prelim = fit(table, model, "log", fix, solver=solver, init=init, starts=starts,
-                     coarse=coarse, dtype=dtype, rtol=rtol, atol=atol, max_steps=max_steps,
-                     log_floor=log_floor, seed=seed, step_tol=step_tol)
-        pred = np.asarray(model.eval(model.params(**_public(prelim.params, model)),
-                                     table.wi, table.wo))
-        eps = host_terms(table, "log", log_floor)[0]
-        res = np.log(pred + eps) - np.log(table.values + eps)
-        mad = np.median(np.abs(res - np.median(res)))
-        robust_scale = CAUCHY_EFFICIENCY * max(1.4826 * mad, 1e-12)
-        init = _public(prelim.params, model)
+    if loss == "robust" and robust_scale is None:  # a start and scale the outliers don't set
+        def fit_log(rows, start):
+            return _public(fit(rows, model, "log", fix, solver=solver, init=start,
+                               starts=starts, coarse=coarse, dtype=dtype, rtol=rtol, atol=atol,
+                               max_steps=max_steps, log_floor=log_floor, seed=seed,
+                               step_tol=step_tol).params, model)
+
+        start = robust_start(table, model, fit_log, log_floor)
+        robust_scale, init = start.scale, start.init
 
     x64 = dtype == "float64"
     options = _Options(loss=loss, solver=solver, starts=starts, coarse=coarse,
@@ -194,6 +192,9 @@ def fit(
                        seed=seed, step_tol=float(step_tol), refine_steps=refine_steps)
     with jax.enable_x64(x64):
         result = _fit_impl(table, model, fixed, layout, init, options)
+    if loss == "robust":
+        result.diagnostics["robust_downweighted"] = downweighted(
+            table, model, _public(result.params, model), robust_scale, log_floor)
     result.diagnostics["wall_time_s"] = time.perf_counter() - t_start
     if not result.diagnostics["converged"]:
         message = f"fit did not converge: {result.diagnostics['message']}"
@@ -370,6 +371,8 @@ def _fit_impl(table, model, fixed, layout, init, options):
                       options.dtype, pad=True)
     grid, zs, objs, candidates = _starts(stage_table, problem, model, fixed, layout, init,
                                          options, diagnostics)
+    start = layout.unpack(jnp.asarray(candidates[0]), fixed)  # the report's "init" column
+    diagnostics["init"] = {k: np.asarray(start[k], np.float64).tolist() for k in layout.names}
     solver = _Solver(model, layout, options, absolute=table.sigma is not None)
     runs = _multi_start(solver, candidates, problem, stage_table, options)
     best = runs[0][1]
