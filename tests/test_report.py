@@ -68,14 +68,24 @@ def test_isotropic_report_shows_alpha_once_with_rgb_and_correlations(gold):
     assert not text.startswith("Model(") and "Model(" not in text
     assert "GGX (Trowbridge-Reitz) microfacet, isotropic" in text
     params = _rows(text, "[[Parameters]]")
-    names = [line.split()[0] + (" " + line.split()[1] if line.split()[0] == "f0" else "")
-             for line in params[1:] if not line.strip().startswith(("units", "fixed"))]
+    names = [line.split("=")[0].strip() for line in params
+             if "=" in line and not line.strip().startswith(("units", "fixed"))]
     assert names == ["alpha", "roughness", "f0 R", "f0 G", "f0 B"]
     assert "alpha_x" not in text and "alpha_y" not in text
+    # lmfit's form: name = value +/- stderr (relative %), then the solver's start and bounds.
     alpha = next(line for line in params if line.split()[0] == "alpha").split()
-    assert float(alpha[1]) == pytest.approx(result.params["alpha"], rel=1e-5)
-    assert float(alpha[2]) == pytest.approx(result.stderr["alpha"], rel=1e-3)
+    assert alpha[1] == "=" and alpha[3] == "+/-"
+    assert float(alpha[2]) == pytest.approx(result.params["alpha"], rel=1e-5)
+    assert float(alpha[4]) == pytest.approx(result.stderr["alpha"], rel=1e-3)
+    assert alpha[5] == f"({100 * result.stderr['alpha'] / result.params['alpha']:.2g}%)"
+    start = result.diagnostics["init"]["alpha"]
+    assert alpha[6] == "init" and float(alpha[7]) == pytest.approx(start, rel=1e-3)
+    assert alpha[8:] == ["bounds", "[0.0001,", "1]"]
     assert "chi-square" in text and "reduced chi-square" in text and "BIC" in text
+    # AIC/BIC defined where printed; the assessment in words.
+    assert "AIC                = " in text and "-2 log L + 2 k" in text and "k ln n" in text
+    assert "    assessment         = fit converged" in text
+    assert "lack of fit        = none: the residual RMS is" in text
     # Every correlation above 0.5 is listed, none below.
     corr = np.abs(result.correlation[np.triu_indices(4, 1)])
     assert len(_rows(text, "[[Correlations]] (|r| > 0.5)")) == max(int(np.sum(corr > 0.5)), 1)
@@ -85,13 +95,14 @@ def test_anisotropic_report_degrees_fixed_line_and_dict_radians(brushed):
     _, result = brushed
     text = report(result)
     rows = {line.split()[0]: line.split() for line in _rows(text, "[[Parameters]]")[1:]}
-    assert rows["rotation"][4] == "deg"
+    assert rows["rotation"][5] == "deg"
     rotation = math.degrees(result.params["rotation"])
-    assert float(rows["rotation"][1]) == pytest.approx(rotation, rel=1e-5)
+    assert float(rows["rotation"][2]) == pytest.approx(rotation, rel=1e-5)
     assert "fixed: f0 = 0.9 (all channels)" in text
     assert "0.9, 0.9, 0.9" not in text and "f0 R" not in text  # fixed: not a row per channel
-    # Without sigmas: the residual RMS in the loss's units, explained; no chi-square.
-    assert "residual RMS" in text and "log(f_fit / y)" in text and "chi-square" not in text
+    # Without sigmas: chi-square is the loss's sum of squares, said so; the residual RMS too.
+    assert "residual RMS" in text and "log(f_fit / y)" in text
+    assert "chi-square         = " in text and "no sigmas in the table" in text
     doc = report_dict(result)
     rot = next(p for p in doc["parameters"] if p["name"] == "rotation")
     assert rot["unit"] == "rad" and rot["value"] == pytest.approx(result.params["rotation"])
@@ -121,8 +132,39 @@ def test_posterior_and_assessment_sections(gold):
     section = _rows(text, "[[Posterior]]")
     assert any("independent samples ~ 1280" in line for line in section)  # 32 * 1000 / 25
     assert any("f0 R 25" in line for line in section)
-    header = next(line for line in text.splitlines() if line.strip().startswith("name"))
-    assert header.split()[-4:] == ["median", "q05", "q95", "notes"]
+    assert "posterior: median [5 %, 95 %]" in text
     alpha = next(line for line in text.splitlines() if line.strip().startswith("alpha "))
-    assert float(alpha.split()[5]) == pytest.approx(result.params["alpha"] * 1.01, rel=1e-5)
-    assert "identifiability    = rank 4; condition 12.5" in text
+    median = alpha.split("posterior ")[1].split()[0]
+    assert float(median) == pytest.approx(result.params["alpha"] * 1.01, rel=1e-5)
+    assert "identifiability    = rank 4; condition 12.5 (largest / smallest" in text
+
+
+def test_verdict_splits_solver_failure_from_lack_of_fit(gold):
+    """"Not converged" in words: a solver that stopped vs a model that does not fit (with a
+    hint and the stated choice for the standard errors), from the assessment's messages."""
+    from microfit.fitting.report import verdict
+
+    _, result = gold
+
+    def variant(**diag):
+        return microfit.FitResult(result.model, result.params, result.stderr,
+                                  result.covariance, result.covariance_names, result.fixed,
+                                  dict(result.diagnostics, **diag), result.data)
+
+    stopped = variant(converged=False, message="maximum number of steps reached")
+    assert verdict(stopped).kind == "solver"
+    assert "solver did not converge: maximum number of steps" in report(stopped)
+    lack = {"test": "chi-square (sigma given)", "ratio": 4.9, "p_value": 0.0, "dof": 1000.0,
+            "reduced_chi2": 24.0, "flag": "far outside the noise"}
+    misfit = variant(converged=False, lack_of_fit=lack,
+                     message="lack of fit: reduced chi-square 24 on 1000 degrees of freedom")
+    v = verdict(misfit)
+    assert v.kind == "lack of fit"
+    assert v.text.startswith("model does not fit the data (lack of fit): reduced chi-square 24")
+    for hint in ("--diffuse", "--anisotropic", "--ndf beckmann", "microfit compare"):
+        assert hint in v.text
+    text = report(misfit)
+    assert "standard errors below are conditional on this model" in text
+    assert "they would be 4.9x larger" in text
+    assert "lack of fit        = yes, far outside the noise: the residual RMS is 4.90x" in text
+    assert report_dict(misfit)["assessment"]["verdict"]["kind"] == "lack of fit"

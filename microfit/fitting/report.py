@@ -50,8 +50,8 @@ import numpy as np
 
 from ..params import SPECS
 
-__all__ = ["FitStatistics", "ParameterRow", "fit_statistics", "model_words", "parameter_rows",
-           "report", "report_dict"]
+__all__ = ["FitStatistics", "ParameterRow", "Verdict", "fit_statistics", "model_words",
+           "parameter_rows", "report", "report_dict", "verdict"]
 
 #: Correlations printed: |r| above this.
 CORRELATION_THRESHOLD = 0.5
@@ -358,7 +358,7 @@ def report_dict(result) -> dict:
         "convergence": {"converged": bool(d.get("converged", False)),
                         "message": d.get("message"), "steps": d.get("steps"),
                         "solver": d.get("solver"), "loss": d.get("loss")},
-        "assessment": _trust(result),
+        "assessment": dict(_trust(result), verdict=asdict(verdict(result))),
         "posterior": _posterior_facts(result),
     }
 
@@ -387,8 +387,120 @@ def _fixed_summary(result, rows):
     return out
 
 
+def _hints(model):
+    """What to try when ``model`` does not fit: the variants ``microfit compare`` ranks."""
+    hints = []
+    if not model.diffuse:
+        hints.append("a diffuse lobe (--diffuse)")
+    if not model.anisotropic:
+        hints.append("anisotropy (--anisotropic)")
+    hints.append(f"another NDF (--ndf {'beckmann' if model.ndf == 'ggx' else 'ggx'})")
+    return ("try " + ", ".join(hints) + "; `microfit compare DATA.csv` fits these variants "
+            "and ranks them by BIC")
+
+
+@dataclass(frozen=True)
+class Verdict:
+    """The fit's outcome in words: ``kind`` is ``"converged"``, ``"solver"`` (the solver did
+    not converge), ``"identifiability"`` (the data do not determine a parameter) or
+    ``"lack of fit"`` (the solver converged, the model does not describe the data)."""
+
+    kind: str
+    text: str
+
+
+def verdict(result) -> Verdict:
+    """Split "not converged" into its causes, each with its reason and, where one exists, a
+    hint (see :class:`Verdict`)."""
+    d = result.diagnostics
+    message = str(d.get("message") or "-")
+    if d.get("converged"):
+        return Verdict("converged", "fit converged")
+    if message.startswith("lack of fit"):
+        reason = message.partition(":")[2].strip()
+        return Verdict("lack of fit", f"model does not fit the data (lack of fit): {reason}. "
+                       f"Hint: {_hints(result.model)}")
+    if message.startswith("not identifiable") or "singular" in message:
+        return Verdict("identifiability", "the data do not determine every parameter: "
+                       f"{message}. Hint: fix one of them (--fix NAME=VALUE) or measure more "
+                       "directions")
+    return Verdict("solver", f"solver did not converge: {message}")
+
+
+def _identifiability_text(ident):
+    """The identifiability diagnostics in words."""
+    k, rank = ident.get("n_free"), ident.get("rank")
+    undetermined = list(ident.get("undetermined") or [])
+    parts = []
+    if undetermined:
+        parts.append("not determined by the data: " + "; ".join(map(str, undetermined)))
+    elif k is not None:
+        parts.append(f"all {k} free parameters determined by the data")
+    if rank is not None:
+        parts.append(f"rank {rank}" + (f" of {k}" if k is not None else ""))
+    if ident.get("condition") is not None:
+        parts.append(f"condition {_num(float(ident['condition']), 3)} (largest / smallest "
+                     "eigenvalue of the equilibrated J^T J)")
+    if ident.get("n_effective") is not None and ident.get("n_residuals"):
+        parts.append(f"{ident['n_effective']:.0f} of {ident['n_residuals']} residuals carry "
+                     "noise (n_effective: the rest sit under the log floor)")
+    return "; ".join(parts)
+
+
+def _lack_of_fit_text(lack):
+    """The lack-of-fit test in words: the ratio is the residual over the noise level."""
+    flag = lack.get("flag", "none")
+    head = {"none": "none", "warning": "possible (a warning)",
+            "far outside the noise": "yes, far outside the noise"}.get(flag, flag)
+    noise = "the given sigma" if "reduced_chi2" in lack else (
+        "the local noise estimated from successive rows")
+    ratio = lack.get("ratio")
+    text = f"{head}: the residual RMS is {ratio:.2f}x {noise}" if ratio is not None else head
+    return text + f" (test: {lack.get('test')}, p = {_num(lack.get('p_value'), 2)})"
+
+
+def _stderr_note(result, verdict_kind):
+    """The stated choice for standard errors under lack of fit: conditional on the model."""
+    lack = result.diagnostics.get("lack_of_fit") or {}
+    if verdict_kind != "lack of fit" and lack.get("flag", "none") == "none":
+        return None
+    ratio = lack.get("ratio")
+    scaled = f" (scaled by that ratio they would be {ratio:.3g}x larger)" if ratio else ""
+    return ("standard errors below are conditional on this model: they assume it describes "
+            "the data, which the lack-of-fit test doubts, so they understate the uncertainty"
+            + scaled)
+
+
+def _bounds(name, scale):
+    spec = SPECS.get(name)
+    if spec is None:
+        return ""
+    return f"  bounds [{_num(spec.lower * scale, 4)}, {_num(spec.upper * scale, 4)}]"
+
+
+def _init_value(result, row, scale):
+    init = (result.diagnostics.get("init") or {}).get(row.name)
+    if init is None:
+        return ""
+    values = np.atleast_1d(np.asarray(init, np.float64))
+    i = _channel_index(result, row)
+    return f"  init {_num(float(values[min(i, len(values) - 1)]) * scale, 4)}"
+
+
+def _channel_index(result, row):
+    if " " not in row.label:
+        return 0
+    channels = _channel_names(result)
+    tail = row.label.split()[-1]
+    return channels.index(tail) if tail in channels else int(tail)
+
+
 def report(result) -> str:
     """The fit report as text (what ``FitResult.summary()`` returns and the CLI prints).
+
+    In lmfit's vocabulary (``fit_report``): chi-square and reduced chi-square, each value as
+    ``value +/- stderr (relative %)`` with its initial value and bounds, AIC/BIC with their
+    definitions; the assessment in words (:func:`verdict`).
 
     Parameters
     ----------
@@ -405,59 +517,89 @@ def report(result) -> str:
     if result.data.get("path"):
         lines.append(f"    data: {result.data['path']}")
     lines += ["[[Fit statistics]]",
-              f"    residuals (n)      = {stats.n} ({stats.n_samples} samples x "
+              f"    fitting method     = {d.get('solver', '-')}, loss {stats.loss}; "
+              f"{d.get('steps', '-')} solver steps",
+              f"    # data points      = {stats.n} (residuals: {stats.n_samples} samples x "
               f"{stats.n_channels} channels)",
-              f"    free parameters    = {stats.n_free}",
-              f"    degrees of freedom = {stats.dof:.6g}",
-              f"    loss               = {stats.loss}"]
+              f"    # variables        = {stats.n_free} (free parameters, k)",
+              f"    degrees of freedom = {stats.dof:.6g}"]
     if stats.absolute:
-        lines += [f"    chi-square         = {stats.chi2:.6g}",
-                  f"    reduced chi-square = {stats.reduced_chi2:.6g} (1 when the model and the "
-                  "sigmas are right)"]
+        lines += [f"    chi-square         = {stats.chi2:.6g} (sum of the squared residuals, "
+                  "each divided by its sigma)",
+                  f"    reduced chi-square = {stats.reduced_chi2:.6g} (chi-square / degrees of "
+                  "freedom: 1 when the model and the sigmas are right)"]
+        like = "-2 log L = chi-square"
     else:
-        lines += [f"    residual RMS       = {stats.residual_rms:.6g} "
-                  f"({_RMS_WORDS.get(stats.loss, 'in the loss units')}; no sigmas in the table, "
-                  "so the standard errors are scaled by it)"]
-    lines += [f"    AIC                = {stats.aic:.6g}",
-              f"    BIC                = {stats.bic:.6g}",
+        lines += [f"    chi-square         = {stats.rss:.6g} (sum of the squared residuals in "
+                  "the loss's units: no sigmas in the table)",
+                  f"    reduced chi-square = {stats.rss / stats.dof:.6g} (chi-square / degrees "
+                  "of freedom: the residual variance; the standard errors are scaled by it)",
+                  f"    residual RMS       = {stats.residual_rms:.6g} "
+                  f"({_RMS_WORDS.get(stats.loss, 'in the loss units')})"]
+        like = "-2 log L = n ln(chi-square / n)"
+    lines += [f"    AIC                = {stats.aic:.6g} (Akaike: -2 log L + 2 k; {like})",
+              f"    BIC                = {stats.bic:.6g} (Bayesian: -2 log L + k ln n, n = "
+              f"{stats.n}; AIC/BIC: only differences between fits of one table mean something)",
               f"    log evidence       = {stats.log_evidence:.6g} (Laplace approximation, "
               "uniform priors within the bounds)"]
+    if stats.loss == "robust" and d.get("robust_scale") is not None:
+        down = d.get("robust_downweighted")
+        lines.append(f"    robust loss        = Cauchy scale c = {_num(d['robust_scale'], 4)} "
+                     "(2.385 x the MAD-based sd of the trimmed fit's normalised residuals)"
+                     + ("" if down is None else f"; {down} of {stats.n_samples} samples "
+                        "down-weighted as outliers (|residual| > 2 c: weight < 1/5)"))
     converged = bool(d.get("converged", False))
-    lines.append(f"    converged          = {converged} ({d.get('message', '-')}); "
-                 f"{d.get('steps', '-')} solver steps ({d.get('solver', '-')})")
-    for key, value in _trust(result).items():
-        lines.append(f"    {key:<18} = {_trust_text(value)}")
+    v = verdict(result)
+    lines.append(f"    converged          = {converged} ({d.get('message', '-')})")
+    lines.append(f"    assessment         = {v.text}")
+    ident = d.get("identifiability")
+    if ident:
+        text = _identifiability_text(ident) if isinstance(ident, dict) else _trust_text(ident)
+        lines.append(f"    identifiability    = {text}")
+    lack = d.get("lack_of_fit")
+    if lack:
+        lines.append(f"    lack of fit        = {_lack_of_fit_text(lack)}")
+    for key in ("rank", "condition", "condition_number"):
+        if d.get(key):
+            lines.append(f"    {key:<18} = {_trust_text(d[key])}")
+    for message in d.get("warnings") or ():
+        lines.append(f"    warning            = {message}")
     if d.get("wall_time_s") is not None:
         lines.append(f"    time               = {d['wall_time_s']:.3f} s (compile "
                      f"{d.get('compile_time_s', float('nan')):.3f} s)")
 
     post = result.posterior is not None
-    lines.append("[[Parameters]]" + (" (Laplace: value +/- stderr; posterior: median "
-                                     "[5 %, 95 %])" if post else ""))
-    head = f"    {'name':<14}{'value':>13}{'stderr':>12}{'rel.':>9}  {'unit':<5}"
-    if post:
-        head += f"{'median':>13}{'q05':>12}{'q95':>12}"
-    lines.append(head + "  notes")
+    lines.append("[[Parameters]]")
+    lines.append("    (value +/- standard error (relative); init: the solver's start; bounds"
+                 + ("; posterior: median [5 %, 95 %]" if post else "") + ")")
+    note = _stderr_note(result, v.kind)
+    if note:
+        lines.append(f"    {note}")
     for row in rows:
         if row.fixed and not row.derived:
             continue
-        rel = "-" if row.relative is None else f"{100 * row.relative:.2g}%"
-        line = (f"    {row.label:<14}{_num(row.value):>13}{_num(row.stderr, 4):>12}{rel:>9}  "
-                f"{row.unit:<5}")
+        scale = 180.0 / math.pi if row.unit == "deg" else 1.0
+        unit = " deg" if row.unit == "deg" else ""
+        rel = "" if row.relative is None else f" ({100 * row.relative:.2g}%)"
+        err = "" if row.stderr is None else f" +/- {_num(row.stderr, 4)}{unit}"
+        line = f"    {row.label:<10} = {_num(row.value)}{unit if not err else ''}{err}{rel}"
         if post:
             p = row.posterior or {}
-            line += f"{_num(p.get('median')):>13}{_num(p.get('q05')):>12}{_num(p.get('q95')):>12}"
+            line += (f"  posterior {_num(p.get('median'))} [{_num(p.get('q05'))}, "
+                     f"{_num(p.get('q95'))}]")
+        if not row.derived:
+            line += _init_value(result, row, scale) + _bounds(row.name, scale)
         marks = [m for m, on in (("at bound", row.at_bound), ("fixed", row.fixed),
                                  ("derived", row.derived)) if on]
         if row.derived and row.name.startswith("roughness"):
             convention = _CONVENTION_WORDS[result.model.roughness_convention]
             marks[-1] = f"derived: perceptual, {convention}"
-        lines.append((line + "  " + ", ".join(marks)).rstrip())
+        lines.append((line + ("  (" + ", ".join(marks) + ")" if marks else "")).rstrip())
     fixed = _fixed_summary(result, rows)
     if fixed:
         lines.append("    fixed: " + "; ".join(fixed))
-    lines.append("    units: '-' dimensionless; rotation in degrees here (radians in the JSON); "
-                 "colours linear Rec.709")
+    lines.append("    units: dimensionless unless marked; rotation in degrees here (radians in "
+                 "the JSON); colours linear Rec.709")
 
     corr = _correlations(result)
     lines.append(f"[[Correlations]] (|r| > {CORRELATION_THRESHOLD})")
