@@ -4,6 +4,8 @@ output is kept without --force."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 from PIL import Image
 
@@ -54,3 +56,35 @@ def test_bad_output_suffix_exits_2(tmp_path):
     fit_path = tmp_path / "a.json"
     make_fit("iso-schlick").to_json(fit_path)
     assert main(["preview", str(fit_path), "-o", str(tmp_path / "s.jpg")]) == 2
+
+
+def test_tone_map_keeps_a_metal_hue_and_a_mid_grey_key():
+    """Gold under a constant environment with a small bright highlight: the reflection (most
+    of the sphere) comes out near mid grey with F0's hue (sRGB G/R about 0.9: gold, not the
+    murky olive of scaling the highlight to white), and --exposure scales it."""
+    f0 = np.array([1.0, 0.782478510371, 0.343417190692])
+    image = np.broadcast_to(0.2 * f0, (20, 20, 3)).copy()
+    image[:2, :2] = 50.0 * f0
+    out = preview.tone_map(image)
+    dim = out[10, 10]
+    np.testing.assert_allclose(dim / dim[0], f0, rtol=1e-9)  # one factor for all channels
+    assert 0.1 < float(dim @ preview.LUMINANCE) < 0.3
+    srgb = preview.srgb_encode(dim)
+    assert srgb[0] > 0.4 and 0.85 < srgb[1] / srgb[0] < 0.95
+    brighter = preview.tone_map(image, exposure=2 * preview.auto_exposure(image))
+    assert np.all(brighter[10, 10] > dim)
+
+
+def test_measured_and_fitted_halves_are_labelled(tmp_path):
+    fit_path = tmp_path / "a.json"
+    make_fit("iso-schlick").to_json(fit_path)
+    png = tmp_path / "side.png"
+    data = Path(__file__).resolve().parents[1] / "examples" / "data" / "gold_goniometer.csv"
+    assert main(["preview", str(fit_path), "-o", str(png), "--size", "64", "--samples", "2",
+                 "--data", str(data), "-q"]) == 0
+    pixels = np.asarray(Image.open(png))
+    width = pixels.shape[1]
+    assert width > 128
+    top = pixels[:14]
+    white = np.all(top > 240, axis=-1)
+    assert white[:, : width // 2].any() and white[:, width // 2:].any()  # a caption on each

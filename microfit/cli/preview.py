@@ -69,9 +69,12 @@ def run(args):
             right = pv.tangent_overlay(right, fitted)
         gap = np.zeros((args.size, max(args.size // 32, 2), 3))
         image = np.concatenate([measured, gap, right], axis=1)
+        labels = (pv.Label(0, "measured"), pv.Label(args.size + gap.shape[1], "fitted"))
+    else:
+        labels = ()
     try:
         if out.suffix.lower() == ".png":
-            atomic_write(out, pv.to_png_bytes(image), force=args.force)
+            atomic_write(out, pv.to_png_bytes(image, args.exposure, labels), force=args.force)
         else:
             import OpenEXR
 
@@ -101,5 +104,9 @@ def add_parser(sub):
     p.add_argument("--samples", type=int, default=32, help="environment samples per pixel")
     p.add_argument("--no-tangent", action="store_true", help="do not draw the tangent")
     p.add_argument("-f", "--force", action="store_true", help="overwrite an existing output")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--exposure", type=float, metavar="SCALE",
+                   help="scale of the radiance before the tone curve (PNG only); default: "
+                   "auto, the log-average luminance of the sphere to mid grey 0.18 (Reinhard "
+                   "2002), then Reinhard's curve and sRGB")
+    p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=run)

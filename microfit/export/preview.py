@@ -11,6 +11,17 @@ cosine-weighted, combined with the balance heuristic (Veach 1997, sec. 9.2), fix
 
 For a fit with its table, :func:`measured_panel` shades each pixel's directional-light term
 with the nearest measured direction pair instead of the model, for a side-by-side view.
+
+A PNG shows the radiance through :func:`tone_map`: scaled by the exposure (by default
+:func:`auto_exposure`, the log-average luminance to mid grey; ``microfit preview --exposure``
+sets it), Reinhard's extended curve on the luminance (hue kept), then the sRGB encoding
+(:func:`srgb_encode`). An EXR keeps the linear radiance, unscaled.
+
+References
+----------
+E. Reinhard, M. Stark, P. Shirley, J. Ferwerda, "Photographic Tone Reproduction for Digital
+Images", SIGGRAPH 2002.
+E. Veach, "Robust Monte Carlo Methods for Light Transport Simulation", PhD thesis, 1997.
 """
 
 from __future__ import annotations
@@ -24,7 +35,8 @@ import numpy as np
 
 from .mesh import frame_at
 
-__all__ = ["Preview", "render", "render_model", "measured_panel", "to_png_bytes", "tangent_overlay"]
+__all__ = ["Label", "Preview", "auto_exposure", "measured_panel", "render", "render_model",
+           "srgb_encode", "tangent_overlay", "to_png_bytes", "tone_map"]
 
 DEFAULT_LIGHT = (-0.45, 0.55, 0.7)
 
@@ -147,9 +159,9 @@ def _half_coordinates(wi, wo, isotropic):
 
 
 #: A pixel farther than this from every measured pair (in :func:`_half_coordinates`) is not
-#: shaded from the data but painted :data:`NO_DATA` (dark blue).
+#: shaded from the data but painted :data:`NO_DATA` (dark blue, times the panel's median).
 MAX_DISTANCE = 0.08
-NO_DATA = (0.0, 0.0, 0.02)
+NO_DATA = (0.0, 0.0, 0.3)
 
 
 def measured_panel(preview: Preview, table, size, irradiance=3.0, isotropic=True):
@@ -169,7 +181,7 @@ def measured_panel(preview: Preview, table, size, irradiance=3.0, isotropic=True
     out = out * np.clip(preview.wi_light[:, 2:3], 0.0, None) * irradiance
     if out.shape[1] == 1:
         out = np.repeat(out, 3, axis=1)
-    scale = np.nanpercentile(out, 99.5) if np.any(np.isfinite(out)) else 1.0
+    scale = np.nanmedian(out) if np.any(np.isfinite(out)) else 1.0  # dark beside the sphere
     out = np.where(np.isnan(out), np.asarray(NO_DATA)[None, :] * scale, out)
     image = np.zeros((size, size, out.shape[1]))
     image[preview.mask] = out
@@ -199,17 +211,82 @@ def tangent_overlay(image, preview: Preview, spacing=24, length=9):
     return out
 
 
-def to_png_bytes(image, exposure=None) -> bytes:
-    """8-bit sRGB PNG of linear ``image``; exposure scales the 99.5th percentile to 1."""
+#: Auto-exposure's key value: the log-average luminance of the sphere maps to this (a mid
+#: grey; Reinhard et al. 2002, sec. 3.1).
+KEY_VALUE = 0.18
+#: Rec.709 luminance weights of linear RGB.
+LUMINANCE = np.array([0.2126, 0.7152, 0.0722])
+
+
+class Label(NamedTuple):
+    """A caption drawn into the PNG: ``text`` at pixel column ``x`` (top edge)."""
+
+    x: int
+    text: str
+
+
+def auto_exposure(image):
+    """The scale that maps the log-average luminance of the lit pixels to :data:`KEY_VALUE`.
+
+    Reinhard et al. 2002's "key": ``exposure = a / exp(mean(log(L)))`` over pixels with
+    ``L > 0``. A specular sphere is mostly its environment reflection with a small bright
+    highlight; scaling the highlight to white instead (the old rule: 99.5th percentile to 1)
+    left the rest of a gold sphere at a few percent of white, which sRGB shows as murky olive.
+    """
+    lum = image @ LUMINANCE
+    lit = lum[lum > 0]
+    if lit.size == 0:
+        return 1.0
+    return KEY_VALUE / float(np.exp(np.mean(np.log(lit))))
+
+
+def tone_map(image, exposure=None):
+    """Linear radiance -> display-referred linear RGB in [0, 1].
+
+    ``image * exposure`` (``exposure`` default :func:`auto_exposure`), then Reinhard's
+    extended operator on the luminance, ``L (1 + L / Lw^2) / (1 + L)`` with the white point
+    ``Lw`` the 99.9th percentile of the scaled luminance (at least 1), applied to the three
+    channels by one factor (the hue of the metal is kept: F0's ratios survive), then clipped.
+    """
+    exposure = auto_exposure(image) if exposure is None else float(exposure)
+    x = np.asarray(image, np.float64) * exposure
+    lum = x @ LUMINANCE
+    lit = lum > 0
+    white = max(float(np.percentile(lum[lit], 99.9)) if np.any(lit) else 1.0, 1.0)
+    mapped = lum * (1.0 + lum / white ** 2) / (1.0 + lum)
+    factor = np.where(lit, mapped / np.where(lit, lum, 1.0), 0.0)
+    return np.clip(x * factor[..., None], 0.0, 1.0)
+
+
+def srgb_encode(x):
+    """The sRGB transfer function (IEC 61966-2-1) of linear values in [0, 1]."""
+    return np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+
+
+def to_png_bytes(image, exposure=None, labels=()) -> bytes:
+    """8-bit sRGB PNG of the linear radiance ``image`` (:func:`tone_map`, then sRGB).
+
+    Parameters
+    ----------
+    image : ndarray (H, W, 3)
+        Linear Rec.709 radiance.
+    exposure : float, optional
+        Scale of the radiance before the tone curve; default :func:`auto_exposure` (the
+        log-average luminance to a mid grey).
+    labels : sequence of Label
+        Captions drawn at the top of the image (white on a dark outline).
+    """
     from io import BytesIO
 
-    from PIL import Image
+    from PIL import Image, ImageDraw
 
-    if exposure is None:
-        top = float(np.percentile(image[image.sum(-1) > 0], 99.5)) if np.any(image > 0) else 1.0
-        exposure = 1.0 / max(top, 1e-12)
-    x = np.clip(image * exposure, 0.0, 1.0)
-    srgb = np.where(x <= 0.0031308, 12.92 * x, 1.055 * np.power(x, 1 / 2.4) - 0.055)
+    srgb = srgb_encode(tone_map(image, exposure))
+    picture = Image.fromarray((srgb * 255 + 0.5).astype(np.uint8))
+    if labels:
+        draw = ImageDraw.Draw(picture)
+        for label in labels:
+            draw.text((label.x + 4, 3), label.text, fill=(255, 255, 255),
+                      stroke_width=2, stroke_fill=(0, 0, 0))
     buf = BytesIO()
-    Image.fromarray((srgb * 255 + 0.5).astype(np.uint8)).save(buf, format="PNG")
+    picture.save(buf, format="PNG")
     return buf.getvalue()
