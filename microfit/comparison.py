@@ -125,26 +125,10 @@ class Comparison:
         return line
 
     def table(self) -> str:
-        """The ranking as text: BIC, delta BIC, AIC, delta AIC, log evidence, k, convergence."""
-        head = (f"{'rank':>4}  {'variant':<24}{'k':>3} {'BIC':>12} {'dBIC':>10} {'AIC':>12} "
-                f"{'dAIC':>10} {'log Z':>12}  converged")
-        lines = [head]
-        for i, r in enumerate(self.ranking, 1):
-            s = r.statistics
-            cells = " ".join(_cell(v, w) for v, w in ((s.bic, 12), (r.delta_bic, 10),
-                                                      (s.aic, 12), (r.delta_aic, 10),
-                                                      (s.log_evidence, 12)))
-            lines.append(f"{i:>4}  {r.name:<24}{s.n_free:>3} {cells}  {r.result.converged}")
-        for name, message in self.failed:
-            lines.append(f"   -  {name:<26} failed: {message}")
-        stats = self.ranking[0].statistics if self.ranking else None
-        if stats is not None:
-            basis = ("chi-square (the table's sigmas)" if stats.absolute else
-                     f"n log(RSS / n) of the {stats.loss} loss (no sigmas)")
-            lines.append(f"criteria on n = {stats.n} residuals; -2 log L from {basis}; "
-                         "log Z: Laplace approximation, uniform priors within the bounds")
-        lines.append(self.verdict())
-        return "\n".join(lines)
+        """The ranking as text (:func:`microfit.fitting.report.comparison_table`)."""
+        from .fitting.report import comparison_table
+
+        return comparison_table(self)
 
     def to_dict(self) -> dict:
         """The ``microfit.compare/1`` document: ``ranking`` best first, each with ``model``
@@ -167,12 +151,6 @@ class Comparison:
         return {"schema": "microfit.compare/1", "criterion": "bic", "verdict": self.verdict(),
                 "data": dict(self.data), "ranking": ranking,
                 "failed": [{"name": n, "message": m} for n, m in self.failed]}
-
-
-def _cell(value, width):
-    """A number in ``width`` characters: two decimals while they fit, else 4 digits."""
-    text = f"{value:.2f}"
-    return f"{text if len(text) <= width else f'{value:.4g}':>{width}}"
 
 
 def _as_variants(models):

@@ -168,3 +168,25 @@ def test_verdict_splits_solver_failure_from_lack_of_fit(gold):
     assert "they would be 4.9x larger" in text
     assert "lack of fit        = yes, far outside the noise: the residual RMS is 4.90x" in text
     assert report_dict(misfit)["assessment"]["verdict"]["kind"] == "lack of fit"
+
+
+def test_comparison_table_explains_k_one_number_format_parameters_and_bounds(gold):
+    """``compare``'s table: k explained, every delta in one fixed-point format (no mix of
+    7209457.47 and 2.779e+07), the fitted parameters shown, a variant on a bound marked."""
+    from microfit.comparison import Comparison, RankedFit
+
+    _, result = gold
+    stats = fit_statistics(result)
+    bounded = microfit.FitResult(result.model, result.params, result.stderr, result.covariance,
+                                 result.covariance_names, result.fixed,
+                                 dict(result.diagnostics, at_bound=["alpha"]), result.data)
+    ranking = [RankedFit("ggx", result.model, result, stats),
+               RankedFit("beckmann", result.model, bounded, stats, delta_bic=7209457.47,
+                         delta_aic=2.779e7)]
+    text = Comparison(ranking).table()
+    lines = text.splitlines()
+    assert lines[0].split()[:5] == ["rank", "variant", "k", "BIC", "dBIC"]
+    assert "7,209,457.5" in lines[2] and "27,790,000.0" in lines[2] and "e+" not in text
+    assert "beckmann *" in lines[2] and "  * beckmann: alpha at a bound" in text
+    assert f"alpha {result.params['alpha']:.3g}" in lines[1] and "f0 (" in lines[1]
+    assert any(line.startswith("k: free parameters") for line in lines)
