@@ -37,6 +37,15 @@ _PRESET_LINES = (
 )
 
 
+def _version():
+    from importlib.metadata import PackageNotFoundError, version
+
+    try:
+        return version("microfit")  # data-synth ships in microfit's distribution
+    except PackageNotFoundError:  # pragma: no cover - a source tree not installed
+        return "unknown"
+
+
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line, no usage block
         self.exit(2, f"data-synth: error: {message} (see data-synth --help)\n")
@@ -93,8 +102,9 @@ def build_parser():
                    "(default: none)")
     p.add_argument("--seed", "-s", type=int, default=0, help="random seed (default: 0)")
     p.add_argument("--output", "-o", help="output .csv (or .binary for a MERL file); the "
-                   "sidecar is written next to it with the suffix .json")
+                   "truth sidecar is written next to it: X.csv -> X.truth.json")
     p.add_argument("--force", "-f", action="store_true", help="overwrite existing outputs")
+    p.add_argument("--version", action="version", version=f"data-synth {_version()}")
     p.add_argument("--directions", choices=("angles", "vectors"), default="angles",
                    help="write directions as angles or unit vectors (default: angles)")
     p.add_argument("--units", choices=("deg", "rad"), default="deg",
@@ -227,6 +237,8 @@ def main(argv=None):
         return _run(args, sys.stdout)
     except FileExistsError as exc:
         sys.stderr.write(f"data-synth: error: {exc.args[0] if exc.args else exc}\n")
+    except ModuleNotFoundError as exc:  # the optional colour-science (spectral F0)
+        sys.stderr.write(f"data-synth: error: {exc}\n")
     except OSError as exc:
         where = f" {exc.filename}" if getattr(exc, "filename", None) else ""
         sys.stderr.write(f"data-synth: error:{where} {exc.strerror or exc}\n")

@@ -129,7 +129,12 @@ def _wavelengths():
 @functools.lru_cache(maxsize=1)
 def _integrator():
     """Per-wavelength weights ``W`` (3, L) with ``RGB = W @ R(lambda)``; white maps to 1."""
-    import colour  # deliberately local: never imported by `import microfit`
+    try:
+        import colour  # deliberately local: never imported by `import microfit`
+    except ModuleNotFoundError:
+        raise ModuleNotFoundError(
+            "data-synth needs colour-science for the spectral F0 integration: "
+            "pip install -e '.[synth]' (or pip install colour-science)") from None
 
     start, stop, step = WAVELENGTHS_NM
     shape = colour.SpectralShape(start, stop, step)

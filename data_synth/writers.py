@@ -178,9 +178,14 @@ def write_csv(path, text, force=False):
     return hashlib.sha256(data).hexdigest()
 
 
+#: The truth sidecar's suffix: ``gold.csv`` -> ``gold.truth.json`` (``gold.json`` is the
+#: natural name of the table's fit, ``microfit fit gold.csv -o gold.json``).
+SIDECAR_SUFFIX = ".truth.json"
+
+
 def sidecar_path(path):
-    """The sidecar of ``gold.csv`` is ``gold.json`` (of ``gold.binary``, ``gold.json``)."""
-    return Path(path).with_suffix(".json")
+    """The truth sidecar of ``gold.csv`` (or ``gold.binary``): ``gold.truth.json``."""
+    return Path(path).with_suffix(SIDECAR_SUFFIX)
 
 
 def _json(obj, indent=0):

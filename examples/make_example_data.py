@@ -1,7 +1,8 @@
 """Regenerate the example measurement tables in examples/data/ (byte for byte).
 
 Run: ``python examples/make_example_data.py`` (``--out DIR`` writes elsewhere, e.g. to compare).
-Each table comes with its JSON truth sidecar; the same seeds give the same bytes.
+Each table comes with its JSON truth sidecar (``X.csv`` -> ``X.truth.json``); the same seeds give
+the same bytes.
 
 =================================  ==========================================================
 file                               what it is

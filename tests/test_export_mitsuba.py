@@ -56,7 +56,7 @@ def test_loaded_bsdf_matches_microfit(tmp_path, label):
     scale = np.maximum(want, 1e-3 * want.max(axis=0))
     assert np.max(np.abs(got - want) / scale) < RTOL.get(label, 1e-4)
     # The load_dict dict is the same scene.
-    shape = json.loads((tmp_path / "m.json").read_text())["shape"]
+    shape = json.loads((tmp_path / "m.dict.json").read_text())["shape"]
     if shape["type"] == "obj":
         shape["filename"] = str(tmp_path / shape["filename"])
     loaded = mi.load_dict(shape)
@@ -129,7 +129,7 @@ def test_render_matches_microfit_preview_within_noise(tmp_path):
     ours = preview.render_model(plan.target.model, mts.target_params(plan, result.values),
                                 4 * size, samples=32).image
     ours = ours.reshape(size, 4, size, 4, 3).mean(axis=(1, 3))
-    shape = json.loads((tmp_path / "m.json").read_text())["shape"]
+    shape = json.loads((tmp_path / "m.dict.json").read_text())["shape"]
     shape["filename"] = str(tmp_path / shape["filename"])
     theirs, again = (mitsuba_render(shape, size, seed) for seed in (0, 1))
     c = (np.arange(size) + 0.5) / size * 2 - 1

@@ -40,7 +40,7 @@ F32_REL_TOL = 1e-4
 
 def _model_of(csv):
     """The model the example was generated from (its JSON sidecar's ``truth.model``)."""
-    truth = json.loads(csv.with_suffix(".json").read_text())["truth"]["model"]
+    truth = json.loads(csv.with_suffix(".truth.json").read_text())["truth"]["model"]
     return microfit.Model(**{k: v for k, v in truth.items()})
 
 

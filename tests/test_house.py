@@ -301,7 +301,7 @@ def test_every_kind_of_written_file_is_0644_under_umask_022(tmp_path, umask_022)
     exr.export_lut(tmp_path / "albedo.exr")
     written.append("albedo.exr")
     data_synth.generate("gold", output=tmp_path / "synth.csv", samples=50, seed=1)
-    written += ["synth.csv", "synth.json"]
+    written += ["synth.csv", "synth.truth.json"]
     row = dict(label="default", solver="lm", dtype="float64", n=10, loss="log", model="iso",
                starts=1, coarse=None, method="lsq", wall_s=0.01, rel_err=0.01, error="")
     out = dict(rows=[row], notes=[], quick=True, seeds=1, repeats=1, jax="-", python="-",

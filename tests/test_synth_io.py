@@ -51,7 +51,7 @@ def test_written_tables_read_back_and_their_sidecars_validate(tmp_path, kwargs):
     out = tmp_path / "t.csv"
     sidecar = generate(output=out, seed=4, **kwargs)
     _validate(sidecar)
-    on_disk = json.loads((tmp_path / "t.json").read_text())
+    on_disk = json.loads((tmp_path / "t.truth.json").read_text())
     assert on_disk == sidecar
     data = out.read_bytes()
     assert hashlib.sha256(data).hexdigest() == sidecar["table"]["sha256"]
@@ -114,7 +114,7 @@ def test_same_seed_same_bytes_and_another_seed_differs(tmp_path):
     for run, seed in (("a", 8), ("b", 8), ("c", 9)):
         (tmp_path / run).mkdir()
         generate("silver", output=tmp_path / run / "t.csv", seed=seed, **kw)
-        runs[run] = [(tmp_path / run / f).read_bytes() for f in ("t.csv", "t.json")]
+        runs[run] = [(tmp_path / run / f).read_bytes() for f in ("t.csv", "t.truth.json")]
     assert runs["a"] == runs["b"]
     assert runs["a"][0] != runs["c"][0]
 
@@ -127,13 +127,13 @@ def test_existing_outputs_are_kept_unless_forced(tmp_path):
         generate("gold", output=out, samples=100, seed=2)
     assert out.read_bytes() == before
     # The sidecar alone existing also blocks (both are checked before either is written).
-    (tmp_path / "h.json").write_text("{}")
+    (tmp_path / "h.truth.json").write_text("{}")
     with pytest.raises(FileExistsError):
         generate("gold", output=tmp_path / "h.csv", samples=100, seed=2)
     assert not (tmp_path / "h.csv").exists()
     generate("gold", output=out, samples=100, seed=2, force=True)
     assert out.read_bytes() != before
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["g.csv", "g.json", "h.json"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["g.csv", "g.truth.json", "h.truth.json"]
 
 
 def test_merl_binary_round_trips_through_microfit(tmp_path):
@@ -188,7 +188,7 @@ def test_cli_writes_a_table(tmp_path, capsys):
                    "lognormal:sigma=0.05", "--seed", "3", "--min-elevation", "5", "-o", str(out)])
     assert rc == 0
     assert "wrote" in capsys.readouterr().out
-    side = json.loads((tmp_path / "x.json").read_text())
+    side = json.loads((tmp_path / "x.truth.json").read_text())
     assert side["truth"]["params"]["alpha"] == pytest.approx(0.16)
     assert side["geometry"]["params"] == {"sampling": "cosine", "min_elevation": 5.0}
     assert side["table"]["n_rows"] == 150
@@ -203,7 +203,7 @@ def test_cli_params_as_json_and_from_a_file(tmp_path):
         assert cli.main(["--params", params, "-n", "100", "-g", "random",
                          "-o", str(tmp_path / sub / "t.csv")]) == 0
     assert (tmp_path / "a" / "t.csv").read_bytes() == (tmp_path / "b" / "t.csv").read_bytes()
-    side = json.loads((tmp_path / "a" / "t.json").read_text())
+    side = json.loads((tmp_path / "a" / "t.truth.json").read_text())
     assert side["truth"]["params"]["rotation"] == pytest.approx(np.radians(10))
 
 
@@ -259,5 +259,5 @@ def test_example_data_regenerates_byte_for_byte(tmp_path):
         assert a.read_bytes() == b.read_bytes(), a.name
     assert sum(p.stat().st_size for p in shipped) <= 1_000_000
     for p in shipped:
-        if p.suffix == ".json":
+        if p.name.endswith(".truth.json"):
             _validate(json.loads(p.read_text()))

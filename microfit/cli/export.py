@@ -94,10 +94,10 @@ def add_parser(sub):
                    "maps.json (glTF only: a textured quad)")
     p.add_argument("--to", required=True, choices=tuple(TARGETS), help="target")
     p.add_argument("-o", "--output",
-                   help="output path (default: FIT's name with .gltf/.mtlx/.xml/.py, a maps "
+                   help="output path (default: beside FIT, its name with .gltf/.mtlx/.xml/.py, a maps "
                    "folder's name with .glb; for glTF a .glb name writes the binary container)")
     p.add_argument("--refit", metavar="DATA.csv",
                    help="fit the target's own model to these data and export that")
     p.add_argument("-f", "--force", action="store_true", help="overwrite existing outputs")
-    p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=run)

@@ -239,6 +239,7 @@ def _fit_one(job, plan, args, say):
     elapsed = since_start()
     diag["end_to_end_s"] = elapsed.seconds
     diag["end_to_end_from"] = elapsed.since
+    result.data["path"] = _path_from(job.output.target, path)
     try:
         result.to_json(job.output.target, force=args.force)
     except (FileExistsError, FileNotFoundError) as err:
@@ -255,6 +256,18 @@ def _fit_one(job, plan, args, say):
     for warning in caught:
         say(f"{where}warning: {warning.message}")
     return result, post
+
+
+def _path_from(document, data):
+    """``data`` as a path relative to the folder of ``document`` (the fit JSON), so a reader
+    anywhere finds the table from the JSON's own place (absolute where no relative path
+    exists, e.g. another drive)."""
+    import os
+
+    try:
+        return os.path.relpath(os.path.abspath(data), os.path.dirname(os.path.abspath(document)))
+    except ValueError:
+        return os.path.abspath(data)
 
 
 def _summary_table(outcomes):

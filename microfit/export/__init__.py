@@ -130,8 +130,11 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
     source = fit
     if not hasattr(fit, "model"):
         fit = load_fit(fit)
-    stem = Path(source).stem if isinstance(source, (str, os.PathLike)) else "fit"
-    out = Path(output) if output is not None else Path(stem + module.SUFFIX)
+    # Default output: beside the fit JSON (FIT.json -> FIT.gltf), not in the current folder.
+    beside = isinstance(source, (str, os.PathLike))
+    stem = Path(source).stem if beside else "fit"
+    folder = Path(source).parent if beside else Path()
+    out = Path(output) if output is not None else folder / (stem + module.SUFFIX)
     table = None
     if refit is not None:
         table = refit if hasattr(refit, "wi") else MeasurementTable.read_csv(refit)

@@ -123,11 +123,14 @@ class Fidelity(NamedTuple):
 
     def line(self):
         """One human-readable line."""
+        def pct(x):  # the fractions as percentages (0.209 -> "20.9 %")
+            return f"{100 * x:.3g} %"
+
         text = (f"fidelity on {self.n} {self.directions} directions: target vs fit relative RMS "
-                f"{self.to_fit.rel_rms:.3g} (worst {self.to_fit.worst:.3g})")
+                f"{pct(self.to_fit.rel_rms)} (worst {pct(self.to_fit.worst)})")
         if self.to_data is not None:
-            text += (f"; vs data {self.to_data.rel_rms:.3g} (worst {self.to_data.worst:.3g}), "
-                     f"the fit itself vs data {self.fit_to_data.rel_rms:.3g}")
+            text += (f"; vs data {pct(self.to_data.rel_rms)} (worst {pct(self.to_data.worst)}), "
+                     f"the fit itself vs data {pct(self.fit_to_data.rel_rms)}")
         return text
 
 

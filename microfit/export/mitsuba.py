@@ -174,10 +174,11 @@ def _xml(node, name=None, indent=1):
 
 
 def write(out, values, stderr, plan_, *, force=False, extras=None):
-    """Write ``OUT.xml`` (scene fragment), ``OUT.json`` (the dict) and, if anisotropic, the
-    sphere ``OUT.obj`` with rotated UVs. Returns the paths."""
+    """Write ``OUT.xml`` (scene fragment), ``OUT.dict.json`` (the dict; not ``OUT.json``,
+    the name of the fit it is exported from beside it) and, if anisotropic, the sphere
+    ``OUT.obj`` with rotated UVs. Returns the paths."""
     out = Path(out)
-    paths = [out, out.with_suffix(".json")]
+    paths = [out, out.with_suffix(".dict.json")]
     mesh = None
     if plan_.choices["anisotropic"]:
         mesh = out.with_suffix(".obj")
