@@ -150,8 +150,10 @@ def fit(
         rather than relative. Default ``LOG_FLOOR = 1e-6`` times each channel's largest
         value (a median-based floor failed on specular tables whose median is ~1e-17).
     robust_scale : float, optional
-        Cauchy scale ``c`` of the robust loss; default ``2.385`` times the MAD-based
-        standard deviation of the log residuals of a preliminary log fit.
+        Cauchy scale ``c`` of the robust loss, in units of the normalised residual (standard
+        deviations with sigma columns, log units without); default from
+        :func:`microfit.fitting.losses.robust_start` (2.385 times the MAD-based standard
+        deviation around a trimmed fit, which is also the robust fit's start).
     seed : int
         Seed of the coarse stage's and the grid's subsamples.
     step_tol : float
