@@ -239,13 +239,15 @@ def _fit_one(job, plan, args, say):
     elapsed = since_start()
     diag["end_to_end_s"] = elapsed.seconds
     diag["end_to_end_from"] = elapsed.since
-    result.data["path"] = _path_from(job.output.target, path)
+    given, result.data["path"] = result.data.get("path"), _path_from(job.output.target, path)
     try:
         result.to_json(job.output.target, force=args.force)
     except (FileExistsError, FileNotFoundError) as err:
         raise CLIError(str(err)) from None
     except OSError as err:
         raise CLIError(f"{job.output.path}: cannot write ({err.strerror or err})") from None
+    finally:
+        result.data["path"] = given  # the JSON's path is relative to it; the report's as given
     if plan.plot is not None:
         from ..plot import fit_figure
 

@@ -437,7 +437,9 @@ def _identifiability_text(ident):
     elif k is not None:
         parts.append(f"all {k} free parameters determined by the data")
     if rank is not None:
-        parts.append(f"rank {rank}" + (f" of {k}" if k is not None else ""))
+        parts.append(f"rank {rank}" + (f" of {k}" if k is not None else "")
+                     + (" (entries on a bound not counted)" if k and rank < k and not undetermined
+                        else ""))
     if ident.get("condition") is not None:
         parts.append(f"condition {_num(float(ident['condition']), 3)} (largest / smallest "
                      "eigenvalue of the equilibrated J^T J)")
@@ -581,7 +583,8 @@ def report(result) -> str:
         scale = 180.0 / math.pi if row.unit == "deg" else 1.0
         unit = " deg" if row.unit == "deg" else ""
         rel = "" if row.relative is None else f" ({100 * row.relative:.2g}%)"
-        err = "" if row.stderr is None else f" +/- {_num(row.stderr, 4)}{unit}"
+        known = row.stderr is not None and math.isfinite(row.stderr)
+        err = f" +/- {_num(row.stderr, 4)}{unit}" if known else ""
         line = f"    {row.label:<10} = {_num(row.value)}{unit if not err else ''}{err}{rel}"
         if post:
             p = row.posterior or {}
