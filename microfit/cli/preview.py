@@ -89,9 +89,12 @@ def run(args):
             right = pv.tangent_overlay(right, fitted)
         gap = np.zeros((args.size, max(args.size // 32, 2), 3))
         image = np.concatenate([measured, gap, right], axis=1)
+        labels = (pv.Label(0, "measured"), pv.Label(args.size + gap.shape[1], "fitted"))
+    else:
+        labels = ()
     try:
         with write_outputs(files):
-            _write(out, image, args.force)
+            _write(out, image, args.force, args.exposure, labels)
     except OSError as err:
         raise CLIError(str(err))
     if not args.quiet:
@@ -100,22 +103,19 @@ def run(args):
     return 0
 
 
-def _write(out, image, force):
-    """The image as PNG or EXR (atomic)."""
+def _write(out, image, force, exposure=None, labels=()):
+    """The image as PNG (tone-mapped, labelled) or EXR (linear radiance), atomically."""
     import numpy as np
 
     from ..export import preview as pv
-    from ..io.atomic import atomic_path, atomic_write
+    from ..io.atomic import atomic_write
+    from ..io.exr import write_exr
 
     if out.suffix.lower() == ".png":
-        atomic_write(out, pv.to_png_bytes(image), force=force)
+        atomic_write(out, pv.to_png_bytes(image, exposure, labels), force=force)
         return
-    import OpenEXR
-
-    with atomic_path(out, force=force) as tmp:
-        header = {"compression": OpenEXR.ZIP_COMPRESSION, "type": OpenEXR.scanlineimage}
-        with OpenEXR.File(header, {"RGB": image.astype(np.float32)}) as exr:
-            exr.write(str(tmp))
+    rgb = np.asarray(image, dtype=np.float32)
+    write_exr(out, {c: rgb[..., k] for k, c in enumerate("RGB")}, force=force)
 
 
 def add_parser(sub):
@@ -134,5 +134,9 @@ def add_parser(sub):
                    help=f"environment samples per pixel, 0 to {MAX_SAMPLES} (default 32)")
     p.add_argument("--no-tangent", action="store_true", help="do not draw the tangent")
     p.add_argument("-f", "--force", action="store_true", help="overwrite an existing output")
-    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--exposure", type=float, metavar="SCALE",
+                   help="scale of the radiance before the tone curve (PNG only); default: "
+                   "auto, the log-average luminance of the sphere to mid grey 0.18 (Reinhard "
+                   "2002), then Reinhard's curve and sRGB")
+    p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=run)

@@ -90,8 +90,10 @@ def sidecar_path(out) -> Path:
 
 
 def _default_output(source, module):
-    stem = Path(source).stem if isinstance(source, (str, os.PathLike)) else "fit"
-    return Path(stem + module.SUFFIX)
+    """Beside the fit JSON (``FIT.json`` -> ``FIT.gltf``), not in the current folder."""
+    if isinstance(source, (str, os.PathLike)):
+        return Path(source).with_name(Path(source).stem + module.SUFFIX)
+    return Path("fit" + module.SUFFIX)
 
 
 def export_files(fit, to, output=None, *, refit=None, force=False, plan=None):
