@@ -9,6 +9,7 @@ existing output without ``--force`` exits with status 2 and one line, writing no
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from ._common import CLIError
@@ -48,6 +49,8 @@ def run(args):
         raise CLIError(str(err))
     except ValueError as err:  # a fit JSON that is not microfit.fit/1
         raise CLIError(str(err))
+    for line in result.warnings:
+        print(f"warning: {line}", file=sys.stderr)
     if not args.quiet:
         print(result.summary())
     return 0

@@ -52,6 +52,9 @@ class ExportResult(NamedTuple):
     refit : dict or None
         With ``refit``: the refitted target parameters and the fidelity of the direct
         conversion beside the refit's.
+    warnings : tuple of str
+        One line each, e.g. a ``refit`` that did not converge (exported all the same: its
+        last iterate, with the fidelity it has; the CLI prints them on stderr).
     """
 
     target: str
@@ -60,6 +63,7 @@ class ExportResult(NamedTuple):
     stderr: dict
     fidelity: object
     refit: dict | None
+    warnings: tuple = ()
 
     def summary(self):
         lines = [f"{self.target}: wrote " + ", ".join(str(p) for p in self.files)]
@@ -114,7 +118,10 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
     Raises
     ------
     UnsupportedExport
-        The target cannot represent the fit (e.g. Beckmann to glTF without ``refit``).
+        The target cannot represent the fit (e.g. Beckmann to glTF without ``refit``); its
+        subclass :class:`~microfit.export.base.ExportValueError` for a fit parameter or an
+        exported value that is not finite or outside the target's documented range (the
+        module's ``RANGES``), checked before anything is written.
     FileExistsError, FileNotFoundError
         An output exists (without ``force``) or its folder does not.
     """
@@ -126,10 +133,16 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
     from .fidelity import hemisphere_grid
     from .uncertainty import fit_vector, propagate
 
+    from .base import check_values, param_ranges
+
     module = target_module(to)
     source = fit
     if not hasattr(fit, "model"):
         fit = load_fit(fit)
+    label = str(source) if isinstance(source, (str, os.PathLike)) else "fit"
+    names = _names(fit.model)
+    check_values(label, {k: v for k, v in fit.params.items() if k in names},
+                 param_ranges(names))
     stem = Path(source).stem if isinstance(source, (str, os.PathLike)) else "fit"
     out = Path(output) if output is not None else Path(stem + module.SUFFIX)
     table = None
@@ -151,6 +164,7 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
         return prop, tparams
 
     refit_info = None
+    warnings_ = []
     if table is not None:
         direct = None
         try:
@@ -161,6 +175,11 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
             direct = str(err)
         target = plan.target
         refitted = _fit(table, target.model, fix=dict(target.fixed) or None)
+        if not refitted.converged:
+            message = (refitted.diagnostics or {}).get("message", "")
+            warnings_.append(f"the --refit fit of {to}'s model did not converge"
+                             + (f" ({message})" if message else "")
+                             + "; its last iterate is exported, see the fidelity")
         plan = module.plan(refitted)
         prop, tparams = converted(refitted, plan)
         fid = _fidelity(plan.target, tparams, fit, wi, wo, data, where)
@@ -169,6 +188,7 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
         prop, tparams = converted(fit, plan)
         fid = _fidelity(plan.target, tparams, fit, wi, wo, data, where)
 
+    check_values(to, prop.values, getattr(module, "RANGES", {}))
     extras = {"microfit": {"fit": str(source) if refit_info is None else "refit",
                            "fidelity": fid.as_dict()}}
     files = module.write(out, prop.values, prop.stderr, plan, force=force, extras=extras)
@@ -181,7 +201,12 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
         d = refit_info["direct"]
         refit_out = {"direct": d, "params": refit_info["result"].params,
                      "stderr": refit_info["result"].stderr}
-    return ExportResult(to, files, prop.values, prop.stderr, fid, refit_out)
+        refit_out["converged"] = bool(refit_info["result"].converged)
+    return ExportResult(to, files, prop.values, prop.stderr, fid, refit_out, tuple(warnings_))
+
+
+def _names(model):
+    return tuple(model.param_names) + tuple(model.optional_param_names)
 
 
 def _directions(fit, table, source):
@@ -231,6 +256,7 @@ def _sidecar(to, fit, prop, fid, refit_info, plan):
             "refit": fid.as_dict(),
             "params": {k: v for k, v in refit_info["result"].params.items()},
             "stderr": {k: v for k, v in refit_info["result"].stderr.items()},
+            "converged": bool(refit_info["result"].converged),
         }
     from ..io.fit_json import json_safe
 

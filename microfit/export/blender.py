@@ -33,10 +33,11 @@ from .. import fresnel as _fresnel
 from .. import roughness as _roughness
 from ..io.atomic import atomic_write
 from ..model import Model
-from .base import Plan, UnsupportedExport, axes, channels, edge_tint, f0_f90, rgb, target_dict
+from .base import (ETA_MAX, Plan, Range, UnsupportedExport, disney_axes, axes, channels,
+                   edge_tint, f0_f90, rgb, target_dict)
 from .fidelity import TargetModel
 
-__all__ = ["NAME", "SUFFIX", "plan", "convert", "target_params", "script", "write", "INPUTS"]
+__all__ = ["NAME", "SUFFIX", "RANGES", "plan", "convert", "target_params", "script", "write", "INPUTS"]
 
 NAME = "blender"
 SUFFIX = ".py"
@@ -45,8 +46,21 @@ INPUTS = {"Base Color": "base_color", "Metallic": "metallic", "Roughness": "roug
           "IOR": "ior", "Anisotropic": "anisotropic",
           "Anisotropic Rotation": "anisotropic_rotation", "Specular Tint": "specular_tint",
           "Specular IOR Level": "specular_ior_level"}
-_ASPECT_MIN = math.sqrt(0.1)
-_F0_MAX = 1.0 - 1e-12
+#: The largest F0 carried by ``IOR`` (that of :data:`~microfit.export.base.ETA_MAX`).
+_F0_MAX = float(_fresnel.f0_from_ior(ETA_MAX))
+#: The documented range of every value written (Blender manual, "Principled BSDF": factors,
+#: colours and roughness in [0, 1], Anisotropic Rotation a fraction of a turn in [0, 1];
+#: ``IOR`` >= 1, capped here at :data:`~microfit.export.base.ETA_MAX`).
+RANGES = {
+    "base_color": Range(0.0, 1.0, "Principled Base Color"),
+    "metallic": Range(0.0, 1.0, "Principled Metallic"),
+    "roughness": Range(0.0, 1.0, "Principled Roughness"),
+    "ior": Range(1.0, ETA_MAX, "Principled IOR, capped at 10"),
+    "anisotropic": Range(0.0, 1.0, "Principled Anisotropic"),
+    "anisotropic_rotation": Range(0.0, 1.0, "Principled Anisotropic Rotation"),
+    "specular_tint": Range(0.0, 1.0, "Principled Specular Tint"),
+    "specular_ior_level": Range(0.0, 1.0, "Principled Specular IOR Level"),
+}
 
 
 def plan(result, refit=False) -> Plan:
@@ -84,15 +98,10 @@ def plan(result, refit=False) -> Plan:
 
 def convert(model, plan_, p) -> dict:
     """The Principled BSDF's values for the parameters ``p`` of ``model``."""
-    ax, ay, rot = axes(model, p)
-    swap = ay > ax
-    at, ab = jnp.where(swap, ay, ax), jnp.where(swap, ax, ay)
-    rot = rot + jnp.where(swap, 0.5 * math.pi, 0.0)
-    aspect = jnp.maximum(jnp.sqrt(ab / at), _ASPECT_MIN)
-    alpha = jnp.sqrt(at * ab)
-    out = {"roughness": jnp.sqrt(alpha)}
+    r, a, rot = disney_axes(*axes(model, p))
+    out = {"roughness": r}
     if plan_.choices["anisotropic"]:
-        out["anisotropic"] = (1.0 - aspect * aspect) / 0.9
+        out["anisotropic"] = a
         out["anisotropic_rotation"] = jnp.mod(rot / (2.0 * math.pi), 1.0)
     f0, _ = f0_f90(model, p)
     f0 = rgb(f0)
@@ -102,7 +111,8 @@ def convert(model, plan_, p) -> dict:
         return out
     top = jnp.clip(jnp.max(f0), 0.0, _F0_MAX)
     out.update(metallic=jnp.asarray(0.0), base_color=rgb(p["diffuse_albedo"]),
-               ior=_fresnel.ior_from_f0(top), specular_tint=f0 / top,
+               ior=_fresnel.ior_from_f0(top),
+               specular_tint=jnp.where(top > 0, f0 / jnp.where(top > 0, top, 1.0), 1.0),
                specular_ior_level=jnp.asarray(0.5))
     return out
 

@@ -34,15 +34,32 @@ from .. import fresnel as _fresnel
 from .. import roughness as _roughness
 from ..io.atomic import atomic_write
 from ..model import Model
-from .base import Plan, UnsupportedExport, axes, channels, f0_f90, rgb, target_dict
+from .base import (ETA_MAX, Plan, Range, UnsupportedExport, axes, channels, f0_f90, rgb,
+                   target_dict)
 from .fidelity import TargetModel
 from .mesh import uv_sphere
 
-__all__ = ["NAME", "SUFFIX", "plan", "convert", "target_params", "material_params", "accessor",
+__all__ = ["NAME", "SUFFIX", "RANGES", "plan", "convert", "target_params", "material_params", "accessor",
            "document", "glb", "write", "read"]
 
 NAME = "gltf"
 SUFFIX = ".gltf"
+#: The documented range of every value written (glTF 2.0 schema ``material.pbrMetallicRoughness``,
+#: ``KHR_materials_ior`` -- ``ior >= 1``, capped here at :data:`~microfit.export.base.ETA_MAX` --,
+#: ``KHR_materials_specular`` -- ``specularColorFactor >= 0``, no maximum --,
+#: ``KHR_materials_anisotropy``); checked by :func:`microfit.export.base.check_values`.
+RANGES = {
+    "baseColorFactor": Range(0.0, 1.0, "glTF 2.0 baseColorFactor"),
+    "metallicFactor": Range(0.0, 1.0, "glTF 2.0 metallicFactor"),
+    "roughnessFactor": Range(0.0, 1.0, "glTF 2.0 roughnessFactor"),
+    "ior": Range(1.0, ETA_MAX, "KHR_materials_ior, capped at 10"),
+    "specularFactor": Range(0.0, 1.0, "KHR_materials_specular"),
+    "specularColorFactor": Range(0.0, float("inf"), "KHR_materials_specular"),
+    "anisotropyStrength": Range(0.0, 1.0, "KHR_materials_anisotropy"),
+}
+#: The largest F0 carried by ``ior`` (that of :data:`~microfit.export.base.ETA_MAX`); the rest
+#: goes to ``specularColorFactor``.
+_F0_IOR_MAX = float(_fresnel.f0_from_ior(ETA_MAX))
 #: ``specularColorFactor`` within this of 1 everywhere (and ``specularFactor`` of 1) is left out.
 _EXACT = 1e-12
 
@@ -111,11 +128,13 @@ def convert(model, plan_, p) -> dict:
     out["baseColorFactor"] = diffuse
     out["metallicFactor"] = jnp.asarray(0.0)
     specular = jnp.max(f90)
-    f0_ior = jnp.clip(jnp.max(f0) / specular, 0.0, 1.0 - 1e-12)
+    f0_ior = jnp.clip(jnp.max(f0) / specular, 0.0, _F0_IOR_MAX)
     out["ior"] = _fresnel.ior_from_f0(f0_ior)
     if plan_.choices["specular"]:
         out["specularFactor"] = specular
-        out["specularColorFactor"] = f0 / (f0_ior * specular)
+        scale = f0_ior * specular
+        out["specularColorFactor"] = jnp.where(scale > 0, f0 / jnp.where(scale > 0, scale, 1.0),
+                                               1.0)
     return out
 
 

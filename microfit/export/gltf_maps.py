@@ -62,7 +62,7 @@ from ..maps.writer import MANIFEST_NAME, MAPS_FORMAT
 from ..model import Model
 from ..params import SPECS
 from . import gltf
-from .base import UnsupportedExport
+from .base import UnsupportedExport, check_values, param_ranges
 from .textures import dequantise, encode_png, quantise, srgb_decode, srgb_encode
 
 __all__ = ["MapsExportError", "ParameterMaps", "MapsMaterial", "MapsExport", "is_maps",
@@ -219,6 +219,9 @@ def read_maps(path) -> ParameterMaps:
             raise MapsExportError(f"{exr}: {int(bad.sum())} non-finite values (first at row "
                                   f"{i}, column {j}, channel {names[k]})")
         data = data.reshape(height * width, len(names))
+        check_values(str(exr), {name: data}, param_ranges([name]),
+                     where=lambda _, flat, w=width, c=len(names): (
+                         f" at row {flat // c // w}, column {flat // c % w}"))
         if SPECS[name].colour:
             params[name] = np.broadcast_to(data, (data.shape[0], 3)).copy() \
                 if data.shape[1] == 1 else data

@@ -1,17 +1,30 @@
 """Mitsuba 3 export: a scene fragment (XML) and the equivalent ``mitsuba.load_dict`` dict.
 
-The BSDF is ``roughconductor`` (``distribution`` ggx/beckmann, ``alpha_u`` along the
-tangent, ``alpha_v`` along the bitangent):
+The BSDF:
 
-* conductor fits: the fitted ``eta``, ``k``;
-* dielectric fits: ``eta`` and ``k = 0`` -- the conductor Fresnel of a real index is the
-  dielectric Fresnel of that index, so this is exact;
-* Schlick fits: ``eta = (1 + sqrt F0) / (1 - sqrt F0)``, ``k = 0``, i.e. the exact dielectric
-  Fresnel with the fitted F0 (Schlick's curve is an approximation of it; an ``F90`` other than
-  1 is not representable). This replaces the issue's ``specular_reflectance = F0`` (a Fresnel
-  constant at F0, without the grazing rise), which is further from the fit.
+* GGX metals with Schlick's Fresnel (no diffuse lobe, ``F90 = 1``; gold, brushed aluminium):
+  ``principled`` with ``metallic = 1``, ``base_color = F0``, ``roughness`` and ``anisotropic``
+  in Burley's parametrisation (:func:`microfit.export.base.disney_axes`, ``alpha_x / alpha_y``
+  up to 10). With ``metallic = 1`` Mitsuba's principled BSDF is exactly GGX x separable Smith x
+  Schlick(``base_color``, 1) (its dielectric, sheen, clearcoat and transmission lobes all carry
+  a weight ``1 - metallic``); checked against ``roughconductor`` x Schlick to 6.6e-7 (float32).
+* otherwise ``roughconductor`` (``distribution`` ggx/beckmann, ``alpha_u`` along the tangent,
+  ``alpha_v`` along the bitangent) with
 
-A diffuse lobe is added exactly, as ``blendbsdf`` of weight ``w = (1 - max rho) / 2`` between
+  - conductor fits: the fitted ``eta``, ``k``;
+  - dielectric fits: ``eta`` and ``k = 0`` -- the conductor Fresnel of a real index is the
+    dielectric Fresnel of that index, so this is exact;
+  - Schlick fits: ``(eta, k)`` from F0 and an edge tint ``g`` (Gulbrandsen 2014,
+    :func:`microfit.export.base.conductor_from_f0_tint`), ``g`` per channel the one whose
+    conductor curve is closest to the fitted Schlick curve with ``eta <= 10``
+    (:data:`microfit.export.base.ETA_MAX`). ``g = 0`` is the dielectric of the same F0. The
+    index of a dielectric with F0 near 1 diverges (3994.5 for gold's F0 of 0.999 with
+    ``k = 0``); a conductor reaches it with a small ``eta`` and a large ``k``.
+
+Every value written is inside :data:`RANGES` (checked by
+:func:`microfit.export.base.check_values`).
+
+A diffuse lobe (``roughconductor`` only) is added exactly, as ``blendbsdf`` of weight ``w = (1 - max rho) / 2`` between
 ``diffuse`` of reflectance ``rho / (1 - w)`` (at most 1, as Mitsuba requires of an RGB
 reflectance) and the conductor with the (unbounded, scalar) ``specular_reflectance = 1 / w``:
 ``(1 - w) rho / (1 - w) / pi + w f_spec / w`` is the sum. Mitsuba has no additive BSDF, and
@@ -39,23 +52,47 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import fresnel as _fresnel
+from .. import roughness as _roughness
 from ..io.atomic import atomic_write, check_target
 from ..model import Model
-from .base import Plan, UnsupportedExport, axes, channels, rgb, target_dict
+from .base import (ETA_MAX, Plan, Range, UnsupportedExport, axes, channels,
+                   conductor_from_f0_tint, disney_axes, f0_f90, rgb, target_dict)
 from .fidelity import TargetModel
 from .mesh import mercator_uv, uv_sphere
 
-__all__ = ["NAME", "SUFFIX", "plan", "convert", "target_params", "bsdf_dict", "scene_dict",
+__all__ = ["NAME", "SUFFIX", "RANGES", "edge_tints", "plan", "convert", "target_params", "bsdf_dict", "scene_dict",
            "write", "read", "VARIANT"]
 
 NAME = "mitsuba"
 SUFFIX = ".xml"
 #: The Mitsuba variant the tests and :func:`read` use.
 VARIANT = "scalar_rgb"
-#: F0 is kept below 1 so that the equivalent index stays finite.
-_F0_MAX = 1.0 - 1e-9
+#: F0 is kept inside (0, 1) so that the conductor's index stays finite (and differentiable).
+_F0_MIN, _F0_MAX = 1e-12, 1.0 - 1e-6
+#: The documented range of every value written (Mitsuba 3 plugin reference: ``principled`` --
+#: ``base_color``, ``metallic``, ``roughness``, ``anisotropic`` in [0, 1] --, ``roughconductor``
+#: -- ``alpha`` > 0, ``eta`` > 0 (capped here at :data:`~microfit.export.base.ETA_MAX`),
+#: ``k`` >= 0 --, ``diffuse`` -- an RGB ``reflectance`` in [0, 1]).
+RANGES = {
+    "base_color": Range(0.0, 1.0, "principled base_color"),
+    "metallic": Range(0.0, 1.0, "principled metallic"),
+    "roughness": Range(0.0, 1.0, "principled roughness"),
+    "anisotropic": Range(0.0, 1.0, "principled anisotropic"),
+    "alpha": Range(0.0, float("inf"), "roughconductor alpha"),
+    "alpha_u": Range(0.0, float("inf"), "roughconductor alpha_u"),
+    "alpha_v": Range(0.0, float("inf"), "roughconductor alpha_v"),
+    "eta": Range(0.0, ETA_MAX, "roughconductor eta, capped at 10"),
+    "k": Range(0.0, float("inf"), "roughconductor k"),
+    "diffuse_reflectance": Range(0.0, 1.0, "diffuse reflectance"),
+}
 #: The smallest blend weight (a diffuse albedo of 1 would need 0).
 _MIN_WEIGHT = 1e-3
+
+
+def _f90_is_one(result):
+    model = result.model
+    return model.fresnel != "schlick" or bool(np.all(np.asarray(result.params.get("f90", 1.0))
+                                                     == 1.0))
 
 
 def plan(result, refit=False) -> Plan:
@@ -64,29 +101,71 @@ def plan(result, refit=False) -> Plan:
     if channels(result) not in (1, 3):
         raise UnsupportedExport(f"this export writes RGB: a fit of {channels(result)} channels "
                                 "cannot be exported to Mitsuba")
+    principled = (model.ndf == "ggx" and model.fresnel == "schlick" and not model.diffuse
+                  and _f90_is_one(result))
     caveats = []
     if model.masking != "smith-separable":
         caveats.append(f"Mitsuba's masking is separable Smith, the fit used {model.masking}")
     if model.multiscatter:
-        caveats.append("Mitsuba's roughconductor has no multiple scattering: the fit's is dropped")
-    if model.fresnel == "schlick":
-        caveats.append("Schlick's Fresnel becomes the exact dielectric Fresnel of the same F0 "
-                       "(eta = (1 + sqrt F0)/(1 - sqrt F0), k = 0); F90 is not representable")
+        caveats.append("Mitsuba's BSDFs here have no multiple scattering: the fit's is dropped")
+    tints = None
+    if principled:
+        if model.anisotropic:
+            ax, ay = (float(result.params[k]) for k in ("alpha_x", "alpha_y"))
+            if max(ax, ay) / min(ax, ay) > 10.0:
+                caveats.append("principled's anisotropic reaches alpha_x/alpha_y = 10: clamped")
+    elif model.fresnel == "schlick":
+        f0 = np.atleast_1d(np.asarray(result.params["f0"], float))
+        f90 = np.atleast_1d(np.asarray(result.params.get("f90", 1.0), float))
+        tints = edge_tints(f0, f90)
+        caveats.append("Schlick's Fresnel becomes a conductor's (eta, k) from F0 and the edge tint "
+                       f"g = {', '.join(f'{g:.3g}' for g in tints)} (Gulbrandsen 2014) closest to "
+                       "the fitted curve with eta <= 10")
     if model.ndf == "beckmann":
         caveats.append("Mitsuba's Beckmann G1 is Walter et al.'s (2007) rational approximation of "
                        "the exact Smith term microfit evaluates (they differ by up to ~0.5 %)")
-    target = TargetModel(
-        Model(ndf=model.ndf, anisotropic=model.anisotropic, masking="smith-separable",
-              fresnel="conductor", diffuse=model.diffuse, multiscatter=False),
-        caveats=tuple(caveats))
-    return Plan(target, {"anisotropic": model.anisotropic, "diffuse": model.diffuse,
-                         "distribution": model.ndf})
+    if principled:
+        target_model = Model(anisotropic=model.anisotropic, masking="smith-separable")
+    else:
+        target_model = Model(ndf=model.ndf, anisotropic=model.anisotropic,
+                             masking="smith-separable", fresnel="conductor",
+                             diffuse=model.diffuse, multiscatter=False)
+    return Plan(TargetModel(target_model, caveats=tuple(caveats)),
+                {"bsdf": "principled" if principled else "roughconductor",
+                 "anisotropic": model.anisotropic, "diffuse": model.diffuse,
+                 "distribution": model.ndf, "edge_tint": tints})
+
+
+def edge_tints(f0, f90, n_grid=201):
+    """Per channel, the edge tint ``g`` in [0, 1] whose conductor (Gulbrandsen 2014, with the
+    channel's F0) is closest in RMS over ``cos theta`` in [0, 1] to Schlick's curve
+    ``F0 + (F90 - F0)(1 - cos)^5``, among those with ``eta <= ETA_MAX``. Host-side, once per
+    export (a static choice of the plan); a list of floats."""
+    f0 = np.clip(np.atleast_1d(np.asarray(f0, float)), _F0_MIN, _F0_MAX)
+    f90 = np.broadcast_to(np.atleast_1d(np.asarray(f90, float)), f0.shape)
+    g = np.linspace(0.0, 1.0, n_grid)
+    cos = np.linspace(0.0, 1.0, 65)
+    out = []
+    for r, r90 in zip(f0, f90):
+        eta, k = (np.asarray(v) for v in conductor_from_f0_tint(jnp.asarray(r), jnp.asarray(g)))
+        curve = np.asarray(_fresnel.conductor(jnp.asarray(cos)[:, None], eta[None], k[None]))
+        want = np.asarray(_fresnel.schlick(jnp.asarray(cos), r, r90))[:, None]
+        err = np.sqrt(np.mean((curve - want) ** 2, axis=0))
+        err = np.where(eta <= ETA_MAX, err, np.inf)
+        out.append(float(g[int(np.argmin(err))]))
+    return out
 
 
 def convert(model, plan_, p) -> dict:
     """Mitsuba's values for the parameters ``p`` of ``model``."""
     ax, ay, rot = axes(model, p)
     out = {}
+    if plan_.choices["bsdf"] == "principled":
+        r, a, rot = disney_axes(ax, ay, rot)
+        out.update(roughness=r, metallic=jnp.asarray(1.0), base_color=rgb(f0_f90(model, p)[0]))
+        if plan_.choices["anisotropic"]:
+            out.update(anisotropic=a, rotation=rot)
+        return out
     if plan_.choices["anisotropic"]:
         out.update(alpha_u=ax, alpha_v=ay, rotation=rot)
     else:
@@ -97,8 +176,9 @@ def convert(model, plan_, p) -> dict:
         eta = rgb(p["eta"])
         k = jnp.zeros(3)
     else:
-        eta = _fresnel.ior_from_f0(jnp.clip(rgb(p["f0"]), 0.0, _F0_MAX))
-        k = jnp.zeros(3)
+        g = jnp.asarray(plan_.choices["edge_tint"])
+        eta, k = conductor_from_f0_tint(jnp.clip(p["f0"], _F0_MIN, _F0_MAX), g)
+        eta, k = rgb(eta), rgb(k)
     out.update(eta=eta, k=k)
     if plan_.choices["diffuse"]:
         out["diffuse_reflectance"] = rgb(p["diffuse_albedo"])
@@ -108,6 +188,13 @@ def convert(model, plan_, p) -> dict:
 def target_params(plan_, values) -> dict:
     """Parameters of the target model from Mitsuba values."""
     model = plan_.target.model
+    if plan_.choices["bsdf"] == "principled":
+        if model.anisotropic:
+            ax, ay = _roughness.disney_to_alpha(values["roughness"], values["anisotropic"])
+            rough = {"alpha_x": ax, "alpha_y": ay, "rotation": values["rotation"]}
+        else:
+            rough = {"alpha": values["roughness"] ** 2}
+        return target_dict(**rough, f0=values["base_color"])
     if model.anisotropic:
         rough = {"alpha_x": values["alpha_u"], "alpha_y": values["alpha_v"],
                  "rotation": values["rotation"]}
@@ -123,6 +210,12 @@ def _rgb(value):
 
 def bsdf_dict(values, distribution) -> dict:
     """The ``load_dict`` dict of the BSDF."""
+    if "metallic" in values:
+        out = {"type": "principled", "base_color": _rgb(values["base_color"]),
+               "metallic": float(values["metallic"]), "roughness": float(values["roughness"])}
+        if "anisotropic" in values:
+            out["anisotropic"] = float(values["anisotropic"])
+        return out
     conductor = {"type": "roughconductor", "distribution": distribution,
                  "eta": _rgb(values["eta"]), "k": _rgb(values["k"])}
     if "alpha_u" in values:

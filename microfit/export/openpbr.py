@@ -31,16 +31,29 @@ from .. import fresnel as _fresnel
 from .. import roughness as _roughness
 from ..io.atomic import atomic_write
 from ..model import Model
-from .base import Plan, UnsupportedExport, axes, channels, edge_tint, f0_f90, rgb, target_dict
+from .base import (ETA_MAX, Plan, Range, UnsupportedExport, axes, channels, edge_tint, f0_f90,
+                   rgb, target_dict)
 from .fidelity import TargetModel
 
-__all__ = ["NAME", "SUFFIX", "plan", "convert", "target_params", "document", "write", "read",
+__all__ = ["NAME", "SUFFIX", "RANGES", "plan", "convert", "target_params", "document", "write", "read",
            "validate"]
 
 NAME = "openpbr"
 SUFFIX = ".mtlx"
 _SHADER = "SR_microfit"
-_F0_MAX = 1.0 - 1e-12
+#: The largest F0 carried by ``specular_ior`` (that of :data:`~microfit.export.base.ETA_MAX`).
+_F0_MAX = float(_fresnel.f0_from_ior(ETA_MAX))
+#: The documented range of every value written (OpenPBR Surface v1.1, "Parameter reference":
+#: weights, colours and roughness in [0, 1]; ``specular_ior`` >= 1 -- soft range [1, 3] --,
+#: capped here at :data:`~microfit.export.base.ETA_MAX`).
+RANGES = {
+    "specular_roughness": Range(0.0, 1.0, "OpenPBR specular_roughness"),
+    "specular_roughness_anisotropy": Range(0.0, 1.0, "OpenPBR specular_roughness_anisotropy"),
+    "base_metalness": Range(0.0, 1.0, "OpenPBR base_metalness"),
+    "base_color": Range(0.0, 1.0, "OpenPBR base_color"),
+    "specular_color": Range(0.0, 1.0, "OpenPBR specular_color"),
+    "specular_ior": Range(1.0, ETA_MAX, "OpenPBR specular_ior, capped at 10"),
+}
 
 
 def plan(result, refit=False) -> Plan:
@@ -94,7 +107,8 @@ def convert(model, plan_, p) -> dict:
         return out
     top = jnp.clip(jnp.max(f0), 0.0, _F0_MAX)
     out.update(base_metalness=jnp.asarray(0.0), base_color=rgb(p["diffuse_albedo"]),
-               specular_ior=_fresnel.ior_from_f0(top), specular_color=f0 / top)
+               specular_ior=_fresnel.ior_from_f0(top),
+               specular_color=jnp.where(top > 0, f0 / jnp.where(top > 0, top, 1.0), 1.0))
     return out
 
 
