@@ -69,7 +69,7 @@ def test_refit_to_mitsuba_recovers_its_conductor(tmp_path):
     from microfit.export import mitsuba
 
     truth = dict(alpha=0.15, eta=[1.2, 0.9, 0.6], k=[6.0, 5.0, 4.0])
-    target = mitsuba.plan(make_fit("iso-schlick")).target.model
+    target = mitsuba.plan(make_fit("iso-schlick"), refit=True).target.model  # roughconductor
     table = target_table(target, truth, seed=1)
     result = microfit.export(make_fit("iso-schlick"), "mitsuba", tmp_path / "m.xml",
                              refit=table)

@@ -39,7 +39,7 @@ from .base import (ETA_MAX, Plan, Range, UnsupportedExport, axes, channels, f0_f
 from .fidelity import TargetModel
 from .mesh import uv_sphere
 
-__all__ = ["NAME", "SUFFIX", "RANGES", "plan", "convert", "target_params", "material_params", "accessor",
+__all__ = ["NAME", "SUFFIX", "RANGES", "F0_IOR_MAX", "plan", "convert", "target_params", "material_params", "accessor",
            "document", "glb", "write", "read"]
 
 NAME = "gltf"
@@ -59,7 +59,7 @@ RANGES = {
 }
 #: The largest F0 carried by ``ior`` (that of :data:`~microfit.export.base.ETA_MAX`); the rest
 #: goes to ``specularColorFactor``.
-_F0_IOR_MAX = float(_fresnel.f0_from_ior(ETA_MAX))
+F0_IOR_MAX = float(_fresnel.f0_from_ior(ETA_MAX))
 #: ``specularColorFactor`` within this of 1 everywhere (and ``specularFactor`` of 1) is left out.
 _EXACT = 1e-12
 
@@ -128,7 +128,7 @@ def convert(model, plan_, p) -> dict:
     out["baseColorFactor"] = diffuse
     out["metallicFactor"] = jnp.asarray(0.0)
     specular = jnp.max(f90)
-    f0_ior = jnp.clip(jnp.max(f0) / specular, 0.0, _F0_IOR_MAX)
+    f0_ior = jnp.clip(jnp.max(f0) / specular, 0.0, F0_IOR_MAX)
     out["ior"] = _fresnel.ior_from_f0(f0_ior)
     if plan_.choices["specular"]:
         out["specularFactor"] = specular

@@ -15,6 +15,17 @@ textures (:mod:`microfit.export.textures`):
   with ``alpha_t = mix(r^2, 1, s^2)`` (axes swapped where ``alpha_y > alpha_x``), the
   rotations taken modulo pi into the half turn around their mean, so that filtering does not
   average a direction with its opposite; ``anisotropyStrength = 1``, ``anisotropyRotation = 0``;
+* metals per texel: texels of a fit without diffuse lobe, and texels whose F0 would need an
+  ``ior`` above 10 (:data:`microfit.export.base.ETA_MAX`; F0 > 0.669), are glTF metals
+  (``metallic = 1``, ``baseColor = F0``: GGX, height-correlated Smith, Schlick with F90 = 1,
+  microfit's default model exactly); a diffuse albedo such texels had is dropped (a caveat
+  says how much);
+* the capture's frames (its ``normal_map`` / ``tangent_map``, found through ``maps.json``'s
+  ``source.capture``): ``normalTexture`` (linear, ``(n + 1) / 2``, the quad's tangent space
+  being the capture's base frame), and each texel's anisotropy direction ``cos(r) t + sin(r) b``
+  of its own frame ``(t, b)`` stored as its angle in the quad's tangent plane (a viewer lifts
+  it back onto the texel's tangent plane); without them the quad is flat and the directions
+  are relative to the quad's tangent;
 * dielectrics: ``KHR_materials_ior`` with one ``ior`` for the material (glTF has no ior
   texture; :func:`~microfit.export.gltf.convert` over all texels takes it from the largest
   F0 of the map) and ``KHR_materials_specular``'s ``specularColorTexture`` (sRGB-encoded)
@@ -48,6 +59,7 @@ Khronos, glTF 2.0 specification, section 3.9 "Materials" and Appendix B; the ext
 from __future__ import annotations
 
 import base64
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -65,7 +77,7 @@ from . import gltf
 from .base import UnsupportedExport, check_values, param_ranges
 from .textures import dequantise, encode_png, quantise, srgb_decode, srgb_encode
 
-__all__ = ["MapsExportError", "ParameterMaps", "MapsMaterial", "MapsExport", "is_maps",
+__all__ = ["MapsExportError", "ParameterMaps", "TexelFrames", "read_frames", "MapsMaterial", "MapsExport", "is_maps",
            "read_maps", "material", "quad", "document", "export_maps"]
 
 #: Sampler: linear filtering, clamped at the edges (no wrap-around bleeding).
@@ -89,6 +101,10 @@ class ParameterMaps(NamedTuple):
     params : dict
         Parameter name -> ``(H * W,)`` (scalars) or ``(H * W, 3)`` (colours) float64, texels
         in row-major order, row 0 first.
+    frames : TexelFrames or None
+        The capture's per-texel frames (its normal and tangent maps), if it had them.
+    frames_note : str
+        Why there are no frames where the maps name a capture that could not be read.
     """
 
     manifest_path: Path
@@ -97,6 +113,26 @@ class ParameterMaps(NamedTuple):
     height: int
     width: int
     params: dict
+    frames: object = None
+    frames_note: str = ""
+
+
+class TexelFrames(NamedTuple):
+    """Per-texel shading frames of the capture the maps were fitted from, in its base frame
+    (``x`` along increasing columns, ``y`` towards row 0, ``z`` the sample's normal), by the
+    rule of :func:`microfit.maps.capture.texel_frames`; ``(H * W, 3)`` each.
+
+    Attributes
+    ----------
+    normal, tangent, bitangent : ndarray
+    source : str
+        The normal (and tangent) map files.
+    """
+
+    normal: np.ndarray
+    tangent: np.ndarray
+    bitangent: np.ndarray
+    source: str
 
 
 class MapsMaterial(NamedTuple):
@@ -113,12 +149,15 @@ class MapsMaterial(NamedTuple):
         Material-wide glTF values (``ior``, ``specularFactor``).
     quantisation : dict
         Parameter -> ``{"max_abs", "median_abs"[, "max_rel", "median_rel"]}``.
+    metal : ndarray of bool
+        Per texel (row-major): exported with the glTF metal model.
     """
 
     plan: object
     images: dict
     factors: dict
     quantisation: dict
+    metal: np.ndarray = None
 
 
 class MapsExport(NamedTuple):
@@ -161,9 +200,12 @@ def is_maps(path) -> bool:
     return isinstance(doc, dict) and str(doc.get("format", "")).startswith("microfit.maps/")
 
 
-def read_maps(path) -> ParameterMaps:
+def read_maps(path, capture=None) -> ParameterMaps:
     """Read a finished maps folder (or its ``maps.json``): the manifest, the model, every
-    parameter map.
+    parameter map, and the capture's frames (:func:`read_frames`).
+
+    ``capture``: the capture manifest the maps were fitted from; default the one
+    ``maps.json`` names (``source.capture``, as given to ``fit-maps`` or beside the maps).
 
     Raises
     ------
@@ -227,7 +269,66 @@ def read_maps(path) -> ParameterMaps:
                 if data.shape[1] == 1 else data
         else:
             params[name] = data[:, 0]
-    return ParameterMaps(manifest_path, doc, model, height, width, params)
+    frames, note = read_frames(doc, manifest_path, height, width, capture)
+    return ParameterMaps(manifest_path, doc, model, height, width, params, frames, note)
+
+
+def _capture_path(doc, manifest_path, capture):
+    if capture is not None:
+        return Path(capture)
+    source = doc.get("source") if isinstance(doc.get("source"), dict) else {}
+    name = source.get("capture")
+    if not isinstance(name, str) or not name.endswith(".json"):
+        return None
+    for cand in (Path(name), manifest_path.parent / name,
+                 manifest_path.parent / Path(name).name):
+        if cand.is_file():
+            return cand
+    return None
+
+
+def read_frames(doc, manifest_path, height, width, capture=None):
+    """``(frames, note)``: the per-texel :class:`TexelFrames` of the capture behind a maps
+    manifest, or ``None`` where the capture has no normal map (a tangent map without a
+    normal map is not used by the fit either), is not found (an arrays/NPZ capture, a moved
+    folder; ``note`` empty) or cannot be read (``note`` says why).
+
+    Raises
+    ------
+    MapsExportError
+        The capture's frame maps are of another size than the maps, or hold a texel without
+        a frame (a zero or non-finite normal).
+    """
+    from ..maps.capture import CaptureError, read_capture, texel_frames
+    from ..maps.exr import ExrError, read_exr_rows
+
+    path = _capture_path(doc, manifest_path, capture)
+    if path is None:
+        return None, ""
+    try:
+        cap = read_capture(path)
+        if cap.normal_map is None:
+            return None, ""
+        normals = read_exr_rows(cap.normal_map, ("X", "Y", "Z"), 0, cap.height - 1)
+        tangents = None if cap.tangent_map is None else read_exr_rows(
+            cap.tangent_map, ("X", "Y", "Z"), 0, cap.height - 1)
+    except (CaptureError, ExrError, OSError) as exc:
+        return None, f"the capture's frames were not read ({exc}): exported flat"
+    if (cap.height, cap.width) != (height, width):
+        raise MapsExportError(f"{path}: {cap.height} x {cap.width} pixels, "
+                              f"{manifest_path} says {height} x {width}")
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n, t, b = texel_frames(np.asarray(normals, np.float64).reshape(-1, 3),
+                               None if tangents is None else
+                               np.asarray(tangents, np.float64).reshape(-1, 3))
+    bad = ~np.all(np.isfinite(np.concatenate([n, t, b], axis=1)), axis=1) | (n[:, 2] <= 0)
+    if bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise MapsExportError(f"{cap.normal_map}: texel at row {i // width}, column "
+                              f"{i % width} has no frame (normal zero, not finite, facing away, "
+                              "or along its tangent)")
+    names = ", ".join(str(m) for m in (cap.normal_map, cap.tangent_map) if m is not None)
+    return TexelFrames(n, t, b, names), ""
 
 
 class _MapsFit(NamedTuple):
@@ -274,37 +375,88 @@ def material(maps: ParameterMaps) -> MapsMaterial:
                                 "maps with --ndf ggx to export them to glTF")
     plan = gltf.plan(_MapsFit(model, maps.params))
     p = {k: jnp.asarray(v) for k, v in maps.params.items()}
-    values = {k: np.asarray(v, np.float64) for k, v in gltf.convert(model, plan, p).items()}
-    metal = plan.choices["metal"]
     n = maps.height * maps.width
+    # Per texel: a metal (glTF's metal model, metallic = 1, baseColor = F0) where the fit has
+    # no diffuse lobe, or where its F0 needs an ior above ETA_MAX; else a dielectric.
+    if plan.choices["metal"]:
+        metal = np.ones(n, bool)
+    else:
+        metal = np.max(np.atleast_2d(maps.params["f0"]), axis=-1) > gltf.F0_IOR_MAX
+        metal = np.broadcast_to(metal, (n,))
+    as_metal = plan._replace(choices={**plan.choices, "metal": True})
+    as_dielectric = plan._replace(choices={**plan.choices, "metal": False})
+    values = {}
+    if metal.any():
+        values = {k: np.asarray(v, np.float64) for k, v in gltf.convert(
+            model, as_metal, p).items()}
+    if not metal.all():
+        # The material-wide ior from the dielectric texels only.
+        pd = dict(p, f0=jnp.where(jnp.asarray(metal)[:, None], 0.0, p["f0"]))
+        diel = {k: np.asarray(v, np.float64) for k, v in gltf.convert(
+            model, as_dielectric, pd).items()}
+        for k, v in diel.items():
+            if k in values and np.ndim(v) and np.shape(v)[0] == n:
+                mask = metal.reshape((n,) + (1,) * (np.ndim(v) - 1))
+                values[k] = np.where(mask, values[k], v)
+            elif k not in values:
+                values[k] = v
+        values["metallicFactor"] = metal.astype(np.float64)
+    else:
+        values["metallicFactor"] = np.ones(n)
+    check_values("gltf", values, gltf.RANGES,
+                 where=lambda _, flat, w=maps.width: f" at texel {flat}")
     shape = (maps.height, maps.width, 3)
     ones = np.full(n, 255, np.uint8)
     rough_q = quantise(values["roughnessFactor"])
-    images = {"metallicRoughness": np.stack(
-        [ones, rough_q, ones if metal else np.zeros(n, np.uint8)], axis=-1).reshape(shape)}
+    metal_q = np.where(metal, 255, 0).astype(np.uint8)
+    images = {"metallicRoughness": np.stack([ones, rough_q, metal_q], axis=-1).reshape(shape)}
     base_q = quantise(srgb_encode(values["baseColorFactor"]))
     images["baseColor"] = base_q.reshape(shape)
-    seen = {"roughnessFactor": dequantise(rough_q), "metallicFactor": float(metal),
+    seen = {"roughnessFactor": dequantise(rough_q),
             "baseColorFactor": srgb_decode(dequantise(base_q))}
     factors = {}
+    frames = maps.frames
+    if frames is not None:
+        normal_q = quantise(0.5 * (frames.normal + 1.0))
+        images["normal"] = normal_q.reshape(shape)
     if plan.choices["anisotropic"]:
-        rot = _half_turn(values["anisotropyRotation"], values["anisotropyStrength"])
+        rot = np.asarray(values["anisotropyRotation"], np.float64)
+        if frames is not None:
+            # The direction relative to the texel's own tangent, as an angle in the quad's
+            # tangent space (base x, y): the in-plane angle of cos(r) t + sin(r) b.
+            d = np.cos(rot)[:, None] * frames.tangent + np.sin(rot)[:, None] * frames.bitangent
+            rot = np.arctan2(d[:, 1], d[:, 0])
+        rot = _half_turn(rot, values["anisotropyStrength"])
         aniso_q = quantise(np.stack([0.5 * (np.cos(rot) + 1.0), 0.5 * (np.sin(rot) + 1.0),
                                      values["anisotropyStrength"]], axis=-1))
         images["anisotropy"] = aniso_q.reshape(shape)
         d = 2.0 * dequantise(aniso_q[:, :2]) - 1.0
-        seen["anisotropyRotation"] = np.arctan2(d[:, 1], d[:, 0])
+        seen_rot = np.arctan2(d[:, 1], d[:, 0])
+        if frames is not None:  # back to the texel's tangent frame, as the viewer shades
+            seen_rot = _frame_angle(seen_rot, frames)
+        seen["anisotropyRotation"] = seen_rot
         seen["anisotropyStrength"] = dequantise(aniso_q[:, 2])
-    if not metal:
-        factors["ior"] = float(values["ior"])
+    if not metal.all():
+        factors["ior"] = float(np.max(values["ior"]))
         seen["ior"] = values["ior"]
-    if plan.choices["specular"]:
+    if plan.choices["specular"] and not metal.all():
         spec_q = quantise(srgb_encode(values["specularColorFactor"]))
         images["specularColor"] = spec_q.reshape(shape)
-        factors["specularFactor"] = float(values["specularFactor"])
+        factors["specularFactor"] = float(np.max(values["specularFactor"]))
         seen["specularFactor"] = values["specularFactor"]
         seen["specularColorFactor"] = srgb_decode(dequantise(spec_q))
-    back = gltf.material_params(seen, metal, model.anisotropic, model.diffuse)
+    back = gltf.material_params(seen, True, model.anisotropic, False)
+    if not metal.all():
+        diel = gltf.material_params(seen, False, model.anisotropic, model.diffuse)
+        as_metal_too = {"f90": 1.0, "diffuse_albedo": 0.0}
+        for k, v in diel.items():
+            v = np.asarray(v, np.float64)
+            m = np.broadcast_to(np.asarray(back.get(k, as_metal_too.get(k)), np.float64),
+                                v.shape) if v.ndim else np.asarray(back.get(k, v))
+            if v.ndim and v.shape[0] == n:
+                back[k] = np.where(metal.reshape((n,) + (1,) * (v.ndim - 1)), m, v)
+            else:
+                back.setdefault(k, v)
     back = {k: np.asarray(v, np.float64) for k, v in back.items()}
     want, got = _canonical(model, maps.params), _canonical(model, back)
     quant = {k: _stats(k, got[k], want[k]) for k in want}
@@ -312,7 +464,30 @@ def material(maps: ParameterMaps) -> MapsMaterial:
         if k in maps.params:
             quant[k] = _stats(k, np.broadcast_to(back[k], maps.params[k].shape),
                               maps.params[k])
-    return MapsMaterial(plan, images, factors, quant)
+    caveats = []
+    if metal.any() and not metal.all():
+        dropped = np.max(maps.params["diffuse_albedo"][metal]) if model.diffuse else 0.0
+        caveats.append(f"{int(metal.sum())} of {n} texels with F0 above {gltf.F0_IOR_MAX:.3g} "
+                       "(an ior above 10) exported as metal (metallic = 1, baseColor = F0); "
+                       f"their diffuse albedo (up to {dropped:.3g}) is dropped")
+    if maps.frames_note:
+        caveats.append(maps.frames_note)
+    elif frames is None and model.anisotropic:
+        caveats.append("no normal map found for the maps' capture: the quad is flat and the "
+                       "anisotropy directions are relative to its tangent")
+    plan = plan._replace(target=dataclasses.replace(
+        plan.target, caveats=tuple(plan.target.caveats) + tuple(caveats)))
+    return MapsMaterial(plan, images, factors, quant, metal)
+
+
+def _frame_angle(angle, frames):
+    """The rotation from the texel's tangent of the tangent-plane direction whose in-plane
+    (base ``x``, ``y``) angle is ``angle``: the direction lifted along ``z`` onto the
+    texel's tangent plane (the inverse of the projection :func:`material` stores)."""
+    n = frames.normal
+    v = np.stack([np.cos(angle), np.sin(angle), np.zeros_like(angle)], axis=-1)
+    v[:, 2] = -(v[:, 0] * n[:, 0] + v[:, 1] * n[:, 1]) / n[:, 2]
+    return np.arctan2(np.sum(v * frames.bitangent, axis=-1), np.sum(v * frames.tangent, axis=-1))
 
 
 def _half_turn(rotation, strength):
@@ -384,6 +559,8 @@ def document(maps: ParameterMaps, mat: MapsMaterial, *, binary=False, extras=Non
     doc["meshes"] = [{"name": name, "primitives": [
         {"attributes": attributes, "indices": indices, "material": 0, "mode": 4}]}]
     tex = {role: _texture(doc, blob, role, px) for role, px in mat.images.items()}
+    # The per-texel frames: the tangent-space normal (glTF: +x the vertex tangent, +y the
+    # bitangent, +z the vertex normal; the quad's are the capture's base frame).
     blob.extend(b"\0" * (-len(blob) % 4))
     doc["buffers"] = [{"byteLength": len(blob)}]
     if not binary:
@@ -393,6 +570,8 @@ def document(maps: ParameterMaps, mat: MapsMaterial, *, binary=False, extras=Non
            "metallicFactor": 1.0, "roughnessFactor": 1.0,
            "metallicRoughnessTexture": tex["metallicRoughness"]}
     material_ = {"name": name, "pbrMetallicRoughness": pbr}
+    if "normal" in tex:
+        material_["normalTexture"] = dict(tex["normal"], scale=1.0)
     ext = {}
     if "ior" in mat.factors:
         ext["KHR_materials_ior"] = {"ior": mat.factors["ior"]}
@@ -423,11 +602,16 @@ def _extras(maps, mat):
         "caveats": list(mat.plan.target.caveats),
         "textures": {
             "metallicRoughness": "linear; G = roughness sqrt(alpha_b), B = metallic",
-            "baseColor": "sRGB-encoded; " + ("F0" if mat.plan.choices["metal"]
-                                              else "diffuse albedo"),
-            "anisotropy": "linear; RG = (cos, sin) of the rotation mapped to [0, 1], "
-                          "B = strength",
-            "specularColor": "sRGB-encoded; F0 / F0(ior)"},
+            "baseColor": "sRGB-encoded; F0 where metallic (B of metallicRoughness) is 1, "
+                         "else the diffuse albedo",
+            "anisotropy": "linear; RG = (cos, sin) of the direction in the quad's tangent "
+                          "space (the texel's rotated tangent projected onto it) mapped to "
+                          "[0, 1], B = strength",
+            "specularColor": "sRGB-encoded; F0 / F0(ior)",
+            "normal": "linear; the capture's normal map in the quad's tangent space "
+                      "(glTF normalTexture)"},
+        "metal_texels": int(np.sum(mat.metal)) if mat.metal is not None else None,
+        "frames": maps.frames.source if maps.frames is not None else None,
         "quantisation": {
             "method": "8-bit round trip: maps -> glTF values -> bytes -> glTF values -> "
                       "microfit parameters, against the maps; abs = |read back - map|, "
@@ -437,7 +621,7 @@ def _extras(maps, mat):
     }})
 
 
-def export_maps(source, output=None, *, force=False) -> MapsExport:
+def export_maps(source, output=None, *, force=False, capture=None) -> MapsExport:
     """Write the glTF of a finished maps folder (or its ``maps.json``).
 
     Parameters
@@ -449,6 +633,10 @@ def export_maps(source, output=None, *, force=False) -> MapsExport:
         default the folder's name with ``.glb`` in the current folder.
     force : bool
         Overwrite an existing output.
+    capture : path, optional
+        The capture manifest the maps were fitted from (its normal and tangent maps give the
+        quad's ``normalTexture`` and the anisotropy directions' frames); default the one
+        ``maps.json`` names.
 
     Returns
     -------
@@ -467,7 +655,7 @@ def export_maps(source, output=None, *, force=False) -> MapsExport:
     out = Path(output) if output is not None else Path(
         (maps_path.parent.resolve().name or "maps") + ".glb")
     check_target(out, force=force)
-    maps = read_maps(source)
+    maps = read_maps(source, capture)
     mat = material(maps)
     extras = _extras(maps, mat)
     if out.suffix.lower() == ".glb":

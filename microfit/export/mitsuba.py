@@ -96,13 +96,14 @@ def _f90_is_one(result):
 
 
 def plan(result, refit=False) -> Plan:
-    """Mitsuba's model for ``result``."""
+    """Mitsuba's model for ``result`` (``refit``: the model a ``--refit`` fits -- the
+    ``roughconductor``, whose conductor Fresnel is more general than principled's Schlick)."""
     model = result.model
     if channels(result) not in (1, 3):
         raise UnsupportedExport(f"this export writes RGB: a fit of {channels(result)} channels "
                                 "cannot be exported to Mitsuba")
     principled = (model.ndf == "ggx" and model.fresnel == "schlick" and not model.diffuse
-                  and _f90_is_one(result))
+                  and _f90_is_one(result) and not refit)
     caveats = []
     if model.masking != "smith-separable":
         caveats.append(f"Mitsuba's masking is separable Smith, the fit used {model.masking}")

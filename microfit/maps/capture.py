@@ -182,13 +182,16 @@ class Capture:
         return RowBand(y.astype(np.float32), keep.astype(np.float32), wi, wo, dropped)
 
 
-def _frames(normals, tangents):
+def texel_frames(normals, tangents):
     """Orthonormal ``(n, t, b)`` per texel from a normal (and optional tangent) map."""
     n = normals / np.linalg.norm(normals, axis=-1, keepdims=True)
     t = np.broadcast_to([1.0, 0.0, 0.0], n.shape) if tangents is None else tangents
     t = t - np.sum(t * n, axis=-1, keepdims=True) * n
     t = t / np.linalg.norm(t, axis=-1, keepdims=True)
     return n, t, np.cross(n, t)
+
+
+_frames = texel_frames
 
 
 def _direction(vec, where, what):
