@@ -192,7 +192,7 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
     extras = {"microfit": {"fit": str(source) if refit_info is None else "refit",
                            "fidelity": fid.as_dict()}}
     files = module.write(out, prop.values, prop.stderr, plan, force=force, extras=extras)
-    side = _sidecar(to, fit, prop, fid, refit_info, plan)
+    side = _sidecar(to, fit, prop, fid, refit_info, plan, getattr(module, "RANGES", {}))
     atomic_write(sidecar_path(out), json.dumps(side, indent=2, allow_nan=False) + "\n",
                  force=force)
     files = list(files) + [sidecar_path(out)]
@@ -232,8 +232,12 @@ def _directions(fit, table, source):
     return None, None, None, "hemisphere-grid"
 
 
-def _sidecar(to, fit, prop, fid, refit_info, plan):
+def _sidecar(to, fit, prop, fid, refit_info, plan, ranges):
     values = {k: {"value": prop.values[k], "stderr": prop.stderr[k]} for k in prop.values}
+    for k, entry in values.items():
+        if k in ranges:  # checked before writing (base.check_values)
+            entry["range"] = {"low": ranges[k].low, "high": ranges[k].high,
+                              "documented": ranges[k].source}
     doc = {
         "schema": "microfit.export-uncertainty/1",
         "target": to,

@@ -169,6 +169,7 @@ def build(name="microfit"):
         links.new(tangent.outputs["Tangent"], bsdf.inputs["Tangent"])
     bpy.ops.mesh.primitive_uv_sphere_add(segments=96, ring_count=48, radius=1.0)
     sphere = bpy.context.active_object
+    bpy.ops.object.shade_smooth()  # the primitive is flat-shaded: facets, not a sphere
     sphere.data.materials.append(material)
     return material
 
