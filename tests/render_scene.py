@@ -43,6 +43,11 @@ def bundled_fit(label):
         sd += s
         stderr[name] = np.asarray(s) if params[name].ndim else s[0]
     full = {k: (float(v) if v.ndim == 0 else v) for k, v in params.items()}
+    if model.anisotropic:
+        full["roughness_x"], full["roughness_y"] = full["alpha_x"] ** 0.5, full["alpha_y"] ** 0.5
+    else:
+        full["alpha_x"] = full["alpha_y"] = full["alpha"]
+        full["roughness"] = full["alpha"] ** 0.5
     return microfit.FitResult(model=model, params=full, stderr=stderr,
                               covariance=np.diag(np.square(sd)), covariance_names=tuple(labels),
                               diagnostics={"converged": True, "message": "truth", "steps": 0,
@@ -51,8 +56,22 @@ def bundled_fit(label):
                                     "channels": ["r", "g", "b"]})
 
 
+class _Target:
+    """A :class:`microfit.export.fidelity.TargetModel` where the preview wants a model (its
+    ``eval`` applies the target's diffuse rule, e.g. glTF's ``fresnel_mix``)."""
+
+    def __init__(self, target):
+        self.target, self.anisotropic = target, target.model.anisotropic
+
+    def eval(self, params, wi, wo):
+        return self.target.eval(params, wi, wo)
+
+
 def microfit_render(model, params, size=SIZE):
-    """microfit's linear radiance ``(size, size, 3)`` of ``model`` in the scene."""
+    """microfit's linear radiance ``(size, size, 3)`` of ``model`` (a :class:`microfit.Model`
+    or a target's :class:`~microfit.export.fidelity.TargetModel`) in the scene."""
+    if hasattr(model, "diffuse_rule"):
+        model = _Target(model)
     img = preview.render_model(model, params, SUPER * size, light=LIGHT, irradiance=IRRADIANCE,
                                samples=0).image
     return img.reshape(size, SUPER, size, SUPER, 3).mean(axis=(1, 3))

@@ -117,7 +117,7 @@ def renders(tmp_path_factory, bpy_python):
         out[label] = {
             "plan": plan, "result": result,
             "theirs": cycles_render(bpy_python, result.files[0], root / f"{label}.exr"),
-            "target": rs.microfit_render(plan.target.model,
+            "target": rs.microfit_render(plan.target,
                                          blender.target_params(plan, result.values)),
             "fit": rs.microfit_render(fit.model, fit.model_params()),
         }

@@ -59,7 +59,7 @@ def renders(tmp_path_factory):
         out[label] = {
             "result": result, "plan": plan,
             "theirs": mitsuba_render(result.files[0]),
-            "target": rs.microfit_render(plan.target.model,
+            "target": rs.microfit_render(plan.target,
                                          mts.target_params(plan, result.values)),
             "fit": rs.microfit_render(fit.model, fit.model_params()),
         }

@@ -22,6 +22,7 @@ COMMANDS = {
     "preview": "microfit.cli.preview",
     "warmup": "microfit.cli.warmup",
     "fit-maps": "microfit.cli.maps",
+    "view": "microfit.cli.view",
 }
 
 #: Subcommands that parse their own arguments (imported only when run): name -> (module, help).

@@ -1,0 +1,277 @@
+"""``microfit view FIT.json|MAPS_DIR -o view.html``: one self-contained page to look at the
+material -- its glTF export drawn by three.js (inlined from ``.tools/node_modules/three``; the
+page loads nothing from the network) on a sphere (a maps folder: on its quad) under a key and
+a fill light and a room environment the user turns, beside the fit report and the standard
+errors of the exported values (the export's sidecar).
+
+The page's ``#check`` mode draws the render-check scene instead (orthographic camera from +z,
+one directional light, no environment) into a float render target and writes the linear
+radiance into the page (``<pre id="check">``, base64 float32), so a test can compare the
+page's own picture with microfit's render of the same view.
+"""
+
+from __future__ import annotations
+
+import argparse
+import base64
+import json
+import re
+from pathlib import Path
+
+from ._common import CLIError
+
+EXAMPLES = """\
+examples:
+  microfit view gold_fit.json -o gold.html
+  microfit view maps/ -o maps.html
+"""
+
+#: Where three.js is looked for (``npm install --prefix .tools three``), first found wins.
+THREE_DIRS = ("MICROFIT_THREE", ".tools/node_modules/three")
+#: The three.js modules the page uses (paths in the ``three`` package).
+ENTRIES = ("build/three.module.js", "examples/jsm/loaders/GLTFLoader.js",
+           "examples/jsm/controls/OrbitControls.js",
+           "examples/jsm/environments/RoomEnvironment.js")
+_IMPORT = re.compile(r"""(\bfrom\s*|\bimport\s*\(?\s*)(['"])([^'"]+)\2""")
+
+
+def three_root():
+    """The ``three`` package folder, or ``None``."""
+    import os
+
+    here = Path(__file__).resolve().parents[2]
+    candidates = [os.environ.get("MICROFIT_THREE")] + [str(here / THREE_DIRS[1]),
+                                                      THREE_DIRS[1]]
+    for cand in candidates:
+        if cand and (Path(cand) / "build" / "three.module.js").is_file():
+            return Path(cand)
+    return None
+
+
+def _key(rel):
+    return "three" if rel == "build/three.module.js" else "three/" + rel
+
+
+def import_map(root) -> dict:
+    """Every module the :data:`ENTRIES` need, as ``specifier -> data: URL`` (relative imports
+    rewritten to the bare specifiers of this map), so the page needs no server and no
+    network."""
+    out, todo = {}, list(ENTRIES)
+    while todo:
+        rel = todo.pop()
+        if _key(rel) in out:
+            continue
+        text = (root / rel).read_text(encoding="utf-8")
+
+        def bare(match, rel=rel):
+            spec = match.group(3)
+            if spec.startswith("."):
+                target = (Path(rel).parent / spec).as_posix()
+                parts = []
+                for part in target.split("/"):
+                    if part == "..":
+                        parts.pop()
+                    elif part != ".":
+                        parts.append(part)
+                target = "/".join(parts)
+                todo.append(target)
+                spec = _key(target)
+            elif spec != "three":
+                return match.group(0)
+            return f"{match.group(1)}{match.group(2)}{spec}{match.group(2)}"
+
+        text = _IMPORT.sub(bare, text)
+        out[_key(rel)] = ("data:text/javascript;base64,"
+                          + base64.b64encode(text.encode("utf-8")).decode("ascii"))
+    return out
+
+
+def page(gltf_doc, report, stderr_rows, title, check, quad=False) -> str:
+    """The HTML text: ``gltf_doc`` (a glTF JSON dict with embedded buffers), the report text,
+    rows ``(name, value, stderr)``, the render-check scene ``check`` (light, irradiance)."""
+    root = three_root()
+    if root is None:
+        raise CLIError("three.js not found: run `npm install --prefix .tools three` (or set "
+                       "MICROFIT_THREE to the three package folder)")
+    imports = json.dumps({"imports": import_map(root)})
+    rows = "\n".join(f"<tr><td>{_esc(n)}</td><td>{_esc(v)}</td><td>{_esc(s)}</td></tr>"
+                     for n, v, s in stderr_rows)
+    config = json.dumps({"gltf": gltf_doc, "light": list(check[0]), "irradiance": check[1],
+                         "quad": quad})
+    return (_PAGE.replace("__TITLE__", _esc(title)).replace("__IMPORTS__", imports)
+            .replace("__REPORT__", _esc(report)).replace("__ROWS__", rows)
+            .replace("__CONFIG__", config.replace("</", "<\\/")))
+
+
+def _esc(text):
+    return (str(text).replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
+            .replace('"', "&quot;"))
+
+
+def _fmt(v):
+    import numpy as np
+
+    a = np.atleast_1d(np.asarray(v, float))
+    return ", ".join(f"{x:.4g}" for x in a)
+
+
+def run(args):
+    """``microfit view``: returns the exit status."""
+    import tempfile
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from ..export import UnsupportedExport, export
+    from ..export import preview as pv
+    from ..export.gltf_maps import MapsExportError, export_maps, is_maps
+    from ..fitting.result import load_fit
+    from ..io.atomic import atomic_write, check_target
+
+    out = Path(args.output)
+    if out.suffix.lower() not in (".html", ".htm"):
+        raise CLIError(f"-o {args.output}: the page's name ends in .html")
+    try:
+        check_target(out, force=args.force)
+    except OSError as err:
+        raise CLIError(str(err))
+    if three_root() is None:
+        raise CLIError("three.js not found: run `npm install --prefix .tools three` (or set "
+                       "MICROFIT_THREE to the three package folder)")
+    source = Path(args.source)
+    check = (tuple(float(v) for v in pv.DEFAULT_LIGHT), 3.0)
+    with tempfile.TemporaryDirectory() as tmp:
+        gltf_path = Path(tmp) / "material.gltf"
+        try:
+            if is_maps(source):
+                result = export_maps(source, gltf_path)
+                report = result.summary().split("\n", 1)[-1]
+                summary = result.maps.manifest.get("summary")
+                if summary:
+                    report += "\n\nmaps summary: " + json.dumps(summary, indent=1)
+                rows = [(k, "map", f"median 8-bit error {q['median_abs']:.3g}")
+                        for k, q in result.material.quantisation.items()]
+                quad = True
+            elif source.is_file():
+                fit = load_fit(source)
+                result = export(fit, "gltf", gltf_path)
+                report = fit.summary() + "\n\n" + result.summary().split("\n", 1)[-1]
+                rows = [(k, _fmt(result.values[k]), _fmt(result.stderr[k]))
+                        for k in result.values]
+                quad = False
+            else:
+                raise CLIError(f"{source}: no such file or maps folder")
+        except (UnsupportedExport, MapsExportError, ValueError, OSError) as err:
+            raise CLIError(str(err))
+        doc = json.loads(gltf_path.read_text(encoding="utf-8"))
+    html = page(doc, report, rows, source.name, check, quad=quad)
+    atomic_write(out, html, force=args.force)
+    if not args.quiet:
+        print(f"view: wrote {out} ({len(html) // 1024} KiB, three.js inlined)")
+    return 0
+
+
+def add_parser(sub):
+    """Register ``microfit view`` on the subparsers ``sub``."""
+    p = sub.add_parser(
+        "view", help="write one self-contained HTML page showing the material (three.js)",
+        description="The material (its glTF export) drawn by three.js on a sphere, or a maps "
+        "folder on its quad, under a few lights and an environment you can turn, beside the "
+        "fit report and the standard errors. One file; nothing is loaded from the network.",
+        epilog=EXAMPLES, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("source", help="fit JSON (microfit.fit/1), or a microfit fit-maps folder")
+    p.add_argument("-o", "--output", required=True, help="the page (view.html)")
+    p.add_argument("-f", "--force", action="store_true", help="overwrite an existing page")
+    p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    p.set_defaults(func=run)
+
+
+_PAGE = r"""<!doctype html>
+<html><head><meta charset="utf-8"><title>microfit view: __TITLE__</title>
+<script type="importmap">__IMPORTS__</script>
+<style>
+body { margin: 0; font: 13px/1.4 sans-serif; display: flex; background: #202124; color: #ddd; }
+#view { flex: none; }
+#side { padding: 12px; overflow: auto; max-height: 100vh; }
+pre { white-space: pre-wrap; font-size: 12px; }
+table { border-collapse: collapse; } td { padding: 2px 8px; border-bottom: 1px solid #444; }
+label { display: block; margin: 6px 0; }
+</style></head>
+<body><div id="view"></div>
+<div id="side"><h3>__TITLE__</h3>
+<label>environment turn <input id="turn" type="range" min="0" max="360" value="0"></label>
+<label>exposure <input id="exposure" type="range" min="-4" max="4" step="0.1" value="0"></label>
+<table><tr><td>glTF value</td><td>value</td><td>standard error</td></tr>__ROWS__</table>
+<pre id="report">__REPORT__</pre><pre id="check"></pre></div>
+<script id="config" type="application/json">__CONFIG__</script>
+<script type="module">
+const status = document.getElementById("check");
+const errors = [];
+window.addEventListener("error", (e) => errors.push(String(e.message)));
+const consoleError = console.error;
+console.error = (...a) => { errors.push(a.map(String).join(" ")); consoleError(...a); };
+try {
+  const THREE = await import("three");
+  const { GLTFLoader } = await import("three/examples/jsm/loaders/GLTFLoader.js");
+  const { OrbitControls } = await import("three/examples/jsm/controls/OrbitControls.js");
+  const { RoomEnvironment } = await import("three/examples/jsm/environments/RoomEnvironment.js");
+  const config = JSON.parse(document.getElementById("config").textContent);
+  const gltf = await new GLTFLoader().parseAsync(JSON.stringify(config.gltf), "");
+  const check = location.hash === "#check";
+  const size = check ? 512 : 640;
+  const renderer = new THREE.WebGLRenderer({ antialias: !check });
+  renderer.setSize(size, size);
+  document.getElementById("view").appendChild(renderer.domElement);
+  const scene = new THREE.Scene();
+  scene.add(gltf.scene);
+  if (check) {
+    // The render-check scene: orthographic from +z, one directional light, nothing else.
+    const camera = new THREE.OrthographicCamera(-1, 1, 1, -1, 0.1, 10);
+    camera.position.set(0, 0, 5);
+    camera.lookAt(0, 0, 0);
+    const sun = new THREE.DirectionalLight(0xffffff, config.irradiance);
+    sun.position.set(...config.light);
+    scene.add(sun);
+    const target = new THREE.WebGLRenderTarget(size, size, { type: THREE.FloatType });
+    renderer.setRenderTarget(target);
+    renderer.render(scene, camera);
+    const pixels = new Float32Array(size * size * 4);
+    renderer.readRenderTargetPixels(target, 0, 0, size, size, pixels);
+    const bytes = new Uint8Array(pixels.buffer);
+    let text = "";
+    for (let i = 0; i < bytes.length; i += 8192) {
+      text += String.fromCharCode.apply(null, bytes.subarray(i, i + 8192));
+    }
+    status.textContent = "PIXELS " + size + " " + btoa(text) + " ERRORS " + JSON.stringify(errors);
+  } else {
+    const camera = new THREE.PerspectiveCamera(30, 1, 0.1, 100);
+    camera.position.set(0, 0, config.quad ? 2.6 : 4.2);
+    const controls = new OrbitControls(camera, renderer.domElement);
+    const key = new THREE.DirectionalLight(0xffffff, config.irradiance);
+    key.position.set(...config.light);
+    const fill = new THREE.DirectionalLight(0xffffff, 0.3 * config.irradiance);
+    fill.position.set(0.8, -0.2, 0.6);
+    scene.add(key, fill);
+    const pmrem = new THREE.PMREMGenerator(renderer);
+    scene.environment = pmrem.fromScene(new RoomEnvironment(), 0.04).texture;
+    scene.background = new THREE.Color(0x303134);
+    renderer.toneMapping = THREE.NeutralToneMapping;
+    const turn = document.getElementById("turn");
+    const exposure = document.getElementById("exposure");
+    const draw = () => {
+      scene.environmentRotation.y = THREE.MathUtils.degToRad(Number(turn.value));
+      renderer.toneMappingExposure = Math.pow(2, Number(exposure.value));
+      controls.update();
+      renderer.render(scene, camera);
+    };
+    controls.addEventListener("change", draw);
+    turn.addEventListener("input", draw);
+    exposure.addEventListener("input", draw);
+    draw();
+    status.textContent = "READY ERRORS " + JSON.stringify(errors);
+  }
+} catch (e) {
+  status.textContent = "FAILED " + String(e && e.stack || e) + " ERRORS " + JSON.stringify(errors);
+}
+</script></body></html>
+"""
