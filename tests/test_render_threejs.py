@@ -76,9 +76,10 @@ try {
 #: height-correlated Smith and Schlick for the metals, plus ``fresnel_mix`` for the plastic),
 #: log-RMS. Measured (three.js 0.187.0, Chromium 156 SwiftShader): gold 0.0525, brushed
 #: 0.0701, plastic 0.0084; image means within 1.2 % (gold), 0.6 % (brushed). The metals'
-#: difference is a ring at the highlight's edge (benchmarks/results/render/threejs_*.png); its
-#: cause is not isolated (three.js adds screen-space normal variation to the roughness,
-#: ``geometryRoughness``, and floors the roughness at 0.0525; neither was switched off here).
+#: difference is a ring at the highlight's edge (benchmarks/results/render/threejs_*.png):
+#: three.js's specular anti-aliasing adds the screen-space variation of the normal to the
+#: roughness (``geometryRoughness``, about 2 / 512 per pixel at the centre of this view);
+#: microfit's gold rendered with ``r + 0.0039`` is 0.011 from three.js's picture.
 BOUND = {"gold": 0.07, "brushed": 0.09, "plastic": 0.02}
 
 
