@@ -98,7 +98,9 @@ def page(gltf_doc, report, stderr_rows, title, check, quad=False) -> str:
                      for n, v, s in stderr_rows)
     config = json.dumps({"gltf": gltf_doc, "light": list(check[0]), "irradiance": check[1],
                          "quad": quad})
+    head = "8-bit error (the stderr maps are in the EXR files)" if quad else "standard error"
     return (_PAGE.replace("__TITLE__", _esc(title)).replace("__IMPORTS__", imports)
+            .replace("__ERRHEAD__", _esc(head))
             .replace("__REPORT__", _esc(report)).replace("__ROWS__", rows)
             .replace("__CONFIG__", config.replace("</", "<\\/")))
 
@@ -201,7 +203,7 @@ label { display: block; margin: 6px 0; }
 <div id="side"><h3>__TITLE__</h3>
 <label>environment turn <input id="turn" type="range" min="0" max="360" value="0"></label>
 <label>exposure <input id="exposure" type="range" min="-4" max="4" step="0.1" value="0"></label>
-<table><tr><td>glTF value</td><td>value</td><td>standard error</td></tr>__ROWS__</table>
+<table><tr><td>glTF value</td><td>value</td><td>__ERRHEAD__</td></tr>__ROWS__</table>
 <pre id="report">__REPORT__</pre><pre id="check"></pre></div>
 <script id="config" type="application/json">__CONFIG__</script>
 <script type="module">

@@ -13,9 +13,9 @@ import numpy as np
 from .. import fresnel as _fresnel
 from .. import roughness as _roughness
 
-__all__ = ["Plan", "UnsupportedExport", "ExportValueError", "Range", "check_values",
-           "ETA_MAX", "param_ranges", "conductor_from_f0_tint", "disney_axes", "axes", "reflectance", "f0_f90", "edge_tint", "rgb",
-           "channels", "target_dict"]
+__all__ = ["Plan", "UnsupportedExport", "ExportValueError", "Range", "check_values", "ETA_MAX",
+           "param_ranges", "conductor_from_f0_tint", "disney_axes", "axes", "reflectance", "f0_f90",
+           "edge_tint", "rgb", "channels", "target_dict"]
 
 #: The angle of Hoffman's F82-tint model (OpenPBR, Blender's Principled metals): 82 degrees.
 F82_COS = math.cos(math.radians(82.0))

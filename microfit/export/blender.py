@@ -37,7 +37,8 @@ from .base import (ETA_MAX, Plan, Range, UnsupportedExport, disney_axes, axes, c
                    edge_tint, f0_f90, rgb, target_dict)
 from .fidelity import TargetModel
 
-__all__ = ["NAME", "SUFFIX", "RANGES", "plan", "convert", "target_params", "script", "write", "INPUTS"]
+__all__ = ["NAME", "SUFFIX", "RANGES", "plan", "convert", "target_params", "script", "write",
+           "INPUTS"]
 
 NAME = "blender"
 SUFFIX = ".py"

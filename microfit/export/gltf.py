@@ -39,8 +39,8 @@ from .base import (ETA_MAX, Plan, Range, UnsupportedExport, axes, channels, f0_f
 from .fidelity import TargetModel
 from .mesh import uv_sphere
 
-__all__ = ["NAME", "SUFFIX", "RANGES", "F0_IOR_MAX", "plan", "convert", "target_params", "material_params", "accessor",
-           "document", "glb", "write", "read"]
+__all__ = ["NAME", "SUFFIX", "RANGES", "F0_IOR_MAX", "plan", "convert", "target_params",
+           "material_params", "accessor", "document", "glb", "write", "read"]
 
 NAME = "gltf"
 SUFFIX = ".gltf"

@@ -77,8 +77,8 @@ from . import gltf
 from .base import UnsupportedExport, check_values, param_ranges
 from .textures import dequantise, encode_png, quantise, srgb_decode, srgb_encode
 
-__all__ = ["MapsExportError", "ParameterMaps", "TexelFrames", "read_frames", "MapsMaterial", "MapsExport", "is_maps",
-           "read_maps", "material", "quad", "document", "export_maps"]
+__all__ = ["MapsExportError", "ParameterMaps", "TexelFrames", "read_frames", "MapsMaterial",
+           "MapsExport", "is_maps", "read_maps", "material", "quad", "document", "export_maps"]
 
 #: Sampler: linear filtering, clamped at the edges (no wrap-around bleeding).
 _SAMPLER = {"magFilter": 9729, "minFilter": 9987, "wrapS": 33071, "wrapT": 33071}

@@ -24,13 +24,14 @@ The BSDF:
 Every value written is inside :data:`RANGES` (checked by
 :func:`microfit.export.base.check_values`).
 
-A diffuse lobe (``roughconductor`` only) is added exactly, as ``blendbsdf`` of weight ``w = (1 - max rho) / 2`` between
+A diffuse lobe (``roughconductor`` only) is added exactly, as ``blendbsdf`` of weight
+``w = (1 - max rho) / 2`` between
 ``diffuse`` of reflectance ``rho / (1 - w)`` (at most 1, as Mitsuba requires of an RGB
 reflectance) and the conductor with the (unbounded, scalar) ``specular_reflectance = 1 / w``:
 ``(1 - w) rho / (1 - w) / pi + w f_spec / w`` is the sum. Mitsuba has no additive BSDF, and
 ``roughplastic``'s diffuse term (internal scattering through precomputed
 rough-dielectric transmittance tables) is not microfit's model, so its fidelity could not be
-stated. (A ``roughplastic`` / ``principled`` variant is not offered.)
+stated (``principled`` with ``metallic < 1`` has its own diffuse model, too).
 
 Mitsuba's masking is the separable Smith ``G1(wi) G1(wo)``; it has no multiple scattering.
 
@@ -60,8 +61,8 @@ from .base import (ETA_MAX, Plan, Range, UnsupportedExport, axes, channels,
 from .fidelity import TargetModel
 from .mesh import mercator_uv, uv_sphere
 
-__all__ = ["NAME", "SUFFIX", "RANGES", "edge_tints", "plan", "convert", "target_params", "bsdf_dict", "scene_dict",
-           "write", "read", "VARIANT"]
+__all__ = ["NAME", "SUFFIX", "RANGES", "edge_tints", "plan", "convert", "target_params",
+           "bsdf_dict", "scene_dict", "write", "read", "VARIANT"]
 
 NAME = "mitsuba"
 SUFFIX = ".xml"

@@ -35,8 +35,8 @@ from .base import (ETA_MAX, Plan, Range, UnsupportedExport, axes, channels, edge
                    rgb, target_dict)
 from .fidelity import TargetModel
 
-__all__ = ["NAME", "SUFFIX", "RANGES", "plan", "convert", "target_params", "document", "write", "read",
-           "validate"]
+__all__ = ["NAME", "SUFFIX", "RANGES", "plan", "convert", "target_params", "document", "write",
+           "read", "validate"]
 
 NAME = "openpbr"
 SUFFIX = ".mtlx"
