@@ -145,3 +145,32 @@ def _fake_table():
     t = Table()
     t.wi, t.wo, t.values = wi, wo, np.asarray(fit.eval(wi, wo))
     return t
+
+
+@pytest.mark.parametrize("to, fragment", [
+    ("gltf", None), ("mitsuba", None),
+    ("openpbr", "specular_color = 1.34444 is outside [0, 1]"),
+    ("blender", "specular_tint = 1.34444 is outside [0, 1]"),
+])
+def test_dielectric_with_f0_near_one_never_gets_an_index_above_ten(to, fragment):
+    # A diffuse fit with F0 = 0.9 (ior 37 before): glTF carries the F0 above that of ior 10
+    # in specularColorFactor (no maximum in KHR_materials_specular), Mitsuba in (eta, k);
+    # OpenPBR's and Blender's specular colours stop at 1: refused, naming the value.
+    import jax.numpy as jnp
+
+    from microfit.export.base import check_values
+
+    CASES.setdefault("diffuse-high-f0", (dict(diffuse=True),
+                                         dict(alpha=0.2, f0=[0.9, 0.8, 0.7],
+                                              diffuse_albedo=[0.1, 0.1, 0.1])))
+    module = target_module(to)
+    fit = make_fit("diffuse-high-f0")
+    values = module.convert(fit.model, module.plan(fit),
+                            {k: jnp.asarray(v) for k, v in fit.params.items()})
+    etas = [np.max(values[k]) for k in ("eta", "ior", "specular_ior") if k in values]
+    assert all(e <= ETA_MAX for e in etas), etas
+    if fragment is None:
+        check_values(to, values, module.RANGES)
+    else:
+        with pytest.raises(UnsupportedExport, match=re.escape(fragment)):
+            check_values(to, values, module.RANGES)

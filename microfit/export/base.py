@@ -14,8 +14,8 @@ from .. import fresnel as _fresnel
 from .. import roughness as _roughness
 
 __all__ = ["Plan", "UnsupportedExport", "ExportValueError", "Range", "check_values", "ETA_MAX",
-           "param_ranges", "conductor_from_f0_tint", "disney_axes", "axes", "reflectance", "f0_f90",
-           "edge_tint", "rgb", "channels", "target_dict"]
+           "F0_ETA_MAX", "param_ranges", "conductor_from_f0_tint", "disney_axes", "axes",
+           "reflectance", "f0_f90", "edge_tint", "rgb", "channels", "target_dict"]
 
 #: The angle of Hoffman's F82-tint model (OpenPBR, Blender's Principled metals): 82 degrees.
 F82_COS = math.cos(math.radians(82.0))
@@ -34,6 +34,9 @@ class ExportValueError(UnsupportedExport):
 #: an ``eta`` from a Schlick F0 near 1 diverges (``(1 + sqrt F0) / (1 - sqrt F0)``: 3994.5 for
 #: F0 = 0.999), and viewers clamp large values. Conversions stay below it by construction.
 ETA_MAX = 10.0
+#: The largest dielectric F0 a conversion carries in an index (``ior <= ETA_MAX`` after
+#: rounding; ``(9/11)^2 = 0.669``); the rest goes to the target's specular colour.
+F0_ETA_MAX = float(((ETA_MAX - 1.0) / (ETA_MAX + 1.0)) ** 2) * (1.0 - 1e-9)
 
 
 class Range(NamedTuple):

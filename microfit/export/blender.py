@@ -33,8 +33,8 @@ from .. import fresnel as _fresnel
 from .. import roughness as _roughness
 from ..io.atomic import atomic_write
 from ..model import Model
-from .base import (ETA_MAX, Plan, Range, UnsupportedExport, disney_axes, axes, channels,
-                   edge_tint, f0_f90, rgb, target_dict)
+from .base import (ETA_MAX, F0_ETA_MAX, Plan, Range, UnsupportedExport, axes, channels,
+                   disney_axes, edge_tint, f0_f90, rgb, target_dict)
 from .fidelity import TargetModel
 
 __all__ = ["NAME", "SUFFIX", "RANGES", "plan", "convert", "target_params", "script", "write",
@@ -48,7 +48,7 @@ INPUTS = {"Base Color": "base_color", "Metallic": "metallic", "Roughness": "roug
           "Anisotropic Rotation": "anisotropic_rotation", "Specular Tint": "specular_tint",
           "Specular IOR Level": "specular_ior_level"}
 #: The largest F0 carried by ``IOR`` (that of :data:`~microfit.export.base.ETA_MAX`).
-_F0_MAX = float(_fresnel.f0_from_ior(ETA_MAX))
+_F0_MAX = F0_ETA_MAX
 #: The documented range of every value written (Blender manual, "Principled BSDF": factors,
 #: colours and roughness in [0, 1], Anisotropic Rotation a fraction of a turn in [0, 1];
 #: ``IOR`` >= 1, capped here at :data:`~microfit.export.base.ETA_MAX`).

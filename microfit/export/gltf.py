@@ -34,8 +34,8 @@ from .. import fresnel as _fresnel
 from .. import roughness as _roughness
 from ..io.atomic import atomic_write
 from ..model import Model
-from .base import (ETA_MAX, Plan, Range, UnsupportedExport, axes, channels, f0_f90, rgb,
-                   target_dict)
+from .base import (ETA_MAX, F0_ETA_MAX, Plan, Range, UnsupportedExport, axes, channels,
+                   f0_f90, rgb, target_dict)
 from .fidelity import TargetModel
 from .mesh import uv_sphere
 
@@ -59,7 +59,7 @@ RANGES = {
 }
 #: The largest F0 carried by ``ior`` (that of :data:`~microfit.export.base.ETA_MAX`); the rest
 #: goes to ``specularColorFactor``.
-F0_IOR_MAX = float(_fresnel.f0_from_ior(ETA_MAX))
+F0_IOR_MAX = F0_ETA_MAX
 #: ``specularColorFactor`` within this of 1 everywhere (and ``specularFactor`` of 1) is left out.
 _EXACT = 1e-12
 

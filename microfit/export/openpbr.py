@@ -31,8 +31,8 @@ from .. import fresnel as _fresnel
 from .. import roughness as _roughness
 from ..io.atomic import atomic_write
 from ..model import Model
-from .base import (ETA_MAX, Plan, Range, UnsupportedExport, axes, channels, edge_tint, f0_f90,
-                   rgb, target_dict)
+from .base import (ETA_MAX, F0_ETA_MAX, Plan, Range, UnsupportedExport, axes, channels,
+                   edge_tint, f0_f90, rgb, target_dict)
 from .fidelity import TargetModel
 
 __all__ = ["NAME", "SUFFIX", "RANGES", "plan", "convert", "target_params", "document", "write",
@@ -42,7 +42,7 @@ NAME = "openpbr"
 SUFFIX = ".mtlx"
 _SHADER = "SR_microfit"
 #: The largest F0 carried by ``specular_ior`` (that of :data:`~microfit.export.base.ETA_MAX`).
-_F0_MAX = float(_fresnel.f0_from_ior(ETA_MAX))
+_F0_MAX = F0_ETA_MAX
 #: The documented range of every value written (OpenPBR Surface v1.1, "Parameter reference":
 #: weights, colours and roughness in [0, 1]; ``specular_ior`` >= 1 -- soft range [1, 3] --,
 #: capped here at :data:`~microfit.export.base.ETA_MAX`).
