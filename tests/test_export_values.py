@@ -174,3 +174,14 @@ def test_dielectric_with_f0_near_one_never_gets_an_index_above_ten(to, fragment)
     else:
         with pytest.raises(UnsupportedExport, match=re.escape(fragment)):
             check_values(to, values, module.RANGES)
+
+
+def test_dollar_in_a_mitsuba_name_is_refused_before_writing(tmp_path, capsys):
+    # Mitsuba substitutes "$name" in scene files: the OBJ referenced by the XML would break.
+    src = tmp_path / "fit.json"
+    make_fit("aniso-schlick").to_json(src)
+    proc = cli_in_process(["export", src, "--to", "mitsuba", "-o", tmp_path / "a$b.xml"],
+                          capsys)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1, proc.stderr
+    assert "'$'" in proc.stderr
+    assert _written(tmp_path) == ["fit.json"]

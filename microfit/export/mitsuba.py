@@ -272,6 +272,10 @@ def write(out, values, stderr, plan_, *, force=False, extras=None):
     """Write ``OUT.xml`` (scene fragment), ``OUT.json`` (the dict) and, if anisotropic, the
     sphere ``OUT.obj`` with rotated UVs. Returns the paths."""
     out = Path(out)
+    if "$" in out.name:  # the OBJ's name goes into the XML, where "$x" is substituted
+        raise UnsupportedExport(f"mitsuba: -o {out.name}: a '$' in the name is Mitsuba's "
+                                "parameter substitution in the scene file; choose a name "
+                                "without it")
     paths = [out, out.with_suffix(".json")]
     mesh = None
     if plan_.choices["anisotropic"]:
