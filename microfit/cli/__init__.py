@@ -26,6 +26,7 @@ COMMANDS = {
     "warmup": "microfit.cli.warmup",
     "fit-maps": "microfit.cli.maps",
     "serve": "microfit.cli.serve",
+    "view": "microfit.cli.view",
 }
 
 #: Subcommands that parse their own arguments (imported only when run): name -> (module, help).

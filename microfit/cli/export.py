@@ -9,6 +9,7 @@ existing output without ``--force`` exits with status 2 and one line, writing no
 from __future__ import annotations
 
 import argparse
+import sys
 from pathlib import Path
 
 from ._common import CLIError, printable
@@ -29,14 +30,6 @@ def _is_maps(source):
     return is_maps(source)
 
 
-def _check_name(args):
-    """Option checks of the names themselves (before any file is looked at)."""
-    if args.to == "mitsuba" and args.output is not None and "$" in Path(args.output).name:
-        # Mitsuba substitutes $name in scene files (the mesh is named after the output).
-        raise CLIError(f"-o {args.output}: Mitsuba reads '$' as a parameter reference in a "
-                       "scene file; choose a name without '$'")
-
-
 def file_plan(args):
     """The checked :class:`~microfit.io.guard.FilePlan` of ``microfit export`` (every
     target's sidecars and ``OUT.uncertainty.json`` included); nothing is written."""
@@ -46,7 +39,6 @@ def file_plan(args):
     from ..export import export_files
     from ..export.gltf_maps import MapsExportError, export_maps_files
 
-    _check_name(args)
     if _is_maps(args.fit):
         try:
             with guarded():
@@ -90,6 +82,8 @@ def run(args):
         raise CLIError(str(err))
     except ValueError as err:  # a fit JSON that is not microfit.fit/1
         raise CLIError(str(err))
+    for line in result.warnings:
+        print(f"warning: {line}", file=sys.stderr)
     if not args.quiet:
         _print(result.summary())
     return 0

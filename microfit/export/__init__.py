@@ -54,6 +54,9 @@ class ExportResult(NamedTuple):
     refit : dict or None
         With ``refit``: the refitted target parameters and the fidelity of the direct
         conversion beside the refit's.
+    warnings : tuple of str
+        One line each, e.g. a ``refit`` that did not converge (exported all the same: its
+        last iterate, with the fidelity it has; the CLI prints them on stderr).
     """
 
     target: str
@@ -62,6 +65,7 @@ class ExportResult(NamedTuple):
     stderr: dict
     fidelity: object
     refit: dict | None
+    warnings: tuple = ()
 
     def summary(self):
         lines = [f"{self.target}: wrote " + ", ".join(str(p) for p in self.files)]
@@ -163,7 +167,10 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
     Raises
     ------
     UnsupportedExport
-        The target cannot represent the fit (e.g. Beckmann to glTF without ``refit``).
+        The target cannot represent the fit (e.g. Beckmann to glTF without ``refit``); its
+        subclass :class:`~microfit.export.base.ExportValueError` for a fit parameter or an
+        exported value that is not finite or outside the target's documented range (the
+        module's ``RANGES``), checked before anything is written.
     microfit.io.guard.GuardError
         A path the file policy refuses (:func:`export_files`; a ``ValueError``): checked
         before anything is computed; the outputs are then written as one set.
@@ -177,10 +184,16 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
     from .fidelity import hemisphere_grid
     from .uncertainty import fit_vector, propagate
 
+    from .base import check_values, param_ranges
+
     module = target_module(to)
     source = fit
     if not hasattr(fit, "model"):
         fit = load_fit(fit)
+    label = str(source) if isinstance(source, (str, os.PathLike)) else "fit"
+    names = _names(fit.model)
+    check_values(label, {k: v for k, v in fit.params.items() if k in names},
+                 param_ranges(names))
     out = Path(output) if output is not None else _default_output(source, module)
     plan = module.plan(fit, refit=refit is not None)
     files = export_files(source, to, out, refit=refit, force=force, plan=plan)
@@ -200,6 +213,7 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
         return prop, tparams
 
     refit_info = None
+    warnings_ = []
     if table is not None:
         direct = None
         try:
@@ -210,6 +224,11 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
             direct = str(err)
         target = plan.target
         refitted = _fit(table, target.model, fix=dict(target.fixed) or None)
+        if not refitted.converged:
+            message = (refitted.diagnostics or {}).get("message", "")
+            warnings_.append(f"the --refit fit of {to}'s model did not converge"
+                             + (f" ({message})" if message else "")
+                             + "; its last iterate is exported, see the fidelity")
         plan = module.plan(refitted)
         prop, tparams = converted(refitted, plan)
         fid = _fidelity(plan.target, tparams, fit, wi, wo, data, where)
@@ -218,9 +237,10 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
         prop, tparams = converted(fit, plan)
         fid = _fidelity(plan.target, tparams, fit, wi, wo, data, where)
 
+    check_values(to, prop.values, getattr(module, "RANGES", {}))
     extras = {"microfit": {"fit": str(source) if refit_info is None else "refit",
                            "fidelity": fid.as_dict()}}
-    side = _sidecar(to, fit, prop, fid, refit_info, plan)
+    side = _sidecar(to, fit, prop, fid, refit_info, plan, getattr(module, "RANGES", {}))
     with guard.write_outputs(files):
         written = module.write(out, prop.values, prop.stderr, plan, force=force, extras=extras)
         atomic_write(sidecar_path(out), json.dumps(side, indent=2, allow_nan=False) + "\n",
@@ -231,7 +251,12 @@ def export(fit, to, output=None, *, refit=None, force=False, directions=None) ->
         d = refit_info["direct"]
         refit_out = {"direct": d, "params": refit_info["result"].params,
                      "stderr": refit_info["result"].stderr}
-    return ExportResult(to, files, prop.values, prop.stderr, fid, refit_out)
+        refit_out["converged"] = bool(refit_info["result"].converged)
+    return ExportResult(to, files, prop.values, prop.stderr, fid, refit_out, tuple(warnings_))
+
+
+def _names(model):
+    return tuple(model.param_names) + tuple(model.optional_param_names)
 
 
 def _directions(fit, table, source):
@@ -257,8 +282,12 @@ def _directions(fit, table, source):
     return None, None, None, "hemisphere-grid"
 
 
-def _sidecar(to, fit, prop, fid, refit_info, plan):
+def _sidecar(to, fit, prop, fid, refit_info, plan, ranges):
     values = {k: {"value": prop.values[k], "stderr": prop.stderr[k]} for k in prop.values}
+    for k, entry in values.items():
+        if k in ranges:  # checked before writing (base.check_values)
+            entry["range"] = {"low": ranges[k].low, "high": ranges[k].high,
+                              "documented": ranges[k].source}
     doc = {
         "schema": "microfit.export-uncertainty/1",
         "target": to,
@@ -281,6 +310,7 @@ def _sidecar(to, fit, prop, fid, refit_info, plan):
             "refit": fid.as_dict(),
             "params": {k: v for k, v in refit_info["result"].params.items()},
             "stderr": {k: v for k, v in refit_info["result"].stderr.items()},
+            "converged": bool(refit_info["result"].converged),
         }
     from ..io.fit_json import json_safe
 

@@ -185,7 +185,7 @@ class Capture:
         return RowBand(y.astype(np.float32), keep.astype(np.float32), wi, wo, dropped)
 
 
-def _frames(normals, tangents):
+def texel_frames(normals, tangents):
     """Orthonormal ``(n, t, b)`` per texel from a normal (and optional tangent) map."""
     n = normals / np.linalg.norm(normals, axis=-1, keepdims=True)
     t = np.broadcast_to([1.0, 0.0, 0.0], n.shape) if tangents is None else tangents
@@ -198,6 +198,9 @@ def _number(value):
     """Whether ``value`` is a JSON number (not a bool) or a NumPy real scalar."""
     return (isinstance(value, (int, float, np.integer, np.floating))
             and not isinstance(value, (bool, np.bool_)))
+
+
+_frames = texel_frames
 
 
 def _direction(vec, where, what):
