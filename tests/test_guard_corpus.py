@@ -300,6 +300,7 @@ def _argv(name, inp, out, force):
         "export": ["export", inp, "--to", "gltf", "-o", out, *f],
         "preview": ["preview", inp, "-o", out, *f],
         "fit-maps": ["fit-maps", inp, "--out-dir", out, *f],
+        "view": ["view", inp, "-o", out, *f],
     }[name]
 
 
@@ -311,7 +312,9 @@ REGISTRY_CASES = {
     "export": ("iso.json", "out.gltf"),
     "preview": ("in.png", "out.png"),
     "fit-maps": ("capture/capture.json", "outdir"),
+    "view": ("iso.json", "out.html"),
     "warmup": None,
+    "serve": None,
 }
 
 

@@ -197,8 +197,6 @@ def run(args):
     if doc is None:  # a process other than 0: its tiles are done, process 0 writes
         return 0
     if not args.quiet:
-        from ..errors import printable
-
         s = doc["summary"]
         print(f"microfit fit-maps: wrote {printable(out)}/maps.json and {len(doc['files'])} "
               f"EXR maps ({capture.width} x {capture.height} texels; converged "

@@ -89,6 +89,14 @@ def add_parser(sub):
     p.set_defaults(func=run)
 
 
+def file_plan(args):
+    """``microfit serve`` reads and writes no user file (its socket lives in the user's
+    private runtime folder, checked by :mod:`microfit.cli._wire`): an empty plan."""
+    from ..io.guard import check_plan
+
+    return check_plan((), ())
+
+
 def run(args):
     """``microfit serve``: the exit status."""
     from . import _client

@@ -18,7 +18,8 @@ import json
 import re
 from pathlib import Path
 
-from ._common import CLIError
+from ._common import CLIError, printable
+from ._paths import check_input, check_output, plan_files
 
 EXAMPLES = """\
 examples:
@@ -117,8 +118,22 @@ def _fmt(v):
     return ", ".join(f"{x:.4g}" for x in a)
 
 
+def file_plan(args):
+    """The checked :class:`~microfit.io.guard.FilePlan` of ``microfit view``: the fit JSON
+    (or a maps folder's ``maps.json``) in, the page out (not an input, by any path);
+    nothing is read or written."""
+    out = Path(args.output)
+    if out.suffix.lower() not in (".html", ".htm"):
+        raise CLIError(f"-o {printable(args.output)}: the page's name ends in .html")
+    source = Path(args.source)
+    manifest = source / "maps.json" if source.is_dir() else source
+    inputs = [check_input("", manifest, what="a fit JSON or a fit-maps folder's maps.json")]
+    return plan_files(inputs, [check_output("-o", out, force=args.force)])
+
+
 def run(args):
     """``microfit view``: returns the exit status."""
+    files = file_plan(args)
     import tempfile
 
     import jax
@@ -128,15 +143,10 @@ def run(args):
     from ..export import preview as pv
     from ..export.gltf_maps import MapsExportError, export_maps, is_maps
     from ..fitting.result import load_fit
-    from ..io.atomic import atomic_write, check_target
+    from ..io.atomic import atomic_write
+    from ..io.guard import write_outputs
 
     out = Path(args.output)
-    if out.suffix.lower() not in (".html", ".htm"):
-        raise CLIError(f"-o {args.output}: the page's name ends in .html")
-    try:
-        check_target(out, force=args.force)
-    except OSError as err:
-        raise CLIError(str(err))
     if three_root() is None:
         raise CLIError("three.js not found: run `npm install --prefix .tools three` (or set "
                        "MICROFIT_THREE to the three package folder)")
@@ -167,9 +177,10 @@ def run(args):
             raise CLIError(str(err))
         doc = json.loads(gltf_path.read_text(encoding="utf-8"))
     html = page(doc, report, rows, source.name, check, quad=quad)
-    atomic_write(out, html, force=args.force)
+    with write_outputs(files):
+        atomic_write(out, html, force=args.force)
     if not args.quiet:
-        print(f"view: wrote {out} ({len(html) // 1024} KiB, three.js inlined)")
+        print(f"view: wrote {printable(out)} ({len(html) // 1024} KiB, three.js inlined)")
     return 0
 
 
@@ -184,7 +195,7 @@ def add_parser(sub):
     p.add_argument("source", help="fit JSON (microfit.fit/1), or a microfit fit-maps folder")
     p.add_argument("-o", "--output", required=True, help="the page (view.html)")
     p.add_argument("-f", "--force", action="store_true", help="overwrite an existing page")
-    p.add_argument("--quiet", action="store_true", help="print nothing but errors")
+    p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=run)
 
 
