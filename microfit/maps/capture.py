@@ -10,9 +10,11 @@ A capture on disk is a JSON manifest (``"format": "microfit.capture/1"``, writte
 
 A pixel holds the reflected radiance ``f(wi, wo) cos(theta_i) E`` of a directional light of
 irradiance ``E`` (at normal incidence) seen by an orthographic camera; ``light`` and ``view``
-point away from the surface in the sample's base frame (``z`` its normal). Optional normal
-and tangent maps (channels ``X``, ``Y``, ``Z``, base frame) give each texel its own local
-frame (the tangent is made orthogonal to the normal; without a tangent map the base ``x``
+point away from the surface in the sample's base frame (``z`` its normal, ``x`` towards
+increasing column, ``y`` towards row 0: image up, the same frame as ``microfit.capture/2``,
+:mod:`microfit.maps.rig`, whose rig captures this module's :func:`read_capture` opens as well).
+Optional normal and tangent maps (channels ``X``, ``Y``, ``Z``, base frame) give each texel
+its own local frame (the tangent is made orthogonal to the normal; without a tangent map the base ``x``
 axis projected onto the tangent plane). The same capture held in memory (or in an ``.npz``
 with arrays ``pixels (M, H, W, C)``, ``lights (M, 3)``, ``views (M, 3)``, optional
 ``irradiance (M,)``, ``normals (H, W, 3)``, ``tangents (H, W, 3)``) serves the Python API.
@@ -35,6 +37,9 @@ import numpy as np
 __all__ = ["CaptureError", "Capture", "ImageSpec", "RowBand", "read_capture", "CAPTURE_FORMAT"]
 
 CAPTURE_FORMAT = "microfit.capture/1"
+#: A rig's capture (camera, point lights, exposures): read by :mod:`microfit.maps.rig`.
+RIG_FORMAT = "microfit.capture/2"
+CAPTURE_FORMATS = (CAPTURE_FORMAT, RIG_FORMAT)
 
 
 class CaptureError(ValueError):
@@ -301,16 +306,38 @@ def _manifest(path):
         raise CaptureError(f"{path}: not a capture manifest (JSON nested too deeply)") from None
     except OSError as exc:
         raise CaptureError(f"{path}: cannot be read ({exc.strerror})") from None
-    if not isinstance(doc, dict) or doc.get("format") != CAPTURE_FORMAT:
+    if not isinstance(doc, dict) or doc.get("format") not in CAPTURE_FORMATS:
         got = doc.get("format") if isinstance(doc, dict) else type(doc).__name__
         shown = repr(got) if len(repr(got)) <= 80 else repr(got)[:77] + "..."
         raise CaptureError(f"{path}: not a capture manifest (format {shown}, expected "
-                           f"{CAPTURE_FORMAT!r})")
+                           f"{CAPTURE_FORMAT!r} or {RIG_FORMAT!r})")
     return doc
 
 
+def check_exr(manifest, file, names, what, width, height):
+    """Check that the image ``file`` named at ``what`` of ``manifest`` is a readable EXR of
+    ``width x height`` pixels holding the channels ``names``; else a :class:`CaptureError`."""
+    from ..io.exr import ExrError, exr_info
+
+    why = _not_regular(file)
+    if why is not None:
+        raise CaptureError(f"{manifest}: {what}: {file}: image file {why}")
+    try:
+        h, w, have, _ = exr_info(file)
+    except ExrError as exc:
+        raise CaptureError(f"{manifest}: {what}: {exc}") from None
+    if (h, w) != (height, width):
+        raise CaptureError(f"{manifest}: {what} {file} is {w} x {h}, the manifest says "
+                           f"{width} x {height}")
+    lacking = [c for c in names if c not in have]
+    if lacking:
+        raise CaptureError(f"{manifest}: {what} {file} lacks channel(s) {', '.join(lacking)} "
+                           f"(has {', '.join(have)})")
+
+
 def read_capture(path):
-    """Open a capture: a ``microfit.capture/1`` JSON manifest or an ``.npz`` array form.
+    """Open a capture: a ``microfit.capture/1`` JSON manifest or an ``.npz`` array form,
+    or a rig's ``microfit.capture/2`` manifest (a :class:`microfit.maps.rig.RigCapture`).
 
     Only headers are read here (sizes, channels); pixels are read by bands of rows later.
     Raises :class:`CaptureError` naming the file, the JSON path (``images[3].light``) and the
@@ -328,6 +355,10 @@ def read_capture(path):
                                    arrays.get("irradiance"), arrays.get("normals"),
                                    arrays.get("tangents"), source=path)
     doc = _manifest(path)
+    if doc["format"] == RIG_FORMAT:
+        from .rig import read_rig_capture
+
+        return read_rig_capture(path, doc)
     size = {}
     for key in ("width", "height"):
         val = doc.get(key)
@@ -344,24 +375,6 @@ def read_capture(path):
     entries = doc.get("images")
     if not isinstance(entries, list) or not entries:
         raise CaptureError(f"{path}: images must be a non-empty list")
-    from ..io.exr import ExrError, exr_info
-
-    def check_image(file, names, what):
-        why = _not_regular(file)
-        if why is not None:
-            raise CaptureError(f"{path}: {what}: {file}: image file {why}")
-        try:
-            h, w, have, _ = exr_info(file)
-        except ExrError as exc:
-            raise CaptureError(f"{path}: {what}: {exc}") from None
-        if (h, w) != (size["height"], size["width"]):
-            raise CaptureError(f"{path}: {what} {file} is {w} x {h}, the manifest says "
-                               f"{size['width']} x {size['height']}")
-        lacking = [c for c in names if c not in have]
-        if lacking:
-            raise CaptureError(f"{path}: {what} {file} lacks channel(s) {', '.join(lacking)} "
-                               f"(has {', '.join(have)})")
-
     images = []
     for k, entry in enumerate(entries):
         what = f"images[{k}]"
@@ -376,7 +389,7 @@ def read_capture(path):
         light = _direction(entry["light"], f"{path}: {what}.light", "light")
         view = _direction(entry["view"], f"{path}: {what}.view", "view")
         irr = _irradiance(entry.get("irradiance", 1.0), f"{path}: {what}.irradiance")
-        check_image(file, channels, what)
+        check_exr(path, file, channels, what, size["width"], size["height"])
         images.append(ImageSpec(file, light, view, irr))
     maps = {}
     for key in ("normal_map", "tangent_map"):
@@ -386,7 +399,8 @@ def read_capture(path):
             continue
         if not isinstance(name, str) or not name:
             raise CaptureError(f"{path}: {key} must be a file name, got {name!r}"[:200])
-        check_image(path.parent / name, ("X", "Y", "Z"), key)
+        check_exr(path, path.parent / name, ("X", "Y", "Z"), key, size["width"],
+                  size["height"])
         maps[key] = path.parent / name
     return Capture(path, size["height"], size["width"], tuple(channels), tuple(images),
                    normal_map=maps["normal_map"], tangent_map=maps["tangent_map"])
