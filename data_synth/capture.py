@@ -288,6 +288,11 @@ def build_parser():
     p.add_argument("--no-diffuse", action="store_true",
                    help="no diffuse lobe (a bare metal)")
     p.add_argument("--seed", "-s", type=int, default=0)
+    p.add_argument("--rig", action="store_true",
+                   help="a rig capture (microfit.capture/2): a pinhole camera (OpenCV frame: "
+                   "x right, y down, z forward) and point lights at finite distance, two "
+                   "exposures each; target frame x = increasing column, y = towards row 0, "
+                   "z = normal, metres (data_synth.rig)")
     p.add_argument("--force", "-f", action="store_true", help="overwrite an existing capture")
     return p
 
@@ -315,13 +320,17 @@ def main(argv=None):
     args = parser.parse_args(argv)
     try:
         file_plan(args)
-        path = write_capture(args.output, args.size, ndf=args.ndf,
-                             anisotropic=not args.isotropic, diffuse=not args.no_diffuse,
-                             noise=args.noise, seed=args.seed, force=args.force)
+        if args.rig:
+            from .rig import write_rig_capture as write
+        else:
+            write = write_capture
+        path = write(args.output, args.size, ndf=args.ndf, anisotropic=not args.isotropic,
+                     diffuse=not args.no_diffuse, noise=args.noise, seed=args.seed,
+                     force=args.force)
     except (ValueError, FileExistsError, OSError) as exc:
         sys.stderr.write(f"data-synth capture: error: {printable(' '.join(str(exc).split()))}\n")
         return 2
+    n_images = len(json.loads(Path(path).read_text())["images"])
     sys.stdout.write(f"data-synth capture: wrote {printable(path)} "
-                     f"({args.size} x {args.size} texels, "
-                     f"{len(capture_directions()[0])} images)\n")
+                     f"({args.size} x {args.size} texels, {n_images} images)\n")
     return 0

@@ -40,6 +40,8 @@ PIXELS_PER_TEXEL = 5
 EXPOSURES = (1.0, 8.0)
 SATURATION = 16.0
 MIN_ALPHA = 0.1
+#: Largest target side written (the camera image is about 7 x this many pixels a side).
+MAX_RIG_SIZE = 512
 #: Lights off the camera's mirror direction: (angle, azimuth) in degrees.
 _OFFSETS = ((0.0, 0.0), (5.0, 0.0), (10.0, 90.0), (15.0, 180.0), (20.0, 270.0),
             (25.0, 45.0), (30.0, 135.0), (35.0, 225.0), (12.0, 315.0), (8.0, 200.0),
@@ -178,6 +180,8 @@ def write_rig_capture(out_dir, size, *, ndf="ggx", anisotropic=False, diffuse=Fa
         raise FileExistsError(f"{manifest_path}: already exists (use --force to overwrite)")
     if ndf not in ("ggx", "beckmann"):
         raise ValueError(f"--ndf must be 'ggx' or 'beckmann', got {ndf!r}")
+    if not 2 <= int(size) <= MAX_RIG_SIZE:
+        raise ValueError(f"--size with --rig must be in [2, {MAX_RIG_SIZE}], got {size}")
     model = microfit.Model(ndf=ndf, anisotropic=True, diffuse=bool(diffuse))
     truth = rig_truth(size, anisotropic, diffuse) if truth is None else {
         k: np.asarray(v, float) for k, v in truth.items()}
