@@ -16,11 +16,20 @@ from ._common import CLIError, Once, enable_compilation_cache, integer_option, p
 EXAMPLES = """\
 examples:
   data-synth capture --size 64 -o capture/
+  data-synth capture --rig --size 64 -o rig/      (a microfit.capture/2 rig capture)
   microfit fit-maps capture/capture.json --out-dir maps/ --anisotropic --diffuse
   microfit fit-maps scan.npz --out-dir maps/ --dtype float64 -q
   XLA_FLAGS=--xla_force_host_platform_device_count=2 microfit fit-maps ...   (2 CPU devices)
   microfit fit-maps cap.json --out-dir /shared/maps --coordinator host0:4567 \\
       --num-processes 2 --process-id 0      (and --process-id 1 on the other host)
+
+captures: microfit.capture/1 holds texel-space images, one directional light and one
+orthographic view per image, directions in the base frame (z the normal, x towards
+increasing column, y towards row 0). microfit.capture/2 (a rig) holds camera images: a
+pinhole camera (OpenCV: x right, y down, z forward; fx fy cx cy in pixels), point lights
+(world metres, W/sr), exposures; the target frame is the /1 base frame (origin at the
+target's centre, metres). Each texel centre is projected and sampled (bilinear); the
+falloff I/d^2 and cos(theta_i) are divided out (microfit.maps.rig).
 
 devices: the texel axis of each tile is split over all local devices (every GPU of the
 machine, or the N CPU devices of the XLA_FLAGS line above). Several processes or hosts

@@ -33,6 +33,7 @@ from ..model import Model
 from ._solver import SolverConfig
 from .texels import fit_texels
 from .capture import Capture, read_capture
+from .rig import RigCapture
 from .sharding import texel_sharding
 from ..params import SPECS
 from .tiles import CHECKPOINT_DIR, Checkpoint, TileLayout, plan_tiles, run_identity
@@ -190,7 +191,8 @@ def fit_maps(capture, out_dir, model=Model(), *, dtype="float32", steps=None,
     Parameters
     ----------
     capture : str, Path or Capture
-        A capture manifest, an ``.npz`` array form, or a :class:`Capture`.
+        A capture manifest (``/1`` or a rig's ``/2``), an ``.npz`` array form, a
+        :class:`Capture` or a :class:`~microfit.maps.rig.RigCapture`.
     out_dir : str or Path
         Output folder (created; owned by fit-maps, see the module notes and
         :func:`check_out_dir`); see :mod:`microfit.maps.writer` for its files.
@@ -227,7 +229,7 @@ def fit_maps(capture, out_dir, model=Model(), *, dtype="float32", steps=None,
         Bad output folder, checkpoints of another run, unusable input (nothing written
         before the checks).
     """
-    cap = capture if isinstance(capture, Capture) else read_capture(capture)
+    cap = capture if isinstance(capture, (Capture, RigCapture)) else read_capture(capture)
     out = Path(out_dir)
     config = SolverConfig(model, steps=steps, dtype=dtype)
     plan = check_out_dir(out, cap, force=force)
