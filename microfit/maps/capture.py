@@ -14,8 +14,8 @@ point away from the surface in the sample's base frame (``z`` its normal, ``x`` 
 increasing column, ``y`` towards row 0: image up, the same frame as ``microfit.capture/2``,
 :mod:`microfit.maps.rig`, whose rig captures this module's :func:`read_capture` opens as well).
 Optional normal and tangent maps (channels ``X``, ``Y``, ``Z``, base frame) give each texel
-its own local frame (the tangent is made orthogonal to the normal; without a tangent map the base ``x``
-axis projected onto the tangent plane). The same capture held in memory (or in an ``.npz``
+its own local frame (the tangent is made orthogonal to the normal; without a tangent map the
+base ``x`` axis projected onto the tangent plane). The same capture held in memory (or in an ``.npz``
 with arrays ``pixels (M, H, W, C)``, ``lights (M, 3)``, ``views (M, 3)``, optional
 ``irradiance (M,)``, ``normals (H, W, 3)``, ``tangents (H, W, 3)``) serves the Python API.
 
