@@ -29,7 +29,8 @@ import numpy as np
 from microfit.maps.capture import RIG_FORMAT
 from microfit.maps.rig import Camera, PointLight, Target
 
-__all__ = ["rig_scene", "rig_truth", "render_rig_images", "write_rig_capture"]
+__all__ = ["rig_scene", "rig_truth", "render_rig_images", "write_rig_capture",
+           "write_rig_files"]
 
 TARGET_SIZE_M = 0.1
 CAMERA_ELEVATION_DEG = 35.0
@@ -171,11 +172,8 @@ def write_rig_capture(out_dir, size, *, ndf="ggx", anisotropic=False, diffuse=Fa
     exposure of :data:`EXPOSURES`, clipped at :data:`SATURATION`.
     """
     import microfit
-    from microfit.io.atomic import atomic_write
-    from microfit.io.exr import write_exr
 
-    out = Path(out_dir)
-    manifest_path = out / "capture.json"
+    manifest_path = Path(out_dir) / "capture.json"
     if manifest_path.exists() and not force:
         raise FileExistsError(f"{manifest_path}: already exists (use --force to overwrite)")
     if ndf not in ("ggx", "beckmann"):
@@ -187,6 +185,24 @@ def write_rig_capture(out_dir, size, *, ndf="ggx", anisotropic=False, diffuse=Fa
         k: np.asarray(v, float) for k, v in truth.items()}
     target, camera, lights = rig_scene(size)
     radiance = render_rig_images(model, truth, target, camera, lights, noise=noise, seed=seed)
+    truth_doc = {"file": "truth.npz", "model": {"ndf": ndf, "anisotropic": True,
+                                                "masking": "smith-correlated",
+                                                "fresnel": "schlick", "diffuse": bool(diffuse)}}
+    return write_rig_files(out_dir, (target, camera, lights), radiance, truth,
+                           {"truth": truth_doc, "noise": noise, "seed": seed}, force=force)
+
+
+def write_rig_files(out_dir, scene, radiance, truth, meta, *, force=False):
+    """Write a ``/2`` capture of ``radiance (L, h, w, C)`` (one image per light at exposure 1,
+    any renderer's) at the exposures :data:`EXPOSURES`, clipped at :data:`SATURATION`, with
+    ``truth.npz``; ``scene`` is ``(target, camera, lights)``, ``meta`` extra manifest keys.
+    Returns the manifest path."""
+    from microfit.io.atomic import atomic_write
+    from microfit.io.exr import write_exr
+
+    out = Path(out_dir)
+    manifest_path = out / "capture.json"
+    target, camera, lights = scene
     (out / "images").mkdir(parents=True, exist_ok=True)
     images = []
     for k, rad in enumerate(radiance):
@@ -211,12 +227,7 @@ def write_rig_capture(out_dir, size, *, ndf="ggx", anisotropic=False, diffuse=Fa
         "channels": ["R", "G", "B"],
         "saturation": SATURATION,
         "pixel": "exposure x f(wi, wo) cos(theta_i) I / d^2, linear Rec.709",
-        "truth": {"file": "truth.npz", "model": {"ndf": ndf, "anisotropic": True,
-                                                 "masking": "smith-correlated",
-                                                 "fresnel": "schlick",
-                                                 "diffuse": bool(diffuse)}},
-        "noise": noise,
-        "seed": seed,
+        **meta,
     }
     atomic_write(manifest_path, json.dumps(manifest, indent=2) + "\n", force=force)
     return manifest_path
