@@ -140,3 +140,31 @@ def test_data_synth_capture_rig_writes_a_v2_capture(tmp_path, capsys):
     doc = json.loads((tmp_path / "c" / "capture.json").read_text())
     assert doc["format"] == "microfit.capture/2" and doc["target"]["resolution"] == [4, 4]
     assert "24 images" in capsys.readouterr().out
+
+
+def _tilt(angle_deg):
+    """A target -> world pose turned about the target's x axis (normal towards +y)."""
+    t = np.radians(angle_deg)
+    return [[1.0, 0.0, 0.0, 0.0], [0.0, np.cos(t), np.sin(t), 0.0],
+            [0.0, -np.sin(t), np.cos(t), 0.0], [0.0, 0.0, 0.0, 1.0]]
+
+
+def test_texels_seen_at_grazing_angle_are_dropped_and_counted(rig, tmp_path):
+    # The camera sits 35 deg off the normal on the -y side: a 52 deg tilt leaves it 3 deg
+    # above the target's horizon, below MIN_VIEW_ELEVATION_DEG.
+    cap = read_capture(_edited(rig, tmp_path, lambda d: d["target"].update(
+        to_world=_tilt(52.0))))
+    band = cap.read_rows(0, SIZE - 1)
+    assert band.dropped["grazing"] > 0 and band.dropped["outside_image"] == 0
+    assert band.dropped["grazing"] + band.dropped["bad_frame"] + band.dropped[
+        "below_horizon"] + band.dropped["no_reading"] + band.dropped[
+        "non_positive"] == band.weight.size - band.weight.sum()
+
+
+def test_one_intensity_number_stands_for_every_channel(rig, tmp_path):
+    doc = json.loads(rig.read_text())
+    value = doc["lights"][0]["intensity"][0]
+    assert doc["lights"][0]["intensity"] == [value] * 3
+    cap = read_capture(_edited(rig, tmp_path, lambda d: d["lights"][0].update(
+        intensity=value)))
+    np.testing.assert_array_equal(cap.read_rows(0, 3).y, read_capture(rig).read_rows(0, 3).y)
