@@ -206,9 +206,68 @@ def test_right_model_with_known_sigma_passes_the_chi_square():
 
 
 def test_wrong_model_without_sigma_is_a_lack_of_fit():
-    """Without sigma: the residual RMS (0.25) against the local noise from successive rows of
-    the goniometer scan (0.07): far outside the noise, not converged."""
+    """Without sigma: the residual RMS against the local noise from geometric neighbours of
+    the goniometer scan: far outside the noise, not converged."""
     result, warned = fit_quiet(_lambertian(with_sigma=False), microfit.Model())
     assert not result.converged and warned
     assert result.diagnostics["message"].startswith("lack of fit: the residual RMS")
     assert result.diagnostics["lack_of_fit"]["flag"] == "far outside the noise"
+
+
+# ---------------------------------------------------------------------- lack of fit, geometry
+def _random_rows(n, seed):
+    from microfit.frames import uniform_hemisphere
+
+    rng = np.random.default_rng(seed)
+    return (rng, uniform_hemisphere(n, rng, min_elevation_deg=5.0),
+            uniform_hemisphere(n, rng, min_elevation_deg=5.0))
+
+
+def _rows(r, wi, wo):
+    from types import SimpleNamespace
+
+    return SimpleNamespace(residuals=r, weights=np.ones_like(r), wi=wi, wo=wo, values=None)
+
+
+def test_lack_of_fit_null_is_calibrated_and_order_free():
+    """Pure noise on random directions: the p-values are not small (at most 1 of 40 below
+    0.01), the noise ratio is near 1, and shuffling the rows changes nothing."""
+    from microfit.solve.lackfit import lack_of_fit
+
+    small = 0
+    for seed in range(40):
+        rng, wi, wo = _random_rows(400, seed)
+        r = 0.05 * rng.standard_normal((400, 3))
+        lack = lack_of_fit(0.0, r.size, r.size - 4, False, _rows(r, wi, wo))
+        small += lack["p_value"] < 0.01
+        assert lack["flag"] == "none" and 0.8 < lack["ratio"] < 1.25
+        perm = rng.permutation(400)
+        again = lack_of_fit(0.0, r.size, r.size - 4, False, _rows(r[perm], wi[perm], wo[perm]))
+        assert again["statistic"] == pytest.approx(lack["statistic"], rel=1e-12)
+    assert small <= 2
+
+
+def test_lack_of_fit_needs_size_as_well_as_significance():
+    """A misfit smooth in the geometry, rows in random order: 3x the noise RMS is flagged
+    (the neighbours of 2,000 random rows see most of it); 0.2x the noise over 20,000 rows is
+    significant (p tiny) but no warning (the effect size)."""
+    from microfit.solve.lackfit import FAIL, WARNING, lack_of_fit
+
+    for n, amp, expect in ((2000, 0.2, (WARNING, FAIL)), (20000, 0.015, ("none",))):
+        rng, wi, wo = _random_rows(n, 1)
+        misfit = amp * np.cos(3.0 * wi[:, :1] + 2.0 * wo[:, 1:2]) * np.ones((1, 3))
+        r = misfit + 0.05 * rng.standard_normal((n, 3))
+        lack = lack_of_fit(0.0, r.size, r.size - 4, False, _rows(r, wi, wo))
+        assert lack["flag"] in expect, lack
+        if expect == ("none",):
+            assert lack["p_value"] < 1e-3 and lack["ratio"] < 1.25
+
+
+def test_duplicate_rows_are_counted():
+    from microfit.solve.lackfit import duplicate_rows
+
+    _, wi, wo = _random_rows(50, 2)
+    y = np.random.default_rng(3).uniform(size=(50, 3))
+    idx = np.tile(np.arange(50), 4)
+    assert duplicate_rows(wi[idx], wo[idx], y[idx]) == (150, 50)
+    assert duplicate_rows(wi, wo, y) == (0, 50)

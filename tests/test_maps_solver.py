@@ -9,8 +9,8 @@ import pytest
 
 import microfit
 from microfit.maps import SolverConfig, fit_texels
-from microfit.maps import _solver as solver
-from microfit.maps import arrow
+from microfit.solve import lanes as solver
+from microfit.solve import arrow
 from microfit.model import geometry
 
 

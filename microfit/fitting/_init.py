@@ -19,6 +19,7 @@ import numpy as np
 
 from .. import fresnel as _fresnel
 from ..model import Model
+from ..solve.constants import START_ALPHAS
 from . import _compile
 from ._layout import layout_for
 from ._problem import (BATCH_AXES, COARSE_SIZE, prepare, prepare_stacked, subsample,
@@ -32,7 +33,7 @@ __all__ = ["GRID_ALPHAS", "GRID_ROWS", "GRID_SEED_OFFSET", "BATCH_GRID_ROWS",
 
 #: Roughness values of the grid (anisotropic candidates are also stretched and rotated,
 #: :func:`grid_shapes`).
-GRID_ALPHAS = tuple(float(a) for a in np.geomspace(2e-3, 0.9, 14))
+GRID_ALPHAS = START_ALPHAS
 
 #: Rows of the subsample on which the grid objective is evaluated.
 GRID_ROWS = 512

@@ -18,6 +18,7 @@ import numpy as np
 
 from ..data import MeasurementTable
 from ..model import geometry
+from ..solve.constants import LOG_FLOOR, floor_eps
 from . import _compile
 from .losses import data_term
 
@@ -25,8 +26,8 @@ __all__ = ["LOG_FLOOR", "COARSE_SIZE", "BATCH_AXES", "Problem", "prepare", "prep
            "host_terms", "subsample", "subsample_rows", "to_device", "bucket_size",
            "MIN_BUCKET"]
 
-#: Default log floor, relative to each channel's largest value.
-LOG_FLOOR = 1e-6
+#: (``LOG_FLOOR``, the default log floor relative to each channel's largest value, is
+#: :data:`microfit.solve.constants.LOG_FLOOR`, re-exported here.)
 
 #: Tables larger than this are fitted coarse to fine (a subsample of this size first).
 COARSE_SIZE = 2000
@@ -89,7 +90,7 @@ def host_terms(table, loss, log_floor):
     c = y.shape[1]
     if log_floor is None:
         peak = np.array([y[:, k].max() for k in range(c)])  # 8x faster than axis=0
-        eps = LOG_FLOOR * np.where(peak > 0, peak, 1.0)
+        eps = floor_eps(peak)
     else:
         eps = np.broadcast_to(np.asarray(log_floor, np.float64), (c,)).copy()
     scale = None

@@ -1,19 +1,18 @@
-"""``fit_batch`` on the per-texel engine of :mod:`microfit.maps` (texels in lanes).
+"""``fit_batch`` on the solver core's lane engine (:mod:`microfit.solve.lanes`).
 
 When a batch is one the texel engine solves the same way as the general engine of
 :mod:`.batch` (equally sized tables, the log loss with the default floor, Schlick Fresnel, no
 fixed parameters, no sigma or weights, no multiple-scattering lobe, microfit's LM), the
-tables are stacked into arrays in one go and fitted by :func:`microfit.maps.fit_texels`. The
+tables are stacked into arrays in one go and fitted by :func:`microfit.solve.run_lanes`. The
 engine gives the parameters; the assessment of every table is then the general engine's
 (:func:`._assess.assess`), computed for the whole stack at once:
 
 1. one program linearises the log residual of every table at its solution in the solver's
    unconstrained variables ``z`` (:mod:`microfit.params`): ``J^T J``, ``J^T r`` and
    ``r^T r``, scaled by ``1/(N C)`` as the general engine's residuals are;
-2. numpy, batched over tables: entries on a bound, the equilibrated ``J^T J``'s rank and
-   condition, the Laplace covariance ``(J^T J)^{-1} rss / dof`` (``dof`` from the floor
-   weights, as :func:`._assess.assess`), the remaining Gauss-Newton step in standard errors,
-   the convergence rule, and the delta method to the constrained parameters;
+2. the verdict of every entry point (:func:`microfit.solve.judge`), batched over tables:
+   entries on a bound, rank and condition, the Laplace covariance (``dof`` from the floor
+   weights), the convergence rule, and the delta method to the constrained parameters;
 3. under ``engine="auto"``, the tables that fail the rule are solved again by the general
    engine (:func:`microfit.fitting.batch.fit_batch`'s pool of lanes) and their solutions
    linearised and assessed in the same way (:func:`linearise_stacked`);
@@ -41,12 +40,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..params import SPECS, at_bound, to_unconstrained
+from ..solve import SolverConfig, delta_covariance, floor_eps, judge, run_lanes
+from ..solve.constants import LANE_ALPHA_MIN, MAX_STEPS_CODES, SUCCESS
+from ..solve.verdict import floor_weights, take
 from . import _compile
-from ._assess import FLOAT32_STEP_TOL, RANK_RTOL, RANK_RTOL_F32, assess
+from ._assess import assess
 from ._layout import layout_for
-from ._problem import LOG_FLOOR
-from ._solver import MAX_STEPS_CODES, SUCCESS
-from ._solver.check import resolution
 
 __all__ = ["ENGINES", "COMPILE_SECONDS", "TEXEL_ALPHA_MIN", "unsupported", "StackedTables",
            "stack_tables", "TexelBatch", "fit_texel_batch", "linearise_stacked", "take_rows",
@@ -59,7 +58,7 @@ ENGINES = ("auto", "general", "texels")
 
 class _CompileSeconds:
     """Seconds of XLA backend compilation in this process, from jax's monitoring events
-    (the texel engine's programs are jitted by :mod:`microfit.maps`, not through
+    (the texel engine's programs are jitted by :mod:`microfit.solve`, not through
     :mod:`._compile`); the listener is registered on first use."""
 
     EVENT = "/jax/core/compile/backend_compile_duration"
@@ -82,9 +81,8 @@ class _CompileSeconds:
 #: Backend compile seconds so far (``COMPILE_SECONDS.total()``).
 COMPILE_SECONDS = _CompileSeconds()
 
-#: The texel engine's lower bound of every alpha (``microfit.maps`` solves in
-#: ``log alpha`` on ``[log 1e-3, 0]``).
-TEXEL_ALPHA_MIN = 1e-3
+#: The texel engine's lower bound of every alpha (:data:`microfit.solve.constants.LANE_ALPHA_MIN`).
+TEXEL_ALPHA_MIN = LANE_ALPHA_MIN
 
 
 def unsupported(tables, model, loss, fix, solver, log_floor):
@@ -178,22 +176,21 @@ class TexelBatch(NamedTuple):
     """Solver result code per table: the texel engine's lanes :data:`~._solver.SUCCESS` when
     its own convergence mask is set, else the first of :data:`~._solver.MAX_STEPS_CODES`."""
     steps: np.ndarray
-    """Solver steps per table (the texel engine runs a fixed count; converged lanes freeze)."""
+    """Solver steps per table (each lane runs until it converges or reaches its cap)."""
     eps: np.ndarray
     """The log floor (T, C)."""
 
 
 def fit_texel_batch(stacked, model, *, dtype, step_tol):
-    """Fit every table of ``stacked`` with :func:`microfit.maps.fit_texels` and linearise
-    the log loss at the solutions (:class:`TexelBatch`)."""
-    from ..maps import SolverConfig, fit_texels
-
+    """Fit every table of ``stacked`` with the solver core's lane engine
+    (:func:`microfit.solve.run_lanes`) and linearise the log loss at the solutions
+    (:class:`TexelBatch`)."""
     config = SolverConfig(model, step_tol=float(step_tol), dtype=dtype)
-    fit = jax.device_get(fit_texels(stacked.values, stacked.wi, stacked.wo, config=config))
-    t = stacked.values.shape[0]
+    fit = jax.device_get(run_lanes(stacked.values, stacked.wi, stacked.wo, config=config,
+                                   compiled=_compile.compiled))
     codes = np.where(np.asarray(fit.converged, bool), SUCCESS, MAX_STEPS_CODES[0])
     return linearise_stacked(stacked, model, fit.params, np.dtype(dtype), codes=codes,
-                             steps=np.full(t, int(config.steps)))
+                             steps=np.asarray(fit.steps))
 
 
 def linearise_stacked(stacked, model, params, dtype, *, codes, steps):
@@ -211,7 +208,7 @@ def linearise_stacked(stacked, model, params, dtype, *, codes, steps):
         cols.append(to_unconstrained(name, v, xp=np).reshape(len(v), -1))
     z = np.concatenate(cols, axis=1).astype(dtype)
     peak = stacked.values.max(axis=1)
-    eps = LOG_FLOOR * np.where(peak > 0, peak, 1.0)
+    eps = floor_eps(peak)
     with jax.enable_x64(dtype == np.float64):
         args = (z, stacked.values.astype(dtype), stacked.wi.astype(dtype),
                 stacked.wo.astype(dtype), eps.astype(dtype))
@@ -222,13 +219,8 @@ def linearise_stacked(stacked, model, params, dtype, *, codes, steps):
                       codes=np.asarray(codes), steps=np.asarray(steps), eps=eps)
 
 
-def take_rows(stack, rows):
-    """The rows ``rows`` of every field of a NamedTuple of stacked arrays (or of dicts of
-    them), as a NamedTuple of the same type."""
-    def take(x):
-        return {k: take(v) for k, v in x.items()} if isinstance(x, dict) else x[rows]
-
-    return type(stack)(*(take(x) for x in stack))
+#: Rows of a stack of NamedTuples (:func:`microfit.solve.verdict.take`).
+take_rows = take
 
 
 def canonical_axes(params):
@@ -258,7 +250,8 @@ class StackedAssessment(NamedTuple):
 
 
 def assess_stacked(batch, values, layout, step_tol, texel_bound):
-    """The convergence rule and covariance of :func:`._assess.assess` for every table.
+    """The verdict of every table (:func:`microfit.solve.judge`, the rule of
+    :func:`._assess.assess`) and the covariance by the delta method.
 
     ``values`` are the tables' data ``(T, M, C)``; ``texel_bound`` (T,) marks solutions on
     the texel engine's alpha bound (never converged). No sigma (the covariance is scaled by
@@ -267,63 +260,17 @@ def assess_stacked(batch, values, layout, step_tol, texel_bound):
     """
     t, p = batch.z.shape
     n_res = values.shape[1] * values.shape[2]
-    float32 = batch.z.dtype == np.float32
     z = batch.z.astype(np.float64)
     bound = np.zeros((t, p), bool)
     for k, name in enumerate(layout.entry_names):
         bound[:, k] = at_bound(name, z[:, k])
-    keep = ~bound
-    n_keep = keep.sum(axis=1)
-    # Floor weights w = y / (y + eps) and the effective degrees of freedom.
-    w = values / (values + batch.eps[:, None, :])
-    dof = np.sum(w * w, axis=(1, 2)) - n_keep
-
-    # Rank and condition of the equilibrated J^T J of the kept entries; a held entry gets an
-    # identity row and column (eigenvalue 1, between the kept block's extremes: its trace is
-    # its size), so it changes neither.
-    both = keep[:, :, None] & keep[:, None, :]
-    eye = np.broadcast_to(np.eye(p), (t, p, p))
-    a = np.where(both, batch.jtj, eye)
-    finite = np.all(np.isfinite(a), axis=(1, 2))
-    a = np.where(finite[:, None, None], a, eye)
-    diag = np.diagonal(a, axis1=1, axis2=2)
-    dead = diag <= 0
-    d = np.sqrt(np.where(dead, 1.0, diag))
-    c = a / (d[:, :, None] * d[:, None, :])
-    c = np.where(dead[:, :, None] | dead[:, None, :], 0.0, c)
-    lam = np.linalg.eigvalsh(c)
-    top = np.maximum(lam[:, -1], 0.0)
-    rtol = RANK_RTOL_F32 if float32 else RANK_RTOL
-    small = np.where(top[:, None] > 0, lam <= rtol * top[:, None], True)
-    rank = np.where(finite, p - small.sum(axis=1) - (p - n_keep), 0)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        condition = np.where(small.any(axis=1) | (lam[:, 0] <= 0), np.inf,
-                             lam[:, -1] / lam[:, 0])
-    identified = (n_res >= n_keep) & (dof > 0) & (rank == n_keep) & finite
-
-    # Covariance, the remaining Gauss-Newton step, the convergence rule.
-    inv = np.full((t, p, p), np.nan)
-    ok = identified & (n_keep > 0)
-    if ok.any():
-        inv[ok] = np.linalg.inv(a[ok])
-    ok_inv = ok & np.all(np.isfinite(inv), axis=(1, 2))
-    with np.errstate(invalid="ignore"):
-        cov_z = np.where(both & ok_inv[:, None, None],
-                         inv * (batch.rss / np.where(dof > 0, dof, 1.0))[:, None, None],
-                         np.nan)
-        step = -np.einsum("tij,tj->ti", np.where(both, inv, 0.0), np.where(keep, batch.g, 0.0))
-    res = resolution(batch.z.dtype)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        sd_z = np.sqrt(np.clip(np.diagonal(cov_z, axis1=1, axis2=2), 0, None))
-        step_in_sd = np.where(keep, np.abs(step) / np.maximum(sd_z, 1e-300), 0.0)
-    tiny = (np.abs(step) <= res * (1.0 + np.abs(z))) | bound
-    tol = max(step_tol, FLOAT32_STEP_TOL) if float32 else step_tol
-    step_ok = np.all((step_in_sd < tol) | tiny, axis=1)
-    solver_ok = (batch.codes == SUCCESS) | np.isin(batch.codes, MAX_STEPS_CODES)
-    converged = solver_ok & ok_inv & step_ok & np.isfinite(batch.rss) & ~texel_bound
-    cov = cov_z * batch.dpdz[:, :, None] * batch.dpdz[:, None, :]
-    return StackedAssessment(converged=converged, bound=bound, cov=cov, rank=rank,
-                             condition=condition, dof=dof)
+    w = floor_weights(values, batch.eps[:, None, :])
+    v = judge(batch.z, batch.jtj, batch.g, batch.rss, batch.codes, bound, n_res=n_res,
+              n_effective=np.sum(w * w, axis=(1, 2)), absolute=False, step_tol=step_tol,
+              allow_max_steps=True)
+    return StackedAssessment(converged=v.converged & ~texel_bound, bound=bound,
+                             cov=delta_covariance(v.cov_z, batch.dpdz), rank=v.rank,
+                             condition=v.condition, dof=v.dof)
 
 
 class _Output(NamedTuple):
@@ -343,10 +290,4 @@ def assess_one(batch, k, table, layout, step_tol):
     out = _Output(batch.z[k], batch.jtj[k], batch.g[k], batch.rss[k], int(batch.codes[k]),
                   int(batch.steps[k]))
     check = assess(out, table, layout, step_tol, allow_max_steps=True)
-    # The delta method of :func:`._assess.delta_covariance`, with the dp/dz in hand.
-    dpdz = batch.dpdz[k]
-    with np.errstate(invalid="ignore"):
-        cov = check.cov_z * np.outer(dpdz, dpdz)
-    inf = np.isinf(np.diag(check.cov_z))
-    cov[inf, inf] = np.inf
-    return check, cov
+    return check, delta_covariance(check.cov_z, batch.dpdz[k])

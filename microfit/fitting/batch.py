@@ -26,6 +26,7 @@ import numpy as np
 
 from ..params import SPECS
 from . import _compile
+from ..solve import delta_covariance, wrap_rotation
 from ._assess import assess
 from ._init import grid_problem_stacked, grid_starts_stacked, stack_candidates
 from ._layout import as_fixed, layout_for
@@ -182,9 +183,7 @@ def _fit_general(tables, model, loss, fix, *, solver, dtype, rtol, atol, max_ste
     items = []
     for lane, table in enumerate(tables):
         check = assess(final[lane], table, layout, step_tol, allow_max_steps=True)
-        # The delta method (:func:`._assess.delta_covariance`) with the solver's dp/dz.
-        dpdz = np.asarray(final[lane].dpdz, np.float64)
-        cov = check.cov_z * np.outer(dpdz, dpdz)
+        cov = delta_covariance(check.cov_z, final[lane].dpdz)
         diag = dict(solver=solver, loss=loss, dtype=dtype, n_free=layout.size,
                     converged=check.converged, message=check.message,
                     solver_result=int(check.code), steps=int(steps[lane]),
@@ -310,7 +309,7 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
         stderr[name] = err if SPECS[name].colour else err[:, 0]
         start += size
     if "rotation" in params:  # into (-pi/2, pi/2], as FitResult.build reports it
-        params["rotation"] = 0.5 * np.pi - np.mod(0.5 * np.pi - params["rotation"], np.pi)
+        params["rotation"] = wrap_rotation(params["rotation"])
     add_derived(model, params, stderr)
     labels = layout.labels
 

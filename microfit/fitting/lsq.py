@@ -32,6 +32,7 @@ import numpy as np
 from ..data import MeasurementTable
 from ..model import Model
 from . import _compile
+from ..solve import delta_covariance
 from ._assess import assess
 from ._init import GRID_ALPHAS, grid_minima, grid_starts_jit, grid_table, stack_candidates
 from ._layout import Layout, as_fixed, layout_for, pack_jit
@@ -395,9 +396,7 @@ def _fit_impl(table, model, fixed, layout, init, options):
         if local is not None:
             converged, message = False, local
 
-    # The delta method (:func:`._assess.delta_covariance`) with the solver's dp/dz.
-    dpdz = np.asarray(best.dpdz, np.float64)
-    cov = check.cov_z * np.outer(dpdz, dpdz)
+    cov = delta_covariance(check.cov_z, best.dpdz)
     diagnostics.update(
         converged=converged,
         message=message,

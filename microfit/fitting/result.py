@@ -16,14 +16,10 @@ import numpy as np
 
 from ..model import Model
 from ..params import SPECS
+from ..solve import wrap_rotation
 from ._derived import add_derived, derived_names, derived_source
 
 __all__ = ["FitResult", "fit_to_dict", "fit_from_dict", "load_fit"]
-
-
-def _wrap_rotation(rot):
-    """Rotation modulo pi, into (-pi/2, pi/2] (the BRDF is pi-periodic in it)."""
-    return float(math.pi / 2 - np.mod(math.pi / 2 - rot, math.pi))
 
 
 @dataclass
@@ -128,7 +124,7 @@ class FitResult:
             perm[i], perm[j] = j, i
             cov = cov[np.ix_(perm, perm)]
         if "rotation" in params:
-            params["rotation"] = _wrap_rotation(params["rotation"])
+            params["rotation"] = float(wrap_rotation(params["rotation"]))
         add_derived(model, params, stderr)
         data = {
             "path": table.path,

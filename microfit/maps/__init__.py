@@ -7,8 +7,8 @@
 ``import microfit`` does not import this package (it needs OpenEXR for files).
 """
 
-from ._solver import SolverConfig as SolverConfig
-from ._solver import TexelFit as TexelFit
+from ..solve import SolverConfig as SolverConfig
+from ..solve import TexelFit as TexelFit
 from .texels import fit_texels as fit_texels
 from .capture import Capture as Capture
 from .capture import CaptureError as CaptureError

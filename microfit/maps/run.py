@@ -18,7 +18,7 @@ import jax
 import numpy as np
 
 from ..model import Model
-from ._solver import SolverConfig
+from ..solve import SolverConfig
 from .texels import fit_texels
 from .capture import Capture, read_capture
 from .sharding import texel_sharding

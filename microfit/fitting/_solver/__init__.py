@@ -13,6 +13,7 @@ from typing import NamedTuple
 
 import jax
 
+from ...solve.constants import MAX_STEPS_CODES, NONFINITE, SUCCESS
 from .._residual import normal_terms
 
 __all__ = ["SOLVERS", "Limits", "SolveOutput", "SOLVE_STATIC", "solve", "solve_impl", "SUCCESS",
@@ -20,13 +21,7 @@ __all__ = ["SOLVERS", "Limits", "SolveOutput", "SOLVE_STATIC", "solve", "solve_i
 
 SOLVERS = ("lm", "optimistix-lm", "gauss-newton", "dogleg", "bfgs")
 
-#: Result codes (the values of ``optimistix.RESULTS``: one numbering for every solver).
-SUCCESS = 0
-#: "stopped at the step cap" (not a failure in itself): optimistix's ``max_steps_reached``
-#: and ``nonlinear_max_steps_reached``.
-MAX_STEPS_CODES = (1, 7)
-#: optimistix's ``nonfinite``.
-NONFINITE = 9
+# The result codes SUCCESS, MAX_STEPS_CODES, NONFINITE: :mod:`microfit.solve.constants`.
 
 _MESSAGES = {
     MAX_STEPS_CODES[0]: "The maximum number of solver steps was reached. Try increasing "

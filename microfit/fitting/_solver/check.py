@@ -1,21 +1,17 @@
 """The statistical convergence check in JAX: is the remaining Gauss-Newton step negligible?
 
-The same rule as :func:`microfit.fitting._assess.assess`, evaluated inside the solver (one
-problem; vmapped in batch fits).
+The rule is :func:`microfit.solve.verdict.step_rule` (the verdict of every entry point),
+evaluated inside the solver (one problem; vmapped in batch fits).
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
-import numpy as np
+
+from ...solve.constants import resolution
+from ...solve.verdict import step_rule
 
 __all__ = ["resolution", "equilibrated_inv", "gauss_newton_check"]
-
-
-def resolution(dtype):
-    """Relative size of a step too small to matter: ``1e-7``, or 16 ulps of ``dtype``
-    (float32 cannot represent a point closer to the optimum than that)."""
-    return max(1e-7, 16.0 * float(np.finfo(dtype).eps))
 
 
 def equilibrated_inv(a):
@@ -42,7 +38,5 @@ def gauss_newton_check(z, jtj, g, rss, *, n_res, absolute, step_tol, bounded):
     step = -inv @ jnp.where(keep, g, 0.0)
     var = jnp.diag(inv) / n_res if absolute else jnp.diag(inv) * rss / jnp.maximum(n_res - p, 1)
     sd = jnp.sqrt(jnp.maximum(var, 0.0))
-    in_sd = jnp.where(keep, jnp.abs(step) / jnp.maximum(sd, 1e-300), 0.0)
-    tiny = (jnp.abs(step) <= resolution(z.dtype) * (1.0 + jnp.abs(z))) | bound
-    ok = jnp.all((in_sd < step_tol) | tiny) & jnp.isfinite(rss) & jnp.all(jnp.isfinite(step))
-    return ok, step
+    ok, _, _ = step_rule(step, sd, z, bound, step_tol, z.dtype, xp=jnp)
+    return ok & jnp.isfinite(rss), step

@@ -13,9 +13,12 @@ LAPACK call per step is slow on small matrices (jax#1139). Here, for each lane:
 2. **Grid start shared across texels.** A few roughness candidates (the same for every
    lane); for each, the colours in closed form and a logarithm-free proxy of the log loss;
    the best candidate per lane, refined by a parabola along log alpha, starts the solve.
-3. **A fixed number of Levenberg-Marquardt steps in** ``lax.scan``, one linearisation each;
-   a step that raised the objective is taken back and the damping raised. A per-lane mask
-   freezes a lane once its proposed step is below ``step_tol`` standard errors.
+3. **Levenberg-Marquardt steps in a** ``lax.while_loop`` **with a per-lane** ``done``
+   **mask**, one linearisation each, until the lane converges or reaches its step cap; a
+   step that raised the objective is taken back and the damping raised. A lane is done once
+   its proposed step is below ``step_tol`` standard errors. A colour on its bound (0 or 1,
+   the gradient pointing out) is held there, as the general engine holds an entry on its
+   bound: the step and covariance are conditional on it (:func:`_held`).
    Anisotropic roughness is solved for in ``(ln alpha, d cos 2 phi, d sin 2 phi)``
    (:func:`free_names`), which has no singularity at isotropy, from a near-isotropic
    start: 8 steps converge 99.6 % of bench_maps' anisotropic texels, where 20 steps in
@@ -32,9 +35,9 @@ LAPACK call per step is slow on small matrices (jax#1139). Here, for each lane:
 
 On the machine side: on the CPU lanes run :data:`LANE_CHUNK` at a time (``lax.map`` over
 chunks of vmapped lanes), so a step's per-sample intermediates stay in cache (the unchunked
-program streamed ~300 KB per texel through memory); :func:`microfit.maps.fit_texels`
-(:mod:`microfit.maps.texels`) splits a batch over the cores. The small dense algebra is
-:mod:`microfit.maps.arrow`.
+program streamed ~300 KB per texel through memory); :func:`~microfit.solve.texels.run_lanes`
+(:mod:`microfit.solve.texels`) splits a batch over the cores. The small dense algebra is
+:mod:`microfit.solve.arrow`.
 
 The residual is the log loss of :mod:`microfit.fitting.losses` (the maximum-likelihood loss of
 multiplicative log-normal noise) with a floor of ``LOG_FLOOR`` times each texel's brightest
@@ -60,21 +63,17 @@ from typing import NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ..fitting.losses import residual_from_term
 from ..model import Model, geometry
-from .arrow import Normal, inverse_diag, inverse_parts, solve_arrow
+from .arrow import Normal, inverse_parts, solve_arrow
+from .constants import LANE_ALPHA_MIN, LANE_ALPHAS, LOG_FLOOR, floor_eps, wrap_rotation
+from .verdict import step_rule, step_tolerance
 
 __all__ = ["SolverConfig", "TexelFit", "free_names", "to_params", "basis", "linearise",
            "fit_lanes", "fit_lanes_impl", "LOG_FLOOR", "LANE_CHUNK"]
 
-#: Log floor relative to each texel's brightest sample per channel (as in :func:`microfit.fit`).
-LOG_FLOOR = 1e-6
-
 #: Lanes vmapped together inside the solver program (a chunk's intermediates stay in cache).
 LANE_CHUNK = 128
 
-#: Roughness values of the shared grid start.
-GRID_ALPHAS = (0.01, 0.03, 0.08, 0.2, 0.5)
 
 
 #: The "isotropic" anisotropic start: ``d = ln(alpha_x / alpha_y) / 2`` of this (not 0, where
@@ -84,18 +83,27 @@ ISOTROPIC_START = 0.02
 #: Largest damping of a step that may count as converged (a Gauss-Newton step within ~10 %).
 NEAR_GN_DAMPING = 0.1
 
-#: Default step count by ``(ndf, anisotropic)``. GGX: 99 % of benchmarks/bench_maps.py's
-#: texels of 64 random pairs converge (benchmarks/results/maps.md). Beckmann's exponential
-#: tail converges slower on such tables (isotropic: 84 % in 7 steps, 98 % in 14; anisotropic:
-#: 63 % in 8, 83 % in 20; the unconverged texels are flagged, not wrong).
-DEFAULT_STEPS = {("ggx", False): 7, ("ggx", True): 8, ("beckmann", False): 14,
-                 ("beckmann", True): 20}
+#: Default step cap by ``(ndf, anisotropic)``: each lane runs until it converges or reaches
+#: it (a fixed count of 7 left 2 of 256 issue-22 tables unconverged, 12 steps were needed;
+#: Beckmann's exponential tail converges slower: 98 % in 14 steps isotropic, 83 % in 20
+#: anisotropic). The lanes of a chunk run as long as its slowest: most chunks stop far
+#: below the cap.
+DEFAULT_STEPS = {("ggx", False): 30, ("ggx", True): 30, ("beckmann", False): 40,
+                 ("beckmann", True): 40}
+
+#: Steps of the first pass, in which every lane takes part (:func:`fit_lanes_impl`): the step
+#: counts that finish ~99 % of GGX lanes on bench_maps' tables (the fixed counts of before).
+FIRST_PASS_STEPS = {("ggx", False): 7, ("ggx", True): 8, ("beckmann", False): 14,
+                    ("beckmann", True): 20}
+
+#: Share of the lanes the second pass takes (the lanes not done after the first).
+STRAGGLER_SHARE = 1.0 / 8.0
 
 #: Largest change of a shared variable in one step (log alpha: a factor e; rotation: rad).
 MAX_STEP = 0.5
 
 #: Bounds of the solver variables (log alpha; colours in [0, 1]).
-LOG_ALPHA_BOUNDS = (math.log(1e-3), 0.0)
+LOG_ALPHA_BOUNDS = (math.log(LANE_ALPHA_MIN), 0.0)
 
 #: A texel is identifiable when every variance inflation factor of its equilibrated
 #: ``J^T J`` is below this, every log-roughness variable has a standard error below
@@ -119,9 +127,8 @@ class SolverConfig:
     model : microfit.Model
         GGX or Beckmann, isotropic or anisotropic, Schlick Fresnel, with or without diffuse.
     steps : int, optional
-        Levenberg-Marquardt steps run for every lane (converged lanes are frozen); default
-        ``DEFAULT_STEPS`` of the model kind (GGX: isotropic 7, anisotropic 8; Beckmann:
-        14, 20).
+        The step cap: each lane runs Levenberg-Marquardt steps until it converges or has
+        taken this many; default ``DEFAULT_STEPS`` of the model kind (GGX 30, Beckmann 40).
     step_tol : float
         A lane has converged when its Gauss-Newton step is below ``step_tol`` standard errors
         in every variable.
@@ -178,6 +185,8 @@ class TexelFit(NamedTuple):
     converged: jax.Array
     identifiable: jax.Array
     max_vif: jax.Array
+    steps: jax.Array
+    """Levenberg-Marquardt steps the lane took (at most ``SolverConfig.steps``)."""
 
 
 # ---------------------------------------------------------------------- the model per lane
@@ -279,7 +288,7 @@ def _normal_terms(model, shared, colour, lane):
     bs, ds, gs, gcs = [], [], [0.0] * s, []
     for c, (fc, jac) in enumerate(_channel_columns(model, shared, colour, lane.geo)):
         inv = lane.weight[c] / (fc + lane.eps[c])  # d log(f + eps) / df, times the weight
-        r = residual_from_term("log", fc, lane.term[c], lane.eps[c], None, lane.weight[c])
+        r = (jnp.log(fc + lane.eps[c]) - lane.term[c]) * lane.weight[c]  # the log loss
         cols = [d * inv for d in jac]
         rss = rss + jnp.sum(r * r)
         for i in range(s):
@@ -325,12 +334,12 @@ def _take_step(model, shared, colour, d_sh, d_col):
 
 
 def _grid_candidates(model, dtype):
-    """The shared grid start, shape ``(len(GRID_ALPHAS), s)``: near-isotropic for anisotropic
+    """The shared grid start, shape ``(len(LANE_ALPHAS), s)``: near-isotropic for anisotropic
     models too (in the solver's variables the anisotropy grows from there without a
     singularity; a grid of shapes and rotations converged fewer lanes, 97 % against 99 %
     in 6 steps on bench_maps' anisotropic texels)."""
     extra = [ISOTROPIC_START, 0.0] if model.anisotropic else []
-    return jnp.asarray([[math.log(a)] + extra for a in GRID_ALPHAS], dtype)
+    return jnp.asarray([[math.log(a)] + extra for a in LANE_ALPHAS], dtype)
 
 
 def _refine_scale(cands, objs, best):
@@ -388,16 +397,16 @@ def _colour_start(model, shared, lane, y, n_ch):
 
 
 def _gn_small(nrm, var, s2, tol):
-    """Whether the undamped Gauss-Newton step is below ``tol`` standard errors everywhere
-    (``var``: the diagonal of ``N^{-1}``, :func:`inverse_diag`)."""
+    """The convergence rule of every entry point (:func:`microfit.solve.verdict.step_rule`)
+    on the undamped Gauss-Newton step (``var``: the diagonal of ``N^{-1}``,
+    :func:`~.arrow.inverse_parts`; float32 lanes at :func:`~.verdict.step_tolerance`)."""
     st_s, st_c = solve_arrow(nrm, jnp.zeros_like(s2))
     var_s, var_c = var
-    ok = jnp.asarray(True)
-    for d, v in zip(st_s, var_s):
-        ok &= d * d <= tol**2 * s2 * v
-    for dc, vc in zip(st_c, var_c):
-        for d, v in zip(dc, vc):
-            ok &= d * d <= tol**2 * s2 * v
+    step = jnp.stack(list(st_s) + [d for dc in st_c for d in dc])
+    sd = jnp.sqrt(jnp.maximum(s2 * jnp.stack(list(var_s) + [v for vc in var_c for v in vc]),
+                              0.0))
+    ok, _, _ = step_rule(step, sd, jnp.zeros_like(step), jnp.zeros(step.shape, bool),
+                         step_tolerance(tol, s2.dtype), s2.dtype, xp=jnp)
     return ok
 
 
@@ -411,6 +420,36 @@ def _step_small(st_s, st_c, nrm, s2, tol):
         for i, d in enumerate(dc):
             ok &= d * d * dd[i][i] <= tol**2 * s2
     return ok
+
+
+def _held(colour, nrm, names):
+    """Per channel and colour parameter: held on its bound (at 0 or 1 with the gradient
+    pointing out of [0, 1]), as the general engine holds an entry on its bound
+    (:mod:`microfit.solve.verdict`): the step and the covariance are conditional on it."""
+    n_ch = len(nrm.D)
+    out = []
+    for c in range(n_ch):
+        row = []
+        for m, n in enumerate(names):
+            v, g = colour[n][c], nrm.gc[c][m]
+            row.append(((v >= 1.0) & (g < 0)) | ((v <= 0.0) & (g > 0)))
+        out.append(row)
+    return out
+
+
+def _hold(nrm, held):
+    """The normal equations with the ``held`` colour entries removed (unit diagonal, no
+    coupling, zero gradient: their step is 0, the others' conditional on them)."""
+    s = len(nrm.A)
+    B, D, gc = [], [], []
+    for c, (b, d, g) in enumerate(zip(nrm.B, nrm.D, nrm.gc)):
+        h = held[c]
+        k = len(d)
+        B.append([[jnp.where(h[m], 0.0, b[i][m]) for m in range(k)] for i in range(s)])
+        D.append([[jnp.where(h[i] | h[j], 1.0 if i == j else 0.0, d[i][j]) for j in range(k)]
+                  for i in range(k)])
+        gc.append([jnp.where(h[m], 0.0, g[m]) for m in range(k)])
+    return Normal(nrm.A, B, D, nrm.gs, gc)
 
 
 def _normal_terms_shape(shared, n_ch, n_col, dtype):
@@ -439,6 +478,7 @@ class _State(NamedTuple):
     cand_colour: dict
     lam: jax.Array
     done: jax.Array
+    steps: jax.Array
 
 
 def _lane(y, weight, geo):
@@ -446,7 +486,7 @@ def _lane(y, weight, geo):
     peak = jnp.max(jnp.where(weight > 0, y, 0.0), axis=1)
     # (at least the smallest normal number: a texel whose samples all underflow must not
     # get a floor that XLA:CPU flushes to zero, and 0 / 0 in its degrees of freedom)
-    eps = jnp.maximum(LOG_FLOOR * jnp.where(peak > 0, peak, 1.0), jnp.finfo(y.dtype).tiny)
+    eps = floor_eps(peak, jnp)
     ypos = jnp.where(weight > 0, jnp.maximum(y, 0.0), 1.0)
     return _Lane(geo, jnp.log(ypos + eps[:, None]), weight, eps), ypos
 
@@ -455,7 +495,7 @@ def _dof(model, lane, ypos):
     """Effective residual degrees of freedom: ``sum w^2 - p`` with ``w = y / (y + eps)``.
 
     A residual under the log floor is zero whatever the noise, so it counts by ``w``, as in
-    :mod:`microfit.fitting._assess` (Beckmann's exponential tail at small alpha puts most
+    :mod:`microfit.solve.verdict` (Beckmann's exponential tail at small alpha puts most
     random light/view pairs under the floor; counting them whole shrank every standard
     error, 67 % of z-scores within 2 instead of 95 %). May be below 1 (nothing left to
     estimate the noise from): :func:`_finish` then marks the texel unidentifiable.
@@ -465,30 +505,40 @@ def _dof(model, lane, ypos):
     return jnp.sum(w * w) - n_free
 
 
-def _fit_lane(y, weight, geo, cands, *, config):
-    """Fit one texel (vmapped over lanes by :func:`fit_lanes`)."""
+def _start(y, weight, geo, cands, *, config):
+    """The start of one texel: its :class:`_State` at the refined grid point, its log data
+    ``(term, weight, eps)`` and its raw effective degrees of freedom."""
     model = config.model
     dtype = y.dtype
     names = free_names(model)[1]
     n_ch = y.shape[0]
     lane, ypos = _lane(y, weight, geo)
-
-    # 1. The shared grid: closed-form colours per candidate, the best candidate per lane,
-    #    refined along the roughness scale.
+    # The shared grid: closed-form colours per candidate, the best candidate per lane,
+    # refined along the roughness scale.
     _, objs = jax.vmap(lambda sh: _colour_start(model, sh, lane, ypos, n_ch))(cands)
     objs = jnp.nan_to_num(objs, nan=jnp.inf)
     shared0 = _refine_scale(cands, objs, jnp.argmin(objs))
     colour0, _ = _colour_start(model, shared0, lane, ypos, n_ch)
+    zeros = jax.tree_util.tree_map(jnp.zeros_like,
+                                   _normal_terms_shape(shared0, n_ch, len(names), dtype))
+    state = _State(shared0, colour0, jnp.asarray(jnp.inf, dtype), zeros, shared0, colour0,
+                   jnp.asarray(1e-3, dtype), jnp.asarray(False), jnp.asarray(0, jnp.int32))
+    return state, (lane.term, lane.weight, lane.eps), _dof(model, lane, ypos)
 
-    # 2. Levenberg-Marquardt, a fixed number of steps, one linearisation each: a step
-    #    evaluates the pending candidate, keeps it if the objective did not rise (else takes
-    #    it back and raises the damping), and proposes the next one. A lane whose proposed
-    #    step from an accepted point is nearly undamped and below step_tol standard errors
-    #    has converged and freezes (a heavily damped step is short away from the optimum).
-    dof_raw = _dof(model, lane, ypos)
+
+def _iterate(state, data, geo, dof_raw, cap, *, config):
+    """Levenberg-Marquardt from ``state`` until the lane is done or has taken ``cap`` steps,
+    one linearisation each: a step evaluates the pending candidate, keeps it if the
+    objective did not rise (else takes it back and raises the damping), and proposes the
+    next one. A lane whose proposed step from an accepted point is nearly undamped and below
+    step_tol standard errors is done (a heavily damped step is short away from the optimum).
+    Vmapped, a finished lane is frozen while the others go on."""
+    model = config.model
+    names = free_names(model)[1]
+    lane = _Lane(geo, *data)
     dof = jnp.maximum(dof_raw, 1.0)
 
-    def step(st, _):
+    def step(st):
         rss_new, nrm_new = _normal_terms(model, st.cand_shared, st.cand_colour, lane)
         first = ~jnp.isfinite(st.rss)
         better = (rss_new <= st.rss) & jnp.isfinite(rss_new) & ~st.done
@@ -498,26 +548,37 @@ def _fit_lane(y, weight, geo, cands, *, config):
                                    (st.shared, st.colour, st.nrm))
         rss = jnp.where(better, rss_new, st.rss)
         lam = jnp.where(st.done | first, st.lam, jnp.where(better, st.lam * 0.3, st.lam * 8.0))
-        st_s, st_c = solve_arrow(nrm, lam)
-        small = _step_small(st_s, st_c, nrm, rss / dof, config.step_tol)
+        held = _hold(nrm, _held(colour, nrm, names))
+        st_s, st_c = solve_arrow(held, lam)
+        small = _step_small(st_s, st_c, held, rss / dof, config.step_tol)
         done = st.done | (better & small & (lam <= NEAR_GN_DAMPING)) | (lam > 1e8)
         d_sh, d_col = _flat(jnp.stack(st_s), st_c, names)
         cand_sh, cand_col = _take_step(model, shared, colour, d_sh, d_col)
-        return _State(shared, colour, rss, nrm, cand_sh, cand_col, lam, done), None
+        return _State(shared, colour, rss, nrm, cand_sh, cand_col, lam, done, st.steps + 1)
 
-    zeros = jax.tree_util.tree_map(jnp.zeros_like,
-                                   _normal_terms_shape(shared0, n_ch, len(names), dtype))
-    state = _State(shared0, colour0, jnp.asarray(jnp.inf, dtype), zeros, shared0, colour0,
-                   jnp.asarray(1e-3, dtype), jnp.asarray(False))
-    state, _ = jax.lax.scan(step, state, None, length=config.steps + 1)
-    out = _finish(model, state, dof, config.step_tol)
+    # (the first pass only evaluates the start: cap + 1 passes)
+    return jax.lax.while_loop(lambda st: ~st.done & (st.steps <= cap), step, state)
+
+
+def _first_pass(y, weight, geo, cands, *, config):
+    """Start and first-pass steps of one texel (vmapped over lanes by :func:`fit_lanes`)."""
+    state, data, dof_raw = _start(y, weight, geo, cands, config=config)
+    cap = min(FIRST_PASS_STEPS[config.model.ndf, bool(config.model.anisotropic)],
+              int(config.steps))
+    return _iterate(state, data, geo, dof_raw, cap, config=config), data, dof_raw
+
+
+def _result(state, dof_raw, *, config):
+    """The :class:`TexelFit` of one lane at its last accepted point."""
+    out = _finish(config.model, state, jnp.maximum(dof_raw, 1.0), config.step_tol)
     return out._replace(identifiable=out.identifiable & (dof_raw >= 1.0))
 
 
 def _finish(model, state, dof, step_tol):
     """Parameters, standard errors and masks of a lane at its last accepted point."""
-    nrm, rss = state.nrm, state.rss
     names = free_names(model)[1]
+    held = _held(state.colour, state.nrm, names)
+    nrm, rss = _hold(state.nrm, held), state.rss
     n_ch = len(nrm.D)
     s2 = rss / dof
     var_s, var_c, shared_inv = inverse_parts(nrm)
@@ -527,7 +588,9 @@ def _finish(model, state, dof, step_tol):
     vifs = jnp.stack([v * nrm.A[i][i] for i, v in enumerate(var_s)]
                      + [v * d[i][i] for vc, d in zip(var_c, nrm.D) for i, v in enumerate(vc)])
     max_vif = jnp.max(jnp.where(jnp.isfinite(vifs) & (vifs > 0), vifs, jnp.inf))
-    se_c = {n: jnp.sqrt(s2 * jnp.stack([var_c[c][m] for c in range(n_ch)]))
+    held_c = {n: jnp.stack([held[c][m] for c in range(n_ch)]) for m, n in enumerate(names)}
+    se_c = {n: jnp.where(held_c[n], jnp.nan,
+                         jnp.sqrt(s2 * jnp.stack([var_c[c][m] for c in range(n_ch)])))
             for m, n in enumerate(names)}
     params = to_params(model, state.shared, state.colour)
     stderr = dict(se_c)
@@ -544,40 +607,62 @@ def _finish(model, state, dof, step_tol):
         se_log = jnp.stack(se_t[:2])
         stderr.update(alpha_x=params["alpha_x"] * se_t[0], alpha_y=params["alpha_y"] * se_t[1],
                       rotation=jnp.where(d > 0, se_t[2], jnp.inf))
-        params["rotation"] = _wrap_rotation(params["rotation"])
+        params["rotation"] = wrap_rotation(params["rotation"], jnp)
     else:
         se_log = jnp.sqrt(s2 * jnp.stack(var_s))
         stderr["alpha"] = params["alpha"] * se_log[0]
     identifiable = (max_vif < MAX_VIF) & jnp.all(se_log < MAX_LOG_ALPHA_SE)
     identifiable &= jnp.all(jnp.isfinite(se_log))
-    for v in se_c.values():
-        identifiable &= jnp.all(v < MAX_COLOUR_SE)
+    for n, v in se_c.items():
+        identifiable &= jnp.all((v < MAX_COLOUR_SE) | held_c[n])
     if model.anisotropic:  # a near-isotropic texel leaves the rotation undetermined
         identifiable &= stderr["rotation"] < MAX_ROTATION_SE
-    return TexelFit(params, stderr, rss, dof, converged, identifiable, max_vif)
-
-
-def _wrap_rotation(rot):
-    """Rotation modulo pi into [-pi/2, pi/2) (the anisotropic NDF is symmetric under pi)."""
-    return jnp.mod(rot + 0.5 * math.pi, math.pi) - 0.5 * math.pi
+    return TexelFit(params, stderr, rss, dof, converged, identifiable, max_vif, state.steps)
 
 
 def fit_lanes_impl(y, weight, wi, wo, *, config, shared_geometry):
     """``y``, ``weight``: (T, C, M); ``wi``, ``wo``: (M, 3) shared or (T, M, 3) per texel.
 
-    On the CPU lanes run ``LANE_CHUNK`` at a time (``lax.map`` over chunks of vmapped
-    lanes), so a step's per-sample intermediates stay in cache instead of streaming
-    through memory.
+    Two passes. Every lane runs until it is done or has taken ``FIRST_PASS_STEPS`` (the
+    step count that finishes ~99 % of lanes); then the lanes not done, gathered into
+    ``ceil(T * STRAGGLER_SHARE)`` lanes, go on to the cap ``config.steps``. The lanes of a
+    chunk run as long as the slowest of them, so a few slow lanes spread over every chunk
+    would hold all of them; gathered, they hold only each other (a lane beyond that share
+    keeps its first-pass state and its verdict). On the CPU lanes run ``LANE_CHUNK`` at a
+    time (``lax.map`` over chunks of vmapped lanes), so a step's per-sample intermediates
+    stay in cache instead of streaming through memory.
     """
     dtype = y.dtype
+    t = y.shape[0]
     cands = _grid_candidates(config.model, dtype)
     geo = geometry(wi, wo, dtype)  # once, not once per step
-    fn = partial(_fit_lane, config=config)
     # (an accelerator runs every lane at once: chunks would only serialise its work)
-    chunk = min(LANE_CHUNK, y.shape[0]) if jax.default_backend() == "cpu" else y.shape[0]
+    cpu = jax.default_backend() == "cpu"
+    chunk = min(LANE_CHUNK, t) if cpu else t
+    first = partial(_first_pass, config=config)
     if shared_geometry:
-        return jax.lax.map(lambda a: fn(a[0], a[1], geo, cands), (y, weight), batch_size=chunk)
-    return jax.lax.map(lambda a: fn(a[0], a[1], a[2], cands), (y, weight, geo), batch_size=chunk)
+        state, data, dof_raw = jax.lax.map(lambda a: first(a[0], a[1], geo, cands), (y, weight),
+                                           batch_size=chunk)
+    else:
+        state, data, dof_raw = jax.lax.map(lambda a: first(a[0], a[1], a[2], cands),
+                                           (y, weight, geo), batch_size=chunk)
+    k = min(t, max(1, math.ceil(t * STRAGGLER_SHARE)))
+    idx = jnp.nonzero(~state.done, size=k, fill_value=t)[0]  # t: no lane (dropped below)
+    safe = jnp.minimum(idx, t - 1)
+    take = lambda tree: jax.tree_util.tree_map(lambda x: x[safe], tree)  # noqa: E731
+    more = partial(_iterate, cap=int(config.steps), config=config)
+    sub_chunk = min(LANE_CHUNK, k) if cpu else k
+    if shared_geometry:
+        sub = jax.lax.map(lambda a: more(a[0], a[1], geo, a[2]),
+                          (take(state), take(data), take(dof_raw)), batch_size=sub_chunk)
+    else:
+        sub = jax.lax.map(lambda a: more(a[0], a[1], a[2], a[3]),
+                          (take(state), take(data), take(geo), take(dof_raw)),
+                          batch_size=sub_chunk)
+    state = jax.tree_util.tree_map(lambda full, part: full.at[idx].set(part, mode="drop"),
+                                   state, sub)
+    return jax.lax.map(lambda a: _result(a[0], a[1], config=config), (state, dof_raw),
+                       batch_size=chunk)
 
 
 fit_lanes = jax.jit(fit_lanes_impl, static_argnames=("config", "shared_geometry"))

@@ -1,0 +1,163 @@
+"""The lack-of-fit test: is the residual consistent with the noise?
+
+With sigma given: the chi-square ``n_res rss`` against ``dof`` degrees of freedom, its reduced
+value and p-value (Wilson-Hilferty). Without sigma, from the fit's residuals and the rows'
+geometry: the rows are paired with geometric neighbours (:func:`geometric_pairs`; the row
+order plays no part), and the local noise is estimated from the pairs' differences
+(``sigma^2 ~ mean (r_i - r_j)^2 / 2``: a misfit that varies smoothly with the geometry
+cancels there) against the residuals' own mean square -- von Neumann's successive-difference
+idea with neighbours in the geometry instead of the measurement order. Either way
+``ratio`` is the residual RMS over the noise level. A warning needs both ``p < LACK_OF_FIT_P``
+and an effect that matters, ``ratio >= LACK_OF_FIT_MIN_RATIO``; ``ratio > LACK_OF_FIT_RATIO``
+with ``p < LACK_OF_FIT_P_FAIL`` is **not converged**. Exact duplicate rows are tested once
+(:func:`duplicate_rows` counts them for the fit's warning: they shrink the standard errors
+without adding information).
+
+References
+----------
+J. von Neumann, "Distribution of the ratio of the mean square successive difference to the
+variance", Ann. Math. Statist. 12 (1941) 367-395; E. B. Wilson, M. M. Hilferty, "The
+distribution of chi-square", PNAS 17 (1931) 684-688.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+__all__ = ["LACK_OF_FIT_P", "LACK_OF_FIT_MIN_RMS", "LACK_OF_FIT_RATIO", "LACK_OF_FIT_P_FAIL",
+           "LACK_OF_FIT_MIN_RATIO", "FAIL", "WARNING", "chi2_sf", "flag", "lack_of_fit",
+           "lack_text", "geometric_pairs", "duplicate_rows"]
+
+#: Lack-of-fit p-value below which the fit warns.
+LACK_OF_FIT_P = 1e-3
+#: Without sigma, a residual RMS below this (in the loss's units: 1e-6 is 1e-4 % in log
+#: units, far below any measurement's noise) is the solver's or rounding's, not the
+#: model's: no lack-of-fit test is made.
+LACK_OF_FIT_MIN_RMS = 1e-6
+#: Lack of fit that makes a fit not converged: residual RMS over the noise above
+#: ``LACK_OF_FIT_RATIO`` with a p-value below ``LACK_OF_FIT_P_FAIL``.
+LACK_OF_FIT_RATIO = 2.0
+LACK_OF_FIT_P_FAIL = 1e-6
+#: The effect size a warning needs besides a small p: the residual RMS at least this many
+#: times the noise (a misfit of ``sqrt(1.25^2 - 1) = 0.75`` noise levels RMS). A large table
+#: makes a misfit of a few percent of the noise significant (the bundled brushed-aluminium
+#: table: RMS 1.1x the noise at p = 1e-9 for its own generating model); that is no reason to
+#: distrust the model.
+LACK_OF_FIT_MIN_RATIO = 1.25
+#: The flags of a test.
+FAIL = "far outside the noise"
+WARNING = "warning"
+
+def chi2_sf(x, k):
+    """Upper tail of the chi-square distribution with ``k`` degrees of freedom
+    (Wilson-Hilferty cube-root normal approximation)."""
+    if k <= 0:
+        return math.nan
+    t = ((x / k) ** (1.0 / 3.0) - (1.0 - 2.0 / (9.0 * k))) / math.sqrt(2.0 / (9.0 * k))
+    return 0.5 * math.erfc(t / math.sqrt(2.0))
+
+
+def flag(ratio, p):
+    """``"none"``, :data:`WARNING` (``p < LACK_OF_FIT_P`` and the residual RMS at least
+    ``LACK_OF_FIT_MIN_RATIO`` times the noise) or :data:`FAIL`."""
+    if not (p < LACK_OF_FIT_P) or not (ratio >= LACK_OF_FIT_MIN_RATIO):
+        return "none"
+    if ratio > LACK_OF_FIT_RATIO and p < LACK_OF_FIT_P_FAIL:
+        return FAIL
+    return WARNING
+
+
+def geometric_pairs(wi, wo):
+    """Disjoint pairs of rows close in geometry: the rows in the order of a Morton (Z-order)
+    key of ``(wi_x, wi_y, wo_x, wo_y)`` (10 bits each), paired as consecutive (0, 1),
+    (2, 3), ... Returns ``(first, second)`` index arrays.
+
+    Any pairing fixed by the geometry alone is valid under independent noise (the test's
+    distribution does not depend on it); close pairs give it power, since a misfit that is a
+    smooth function of the geometry cancels in their differences. The row order of the
+    table plays no part (a shuffled table gives the same pairs).
+    """
+    x = np.concatenate([np.asarray(wi, np.float64)[:, :2], np.asarray(wo, np.float64)[:, :2]],
+                       axis=1)
+    q = np.clip(((x + 1.0) * 0.5 * 1023.0).round(), 0, 1023).astype(np.int64)
+    key = np.zeros(len(x), np.int64)
+    for bit in range(10):
+        for d in range(4):
+            key |= ((q[:, d] >> bit) & 1) << (4 * bit + d)
+    order = np.lexsort((np.arange(len(x)), key))
+    m = len(order) // 2
+    return order[0:2 * m:2], order[1:2 * m:2]
+
+
+def duplicate_rows(wi, wo, values):
+    """Rows that are exact copies of an earlier row (directions and values): ``(copies,
+    unique)`` counts."""
+    rows = np.concatenate([np.asarray(wi, np.float64), np.asarray(wo, np.float64),
+                           np.asarray(values, np.float64)], axis=1)
+    unique = np.unique(rows, axis=0).shape[0]
+    return rows.shape[0] - unique, unique
+
+
+def lack_of_fit(rss, n_res, dof, absolute, rows):
+    """The lack-of-fit test (see the module docstring), or ``None``.
+
+    ``rows`` (without sigma) has the fit's ``residuals`` and floor ``weights`` (N, C) and
+    the rows' directions ``wi``, ``wo`` (N, 3); exact duplicate rows are tested once.
+    """
+    if absolute:
+        if dof <= 0:
+            return None
+        chi2 = float(rss) * n_res
+        reduced = chi2 / dof
+        p = chi2_sf(chi2, dof)
+        return dict(test="chi-square (sigma given)", statistic=chi2, reduced_chi2=reduced,
+                    dof=float(dof), ratio=math.sqrt(reduced), p_value=p,
+                    flag=flag(math.sqrt(reduced), p))
+    if rows is None:
+        return None
+    r, w, wi, wo = rows.residuals, rows.weights, rows.wi, rows.wo
+    if rows.values is not None:  # test each distinct row once (a copy is no new noise)
+        _, keep = np.unique(np.concatenate([wi, wo, rows.values], axis=1), axis=0,
+                            return_index=True)
+        keep = np.sort(keep)
+        r, w, wi, wo = r[keep], w[keep], wi[keep], wo[keep]
+    if r.shape[0] < 16:
+        return None
+    i, j = geometric_pairs(wi, wo)
+    # A pair counts in a channel when both rows carry noise there (above the log floor).
+    use = (w[i] > 0.5) & (w[j] > 0.5)
+    m = int(use.sum())
+    if m < 8:
+        return None
+    d2 = float(np.sum(np.where(use, (r[i] - r[j]) ** 2, 0.0)))
+    s2 = float(np.sum(np.where(use, (r[i] + r[j]) ** 2, 0.0)))
+    ss = 0.5 * (d2 + s2)  # the residuals' own sum of squares over the paired rows
+    if not (ss > 0 and d2 > 0):
+        return None
+    if math.sqrt(ss / (2 * m)) < LACK_OF_FIT_MIN_RMS:
+        return None  # a residual at rounding level: nothing to say about the model
+    # Under independent noise D = sum d^2 and S = sum s^2 are independent 2 sigma^2 chi^2_m:
+    # eta = 2 D / (D + S) = 2 Beta(m/2, m/2), mean 1, variance 1 / (m + 1). A misfit shared
+    # by the two rows of a pair adds to S only: eta falls.
+    eta = d2 / ss
+    zscore = (1.0 - eta) * math.sqrt(m + 1.0)
+    p = 0.5 * math.erfc(zscore / math.sqrt(2.0))
+    ratio = math.sqrt(1.0 / eta)
+    return dict(test="differences of geometric neighbours (nearest light/view pairs)",
+                statistic=eta, ratio=ratio, p_value=p, n_pairs=m,
+                residual_rms=math.sqrt(ss / (2 * m)),
+                noise_rms=math.sqrt(d2 / (2 * m)),
+                flag=flag(ratio, p))
+
+
+def lack_text(lack):
+    if "reduced_chi2" in lack:
+        return (f"reduced chi-square {lack['reduced_chi2']:.3g} on {lack['dof']:.0f} degrees "
+                f"of freedom (p = {lack['p_value']:.2g}): the residual RMS is "
+                f"{lack['ratio']:.3g}x the given sigma")
+    return (f"the residual RMS is {lack['ratio']:.3g}x the local noise estimated from "
+            f"geometric neighbours ({lack['residual_rms']:.3g} vs {lack['noise_rms']:.3g}; "
+            f"{lack['n_pairs']} pairs, p = {lack['p_value']:.2g}): the model does not "
+            f"describe the data")
