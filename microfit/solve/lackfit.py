@@ -69,26 +69,50 @@ def flag(ratio, p):
     return WARNING
 
 
-def geometric_pairs(wi, wo):
-    """Disjoint pairs of rows close in geometry: the rows in the order of a Morton (Z-order)
-    key of ``(wi_x, wi_y, wo_x, wo_y)`` (10 bits each), paired as consecutive (0, 1),
-    (2, 3), ... Returns ``(first, second)`` index arrays.
+def _morton(q):
+    """Z-order key of integer coordinates ``q`` (N, 4), 10 bits each."""
+    key = np.zeros(len(q), np.int64)
+    for bit in range(10):
+        for d in range(q.shape[1]):
+            key |= ((q[:, d] >> bit) & 1) << (q.shape[1] * bit + d)
+    return key
+
+
+def geometric_pairs(wi, wo, shifts=4, window=3):
+    """Disjoint pairs of rows close in geometry; returns ``(first, second)`` index arrays.
+
+    Candidate neighbours are the rows within ``window`` places along Z-order (Morton)
+    curves of ``(wi_x, wi_y, wo_x, wo_y)`` on ``shifts`` shifted grids (a shifted curve
+    joins what a cell boundary of another splits); the candidate pairs are taken greedily,
+    closest first (distance of the concatenated directions), while both rows are free.
 
     Any pairing fixed by the geometry alone is valid under independent noise (the test's
     distribution does not depend on it); close pairs give it power, since a misfit that is a
     smooth function of the geometry cancels in their differences. The row order of the
     table plays no part (a shuffled table gives the same pairs).
     """
-    x = np.concatenate([np.asarray(wi, np.float64)[:, :2], np.asarray(wo, np.float64)[:, :2]],
-                       axis=1)
-    q = np.clip(((x + 1.0) * 0.5 * 1023.0).round(), 0, 1023).astype(np.int64)
-    key = np.zeros(len(x), np.int64)
-    for bit in range(10):
-        for d in range(4):
-            key |= ((q[:, d] >> bit) & 1) << (4 * bit + d)
-    order = np.lexsort((np.arange(len(x)), key))
-    m = len(order) // 2
-    return order[0:2 * m:2], order[1:2 * m:2]
+    wi, wo = np.asarray(wi, np.float64), np.asarray(wo, np.float64)
+    x = np.concatenate([wi[:, :2], wo[:, :2]], axis=1)
+    n = len(x)
+    firsts, seconds = [], []
+    for k in range(shifts):
+        q = np.clip(((x + 1.0) * 0.5 * 1000.0 + 1.0 + k * 23.0 / shifts).astype(np.int64),
+                    0, 1023)
+        order = np.lexsort((np.arange(n), _morton(q)))
+        for off in range(1, window + 1):
+            firsts.append(order[:-off])
+            seconds.append(order[off:])
+    i, j = np.concatenate(firsts), np.concatenate(seconds)
+    d = np.sum((wi[i] - wi[j]) ** 2 + (wo[i] - wo[j]) ** 2, axis=1)
+    rank = np.lexsort((np.minimum(i, j), d))
+    free = np.ones(n, bool)
+    out_i, out_j = [], []
+    for a, b in zip(i[rank].tolist(), j[rank].tolist()):
+        if free[a] and free[b] and a != b:
+            free[a] = free[b] = False
+            out_i.append(a)
+            out_j.append(b)
+    return np.asarray(out_i, np.int64), np.asarray(out_j, np.int64)
 
 
 def duplicate_rows(wi, wo, values):
