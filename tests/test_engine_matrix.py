@@ -19,7 +19,7 @@ from microfit.maps import SolverConfig, fit_texels
 ROWS, NOISE = 64, 0.05  # (64 rows: the row bucket of tests/test_batch_engine.py)
 
 
-def _tables(model, n, seed, alpha=(0.06, 0.4), same_direction=False):
+def _tables(model, n, seed, alpha=(0.06, 0.4), same_direction=False, f0=None):
     """``n`` tables sharing one random geometry (or one repeated direction pair: nothing
     separates alpha from F0 then), truths away from every bound."""
     rng = np.random.default_rng(seed)
@@ -34,7 +34,7 @@ def _tables(model, n, seed, alpha=(0.06, 0.4), same_direction=False):
                  "rotation": rng.uniform(-1.0, 1.0, n)}
     else:
         truth = {"alpha": np.exp(rng.uniform(lo, hi, n))}
-    truth["f0"] = rng.uniform(0.2, 0.8, (n, 3))
+    truth["f0"] = rng.uniform(0.2, 0.8, (n, 3)) if f0 is None else np.full((n, 3), f0)
     if model.diffuse:
         truth["diffuse_albedo"] = rng.uniform(0.1, 0.4, (n, 3))
     with jax.enable_x64(True):
@@ -89,7 +89,7 @@ def test_single_fit_and_fixed_parameter_agree_with_the_batch():
     """microfit.fit on each table equals fit_batch's general engine, also with a fixed
     parameter (the lane engine does not serve fixed parameters: it says why)."""
     model = microfit.Model()
-    tables, *_ = _tables(model, 3, seed=7)
+    tables, *_ = _tables(model, 3, seed=7, f0=0.5)  # (F0 = 0.5: the fixed value is right)
     for fix in (None, {"f0": [0.5, 0.5, 0.5]}):
         ref = microfit.fit_batch(tables, model, fix=fix, engine="general")
         fits = [microfit.fit(t, model, fix=fix) for t in tables]
