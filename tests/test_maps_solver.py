@@ -45,8 +45,12 @@ def test_isotropic_recovery_and_calibration(iso_fit):
     assert out.converged.mean() > 0.98 and out.identifiable.all()
     rel = np.abs(out.params["alpha"] / truth["alpha"] - 1)
     assert np.median(rel) < 0.02
+    # A texel with a colour held on its bound (stderr NaN there, as the general engine
+    # reports it) has the covariance conditional on that bound: calibrated are the others.
+    free = np.all(np.isfinite(out.stderr["f0"]), axis=1)
+    assert free.mean() > 0.98
     for name in ("alpha", "f0"):
-        z = (out.params[name] - truth[name]) / out.stderr[name]
+        z = ((out.params[name] - truth[name]) / out.stderr[name])[free]
         assert np.mean(np.abs(z) < 2) >= 0.9, name
         assert 0.75 < np.std(z) < 1.3, name
     # The objective is the sum of squared log residuals: about dof * sigma^2.
