@@ -78,7 +78,7 @@ def jax_precision(request):
 def session_executable_cache(request):
     """The session's persistent executable cache, on for the test (off for a ``cold_cache``
     test), and on again after it whatever the test switched."""
-    from microfit.fitting import disable_persistent_cache, enable_persistent_cache
+    from microfit.cache import disable_persistent_cache, enable_persistent_cache
 
     if request.node.get_closest_marker("cold_cache"):
         disable_persistent_cache()
@@ -92,7 +92,7 @@ def pytest_terminal_summary(terminalreporter):
     """This process's compilations and executables loaded from the session's cache."""
     import sys
 
-    compile_module = sys.modules.get("microfit.fitting._compile")
+    compile_module = sys.modules.get("microfit.cache")
     if compile_module is not None:
         stats = compile_module.COMPILE_STATS
         terminalreporter.write_line(

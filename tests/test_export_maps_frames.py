@@ -13,7 +13,7 @@ import pytest
 
 from microfit import Model
 from microfit.maps.capture import texel_frames
-from microfit.maps.exr import write_exr
+from microfit.io.exr import write_exr
 from microfit.maps.tiles import Tile
 from microfit.maps.writer import write_maps
 from test_export_gltf import validate

@@ -15,7 +15,9 @@ import importlib
 import sys
 
 from .. import __version__
-from ._common import CLIError, Parser, printable
+from ._common import CLIError as CLIError
+from ._common import Parser as Parser  # the parser of every microfit command (bench/stress too)
+from ._common import printable
 
 #: Subcommands with their own parser module: name -> module.
 COMMANDS = {

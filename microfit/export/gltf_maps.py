@@ -335,7 +335,7 @@ def read_frames(doc, manifest_path, height, width, capture=None):
         a frame (a zero or non-finite normal).
     """
     from ..maps.capture import CaptureError, read_capture, texel_frames
-    from ..maps.exr import ExrError, read_exr_rows
+    from ..io.exr import ExrError, read_exr_rows
 
     path = _capture_path(doc, manifest_path, capture)
     if path is None:

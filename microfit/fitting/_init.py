@@ -19,7 +19,8 @@ import numpy as np
 
 from .. import fresnel as _fresnel
 from ..model import Model
-from . import _compile
+from ..solve.constants import START_ALPHAS
+from .. import cache
 from ._layout import layout_for
 from ._problem import (BATCH_AXES, COARSE_SIZE, prepare, prepare_stacked, subsample,
                        subsample_rows)
@@ -32,7 +33,7 @@ __all__ = ["GRID_ALPHAS", "GRID_ROWS", "GRID_SEED_OFFSET", "BATCH_GRID_ROWS",
 
 #: Roughness values of the grid (anisotropic candidates are also stretched and rotated,
 #: :func:`grid_shapes`).
-GRID_ALPHAS = tuple(float(a) for a in np.geomspace(2e-3, 0.9, 14))
+GRID_ALPHAS = START_ALPHAS
 
 #: Rows of the subsample on which the grid objective is evaluated.
 GRID_ROWS = 512
@@ -233,7 +234,7 @@ def best_starts_stacked(tables, model, fixed=None, loss="log", *, log_floor=None
     with jax.enable_x64(True):
         grid = grid_problem_stacked(tables, loss, fixed, log_floor, jnp.float64)
         rough = stack_candidates(model, fixed, jnp.float64)
-        zs, objs = _compile.call(grid_starts_stacked, dict(model=model, layout=layout,
+        zs, objs = cache.call(grid_starts_stacked, dict(model=model, layout=layout,
                                                            loss=loss), rough, grid)
         best = np.argmin(np.nan_to_num(np.asarray(objs), nan=np.inf), axis=1)
         z = np.asarray(zs)[np.arange(len(tables)), best]
@@ -256,7 +257,7 @@ def best_start(table, model, fixed=None, loss="log", *, coarse=COARSE_SIZE, seed
         problem = prepare(grid_table(stage, seed), loss, fixed, log_floor, None, jnp.float64,
                           pad=True)
         rough = stack_candidates(model, fixed, jnp.float64)
-        zs, objs = _compile.call(grid_starts_jit, dict(model=model, layout=layout, loss=loss),
+        zs, objs = cache.call(grid_starts_jit, dict(model=model, layout=layout, loss=loss),
                                  rough, problem)
         best = layout.unpack(zs[int(np.nanargmin(np.asarray(objs)))], {})
     return {k: (np.asarray(v, float) if np.ndim(v) else float(v)) for k, v in best.items()}

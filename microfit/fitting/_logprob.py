@@ -160,10 +160,10 @@ def compile_log_prob(jitted, static, *dynamic):
     """The AOT executable of ``jitted`` for these static values and argument shapes.
 
     Returning the executable (rather than calling through a cache on every call, as
-    :func:`microfit.fitting._compile.call` does) keeps the per-call cost of emcee's many small
+    :func:`microfit.cache.call` does) keeps the per-call cost of emcee's many small
     calls at the executable's own dispatch.
     """
-    from ._compile import compiled
+    from ..cache import compiled
 
     return compiled(jitted, static, *dynamic, cache=_COMPILED, stats=COMPILE_STATS)
 

@@ -18,15 +18,16 @@ import numpy as np
 
 from ..data import MeasurementTable
 from ..model import geometry
-from . import _compile
+from ..solve.constants import LOG_FLOOR, floor_eps
+from .. import cache
 from .losses import data_term
 
 __all__ = ["LOG_FLOOR", "COARSE_SIZE", "BATCH_AXES", "Problem", "prepare", "prepare_stacked",
            "host_terms", "subsample", "subsample_rows", "to_device", "bucket_size",
            "MIN_BUCKET"]
 
-#: Default log floor, relative to each channel's largest value.
-LOG_FLOOR = 1e-6
+#: (``LOG_FLOOR``, the default log floor relative to each channel's largest value, is
+#: :data:`microfit.solve.constants.LOG_FLOOR`, re-exported here.)
 
 #: Tables larger than this are fitted coarse to fine (a subsample of this size first).
 COARSE_SIZE = 2000
@@ -89,7 +90,7 @@ def host_terms(table, loss, log_floor):
     c = y.shape[1]
     if log_floor is None:
         peak = np.array([y[:, k].max() for k in range(c)])  # 8x faster than axis=0
-        eps = LOG_FLOOR * np.where(peak > 0, peak, 1.0)
+        eps = floor_eps(peak)
     else:
         eps = np.broadcast_to(np.asarray(log_floor, np.float64), (c,)).copy()
     scale = None
@@ -160,7 +161,7 @@ def _prepare(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, pad):
     eps = stack([np.asarray(e, npdt) for e, _ in host])
     dynamic = jax.device_put((np.concatenate(columns, axis=-1), eps, shared))
     program = _device_terms_stacked if stacked else _device_terms
-    return _compile.call(program, dict(loss=loss, spec=spec), *dynamic)
+    return cache.call(program, dict(loss=loss, spec=spec), *dynamic)
 
 
 def _device_terms_impl(matrix, eps, shared, *, loss, spec):

@@ -25,7 +25,8 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..params import SPECS
-from . import _compile
+from .. import cache
+from ..solve import delta_covariance, wrap_rotation
 from ._assess import assess
 from ._init import grid_problem_stacked, grid_starts_stacked, stack_candidates
 from ._layout import as_fixed, layout_for
@@ -169,7 +170,7 @@ def _fit_general(tables, model, loss, fix, *, solver, dtype, rtol, atol, max_ste
                  chunk_steps, pool, step_tol, log_floor):
     """The general engine of :func:`fit_batch` (microfit's solvers on a pool of lanes)."""
     t_start = time.perf_counter()
-    compile_before = _compile.COMPILE_STATS["seconds"]
+    compile_before = cache.COMPILE_STATS["seconds"]
     fixed = as_fixed(model, fix, tables[0].n_channels)
     layout = layout_for(model, fixed, tables[0].n_channels)
     n_tables = len(tables)
@@ -177,14 +178,12 @@ def _fit_general(tables, model, loss, fix, *, solver, dtype, rtol, atol, max_ste
                                           dtype=dtype, rtol=rtol, atol=atol,
                                           max_steps=max_steps, chunk_steps=chunk_steps,
                                           pool=pool, step_tol=step_tol, log_floor=log_floor)
-    compile_s = _compile.COMPILE_STATS["seconds"] - compile_before
+    compile_s = cache.COMPILE_STATS["seconds"] - compile_before
 
     items = []
     for lane, table in enumerate(tables):
         check = assess(final[lane], table, layout, step_tol, allow_max_steps=True)
-        # The delta method (:func:`._assess.delta_covariance`) with the solver's dp/dz.
-        dpdz = np.asarray(final[lane].dpdz, np.float64)
-        cov = check.cov_z * np.outer(dpdz, dpdz)
+        cov = delta_covariance(check.cov_z, final[lane].dpdz)
         diag = dict(solver=solver, loss=loss, dtype=dtype, n_free=layout.size,
                     converged=check.converged, message=check.message,
                     solver_result=int(check.code), steps=int(steps[lane]),
@@ -219,7 +218,7 @@ def _solve_general(tables, model, loss, fixed, layout, *, solver, dtype, rtol, a
         # The grid start of every table from the same subsample of rows (as in `fit`).
         grid = grid_problem_stacked(tables, loss, fixed, log_floor, jdtype, problem=problem)
         rough = stack_candidates(model, fixed, jdtype)
-        zs, objs = _compile.call(grid_starts_stacked, dict(model=model, layout=layout,
+        zs, objs = cache.call(grid_starts_stacked, dict(model=model, layout=layout,
                                                            loss=loss), rough, grid)
         best = np.argmin(np.nan_to_num(np.asarray(objs), nan=np.inf), axis=1)
         z = np.asarray(zs)[np.arange(n_tables), best]
@@ -242,7 +241,7 @@ def _solve_general(tables, model, loss, fixed, layout, *, solver, dtype, rtol, a
         chunks = 0
         while active.any():
             lanes = np.where(active, slots, slots[np.argmax(active)])
-            out, conv = _compile.call(pool_step, static, limits, np.asarray(z_slots, jdtype),
+            out, conv = cache.call(pool_step, static, limits, np.asarray(z_slots, jdtype),
                                       lanes, problem)
             out = jax.tree_util.tree_map(np.asarray, out)
             conv = np.asarray(conv)
@@ -310,7 +309,7 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
         stderr[name] = err if SPECS[name].colour else err[:, 0]
         start += size
     if "rotation" in params:  # into (-pi/2, pi/2], as FitResult.build reports it
-        params["rotation"] = 0.5 * np.pi - np.mod(0.5 * np.pi - params["rotation"], np.pi)
+        params["rotation"] = wrap_rotation(params["rotation"])
     add_derived(model, params, stderr)
     labels = layout.labels
 

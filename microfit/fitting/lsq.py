@@ -31,7 +31,8 @@ import numpy as np
 
 from ..data import MeasurementTable
 from ..model import Model
-from . import _compile
+from .. import cache
+from ..solve import delta_covariance
 from ._assess import assess
 from ._init import GRID_ALPHAS, grid_minima, grid_starts_jit, grid_table, stack_candidates
 from ._layout import Layout, as_fixed, layout_for, pack_jit
@@ -234,7 +235,7 @@ class _Solver:
         static = dict(self.static, solver=solver, max_steps=None if solver == "lm" else max_steps)
         limits = Limits(*self.tol, np.asarray(max_steps, np.int32),
                         np.asarray(damping, self.options.dtype))
-        out = _compile.call(solve, static, limits, np.asarray(z0, self.options.dtype), problem)
+        out = cache.call(solve, static, limits, np.asarray(z0, self.options.dtype), problem)
         return jax.device_get(out)  # one host transfer; everything after it reads numpy
 
     def converged(self, out, table):
@@ -274,7 +275,7 @@ def _starts(stage_table, problem, model, fixed, layout, init, options, diagnosti
         rows, options.loss, fixed, options.log_floor, options.cauchy_c, options.dtype,
         pad=True)
     rough = stack_candidates(model, fixed, options.dtype)
-    zs, objs = _compile.call(grid_starts_jit, dict(model=model, layout=layout,
+    zs, objs = cache.call(grid_starts_jit, dict(model=model, layout=layout,
                                                    loss=options.loss), rough, grid)
     zs, objs = jax.device_get((zs, objs))
     objs = np.nan_to_num(objs, nan=np.inf)
@@ -284,7 +285,7 @@ def _starts(stage_table, problem, model, fixed, layout, init, options, diagnosti
             if name not in init:
                 raise ValueError(f"init is missing {name!r} (free parameters: {layout.names})")
         values = {name: np.asarray(init[name], options.dtype) for name in layout.names}
-        candidates = [np.asarray(_compile.call(pack_jit, dict(layout=layout), values))]
+        candidates = [np.asarray(cache.call(pack_jit, dict(layout=layout), values))]
     else:
         # The best `starts` distinct minima of the grid (one per basin).
         minima = grid_minima(model, objs)
@@ -347,7 +348,7 @@ def _local_minimum_message(model, layout, fixed, grid, zs, objs, z, options):
     that is already much better than the solution (on the grid's subsample) proves that a
     better minimum exists.
     """
-    solution = float(_compile.call(objective_jit, dict(model=model, layout=layout,
+    solution = float(cache.call(objective_jit, dict(model=model, layout=layout,
                                                        loss=options.loss),
                                    jnp.asarray(z, options.dtype), grid))
     if not objs.min() < LOCAL_MINIMUM_RATIO * solution:
@@ -365,7 +366,7 @@ def _local_minimum_message(model, layout, fixed, grid, zs, objs, z, options):
 def _fit_impl(table, model, fixed, layout, init, options):
     diagnostics = {"solver": options.solver, "loss": options.loss,
                    "dtype": np.dtype(options.dtype).name, "n_free": layout.size}
-    compile_before = _compile.COMPILE_STATS["seconds"]
+    compile_before = cache.COMPILE_STATS["seconds"]
     use_coarse = options.coarse is not None and table.n_samples > options.coarse
     stage_table = subsample(table, options.coarse, options.seed) if use_coarse else table
 
@@ -390,7 +391,7 @@ def _fit_impl(table, model, fixed, layout, init, options):
         jax.block_until_ready(best)
         diagnostics["refine_s"] = time.perf_counter() - t0
     diagnostics["coarse_to_fine"] = bool(use_coarse)
-    compile_s = _compile.COMPILE_STATS["seconds"] - compile_before
+    compile_s = cache.COMPILE_STATS["seconds"] - compile_before
     check = assess(best, table, layout, options.step_tol, allow_max_steps=True,
                    model=model, fixed=fixed, options=options, diagnostics=diagnostics)
     converged, message = check.converged, check.message
@@ -400,9 +401,7 @@ def _fit_impl(table, model, fixed, layout, init, options):
         if local is not None:
             converged, message = False, local
 
-    # The delta method (:func:`._assess.delta_covariance`) with the solver's dp/dz.
-    dpdz = np.asarray(best.dpdz, np.float64)
-    cov = check.cov_z * np.outer(dpdz, dpdz)
+    cov = delta_covariance(check.cov_z, best.dpdz)
     diagnostics.update(
         converged=converged,
         message=message,

@@ -30,7 +30,7 @@ import numpy as np
 
 from ..io.atomic import exchange_directories
 from ..model import Model
-from ._solver import SolverConfig
+from ..solve import SolverConfig
 from .texels import fit_texels
 from .capture import Capture, read_capture
 from .rig import RigCapture

@@ -48,7 +48,7 @@ import sys
 import time
 from pathlib import Path
 
-from microfit.cli._common import Parser
+from microfit.cli import Parser
 from microfit.errors import printable
 
 from ..progress import Progress

@@ -55,7 +55,7 @@ import platform
 import sys
 import time
 
-from microfit.cli._common import Parser
+from microfit.cli import Parser
 from microfit.io.atomic import atomic_write, check_target
 
 from ..progress import Progress
