@@ -92,6 +92,9 @@ def test_fit_gold_cold_then_warm(env, tmp_path):
     assert doc_cold["fit"]["compiles"] > 0
     assert doc_warm["fit"]["compiles"] == 0
     assert doc_warm["fit"]["executables_loaded"] > 0
+    # A first run says that it compiles (on stderr, terminal or not); a warm one has no cause.
+    assert "microfit: compiling" in cold.stderr and "cached for later runs" in cold.stderr
+    assert "microfit: compiling" not in warm.stderr, warm.stderr
 
 
 def test_fit_quiet(env, tmp_path):

@@ -255,3 +255,24 @@ def test_concurrent_processes_then_fresh_process(store, tmp_path):
     assert results[2]["stats"] == {"count": 0, "loaded": 5}
     assert len(_entries(store)) == 5
     assert not [p for p in store.iterdir() if p.suffix == ".tmp"]  # no temporary left over
+
+
+def test_compile_notice_is_told_of_compilations_only():
+    """``compile_notice``: the hook hears each compilation (by the program's name), not a
+    lookup served from memory, and nothing outside its block."""
+    import jax
+    import jax.numpy as jnp
+
+    from microfit import cache
+
+    @jax.jit
+    def noticed_program(x):
+        return x * 2.0
+
+    heard, memory = [], {}
+    stats = {"count": 0, "seconds": 0.0}
+    with cache.compile_notice(heard.append):
+        cache.compiled(noticed_program, {}, jnp.ones(3), cache=memory, stats=stats)
+        cache.compiled(noticed_program, {}, jnp.ones(3), cache=memory, stats=stats)
+    cache.compiled(noticed_program, {}, jnp.ones(4), cache=memory, stats=stats)
+    assert heard == ["noticed_program"] and stats["count"] == 2

@@ -28,7 +28,8 @@ ROWS = 240
 #: Lines (and JSON fields) that hold a wall time or say where the programs came from (a warm
 #: server holds them; a process loads them from the executable cache): the only bytes that
 #: may differ.
-TIME_LINE = re.compile(r"^\s*time\s+=.*$|\(\d+\.\d+ s end to end[^)]*\)", re.M)
+TIME_LINE = re.compile(r"^\s*time\s+=.*$|^\d+\.\d+ s end to end.*$|\(\d+\.\d+ s end to end[^)]*\)",
+                       re.M)
 TIME_KEYS = {"compile_time_s", "wall_time_s", "load_time_s", "fit_time_s", "end_to_end_s",
              "compiles", "executables_loaded"}
 
@@ -133,12 +134,19 @@ def test_folder_and_socket_are_private(server):
     assert info.st_uid == os.getuid()
 
 
+def _no_notices(text):
+    """``text`` without the compile notices (a process says them only when it compiles:
+    the server has, a fresh process may not have)."""
+    return "".join(line for line in text.splitlines(keepends=True)
+                   if not line.startswith("microfit: compiling"))
+
+
 def test_fit_served_is_the_in_process_fit(server, twins):
     """Same status, same stdout and stderr but for the wall times, same JSON but for them."""
     served, local = _both(["fit", "t.csv", "-o", "fit.json"], server, twins)
     assert served.returncode == local.returncode == 0, (served.stderr, local.stderr)
     assert TIME_LINE.sub("", served.stdout) == TIME_LINE.sub("", local.stdout)
-    assert served.stderr == local.stderr
+    assert _no_notices(served.stderr) == _no_notices(local.stderr)
     a, b = twins
     assert (_strip_times(json.loads((a / "fit.json").read_text()))
             == _strip_times(json.loads((b / "fit.json").read_text())))
@@ -147,8 +155,8 @@ def test_fit_served_is_the_in_process_fit(server, twins):
 def test_export_served_is_the_same_bytes(server, twins):
     args = ["export", "fit.json", "--to", "gltf", "-o", "m.gltf"]
     served, local = _both(args, server, twins)
-    assert (served.returncode, served.stdout, served.stderr) == \
-        (local.returncode, local.stdout, local.stderr)
+    assert (served.returncode, served.stdout, _no_notices(served.stderr)) == \
+        (local.returncode, local.stdout, _no_notices(local.stderr))
     a, b = twins
     names = sorted(p.name for p in a.iterdir())
     assert names == sorted(p.name for p in b.iterdir())
@@ -183,7 +191,7 @@ def test_two_concurrent_clients_in_their_own_folders(server, tmp_path):
     assert _served_count(server) == before + 2
     f0 = [json.loads((f / "out.json").read_text())["parameters"]["f0"]["value"] for f in folders]
     assert f0[0] != f0[1]  # each fitted its own folder's table
-    assert sorted(p.name for p in folders[0].iterdir()) == ["out.json", "t.csv", "t.json"]
+    assert sorted(p.name for p in folders[0].iterdir()) == ["out.json", "t.csv", "t.truth.json"]
 
 
 def test_another_version_is_refused_and_runs_in_process(server, twins):
@@ -193,7 +201,7 @@ def test_another_version_is_refused_and_runs_in_process(server, twins):
     before = _served_count(server)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env=server, cwd=twins[0], timeout=600)
-    lines = out.stderr.splitlines()
+    lines = _no_notices(out.stderr).splitlines()
     assert len(lines) == 2, out.stderr
     assert "not this microfit" in lines[0] and "version 0.1" in lines[0], lines[0]
     assert lines[1].startswith("microfit: error:") and out.returncode == 2
@@ -215,7 +223,7 @@ def test_a_stale_socket_or_a_public_folder_falls_back(tmp_path, twins):
     for mode, words in ((0o755, "has mode 0755"), (0o700, "no server answers")):
         os.chmod(folder, mode)
         out = _run(["fit", "missing.csv", "-o", "x.json"], env, twins[0])
-        lines = out.stderr.splitlines()
+        lines = _no_notices(out.stderr).splitlines()
         assert len(lines) == 2 and words in lines[0], out.stderr
         assert lines[1].startswith("microfit: error:") and out.returncode == 2
     os.chmod(folder, 0o755)
@@ -227,7 +235,7 @@ def test_a_stale_socket_or_a_public_folder_falls_back(tmp_path, twins):
     os.chmod(folder, 0o700)
     auto = _run(["fit", "missing.csv", "-o", "x.json"], dict(env, MICROFIT_SERVER="auto"),
                 twins[0])
-    lines = auto.stderr.splitlines()
+    lines = _no_notices(auto.stderr).splitlines()
     try:
         assert len(lines) == 2 and "did not answer" in lines[0] and "started" in lines[0], lines
         assert lines[1].startswith("microfit: error:") and auto.returncode == 2
@@ -276,7 +284,7 @@ def test_killed_server_then_stop_cleans_up(server, twins):
         time.sleep(0.02)
     assert sock.exists()
     out = _run(["fit", "missing.csv", "-o", "x.json"], server, twins[0])
-    lines = out.stderr.splitlines()
+    lines = _no_notices(out.stderr).splitlines()
     assert len(lines) == 2 and "no server answers" in lines[0], out.stderr
     assert out.returncode == 2
     assert "crashed" in _run(["serve", "--stop"], server, "/").stdout

@@ -20,6 +20,7 @@ Modules: :mod:`~microfit.cache.programs` (lookup, counter, keys), :mod:`~microfi
 from .programs import COMPILE_STATS as COMPILE_STATS
 from .programs import call as call
 from .programs import compiled as compiled
+from .programs import compile_notice as compile_notice
 from .programs import default_cache_dir as default_cache_dir
 from .programs import disable_persistent_cache as disable_persistent_cache
 from .programs import enable_persistent_cache as enable_persistent_cache
@@ -27,6 +28,7 @@ from .programs import persistent_cache_dir as persistent_cache_dir
 from .store import ENTRY_FORMAT as ENTRY_FORMAT
 from .store import ENTRY_MAX_BYTES as ENTRY_MAX_BYTES
 
-__all__ = ["COMPILE_STATS", "ENTRY_FORMAT", "ENTRY_MAX_BYTES", "call", "compiled",
+__all__ = ["COMPILE_STATS", "ENTRY_FORMAT", "ENTRY_MAX_BYTES", "call", "compile_notice",
+           "compiled",
            "default_cache_dir", "disable_persistent_cache", "enable_persistent_cache",
            "persistent_cache_dir"]

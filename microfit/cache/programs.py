@@ -28,7 +28,7 @@ import numpy as np
 from . import _jax_compat
 from .store import ENTRY_FORMAT, open_store, warn_once
 
-__all__ = ["COMPILE_STATS", "call", "compiled", "disable_persistent_cache",
+__all__ = ["COMPILE_STATS", "call", "compiled", "compile_notice", "disable_persistent_cache",
            "enable_persistent_cache", "persistent_cache_dir"]
 
 #: Ahead-of-time compiled executables, keyed by the static configuration and the shapes and
@@ -84,6 +84,30 @@ def persistent_cache_dir():
     """The executables folder in use, or None when the cache is in memory only."""
     store = _STORE["store"]
     return None if store is None else store.folder
+
+
+#: The function told, before each compilation, which program is compiled (``None``: silent);
+#: set by :func:`compile_notice`.
+_NOTICE = {"hook": None}
+
+
+class compile_notice:  # noqa: N801 -- used as a context manager, named like one
+    """Within the block, call ``hook(name)`` before each compilation (not a load).
+
+    ``name`` is the jitted function's name. The CLI uses it to say what a long first run is
+    doing ("compiling ...: first run only, cached"); ``hook=None`` silences it (``-q``).
+    """
+
+    def __init__(self, hook):
+        self.hook = hook
+
+    def __enter__(self):
+        self.previous, _NOTICE["hook"] = _NOTICE["hook"], self.hook
+        return self
+
+    def __exit__(self, *exc):
+        _NOTICE["hook"] = self.previous
+        return False
 
 
 def compiled(jitted, static, *dynamic, cache=None, stats=None):
@@ -149,6 +173,9 @@ def _persistent(jitted, static, dynamic, leaves, treedef, stats):
                 stats["loaded"] = stats.get("loaded", 0) + 1
                 stats["load_seconds"] = stats.get("load_seconds", 0.0) + time.perf_counter() - t0
                 return executable
+    hook = _NOTICE["hook"]
+    if hook is not None:
+        hook(getattr(jitted, "__name__", "a program"))
     t0 = time.perf_counter()
     executable = jitted.lower(*dynamic, **static).compile()
     stats["count"] += 1

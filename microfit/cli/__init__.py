@@ -79,13 +79,47 @@ def main(argv=None):
         if served is not None:
             return served
     try:
-        return args.func(args)
+        if not entry or getattr(args, "quiet", False) or args.command not in _COMPILING:
+            return args.func(args)
+        from ..cache import compile_notice
+
+        with compile_notice(_CompileNotice()):
+            return args.func(args)
     except CLIError as err:
         print(f"microfit: error: {printable(err)}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("microfit: interrupted", file=sys.stderr)
         return 130
+
+
+#: Commands that may compile programs on a first run: as a process of their own (not a call of
+#: :func:`main` from Python) they say so on stderr unless ``-q``.
+_COMPILING = frozenset({"fit", "compare", "warmup", "fit-maps", "export", "preview", "view"})
+
+
+class _CompileNotice:
+    """One line on stderr when a command starts compiling, then one at most every
+    :attr:`EVERY` seconds while it goes on, so that a long first run (a cold ``compare``
+    compiles for minutes) is never silent, on a terminal or not."""
+
+    EVERY = 5.0
+
+    def __init__(self):
+        self.last = None
+        self.count = 0
+
+    def __call__(self, name):
+        import time
+
+        self.count += 1
+        now = time.monotonic()
+        if self.last is not None and now - self.last < self.EVERY:
+            return
+        self.last = now
+        what = "compiling" if self.count == 1 else f"compiling program {self.count}"
+        print(f"microfit: {what} ({printable(name)}): first run of this configuration "
+              "only, cached for later runs", file=sys.stderr, flush=True)
 
 
 def _servable(args):
