@@ -36,8 +36,9 @@ class _Checkpoint:
         return self.arrays[key]
 
 
-def make_maps(folder, model, params, height, width):
-    """A finished maps folder written by the real writer (``params``: name -> ``(H, W[, 3])``)."""
+def make_maps(folder, model, params, height, width, source="synthetic (test)"):
+    """A finished maps folder written by the real writer (``params``: name -> ``(H, W[, 3])``;
+    ``source``: the capture it names)."""
     n = height * width
     arrays = {"objective": np.ones(n), "dof": np.full(n, 20), "converged": np.ones(n),
               "identifiable": np.ones(n), "max_vif": np.ones(n), "unfitted": np.zeros(n)}
@@ -48,7 +49,7 @@ def make_maps(folder, model, params, height, width):
         arrays[name + ".stderr"] = np.full_like(v, 0.01)
     folder.mkdir()
     write_maps(folder, model, height, width, ("R", "G", "B"), [Tile(0, 0, height - 1)],
-               _Checkpoint(arrays), {"source": {"capture": "synthetic (test)"}})
+               _Checkpoint(arrays), {"source": {"capture": source}})
     return folder
 
 

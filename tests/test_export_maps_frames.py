@@ -6,7 +6,6 @@ glTF metals (``metallic = 1``, ``baseColor = F0``), not one material-wide ior of
 from __future__ import annotations
 
 import json
-import math
 
 import numpy as np
 import pytest
@@ -14,10 +13,8 @@ import pytest
 from microfit import Model
 from microfit.maps.capture import texel_frames
 from microfit.io.exr import write_exr
-from microfit.maps.tiles import Tile
-from microfit.maps.writer import write_maps
 from test_export_gltf import validate
-from test_export_maps import _Checkpoint, decoded, read_gltf, texture
+from test_export_maps import decoded, make_maps, read_gltf, texture
 
 H, W = 12, 16
 
@@ -44,17 +41,8 @@ def _capture(folder):
 
 
 def _maps(folder, capture, params, model):
-    n = H * W
-    arrays = {"objective": np.ones(n), "dof": np.full(n, 20), "converged": np.ones(n),
-              "identifiable": np.ones(n), "max_vif": np.ones(n)}
-    for name, value in params.items():
-        v = np.asarray(value, np.float64)
-        arrays[name] = v.reshape(n) if v.ndim == 2 else v.reshape(n, 3)
-        arrays[name + ".stderr"] = np.full_like(arrays[name], 0.01)
-    folder.mkdir()
-    write_maps(folder, model, H, W, ("R", "G", "B"), [Tile(0, 0, H - 1)], _Checkpoint(arrays),
-               {"source": {"capture": str(capture)}})
-    return folder
+    """A finished maps folder of ``capture`` (the writer's own fake tile: test_export_maps)."""
+    return make_maps(folder, model, params, H, W, source=str(capture))
 
 
 @pytest.fixture(scope="module")

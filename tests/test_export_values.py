@@ -53,7 +53,8 @@ def test_fit_json_with_null_value_is_refused_naming_it(tmp_path, capsys, to):
     src.write_text(json.dumps(doc))
     proc = cli_in_process(["export", src, "--to", to, "-o", tmp_path / "out"], capsys)
     assert proc.returncode == 2, proc.stderr
-    assert proc.stderr.count("\n") == 1 and "f0 = nan is not finite" in proc.stderr
+    # Refused by the validated fit-JSON reader, before any value is converted.
+    assert proc.stderr.count("\n") == 1 and "parameters.f0.value[0]: null" in proc.stderr
     assert "Traceback" not in proc.stderr
     assert _written(tmp_path) == ["fit.json"]
 
