@@ -322,12 +322,8 @@ AREAS = sorted({_area(p) for p in _python_files()})
 PRIVATE_IMPORTS_PENDING = {
     "benchmarks": "fitting._init/_problem/_residual/_layout/_solver/_ensemble/_logprob/_compile:"
                   " a public (unstable) internals module, [engine] issue 22",
-    "microfit.cli": "fitting._compile (the cache package, [guard-maps] issues 21/23) and "
-                    "fitting._problem in cli/warmup.py ([guard-maps])",
-    "microfit.maps": "fitting._compile in maps/texels.py (the cache package, [guard-maps] "
-                     "issues 21/23; the solver core, [engine] 22)",
-    "microfit.tools": "cli._common.Parser ([guard-cli] 21 / [instant] 26) and fitting._compile "
-                      "(the cache package, [guard-maps] 21/23)",
+    "microfit.cli": "fitting._problem.bucket_size in cli/warmup.py (a public name once row "
+                    "counts are data, [engine] issue 22)",
     "tests": "fitting._compile/_layout/_problem/_solver/_assess/_derived/_texel_batch, "
              "maps._solver, cli._common/_clock: each owner's test files ([engine] 22, "
              "[guard-maps] 23, [guard-cli] 21)",
@@ -344,13 +340,13 @@ def test_no_import_of_another_packages_private_module(area):
 
 def test_the_private_import_detector_finds_function_level_imports(monkeypatch):
     sample = ROOT / "microfit" / "maps" / "_house_sample.py"
-    code = ("from ..fitting import _compile\nfrom ._solver import fit_lanes\n"
+    code = ("from ..fitting import _assess\nfrom ._solver import fit_lanes\n"
             "def f():\n    from microfit.cli._common import Parser\n"
             "    import microfit.fitting._problem as problem\n")
     monkeypatch.setattr(Path, "read_text", lambda self, encoding=None: code)
     assert private_module_imports(sample) == [
         "microfit/maps/_house_sample.py: microfit.cli._common",
-        "microfit/maps/_house_sample.py: microfit.fitting._compile",
+        "microfit/maps/_house_sample.py: microfit.fitting._assess",
         "microfit/maps/_house_sample.py: microfit.fitting._problem"]
 
 
@@ -372,9 +368,6 @@ def package_graph(package="microfit"):
     return graph
 
 
-@pytest.mark.xfail(strict=True, reason="microfit.fitting <-> microfit.maps (fitting's batch "
-                   "bridge to the texel engine, maps' use of fitting's cache and layout): one "
-                   "solver core below both, [engine] issue 22")
 def test_no_import_circle_among_microfits_packages():
     cycles = _cycles(package_graph())
     assert not cycles, "package circles (every import):\n" + "\n".join(
@@ -390,8 +383,14 @@ LONG_FILES = sorted(p for p in (ROOT / "microfit").rglob("*.py")
 
 #: Long files another issue is reshaping, with the owner.
 LONG_FILES_PENDING = {
-    "microfit/maps/_solver.py": "the texel engine becomes the solver core, [engine] issue 22",
     "microfit/fitting/posterior.py": "the fitting package's split, [engine] issue 22",
+    "microfit/solve/lanes.py": "the lane engine and the general one become one step loop, "
+                               "[engine] issue 22",
+    "microfit/fitting/report.py": "the report and compare's table by concern, [newcomer] 24",
+    "microfit/export/gltf_maps.py": "the maps glTF (frames, metals, textures) by concern, "
+                                    "[render] issue 25",
+    "microfit/io/fit_json.py": "the fit and maps document readers apart, [house] issue 23",
+    "microfit/io/atomic.py": "the set writer and the folder swap apart, [house] issue 23",
 }
 
 

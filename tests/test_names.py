@@ -44,11 +44,11 @@ def test_export_writes_beside_its_input_quietly_and_in_percent(tmp_path, monkeyp
 
 
 def test_fit_json_data_path_is_relative_to_the_json(tmp_path):
-    from microfit.cli.fit import _path_from
+    from microfit.cli.fit import data_path_from
 
     data = tmp_path / "scans" / "gold.csv"
     for doc in (tmp_path / "out" / "deep" / "f.json", tmp_path / "f.json",
                 Path(os.path.relpath(tmp_path / "x" / "f.json"))):
-        rel = _path_from(doc, data)
+        rel = data_path_from(doc, data)
         assert not os.path.isabs(rel)
         assert (Path(doc).resolve().parent / rel).resolve() == data.resolve()

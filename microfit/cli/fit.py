@@ -250,7 +250,7 @@ def _fit_one(job, plan, args, say):
     elapsed = since_start()
     diag["end_to_end_s"] = elapsed.seconds
     diag["end_to_end_from"] = elapsed.since
-    given, result.data["path"] = result.data.get("path"), _path_from(job.output.target, path)
+    given, result.data["path"] = result.data.get("path"), data_path_from(job.output.target, path)
     try:
         result.to_json(job.output.target, force=args.force)
     except (FileExistsError, FileNotFoundError) as err:
@@ -271,7 +271,7 @@ def _fit_one(job, plan, args, say):
     return result, post
 
 
-def _path_from(document, data):
+def data_path_from(document, data):
     """``data`` as a path relative to the folder of ``document`` (the fit JSON), so a reader
     anywhere finds the table from the JSON's own place (absolute where no relative path
     exists, e.g. another drive)."""

@@ -163,7 +163,7 @@ class Capture:
             above = framed = np.ones((r * w, m), bool)
         else:
             with np.errstate(invalid="ignore", divide="ignore"):
-                n, t, b = _frames(normals.reshape(-1, 3),
+                n, t, b = texel_frames(normals.reshape(-1, 3),
                                   None if tangents is None else tangents.reshape(-1, 3))
             to_local = np.stack([t, b, n], axis=1)  # (T, 3, 3): rows = local axes
             # A zero or non-finite normal (or a tangent along it) gives no frame.
@@ -199,20 +199,19 @@ def texel_frames(normals, tangents):
     return n, t, np.cross(n, t)
 
 
-def _number(value):
+def is_number(value):
     """Whether ``value`` is a JSON number (not a bool) or a NumPy real scalar."""
     return (isinstance(value, (int, float, np.integer, np.floating))
             and not isinstance(value, (bool, np.bool_)))
 
 
-_frames = texel_frames
 
 
 def _direction(vec, where, what):
     if isinstance(vec, np.ndarray):
         ok = vec.shape == (3,) and vec.dtype.kind in "iuf"
     else:
-        ok = isinstance(vec, (list, tuple)) and len(vec) == 3 and all(map(_number, vec))
+        ok = isinstance(vec, (list, tuple)) and len(vec) == 3 and all(map(is_number, vec))
     v = np.asarray(vec, float) if ok else None
     if v is None or not np.all(np.isfinite(v)):
         shown = repr(vec) if len(repr(vec)) <= 80 else repr(vec)[:77] + "..."
@@ -229,7 +228,7 @@ def _direction(vec, where, what):
 
 
 def _irradiance(value, where):
-    if not _number(value):
+    if not is_number(value):
         shown = repr(value) if len(repr(value)) <= 80 else repr(value)[:77] + "..."
         raise CaptureError(f"{where}: irradiance must be a number, got {shown}")
     e = float(value)

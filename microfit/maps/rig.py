@@ -54,8 +54,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .capture import (MAX_SIDE, RIG_FORMAT, CaptureError, RowBand, _frames, _number,
-                      check_exr)
+from .capture import (MAX_SIDE, RIG_FORMAT, CaptureError, RowBand, check_exr, is_number,
+                      texel_frames)
 
 __all__ = ["RIG_FORMAT", "Target", "Camera", "PointLight", "RigImage", "RigCapture",
            "TexelGeometry", "texel_geometry", "project", "read_rig_capture",
@@ -217,7 +217,7 @@ class RigCapture:
             normals = np.broadcast_to(np.float32([0.0, 0.0, 1.0]), tangents.shape)
         if normals is not None:
             with np.errstate(invalid="ignore", divide="ignore"):
-                n, tg, b = _frames(normals.reshape(-1, 3),
+                n, tg, b = texel_frames(normals.reshape(-1, 3),
                                    None if tangents is None else tangents.reshape(-1, 3))
             to_local = np.stack([tg, b, n], axis=1)
             framed = np.all(np.isfinite(to_local), axis=(1, 2))
@@ -288,7 +288,7 @@ def _positive_int(value, where, top=MAX_SIDE):
 
 
 def _real(value, where, positive=False):
-    if not _number(value) or not math.isfinite(value) or (positive and value <= 0):
+    if not is_number(value) or not math.isfinite(value) or (positive and value <= 0):
         kind = "a finite number > 0" if positive else "a finite number"
         raise CaptureError(f"{where}: must be {kind}, got {_shown(value)}")
     return float(value)
@@ -360,7 +360,7 @@ def read_rig_capture(path, doc):
         pos = _vector(_get(entry, "position", where), 3, f"{where}.position")
         inten = _get(entry, "intensity", where)
         inten = (np.full(len(channels), _real(inten, f"{where}.intensity", True))
-                 if _number(inten) else
+                 if is_number(inten) else
                  _vector(inten, len(channels), f"{where}.intensity", True))
         lights.append(PointLight(pos, inten))
     sat = doc.get("saturation")
