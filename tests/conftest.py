@@ -10,15 +10,15 @@ enabled as well, so that constants built at import time have the precision of th
 use them.
 
 Executable cache: the suite never touches the user's cache. ``MICROFIT_CACHE_DIR`` points at
-one fresh temporary folder for the whole run (subprocesses inherit it), and microfit's
-persistent executable cache is switched on in that folder for every test: a program one test
-compiles, in this process or in a CLI subprocess, is loaded by every later test and process
-instead of traced and compiled again. A test that must see a cold path (it counts
-compilations from nothing, or checks that the cache is off by default) is marked
-``@pytest.mark.cold_cache`` (or named in :data:`COLD_CACHE`): it runs with the persistent
-cache off (in-memory only), and manages its own folder if it needs one. After every test the
-session's cache is switched on again, whatever the test or an in-process CLI call did, so no
-test depends on the order the tests run in.
+one fresh temporary folder for the whole run (subprocesses inherit it, so a CLI process loads
+what an earlier CLI process compiled). In this process microfit's persistent cache stays off
+(programs are shared between tests through the in-memory cache only) and is switched off again
+after every test that turned it on (an in-process CLI call does), so no test depends on the
+order the tests run in. (A session-wide persistent cache, loading serialised executables into
+this process for every test, was tried this round; the one full run with it ended in a
+segmentation fault inside XLA's compiler in ``test_sampling.py`` after ~1,150 tests, so it is
+off until that is understood.) ``@pytest.mark.cold_cache`` / :data:`COLD_CACHE` mark the tests
+that must see a cold path; with the cache off in-process they need nothing more.
 """
 
 import os
@@ -75,17 +75,13 @@ def jax_precision(request):
 
 
 @pytest.fixture(autouse=True)
-def session_executable_cache(request):
-    """The session's persistent executable cache, on for the test (off for a ``cold_cache``
-    test), and on again after it whatever the test switched."""
-    from microfit.cache import disable_persistent_cache, enable_persistent_cache
-
-    if request.node.get_closest_marker("cold_cache"):
-        disable_persistent_cache()
-    else:
-        enable_persistent_cache(SESSION_CACHE_DIR)
+def no_persistent_cache_left_on():
+    """The persistent executable cache off after each test (an in-process CLI call turns it
+    on), so that no test depends on the order the tests run in."""
     yield
-    enable_persistent_cache(SESSION_CACHE_DIR)
+    from microfit.cache import disable_persistent_cache
+
+    disable_persistent_cache()
 
 
 def pytest_terminal_summary(terminalreporter):

@@ -29,7 +29,7 @@ BUNDLED = {"gold": "gold_goniometer", "brushed": "brushed_aluminium_goniometer",
 def bundled_fit(label):
     """A :class:`microfit.FitResult` holding the truth of a bundled table (1 % standard
     errors), as ``microfit fit`` of that table recovers it within its noise."""
-    doc = json.loads((ROOT / "examples" / "data" / f"{BUNDLED[label]}.json").read_text())
+    doc = json.loads((ROOT / "examples" / "data" / f"{BUNDLED[label]}.truth.json").read_text())
     truth = doc["truth"]
     model = microfit.Model(**truth["model"])
     params = {k: np.asarray(v, float) for k, v in model.params(**truth["params"]).items()}
