@@ -252,8 +252,12 @@ def test_two_devices_give_the_same_maps(tilted, tmp_path):
         one, two = ([read_exr_rows(folder / f"{name}.exr", names, 0, SIZE - 1)[trusted]
                      for names in (chans, [f"stderr.{c}" for c in chans])]
                     for folder in (root / "maps", tmp_path / "two"))
-        assert np.all(np.abs(two[0] - one[0]) <= 0.01 * one[1]), name
-        np.testing.assert_allclose(two[1], one[1], rtol=1e-3, err_msg=name)
+        # 1 % of the stderr, or float32's last bits where a colour is held on its bound
+        # (no stderr there: NaN in the map, the value itself on the bound in both).
+        diff = np.abs(two[0] - one[0])
+        bound = np.nan_to_num(0.01 * one[1], nan=0.0) + 1e-6
+        assert np.all(diff <= bound), (name, float(np.max(diff - bound)))
+        np.testing.assert_allclose(two[1], one[1], rtol=1e-3, err_msg=name)  # NaN == NaN
 
 
 def test_two_processes_write_the_maps_of_one(tilted, tmp_path):
