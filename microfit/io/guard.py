@@ -151,15 +151,7 @@ def check_output(option, path, *, force, resumable=False) -> Output:
     ``resumable``: an existing file is to be continued (an MCMC chain), not replaced, so it
     needs no ``force``.
     """
-    path = Path(path)
-    target = Path(os.path.realpath(path))
-    named = f"{option} {path}"
-    try:
-        st = os.stat(target)
-    except FileNotFoundError:
-        st = None
-    except OSError as err:
-        raise GuardError(f"{named}: cannot write ({err.strerror or err})") from None
+    path, target, named, st = _output_target(option, path)
     if st is not None:
         if stat.S_ISDIR(st.st_mode):
             raise GuardError(f"{named}: is a directory (give the output file's path)")
@@ -167,11 +159,7 @@ def check_output(option, path, *, force, resumable=False) -> Output:
             raise GuardError(f"{named}: is {file_kind(st.st_mode)}; refusing to write to it")
         if not (force or resumable):
             raise GuardError(f"{named}: already exists (use --force to overwrite)")
-    parent = target.parent
-    if not parent.is_dir():
-        raise GuardError(f"{named}: directory {path.parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise GuardError(f"{named}: directory {path.parent} is not writable")
+    _check_parent(path, target, named)
     return Output(option, path, target)
 
 
@@ -181,6 +169,19 @@ def check_output_directory(option, path, *, force, resumable=False) -> Output:
     ``resumable``: an existing folder is continued (a checkpointed run), so it needs no
     ``force``; the command checks what it finds in it.
     """
+    path, target, named, st = _output_target(option, path)
+    if st is not None:
+        if not stat.S_ISDIR(st.st_mode):
+            raise GuardError(f"{named}: is {file_kind(st.st_mode)}, not a directory")
+        if not (force or resumable) and any(os.scandir(target)):
+            raise GuardError(f"{named}: exists and is not empty (use --force to replace it)")
+    _check_parent(path, target, named)
+    return Output(option, path, target, folder=True)
+
+
+def _output_target(option, path):
+    """``(path, target, named, st)``: the output as given, with links followed, as messages
+    name it, and its ``os.stat`` (None when it does not exist yet)."""
     path = Path(path)
     target = Path(os.path.realpath(path))
     named = f"{option} {path}"
@@ -188,16 +189,17 @@ def check_output_directory(option, path, *, force, resumable=False) -> Output:
         st = os.stat(target)
     except FileNotFoundError:
         st = None
-    if st is not None:
-        if not stat.S_ISDIR(st.st_mode):
-            raise GuardError(f"{named}: is {file_kind(st.st_mode)}, not a directory")
-        if not (force or resumable) and any(os.scandir(target)):
-            raise GuardError(f"{named}: exists and is not empty (use --force to replace it)")
+    except OSError as err:
+        raise GuardError(f"{named}: cannot write ({err.strerror or err})") from None
+    return path, target, named, st
+
+
+def _check_parent(path, target, named):
+    """The output's folder exists and this user may create files in it."""
     if not target.parent.is_dir():
         raise GuardError(f"{named}: directory {path.parent} does not exist")
     if not os.access(target.parent, os.W_OK | os.X_OK):
         raise GuardError(f"{named}: directory {path.parent} is not writable")
-    return Output(option, path, target, folder=True)
 
 
 def _identity(path):
