@@ -94,14 +94,27 @@ class _Transaction:
 _TRANSACTION = contextvars.ContextVar("microfit_atomic_set", default=None)
 
 
-def _target(path, force):
-    """The file to replace (symlinks followed) and the mode to give it (None: from umask)."""
-    shown = printable(os.fspath(path))
+def _lookup(path):
+    """``(shown, real, st)``: the path as messages show it, with links followed, and its
+    ``os.stat`` (None when it does not exist yet)."""
     real = Path(os.path.realpath(path))
     try:
         st = os.stat(real)
     except FileNotFoundError:
         st = None
+    return printable(os.fspath(path)), real, st
+
+
+def _parent_exists(shown, real):
+    """The target's folder exists (else ``FileNotFoundError`` naming it)."""
+    if not real.parent.is_dir():
+        raise os_error(FileNotFoundError, errno.ENOENT,
+                       f"{shown}: folder {printable(real.parent)} does not exist")
+
+
+def _target(path, force):
+    """The file to replace (symlinks followed) and the mode to give it (None: from umask)."""
+    shown, real, st = _lookup(path)
     if st is not None:
         if stat.S_ISDIR(st.st_mode):
             raise os_error(IsADirectoryError, errno.EISDIR, f"{shown}: is a directory, not a file")
@@ -111,9 +124,7 @@ def _target(path, force):
         if not force:
             raise os_error(FileExistsError, errno.EEXIST, f"{shown}: already exists (use "
                          f"--force / force=True to overwrite)")
-    if not real.parent.is_dir():
-        raise os_error(FileNotFoundError, errno.ENOENT,
-                     f"{shown}: folder {printable(real.parent)} does not exist")
+    _parent_exists(shown, real)
     return real, (None if st is None else stat.S_IMODE(st.st_mode))
 
 
@@ -271,12 +282,7 @@ def atomic_set(declared=None):
 
 def _check_directory_target(path, force):
     """The folder to replace (symlinks followed) and whether it exists."""
-    shown = printable(os.fspath(path))
-    real = Path(os.path.realpath(path))
-    try:
-        st = os.stat(real)
-    except FileNotFoundError:
-        st = None
+    shown, real, st = _lookup(path)
     if st is not None:
         if not stat.S_ISDIR(st.st_mode):
             raise os_error(FileExistsError if stat.S_ISREG(st.st_mode) else SpecialFileError,
@@ -285,9 +291,7 @@ def _check_directory_target(path, force):
         if not force:
             raise os_error(FileExistsError, errno.EEXIST, f"{shown}: already exists (use "
                            "--force / force=True to replace it)")
-    if not real.parent.is_dir():
-        raise os_error(FileNotFoundError, errno.ENOENT,
-                       f"{shown}: folder {printable(real.parent)} does not exist")
+    _parent_exists(shown, real)
     return real, st is not None
 
 
