@@ -322,8 +322,6 @@ AREAS = sorted({_area(p) for p in _python_files()})
 PRIVATE_IMPORTS_PENDING = {
     "benchmarks": "fitting._init/_problem/_residual/_layout/_solver/_ensemble/_logprob/_compile:"
                   " a public (unstable) internals module, [engine] issue 22",
-    "microfit.cli": "fitting._problem.bucket_size in cli/warmup.py (a public name once row "
-                    "counts are data, [engine] issue 22)",
     "tests": "fitting._compile/_layout/_problem/_solver/_assess/_derived/_texel_batch, "
              "maps._solver, cli._common/_clock: each owner's test files ([engine] 22, "
              "[guard-maps] 23, [guard-cli] 21)",

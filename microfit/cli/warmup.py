@@ -70,7 +70,7 @@ def configurations(args):
 def default_rows():
     """One row count per bucket of the padded fitting programs, up to
     :data:`DEFAULT_MAX_ROWS`: a fit of any table of those sizes then compiles nothing."""
-    from ..fitting._problem import bucket_size
+    from ..fitting import bucket_size
 
     rows = [bucket_size(1)]
     while rows[-1] < DEFAULT_MAX_ROWS:
