@@ -14,10 +14,10 @@ one fresh temporary folder for the whole run (subprocesses inherit it, so a CLI 
 what an earlier CLI process compiled). In this process microfit's persistent cache stays off
 (programs are shared between tests through the in-memory cache only) and is switched off again
 after every test that turned it on (an in-process CLI call does), so no test depends on the
-order the tests run in. (A session-wide persistent cache, loading serialised executables into
-this process for every test, was tried this round; the one full run with it ended in a
-segmentation fault inside XLA's compiler in ``test_sampling.py`` after ~1,150 tests, so it is
-off until that is understood.) ``@pytest.mark.cold_cache`` / :data:`COLD_CACHE` mark the tests
+order the tests run in. (A session-wide persistent cache was
+tried and reverted in an earlier round after a segmentation fault inside XLA's compiler after
+~1,150 tests; the cause was the number of executables alive in one process, not the cache:
+see :func:`programs_released_after_module`.) ``@pytest.mark.cold_cache`` / :data:`COLD_CACHE` mark the tests
 that must see a cold path; with the cache off in-process they need nothing more.
 """
 
@@ -72,6 +72,23 @@ def jax_precision(request):
         raise ValueError(f"precision marker must be one of {sorted(PRECISIONS)}, got {name!r}")
     with jax.enable_x64(PRECISIONS[name]):
         yield name
+
+
+@pytest.fixture(autouse=True, scope="module")
+def programs_released_after_module():
+    """Every executable held in memory released after each test module.
+
+    An XLA:CPU executable holds about three memory mappings; a whole run in one process
+    compiled enough of them to pass the kernel's ``vm.max_map_count`` (65,530) and crashed
+    inside LLVM (a segmentation fault in ``backend_compile_and_load`` after ~1,150 tests).
+    """
+    yield
+    import gc
+
+    from microfit.cache import release_programs
+
+    release_programs()
+    gc.collect()
 
 
 @pytest.fixture(autouse=True)

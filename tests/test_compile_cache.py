@@ -276,3 +276,32 @@ def test_compile_notice_is_told_of_compilations_only():
         cache.compiled(noticed_program, {}, jnp.ones(3), cache=memory, stats=stats)
     cache.compiled(noticed_program, {}, jnp.ones(4), cache=memory, stats=stats)
     assert heard == ["noticed_program"] and stats["count"] == 2
+
+
+def test_program_table_keeps_the_most_recently_used_within_its_bound():
+    """The in-memory table is bounded (each XLA:CPU executable holds memory mappings; an
+    unbounded table crashed a long process at the kernel's map limit): the least recently
+    used entry goes first, and a lookup counts as a use."""
+    from microfit.cache import MAX_PROGRAMS, ProgramTable
+
+    assert ProgramTable().limit == MAX_PROGRAMS
+    table = ProgramTable(limit=2)
+    table["a"], table["b"] = 1, 2
+    assert table.get("a") == 1  # "a" is now the most recent
+    table["c"] = 3
+    assert list(table) == ["a", "c"]
+    assert table.get("b") is None
+
+
+def test_release_programs_forgets_what_was_compiled():
+    """After :func:`release_programs` the same configuration is compiled again (and only then)."""
+    from microfit.cache import COMPILE_STATS, compiled, release_programs
+
+    fn = jax.jit(lambda x, *, k: x * k, static_argnames=("k",))
+    before = COMPILE_STATS["count"]
+    compiled(fn, {"k": 2}, jnp.ones(3))
+    compiled(fn, {"k": 2}, jnp.ones(3))
+    assert COMPILE_STATS["count"] == before + 1
+    release_programs()
+    compiled(fn, {"k": 2}, jnp.ones(3))
+    assert COMPILE_STATS["count"] == before + 2

@@ -24,11 +24,14 @@ from .programs import compile_notice as compile_notice
 from .programs import default_cache_dir as default_cache_dir
 from .programs import disable_persistent_cache as disable_persistent_cache
 from .programs import enable_persistent_cache as enable_persistent_cache
+from .programs import MAX_PROGRAMS as MAX_PROGRAMS
+from .programs import ProgramTable as ProgramTable
 from .programs import persistent_cache_dir as persistent_cache_dir
+from .programs import release_programs as release_programs
 from .store import ENTRY_FORMAT as ENTRY_FORMAT
 from .store import ENTRY_MAX_BYTES as ENTRY_MAX_BYTES
 
-__all__ = ["COMPILE_STATS", "ENTRY_FORMAT", "ENTRY_MAX_BYTES", "call", "compile_notice",
-           "compiled",
-           "default_cache_dir", "disable_persistent_cache", "enable_persistent_cache",
-           "persistent_cache_dir"]
+__all__ = ["COMPILE_STATS", "ENTRY_FORMAT", "ENTRY_MAX_BYTES", "MAX_PROGRAMS", "ProgramTable",
+           "call", "compile_notice", "compiled", "default_cache_dir",
+           "disable_persistent_cache", "enable_persistent_cache", "persistent_cache_dir",
+           "release_programs"]

@@ -15,6 +15,7 @@ failure to describe, authenticate or rebuild an executable falls back to compili
 
 from __future__ import annotations
 
+import collections
 import hashlib
 import os
 import platform
@@ -28,12 +29,45 @@ import numpy as np
 from . import _jax_compat
 from .store import ENTRY_FORMAT, open_store, warn_once
 
-__all__ = ["COMPILE_STATS", "call", "compiled", "compile_notice", "disable_persistent_cache",
-           "enable_persistent_cache", "persistent_cache_dir"]
+__all__ = ["COMPILE_STATS", "MAX_PROGRAMS", "ProgramTable", "call", "compiled",
+           "compile_notice", "disable_persistent_cache", "enable_persistent_cache",
+           "persistent_cache_dir", "release_programs"]
+
+#: The most executables one table keeps in memory. Each XLA:CPU executable holds about three
+#: memory mappings of its code; a process that compiles without bound (a resident server, a
+#: long test run) reaches the kernel's ``vm.max_map_count`` (65,530 by default, ~20,000
+#: executables) and LLVM then crashes inside the next compilation. The least recently used
+#: executable is dropped past this bound (a later call compiles or loads it again).
+MAX_PROGRAMS = 2048
+
+
+class ProgramTable(collections.OrderedDict):
+    """Executables by key, least recently used first, at most ``limit`` of them."""
+
+    def __init__(self, limit=MAX_PROGRAMS):
+        super().__init__()
+        self.limit = limit
+
+    def get(self, key, default=None):
+        value = super().get(key, default)
+        if value is not default:
+            self.move_to_end(key)
+        return value
+
+    def __setitem__(self, key, value):
+        super().__setitem__(key, value)
+        self.move_to_end(key)
+        while len(self) > self.limit:
+            self.popitem(last=False)
+
 
 #: Ahead-of-time compiled executables, keyed by the static configuration and the shapes and
 #: dtypes of the dynamic arguments.
-_COMPILED = {}
+_COMPILED = ProgramTable()
+
+#: Every table :func:`compiled` has filled (the posterior keeps its own), for
+#: :func:`release_programs`.
+_TABLES = [_COMPILED]
 
 #: Compilations (``count``, ``seconds``) and executables loaded from the persistent cache
 #: (``loaded``, ``load_seconds``); tests count them, fits report them.
@@ -78,6 +112,18 @@ def enable_persistent_cache(path=None):
 def disable_persistent_cache():
     """Back to the in-memory cache only (the default)."""
     _STORE["store"] = None
+
+
+def release_programs():
+    """Forget every executable held in memory (microfit's tables and JAX's own caches).
+
+    Nothing is lost but time: a later call loads the program from the persistent cache or
+    compiles it again. Long-lived processes (the test suite between modules) call it so that
+    their memory mappings stay bounded (:data:`MAX_PROGRAMS`).
+    """
+    for table in _TABLES:
+        table.clear()
+    jax.clear_caches()
 
 
 def persistent_cache_dir():
@@ -130,6 +176,8 @@ def compiled(jitted, static, *dynamic, cache=None, stats=None):
         Another in-memory cache and counter (the posterior keeps its own).
     """
     cache = _COMPILED if cache is None else cache
+    if cache is not _COMPILED and all(cache is not table for table in _TABLES):
+        _TABLES.append(cache)
     stats = COMPILE_STATS if stats is None else stats
     leaves, treedef = jax.tree_util.tree_flatten(dynamic)
     x64 = bool(jax.config.jax_enable_x64)

@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ..cache import ProgramTable, compiled
 from ..params import SPECS, to_unconstrained
 from ._layout import Layout
 from ._prior import NUISANCE, NUISANCE_BOUNDS, entry_bounds, parse_prior
@@ -38,7 +39,7 @@ LIKELIHOODS = ("gaussian", "student-t")
 #: Compilations of the log-probability (count and seconds; ``loaded`` from the persistent
 #: cache), for tests and diagnostics.
 COMPILE_STATS = {"count": 0, "seconds": 0.0, "loaded": 0, "load_seconds": 0.0}
-_COMPILED = {}
+_COMPILED = ProgramTable()
 
 
 class LogProbArgs(NamedTuple):
@@ -163,8 +164,6 @@ def compile_log_prob(jitted, static, *dynamic):
     :func:`microfit.cache.call` does) keeps the per-call cost of emcee's many small
     calls at the executable's own dispatch.
     """
-    from ..cache import compiled
-
     return compiled(jitted, static, *dynamic, cache=_COMPILED, stats=COMPILE_STATS)
 
 
