@@ -28,23 +28,22 @@ def model_values(model, params, geo):
     return model.traced_eval_geometry(params, geo)
 
 
-def _channel(model, loss, params, problem, c):
-    """The residual of channel ``c`` at the constrained ``params``."""
+def _channels(model, loss, params, problem, chans):
+    """The residuals of the channels ``chans`` at the constrained ``params`` (one model
+    evaluation for all of them)."""
     f = model_values(model, params, problem.geo)
-    return residual_from_term(loss, f[c], problem.term[c], problem.eps[c], problem.cos_i,
-                              problem.scale[c], problem.cauchy_c) * problem.norm * problem.rows
+    return tuple(
+        residual_from_term(loss, f[c], problem.term[c], problem.eps[c], problem.cos_i,
+                           problem.scale[c], problem.cauchy_c) * problem.norm * problem.rows
+        for c in chans
+    )
 
 
 def residual(model, layout, loss, z, problem):
     """The scaled residual at ``z``: a tuple of per-channel ``(N,)`` arrays (0 on the
     padding rows of a padded problem)."""
     params = layout.unpack(z, problem.fixed)
-    f = model_values(model, params, problem.geo)
-    return tuple(
-        residual_from_term(loss, f[c], problem.term[c], problem.eps[c], problem.cos_i,
-                           problem.scale[c], problem.cauchy_c) * problem.norm * problem.rows
-        for c in range(len(problem.y))
-    )
+    return _channels(model, loss, params, problem, range(len(problem.y)))
 
 
 def objective(model, layout, loss, z, problem):
@@ -61,37 +60,37 @@ def objective_jit(z, problem, *, model, layout, loss):
 def columns(model, layout, loss, z, problem):
     """Per channel, the residual and its nonzero Jacobian columns ``[(entry, dr_c/dz_entry)]``.
 
-    One JVP per free entry and channel, with every other parameter a constant, so each
-    tangent flows only through the terms that depend on it. The sparsity is structural: the
-    entry ``k`` of a per-channel colour (``f0[k]``, ...) touches channel ``k`` only, so it is
-    never differentiated, stored or summed for the other channels (the shared roughness
-    touches all). This is several times faster on XLA:CPU than ``jax.jacfwd`` of the whole
-    residual, whose vmapped ``(P, N)`` tangents defeat fusion. The chain rule through the
-    bound transforms is the diagonal ``dp/dz``.
+    One JVP per free entry, with every other parameter a constant, so each tangent flows only
+    through the terms that depend on it. A shared entry (the roughness) is differentiated once
+    for every channel; the entry ``k`` of a per-channel colour (``f0[k]``, ...) touches
+    channel ``k`` only, so it is never differentiated, stored or summed for the other channels
+    (the sparsity is structural). This is several times faster on XLA:CPU than ``jax.jacfwd``
+    of the whole residual, whose vmapped ``(P, N)`` tangents defeat fusion, and one JVP per
+    entry (not per entry and channel) keeps the program, and its compile time, small. The
+    chain rule through the bound transforms is the diagonal ``dp/dz``.
     """
     params = layout.unpack(z, problem.fixed)
     dpdz = layout.jacobian_diag(z)
-    out = []
-    for c in range(len(problem.y)):
-        cols, k = [], 0
-        for name, size in zip(layout.names, layout.sizes):
-            colour = SPECS[name].colour
-            for j in range(size):
-                if colour and size > 1 and j != c:
-                    k += 1
-                    continue
-                value = params[name][j] if colour else params[name]
+    n_ch = len(problem.y)
+    cols = [[] for _ in range(n_ch)]
+    k = 0
+    for name, size in zip(layout.names, layout.sizes):
+        colour = SPECS[name].colour
+        for j in range(size):
+            chans = (j,) if colour and size > 1 else tuple(range(n_ch))
+            value = params[name][j] if colour else params[name]
 
-                def single(t, name=name, j=j, colour=colour, c=c):
-                    q = dict(params)
-                    q[name] = params[name].at[j].set(t) if colour else t
-                    return _channel(model, loss, q, problem, c)
+            def single(t, name=name, j=j, colour=colour, chans=chans):
+                q = dict(params)
+                q[name] = params[name].at[j].set(t) if colour else t
+                return _channels(model, loss, q, problem, chans)
 
-                _, col = jax.jvp(single, (value,), (jnp.ones_like(value),))
-                cols.append((k, col * dpdz[k]))
-                k += 1
-        out.append((_channel(model, loss, params, problem, c), cols))
-    return out
+            _, tangents = jax.jvp(single, (value,), (jnp.ones_like(value),))
+            for c, col in zip(chans, tangents):
+                cols[c].append((k, col * dpdz[k]))
+            k += 1
+    values = _channels(model, loss, params, problem, range(n_ch))
+    return [(values[c], cols[c]) for c in range(n_ch)]
 
 
 def jacobian(model, layout, loss, z, problem):

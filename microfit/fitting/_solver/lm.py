@@ -49,42 +49,48 @@ def solve(limits, z0, problem, *, model, layout, loss, step_tol, absolute):
                     bounded=layout.bounded)
     dtype = z0.dtype
     p = z0.shape[0]
-    jtj0, g0, rss0 = terms(z0, problem)
-    ok0, _ = check(z0, jtj0, g0, rss0)
     tiny = jnp.asarray(jnp.finfo(dtype).tiny, dtype)
 
+    # The linearisation is traced once, in the loop's body: its first pass (k = 0) only
+    # evaluates the terms at z0 (a zero step, always accepted), the later ones at the trial
+    # point. Tracing it a second time before the loop doubled the program (and its compile
+    # time) for one evaluation; the iterates are the same.
     def cond(state):
-        return (state["k"] < max_steps) & ~state["done"]
+        return (state["k"] <= max_steps) & ~state["done"]
 
     def body(state):
         z, jtj, g, rss, mu, nu = (state[k] for k in ("z", "jtj", "g", "rss", "mu", "nu"))
+        first = state["k"] == 0
         diag = jnp.diagonal(jtj)
         scale = jnp.maximum(diag, DAMPING_FLOOR * jnp.max(diag) + tiny)
-        h = -equilibrated_inv(jtj + mu * jnp.diag(scale)) @ g
+        h = jnp.where(first, 0.0, -equilibrated_inv(jtj + mu * jnp.diag(scale)) @ g)
         z_new = z + h
         jtj_n, g_n, rss_n = terms(z_new, problem)
         predicted = -(2.0 * (h @ g) + h @ (jtj @ h))
         actual = rss - rss_n
         gain = actual / jnp.maximum(predicted, tiny)
-        accept = jnp.isfinite(rss_n) & (gain > 0)
-        mu_acc = mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3)
+        accept = first | (jnp.isfinite(rss_n) & (gain > 0))
+        mu_acc = jnp.where(first, mu, mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3))
         pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
         z, jtj, g, rss = pick(z_new, z), pick(jtj_n, jtj), pick(g_n, g), pick(rss_n, rss)
         ok, _ = check(z, jtj, g, rss)
         small = (jnp.abs(actual) <= rtol * rss) & (predicted <= rtol * rss) & (
             jnp.max(jnp.abs(h)) <= rtol * (1.0 + jnp.max(jnp.abs(z))))
         stalled = jnp.max(jnp.abs(h)) <= 1e-15 * (1.0 + jnp.max(jnp.abs(z)))
-        done = (accept & (ok | small)) | (jnp.max(jnp.abs(g)) <= atol) | stalled
+        gradient_small = jnp.max(jnp.abs(g), initial=0.0) <= atol
+        done = jnp.where(first, ok | gradient_small | (p == 0),
+                         (accept & (ok | small)) | gradient_small | stalled)
         return dict(z=z, jtj=jtj, g=g, rss=rss, mu=jnp.where(accept, mu_acc, mu * nu),
                     nu=jnp.where(accept, 2.0, 2.0 * nu).astype(dtype), k=state["k"] + 1,
                     done=done)
 
-    state = dict(z=z0, jtj=jtj0, g=g0, rss=rss0, mu=jnp.asarray(limits.damping, dtype),
-                 nu=jnp.asarray(2.0, dtype), k=jnp.asarray(0),
-                 done=ok0 | (jnp.max(jnp.abs(g0)) <= atol) | (p == 0))
+    state = dict(z=z0, jtj=jnp.eye(p, dtype=dtype), g=jnp.zeros(p, dtype),
+                 rss=jnp.asarray(jnp.inf, dtype), mu=jnp.asarray(limits.damping, dtype),
+                 nu=jnp.asarray(2.0, dtype), k=jnp.asarray(0), done=jnp.asarray(False))
     # One while loop, its body traced once: unrolling the first steps (as before 2026-12-16)
     # cost more compile time than it saved (benchmarks/results/fit_solver_notes.md).
     state = jax.lax.while_loop(cond, body, state)
+    state["k"] = state["k"] - 1
     code = jnp.where(state["done"], 0, MAX_STEPS_CODES[1])
     code = jnp.where(jnp.isfinite(state["rss"]), code, NONFINITE)
     return SolveOutput(state["z"], code, state["k"], state["jtj"], state["g"], state["rss"])
