@@ -473,7 +473,8 @@ def material(maps: ParameterMaps) -> MapsMaterial:
         seen["anisotropyStrength"] = dequantise(aniso_q[:, 2])
     if not metal.all():
         factors["ior"] = float(np.max(values["ior"]))
-        seen["ior"] = values["ior"]
+        # Per texel, as the other values (one ior for uniform F0 would make F0 (3,)).
+        seen["ior"] = np.broadcast_to(np.asarray(values["ior"], np.float64), (n,))
     if plan.choices["specular"] and not metal.all():
         spec_q = quantise(srgb_encode(values["specularColorFactor"]))
         images["specularColor"] = spec_q.reshape(shape)
