@@ -116,3 +116,83 @@ def side_by_side(path, images, exposure=None):
     row = np.concatenate(sum(([s, gap] for s in srgb), [])[:-1], axis=1)
     Image.fromarray((row * 255 + 0.5).astype(np.uint8)).save(path)
     return path
+
+
+# The maps quad (microfit.export.gltf_maps.quad: the xy plane facing +z, longer side 1,
+# texel row 0 at the top) in the same scene.
+
+
+def quad_texels(height, width, size=SIZE):
+    """Per pixel of the frame, the row-major index of the quad's texel under its centre, or
+    -1 outside the quad; ``(size, size)`` int."""
+    a, b = 0.5 * width / max(height, width), 0.5 * height / max(height, width)
+    c = (np.arange(size) + 0.5) / size * 2 - 1
+    x, y = np.meshgrid(c, -c)
+    inside = (np.abs(x) < a) & (np.abs(y) < b)
+    col = np.clip(((x + a) / (2 * a) * width).astype(int), 0, width - 1)
+    row = np.clip(((b - y) / (2 * b) * height).astype(int), 0, height - 1)
+    return np.where(inside, row * width + col, -1)
+
+
+def maps_render(model, params, normals, tangents=None, size=SIZE, scale=None):
+    """microfit's linear radiance ``(size, size, 3)`` of the maps quad: each texel shaded in
+    its own frame (:func:`microfit.maps.capture.texel_frames` of the capture's normal and
+    tangent maps, ``(H, W, 3)``) with its own parameters (``params``: name -> ``(H, W[, 3])``),
+    the nearest texel per pixel (orthographic camera and directional light: every point of a
+    texel sees the same directions, so the texel's radiance is the pixel's). ``scale``
+    ``(H, W, 3)``: a factor on each texel's BRDF (e.g. :func:`threejs_compensation`)."""
+    import jax
+
+    from microfit.maps.capture import texel_frames
+
+    height, width = normals.shape[:2]
+    n, t, b = texel_frames(normals.reshape(-1, 3),
+                           None if tangents is None else tangents.reshape(-1, 3))
+
+    def local(w):
+        return np.stack([t @ w, b @ w, n @ w], axis=-1)
+
+    wi, wo = local(np.asarray(LIGHT)), local(np.array([0.0, 0.0, 1.0]))
+    flat = {k: np.asarray(v, np.float64).reshape((height * width,) + np.shape(v)[2:])
+            for k, v in params.items()}
+    f = np.asarray(jax.vmap(lambda p, a, o: model.eval(p, a[None], o[None])[0])(flat, wi, wo),
+                   np.float64)
+    if scale is not None:
+        f = f * np.asarray(scale, np.float64).reshape(height * width, -1)
+    radiance = f * np.clip(wi[:, 2:3], 0.0, None) * IRRADIANCE
+    index = quad_texels(height, width, size)
+    return np.where(index[..., None] >= 0, radiance[np.maximum(index, 0)], 0.0)
+
+
+def uniform_texels(*maps):
+    """Per texel ``(H, W)`` bool: it and its 8 neighbours hold the same values in every map
+    (``(H, W[, C])``), so a renderer's bilinear filtering does not change it; edge texels
+    are not."""
+    height, width = maps[0].shape[:2]
+    ok = np.zeros((height, width), bool)
+    ok[1:-1, 1:-1] = True
+    for m in maps:
+        m = np.asarray(m).reshape(height, width, -1)
+        for di in (-1, 0, 1):
+            for dj in (-1, 0, 1):
+                same = np.all(m[1:-1, 1:-1] == m[1 + di:height - 1 + di,
+                                                 1 + dj:width - 1 + dj], axis=-1)
+                ok[1:-1, 1:-1] &= same
+    return ok
+
+
+def threejs_compensation(f0, alpha, normals):
+    """three.js's multiple-scattering compensation of direct light, ``(H, W, 3)``: its GGX
+    lobe times ``1 + F0 (1 / E(mu_o) - 1)`` (Turquin 2019, "Practical multiple scattering
+    compensation for microfacet models", eq. 16; three.js 0.187 ``lights_fragment_begin``:
+    ``E`` its DFG table's ``x + y`` at ``(roughness, n . v)``, roughness at least 0.045), for
+    the view ``+z`` and the (mapped) normals ``(H, W, 3)``; ``E`` here is microfit's
+    directional albedo of the same lobe (:func:`microfit.energy.albedo`)."""
+    from microfit import energy
+
+    n = np.asarray(normals, np.float64)
+    mu = n[..., 2] / np.linalg.norm(n, axis=-1)
+    r = np.maximum(np.sqrt(np.asarray(alpha, np.float64)), 0.045)
+    e = np.asarray(energy.albedo(mu, r * r), np.float64)
+    return 1.0 + np.asarray(f0, np.float64) * (1.0 / e[..., None] - 1.0)
+

@@ -1,0 +1,162 @@
+"""Render check of the maps glTF, three.js: a fit-maps folder of a 16 x 16 capture with a
+normal map exported to glTF (:mod:`microfit.export.gltf_maps`), drawn by three.js in headless
+Chromium (the machinery of :mod:`test_render_threejs`) in the shared scene
+(:mod:`render_scene`: orthographic camera from ``+z``, one directional light), against
+microfit's own render of the same quad (each texel shaded in its own frame), in linear
+radiance over the texels that bilinear filtering leaves alone.
+
+The quad is a metal (GGX, height-correlated Smith, Schlick: microfit's default model is
+glTF's metal model exactly), one material, in four quadrants of normals: flat (top left),
+tilted 30 deg towards ``+x`` (top right, away from the light), 30 deg towards ``+y`` (bottom
+left, towards it) and along the half vector of light and view (bottom right, the highlight).
+Drawn flat, the three tilted quadrants would have the flat one's radiance.
+
+The target model: what the file holds (normals, roughness and F0 read back from its 8-bit
+textures) in three.js's shading, which multiplies the GGX lobe of direct light by Turquin's
+multiple-scattering compensation (:func:`render_scene.threejs_compensation`; +5 to +8 % for
+F0 = 1 at this roughness). The fit's render (the maps, single scattering) differs from it by
+what the target model predicts.
+
+Bound (log-RMS, 64 x 64 from 8 x 8 supersampling, measured: three.js 0.187.0, Chromium
+SwiftShader; benchmarks/results/render_maps.md) in :data:`BOUND`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import render_scene as rs
+from test_export_gltf import validate
+from test_export_maps import decoded, make_maps, read_gltf, texture
+from test_render_threejs import browser, threejs_render  # noqa: F401 (a fixture)
+
+from microfit import Model
+from microfit.io.exr import write_exr
+
+H = W = 16
+TILT = np.radians(30.0)
+#: three.js against the target model over the uniform texels (576 of the 64 x 64 pixels),
+#: log-RMS. Measured 0.0018 (quadrant means within 0.32 %); against the fit's render 0.0503,
+#: the target model predicting 0.0486 of it (three.js's compensation); drawn flat, 1.93.
+BOUND = 0.01
+
+
+def _normals():
+    """The capture's normal map ``(H, W, 3)``: the four quadrants of the module notes."""
+    half = np.asarray(rs.LIGHT) + [0.0, 0.0, 1.0]
+    out = np.empty((H, W, 3))
+    out[:H // 2, :W // 2] = [0.0, 0.0, 1.0]
+    out[:H // 2, W // 2:] = [np.sin(TILT), 0.0, np.cos(TILT)]
+    out[H // 2:, :W // 2] = [0.0, np.sin(TILT), np.cos(TILT)]
+    out[H // 2:, W // 2:] = half / np.linalg.norm(half)
+    return out
+
+
+def _capture(folder, normals):
+    """A capture manifest with the normal map and one (unused) image."""
+    folder.mkdir()
+    write_exr(folder / "normal.exr", {c: normals[..., k].astype(np.float32)
+                                      for k, c in enumerate("XYZ")})
+    write_exr(folder / "img.exr", {c: np.full((H, W), 0.1, np.float32) for c in "RGB"})
+    manifest = folder / "capture.json"
+    manifest.write_text(json.dumps({
+        "format": "microfit.capture/1", "width": W, "height": H, "channels": ["R", "G", "B"],
+        "images": [{"file": "img.exr", "light": [0, 0, 1], "view": [0.3, 0, 1]}],
+        "normal_map": "normal.exr"}))
+    return manifest
+
+
+def _file_normals(path):
+    """The unit normals ``(H, W, 3)`` a viewer reads from the ``normalTexture`` (bytes
+    ``/ 255 * 2 - 1``, x and y times ``scale``, normalised: glTF 2.0 sec. 3.9.3)."""
+    doc, blob = read_gltf(path)
+    info = doc["materials"][0]["normalTexture"]
+    n = texture(doc, blob, info) / 255.0 * 2.0 - 1.0
+    n[..., :2] *= info.get("scale", 1.0)
+    return n / np.linalg.norm(n, axis=-1, keepdims=True)
+
+
+@pytest.fixture(scope="module")
+def quad(tmp_path_factory, browser):  # noqa: F811 (the imported fixture)
+    from microfit import cli
+
+    root = tmp_path_factory.mktemp("render_maps")
+    normals = _normals()
+    capture = _capture(root / "capture", normals)
+    model = Model()
+    params = {"alpha": np.full((H, W), 0.2), "f0": np.tile([1.0, 0.78, 0.34], (H, W, 1))}
+    params = {k: v.astype(np.float32).astype(np.float64) for k, v in params.items()}
+    folder = make_maps(root / "maps", model, params, H, W, source=str(capture))
+    path = root / "quad.gltf"
+    assert cli.main(["export", str(folder), "--to", "gltf", "-o", str(path), "--quiet"]) == 0
+    index = rs.quad_texels(H, W)
+    uniform = rs.uniform_texels(normals, *params.values()).reshape(-1)
+    # What the file holds, read back as a viewer does.
+    _, values = decoded(path)
+    assert np.all(values["metallicFactor"] == 1.0)
+    file_normals = _file_normals(path)
+    held = {"alpha": values["roughnessFactor"] ** 2, "f0": values["baseColorFactor"]}
+    flat = np.tile([0.0, 0.0, 1.0], (H, W, 1))
+    return {"path": path, "index": index, "normals": normals, "file_normals": file_normals,
+            "mask": (index >= 0) & uniform[np.maximum(index, 0)],
+            "theirs": threejs_render(browser, path, root / "page"),
+            "target": rs.maps_render(model, held, file_normals, scale=rs.threejs_compensation(
+                held["f0"], held["alpha"], file_normals)),
+            "fit": rs.maps_render(model, params, normals),
+            "fit_flat": rs.maps_render(model, params, flat)}
+
+
+def _quadrant_means(image, index):
+    """Mean radiance ``(4, 3)`` of the uniform texels' pixels per quadrant (flat, +x, +y,
+    half vector)."""
+    row, col = index // W, index % W
+    inner = (index >= 0) & (row % (H // 2) > 0) & (row % (H // 2) < H // 2 - 1) \
+        & (col % (W // 2) > 0) & (col % (W // 2) < W // 2 - 1)
+    out = []
+    for top, left in ((True, True), (True, False), (False, True), (False, False)):
+        m = inner & ((row < H // 2) == top) & ((col < W // 2) == left)
+        out.append(image[m].mean(axis=0))
+    return np.asarray(out)
+
+
+def test_normal_texture_holds_the_capture_normals(quad):
+    err = np.degrees(np.arccos(np.clip(np.sum(quad["file_normals"] * quad["normals"], -1),
+                                       -1.0, 1.0)))
+    assert err.max() < 0.5, err.max()  # 8 bits: 0.32 deg measured
+
+
+def test_threejs_draws_the_target_model(quad):
+    assert quad["mask"].sum() > 100
+    assert rs.log_rms(quad["theirs"], quad["target"], quad["mask"]) < BOUND
+
+
+def test_threejs_draws_the_fit_within_the_predicted_difference(quad):
+    predicted = rs.log_rms(quad["target"], quad["fit"], quad["mask"])
+    assert rs.log_rms(quad["theirs"], quad["fit"], quad["mask"]) < predicted + BOUND
+
+
+def test_tilted_regions_are_not_drawn_flat(quad):
+    """Each tilted quadrant's radiance over the flat one's: three.js's as the target model's
+    (within the bound), and the fit's far from 1 (a quad drawn flat has ratio 1)."""
+    fit, target, theirs = (np.log(_quadrant_means(quad[k], quad["index"]))
+                           for k in ("fit", "target", "theirs"))
+    fit, target, theirs = fit[1:] - fit[0], target[1:] - target[0], theirs[1:] - theirs[0]
+    assert np.all(np.abs(fit) > 0.3), fit
+    assert np.abs(theirs - target).max() < BOUND, (theirs, target)
+    # Drawn flat, the check would see this (the normalTexture lost).
+    assert rs.log_rms(quad["fit_flat"], quad["fit"], quad["mask"]) > 10 * BOUND
+
+
+def test_validator_reports_no_errors_or_warnings(quad):
+    (issues,) = validate([quad["path"]])
+    codes = [m["code"] for m in issues["messages"]]
+    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, codes
+
+
+def test_figures(quad):
+    """With ``MICROFIT_RENDER_FIGURES=DIR``: microfit's render of the fit | three.js's |
+    10 x |difference| | the target model's | microfit's render of the fit drawn flat."""
+    rs.figure("render_maps_threejs.png", [quad["fit"], quad["theirs"],
+                                          10 * np.abs(quad["theirs"] - quad["fit"]),
+                                          quad["target"], quad["fit_flat"]])
