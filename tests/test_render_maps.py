@@ -9,7 +9,10 @@ The quad is a metal (GGX, height-correlated Smith, Schlick: microfit's default m
 glTF's metal model exactly), one material, in four quadrants of normals: flat (top left),
 tilted 30 deg towards ``+x`` (top right, away from the light), 30 deg towards ``+y`` (bottom
 left, towards it) and along the half vector of light and view (bottom right, the highlight).
-Drawn flat, the three tilted quadrants would have the flat one's radiance.
+Drawn flat, the three tilted quadrants would have the flat one's radiance. A second quad, an
+anisotropic metal with flat normals and a tangent map turning its right half by 50 deg
+(:func:`brushed`), checks the directions relative to each texel's tangent in three.js's
+picture (ignored, the halves would be alike).
 
 The target model: what the file holds (normals, roughness and F0 read back from its 8-bit
 textures) in three.js's shading, which multiplies the GGX lobe of direct light by Turquin's
@@ -32,6 +35,7 @@ from test_export_maps import decoded, make_maps, read_gltf, texture
 from test_render_threejs import browser, threejs_render  # noqa: F401 (a fixture)
 
 from microfit import Model
+from microfit.export import gltf
 from microfit.io.exr import write_exr
 
 H = W = 16
@@ -39,6 +43,8 @@ TILT = np.radians(30.0)
 #: three.js against the target model over the uniform texels (576 of the 64 x 64 pixels),
 #: log-RMS. Measured 0.0018 (quadrant means within 0.32 %); against the fit's render 0.0503,
 #: the target model predicting 0.0486 of it (three.js's compensation); drawn flat, 1.93.
+#: The brushed quad (672 pixels): 0.0001 against the target, 0.0283 against the fit where
+#: 0.0284 is predicted; with the tangent map ignored, 3.90.
 BOUND = 0.01
 
 
@@ -53,18 +59,32 @@ def _normals():
     return out
 
 
-def _capture(folder, normals):
-    """A capture manifest with the normal map and one (unused) image."""
+def _capture(folder, normals, tangents=None):
+    """A capture manifest with the normal (and tangent) map and one (unused) image."""
     folder.mkdir()
-    write_exr(folder / "normal.exr", {c: normals[..., k].astype(np.float32)
-                                      for k, c in enumerate("XYZ")})
+    frames = {"normal": normals} if tangents is None else {"normal": normals,
+                                                           "tangent": tangents}
+    for name, arr in frames.items():
+        write_exr(folder / f"{name}.exr", {c: arr[..., k].astype(np.float32)
+                                           for k, c in enumerate("XYZ")})
     write_exr(folder / "img.exr", {c: np.full((H, W), 0.1, np.float32) for c in "RGB"})
     manifest = folder / "capture.json"
     manifest.write_text(json.dumps({
         "format": "microfit.capture/1", "width": W, "height": H, "channels": ["R", "G", "B"],
         "images": [{"file": "img.exr", "light": [0, 0, 1], "view": [0.3, 0, 1]}],
-        "normal_map": "normal.exr"}))
+        **{f"{name}_map": f"{name}.exr" for name in frames}}))
     return manifest
+
+
+def _export(root, model, params, capture):
+    """The maps folder of ``params`` (float32, as fit-maps writes) and its ``.gltf``."""
+    from microfit import cli
+
+    params = {k: v.astype(np.float32).astype(np.float64) for k, v in params.items()}
+    folder = make_maps(root / "maps", model, params, H, W, source=str(capture))
+    path = root / "quad.gltf"
+    assert cli.main(["export", str(folder), "--to", "gltf", "-o", str(path), "--quiet"]) == 0
+    return params, path
 
 
 def _file_normals(path):
@@ -79,17 +99,12 @@ def _file_normals(path):
 
 @pytest.fixture(scope="module")
 def quad(tmp_path_factory, browser):  # noqa: F811 (the imported fixture)
-    from microfit import cli
-
     root = tmp_path_factory.mktemp("render_maps")
     normals = _normals()
-    capture = _capture(root / "capture", normals)
     model = Model()
-    params = {"alpha": np.full((H, W), 0.2), "f0": np.tile([1.0, 0.78, 0.34], (H, W, 1))}
-    params = {k: v.astype(np.float32).astype(np.float64) for k, v in params.items()}
-    folder = make_maps(root / "maps", model, params, H, W, source=str(capture))
-    path = root / "quad.gltf"
-    assert cli.main(["export", str(folder), "--to", "gltf", "-o", str(path), "--quiet"]) == 0
+    params, path = _export(root, model, {"alpha": np.full((H, W), 0.2),
+                                         "f0": np.tile([1.0, 0.78, 0.34], (H, W, 1))},
+                           _capture(root / "capture", normals))
     index = rs.quad_texels(H, W)
     uniform = rs.uniform_texels(normals, *params.values()).reshape(-1)
     # What the file holds, read back as a viewer does.
@@ -148,15 +163,69 @@ def test_tilted_regions_are_not_drawn_flat(quad):
     assert rs.log_rms(quad["fit_flat"], quad["fit"], quad["mask"]) > 10 * BOUND
 
 
-def test_validator_reports_no_errors_or_warnings(quad):
-    (issues,) = validate([quad["path"]])
-    codes = [m["code"] for m in issues["messages"]]
-    assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, codes
+@pytest.fixture(scope="module")
+def brushed(tmp_path_factory, browser):  # noqa: F811 (the imported fixture)
+    """A flat anisotropic metal quad whose tangent map turns the right half by 50 deg: the
+    fitted direction (69 deg from the texel's tangent) lies 60 deg from the highlight's
+    azimuth on the left and 10 deg on the right, 250 times brighter."""
+    root = tmp_path_factory.mktemp("render_maps_brushed")
+    normals = np.tile([0.0, 0.0, 1.0], (H, W, 1))
+    turn = np.where(np.arange(W) >= W // 2, np.radians(50.0), 0.0)[None, :] * np.ones((H, 1))
+    tangents = np.stack([np.cos(turn), np.sin(turn), np.zeros_like(turn)], axis=-1)
+    model = Model(anisotropic=True)
+    params, path = _export(root, model, {
+        "alpha_x": np.full((H, W), 0.3), "alpha_y": np.full((H, W), 0.03),
+        "rotation": np.full((H, W), 1.2), "f0": np.tile([0.95, 0.95, 0.95], (H, W, 1))},
+        _capture(root / "capture", normals, tangents))
+    _, values = decoded(path)
+    # The file's values as microfit parameters: the direction in the quad's tangent space.
+    held = {k: np.asarray(v, np.float64) for k, v in
+            gltf.material_params(values, True, True, False).items() if k != "f90"}
+    index = rs.quad_texels(H, W)
+    uniform = rs.uniform_texels(tangents, *params.values()).reshape(-1)
+    return {"path": path, "index": index,
+            "mask": (index >= 0) & uniform[np.maximum(index, 0)],
+            "theirs": threejs_render(browser, path, root / "page"),
+            "target": rs.maps_render(model, held, normals, scale=rs.threejs_compensation(
+                held["f0"], np.minimum(held["alpha_x"], held["alpha_y"]), normals)),
+            "fit": rs.maps_render(model, params, normals, tangents),
+            "fit_untangented": rs.maps_render(model, params, normals)}
 
 
-def test_figures(quad):
+def test_threejs_draws_the_tangent_mapped_anisotropy(brushed):
+    b = brushed
+    assert b["mask"].sum() > 100
+    assert rs.log_rms(b["theirs"], b["target"], b["mask"]) < BOUND
+    predicted = rs.log_rms(b["target"], b["fit"], b["mask"])
+    assert rs.log_rms(b["theirs"], b["fit"], b["mask"]) < predicted + BOUND
+
+
+def test_anisotropy_turns_with_the_tangent_map(brushed):
+    """The right half over the left: three.js's as the target model's, the fit's far from 1;
+    directions relative to the quad's tangent (the tangent map ignored) would be seen."""
+    b, right = brushed, brushed["index"] % W >= W // 2
+
+    def ratio(image):
+        return float(np.log(image[b["mask"] & right].mean() / image[b["mask"] & ~right].mean()))
+
+    assert ratio(b["fit"]) > 3.0
+    assert abs(ratio(b["theirs"]) - ratio(b["target"])) < BOUND
+    assert rs.log_rms(b["fit_untangented"], b["fit"], b["mask"]) > 10 * BOUND
+
+
+def test_validator_reports_no_errors_or_warnings(quad, brushed):
+    for issues in validate([quad["path"], brushed["path"]]):
+        codes = [m["code"] for m in issues["messages"]]
+        assert issues["numErrors"] == 0 and issues["numWarnings"] == 0, codes
+
+
+def test_figures(quad, brushed):
     """With ``MICROFIT_RENDER_FIGURES=DIR``: microfit's render of the fit | three.js's |
-    10 x |difference| | the target model's | microfit's render of the fit drawn flat."""
+    10 x |difference| | the target model's | microfit's render of the fit drawn flat (the
+    brushed quad: with the tangent map ignored)."""
     rs.figure("render_maps_threejs.png", [quad["fit"], quad["theirs"],
                                           10 * np.abs(quad["theirs"] - quad["fit"]),
                                           quad["target"], quad["fit_flat"]])
+    rs.figure("render_maps_threejs_brushed.png", [
+        brushed["fit"], brushed["theirs"], 10 * np.abs(brushed["theirs"] - brushed["fit"]),
+        brushed["target"], brushed["fit_untangented"]])
