@@ -423,3 +423,17 @@ def test_blender_imports_the_textures_in_place(exported):
         sampled = pixels[min(int(v * h), h - 1), min(int(u * w), w - 1), :3]
         row, col = (0 if z > 0 else H - 1), (0 if x < 0 else W - 1)
         np.testing.assert_array_equal(sampled, png[row, col])
+
+
+def test_a_dielectric_of_uniform_grey_f0_exports(tmp_path):
+    """An all-dielectric maps folder whose F0 is one grey value exports (its one ior was read
+    back as a single value, not per texel: a broadcast error), with that value's ior."""
+    params = {"alpha": np.full((4, 4), 0.1), "f0": np.full((4, 4, 3), 0.04),
+              "diffuse_albedo": np.full((4, 4, 3), 0.5)}
+    from microfit import cli
+
+    folder = make_maps(tmp_path / "m", Model(diffuse=True), params, 4, 4)
+    out = tmp_path / "m.glb"
+    assert cli.main(["export", str(folder), "--to", "gltf", "-o", str(out), "--quiet"]) == 0
+    doc, _ = read_gltf(out)
+    assert abs(doc["materials"][0]["extensions"]["KHR_materials_ior"]["ior"] - 1.5) < 0.01
