@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import signal
 import socket
 import stat
@@ -28,10 +29,10 @@ ROWS = 240
 #: Lines (and JSON fields) that hold a wall time or say where the programs came from (a warm
 #: server holds them; a process loads them from the executable cache): the only bytes that
 #: may differ.
-TIME_LINE = re.compile(r"^\s*time\s+=.*$|^\d+\.\d+ s end to end.*$|\(\d+\.\d+ s end to end[^)]*\)",
-                       re.M)
+TIME_LINE = re.compile(r"^\s*time\s+=.*$|^\d+\.\d+ s end to end.*$|\(\d+\.\d+ s end to end[^)]*\)"
+                       r"|(?<=programs compiled in )\d+\.\d+ s", re.M)
 TIME_KEYS = {"compile_time_s", "wall_time_s", "load_time_s", "fit_time_s", "end_to_end_s",
-             "compiles", "executables_loaded"}
+             "compiles", "executables_loaded", "wall_s_this_run"}
 
 
 def _table(path, seed, preset="gold"):
@@ -90,11 +91,15 @@ def _strip_times(value):
     return value
 
 
-def _both(args, server, twins):
+def _both(args, server, twins, *, answered=True):
+    """``args`` with the server in A, then under ``MICROFIT_SERVER=off`` in B. ``answered``:
+    whether the server runs it (else the client answers it alone: --help, --version, a usage
+    error of a microfit subcommand, before any server is asked)."""
     a, b = twins
     before = _served_count(server)
     served = _run(args, server, a)
-    assert _served_count(server) == before + 1, "the server did not answer"
+    assert _served_count(server) == before + answered, (
+        "the server did not answer" if answered else "the server answered")
     local = _run(args, dict(server, MICROFIT_SERVER="off"), b)
     return served, local
 
@@ -175,6 +180,104 @@ def test_path_errors_are_the_same_line(server, twins):
     assert (served.stdout, served.stderr) == (local.stdout, local.stderr)
     assert len(served.stderr.splitlines()) == 1 and "fit.json" in served.stderr
     assert (a / "fit.json").read_bytes() == before
+
+
+@pytest.fixture(scope="module")
+def inputs(server, twins):
+    """The twin folders get the same input bytes: a fit JSON (fitted once, copied), an 8 x 8
+    capture (as tests/test_maps*.py write them, copied), and a table with a word where a
+    number belongs on its line 7. The server then warms the 240-row programs of ``warmup``
+    (into its memory and the executable cache), so that ``warmup`` compiles nothing served
+    or in-process and prints the same count."""
+    from data_synth.capture import write_capture
+
+    a, b = twins
+    fitted = _run(["fit", "t.csv", "-o", "in.json", "-q"], dict(server, MICROFIT_SERVER="off"), a)
+    assert fitted.returncode == 0, fitted.stderr
+    shutil.copyfile(a / "in.json", b / "in.json")
+    write_capture(a / "cap", 8, seed=1)
+    shutil.copytree(a / "cap", b / "cap")
+    lines = (a / "t.csv").read_text().splitlines()
+    header = next(i for i, line in enumerate(lines) if not line.startswith("#"))
+    row = lines[header + 2].split(",")
+    row[1] = "abc"
+    lines[header + 2] = ",".join(row)
+    for folder in twins:
+        (folder / "bad.csv").write_text("\n".join(lines[:header + 5]) + "\n")
+    warmed = _run(["warmup", "--rows", ROWS, "-q"], server, a)
+    assert warmed.returncode == 0, warmed.stderr
+    return twins
+
+
+def _tree(folder):
+    """Every file under ``folder`` (relative name -> bytes; a JSON file -> its value without
+    the wall times and compile counts, :data:`TIME_KEYS`)."""
+    files = {}
+    for path in sorted(folder.rglob("*")):
+        if path.is_file():
+            data = path.read_bytes()
+            files[str(path.relative_to(folder))] = (
+                _strip_times(json.loads(data)) if path.suffix == ".json" else data)
+    return files
+
+
+#: The other subcommands, as (argv, answered by the server, what the command writes in its
+#: folder). ``data-synth`` is no microfit subcommand: its own entry point
+#: (``data_synth.cli:main``) never asks a server, so it always runs in-process.
+EVERY_SUBCOMMAND = [
+    pytest.param(["compare", "t.csv", "--models", "ggx", "-o", "cmp.json"], True, ["cmp.json"],
+                 id="compare"),
+    pytest.param(["preview", "in.json", "-o", "s.png", "--size", "16", "--samples", "2"], True,
+                 ["s.png"], id="preview"),
+    pytest.param(["warmup", "--rows", ROWS], True, [], id="warmup"),
+    pytest.param(["fit-maps", "cap/capture.json", "--out-dir", "maps", "--tile-texels", "64"],
+                 True, ["maps"], id="fit-maps"),
+    pytest.param(["view", "in.json", "-o", "v.html"], True, ["v.html"], id="view"),
+    pytest.param(["fit", "bad.csv", "-o", "x.json"], True, [], id="malformed-csv"),
+    pytest.param(["bench", "--help"], True, [], id="bench-help"),  # bench parses its own argv
+    pytest.param(["stress", "--bogus"], True, [], id="stress-usage-error"),  # so does stress
+    pytest.param(["--version"], False, [], id="version"),
+    pytest.param(["--help"], False, [], id="help"),
+    pytest.param(["fit-maps", "--help"], False, [], id="fit-maps-help"),
+    pytest.param(["view", "in.json"], False, [], id="usage-error"),
+]
+
+
+@pytest.mark.parametrize("args, answered, writes", EVERY_SUBCOMMAND)
+def test_every_subcommand_served_is_the_in_process_run(inputs, server, args, answered, writes):
+    """Same exit status, stdout and stderr (but for wall times and compile notices), and the
+    same files, byte for byte (JSON but for its wall times and compile counts)."""
+    a, b = inputs
+    before = _tree(a)
+    assert before == _tree(b)
+    served, local = _both(args, server, inputs, answered=answered)
+    assert served.returncode == local.returncode, (served.stderr, local.stderr)
+    assert TIME_LINE.sub("", served.stdout) == TIME_LINE.sub("", local.stdout)
+    assert _no_notices(served.stderr) == _no_notices(local.stderr)
+    after = _tree(a)
+    assert after == _tree(b)
+    made = sorted({name.split("/")[0] for name in after if before.get(name) != after[name]})
+    assert made == writes
+    if served.returncode == 2:  # bad input: one line, the in-process one (compared above)
+        lines = _no_notices(served.stderr).splitlines()
+        assert len(lines) == 1 and lines[0].startswith("microfit: error: "), served.stderr
+    else:
+        assert served.returncode == 0 and (served.stdout or not answered), served.stderr
+
+
+def test_a_served_run_that_compiles_says_so(server, twins):
+    """A configuration no other test here fits: the server compiles it and says so on
+    stderr, as a process that compiles does (the in-process run after it loads it from the
+    executable cache); each run says so if and only if it compiled."""
+    args = ["fit", "t.csv", "--masking", "smith-separable", "--loss", "relative", "-o",
+            "cold.json"]
+    served, local = _both(args, server, twins)
+    compiles = []
+    for run, folder in zip((served, local), twins):
+        assert run.returncode == 0, run.stderr
+        compiles.append(json.loads((folder / "cold.json").read_text())["fit"]["compiles"])
+        assert ("microfit: compiling" in run.stderr) == (compiles[-1] > 0), run.stderr
+    assert compiles[0] > 0
 
 
 def test_two_concurrent_clients_in_their_own_folders(server, tmp_path):

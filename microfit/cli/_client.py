@@ -17,7 +17,8 @@ from .. import __version__
 from . import _wire
 from ._wire import socket_path
 
-__all__ = ["MODES", "describe", "run_served", "socket_path", "start", "status", "stop"]
+__all__ = ["MODES", "as_server", "describe", "run_served", "socket_path", "start", "status",
+           "stop"]
 
 #: ``MICROFIT_SERVER``: unset or empty (use a running server), ``auto`` (start one on the
 #: first call), ``off`` (always in-process).
@@ -25,6 +26,16 @@ MODES = ("", "auto", "off")
 
 #: Seconds a cancelled request may take to clean up before the client stops waiting.
 CANCEL_GRACE = 30.0
+
+#: Whether this process is the server (:func:`as_server`).
+_SERVER_PROCESS = {"on": False}
+
+
+def as_server():
+    """Mark this process as ``microfit serve``: from now on :func:`run_served` answers
+    ``None``, so a command line it runs as a process's own (``microfit.cli.main()``, which
+    then says when it compiles, as in-process) runs there instead of being sent to itself."""
+    _SERVER_PROCESS["on"] = True
 
 
 def _say(line):
@@ -169,7 +180,10 @@ def _start_timeout():
 
 def run_served(argv, *, auto=False):
     """Run ``argv`` in the server: its exit status, or ``None`` to run it in-process (after
-    one line on stderr saying why, unless simply no server is running)."""
+    one line on stderr saying why, unless simply no server is running; always in the
+    server itself, :func:`as_server`)."""
+    if _SERVER_PROCESS["on"]:
+        return None
     try:
         sock = _connect()
         if sock is None and auto:

@@ -210,9 +210,10 @@ class Server:
     def serve(self):
         """Listen until stopped, idle for ``idle_timeout`` seconds, or the source changes."""
         from .. import __version__
-        from . import _wire
+        from . import _client, _wire
 
         self._claim()
+        _client.as_server()
         self.identity = _wire.identity(__version__)
         try:
             self._warm()
@@ -363,7 +364,10 @@ class Server:
                    f"({time.monotonic() - started:.3f} s)")
 
     def _run(self, request, argv):
-        """Run ``argv`` as :func:`microfit.cli.main` would in the client's process."""
+        """Run ``argv`` as :func:`microfit.cli.main` would in the client's process: as the
+        process's own command line (``sys.argv``, ``main()``), so that it says when it
+        compiles exactly as the in-process run would (``main(argv)`` is a call from Python,
+        silent); :func:`microfit.cli._client.as_server` keeps it from being sent on."""
         from . import _clock, main
 
         message = request.message
@@ -397,7 +401,7 @@ class Server:
                     try:
                         if request.cancelled.is_set():  # cancelled before the flag was up
                             raise _Cancel()
-                        status = main(argv)
+                        status = main()  # sys.argv: the process's own command line
                     finally:
                         self.in_request = False
             except _Cancel:
