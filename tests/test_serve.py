@@ -210,15 +210,15 @@ def inputs(server, twins):
 
 
 def _tree(folder):
-    """Every file under ``folder`` (relative name -> bytes; a JSON file -> its value without
-    the wall times and compile counts, :data:`TIME_KEYS`)."""
-    files = {}
+    """Every file and folder under ``folder``: relative name -> (mode, bytes; a JSON file:
+    its value without the wall times and compile counts, :data:`TIME_KEYS`)."""
+    entries = {}
     for path in sorted(folder.rglob("*")):
-        if path.is_file():
-            data = path.read_bytes()
-            files[str(path.relative_to(folder))] = (
-                _strip_times(json.loads(data)) if path.suffix == ".json" else data)
-    return files
+        mode = stat.S_IMODE(path.lstat().st_mode)
+        data = path.read_bytes() if path.is_file() else None
+        entries[str(path.relative_to(folder))] = (
+            mode, _strip_times(json.loads(data)) if path.suffix == ".json" else data)
+    return entries
 
 
 #: The other subcommands, as (argv, answered by the server, what the command writes in its
@@ -278,6 +278,40 @@ def test_a_served_run_that_compiles_says_so(server, twins):
         compiles.append(json.loads((folder / "cold.json").read_text())["fit"]["compiles"])
         assert ("microfit: compiling" in run.stderr) == (compiles[-1] > 0), run.stderr
     assert compiles[0] > 0
+
+
+def test_each_request_has_its_own_temporary_folder(server, inputs, tmp_path):
+    """``TMPDIR`` is read for each request, as by each process (:mod:`tempfile` keeps the
+    folder it chose once): ``view`` makes its glTF in a temporary folder under the TMPDIR of
+    the request, which therefore changes that folder (its modification time, set to 0)."""
+    fit = inputs[0] / "in.json"
+    before = _served_count(server)
+    for name in ("one", "two"):
+        folder = tmp_path / name
+        folder.mkdir()
+        os.utime(folder, ns=(0, 0))
+        out = _run(["view", fit, "-o", f"{name}.html", "-q"], dict(server, TMPDIR=str(folder)),
+                   tmp_path)
+        assert out.returncode == 0, out.stderr
+        assert folder.stat().st_mtime_ns != 0, f"{name}: the temporary folder was elsewhere"
+        assert list(folder.iterdir()) == []
+    assert _served_count(server) == before + 2
+
+
+def test_what_a_request_imported_from_its_own_folders_is_forgotten(tmp_path):
+    """``sys.path`` as before a request, and the modules it imported from a folder it added
+    there forgotten (``bench --baseline DIR/FILE.py`` adds DIR): the next request's own
+    ``helper.py`` is imported, not the last one's; what it imported from elsewhere stays."""
+    from microfit.cli.serve import _forget_imports
+
+    (tmp_path / "mf_serve_helper.py").write_text("X = 1\n")
+    saved_path, saved_modules = sys.path[:], set(sys.modules)
+    sys.path.insert(0, str(tmp_path))
+    import mf_serve_helper  # noqa: F401
+    import tabnanny  # noqa: F401  -- the standard library's: kept
+    _forget_imports(saved_path, saved_modules)
+    assert sys.path == saved_path
+    assert "mf_serve_helper" not in sys.modules and "tabnanny" in sys.modules
 
 
 def test_two_concurrent_clients_in_their_own_folders(server, tmp_path):

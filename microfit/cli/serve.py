@@ -11,7 +11,9 @@ Requests run one at a time in the server's main thread, never in a forked child:
 process whose XLA thread pools are running deadlocks (measured: 5 of 5 children of a process
 that had run one jitted function hung in their first JAX call). Between requests the server
 restores its working directory, environment, umask, standard streams, ``sys.argv``, warning
-filters and JAX's configuration, so one request cannot change another's. A client that is interrupted (Ctrl-C) or goes away cancels
+filters, JAX's configuration, ``sys.path`` (and forgets what a request imported from a folder
+it added there) and :mod:`tempfile`'s folder (chosen again from each request's ``TMPDIR``),
+so one request cannot change another's. A client that is interrupted (Ctrl-C) or goes away cancels
 its request: the command gets the ``KeyboardInterrupt`` an in-process run would get, and its
 outputs, written atomically, are left as they were.
 
@@ -368,6 +370,8 @@ class Server:
         process's own command line (``sys.argv``, ``main()``), so that it says when it
         compiles exactly as the in-process run would (``main(argv)`` is a call from Python,
         silent); :func:`microfit.cli._client.as_server` keeps it from being sent on."""
+        import tempfile
+
         from . import _clock, main
 
         message = request.message
@@ -376,6 +380,7 @@ class Server:
         self.saved_stderr = saved[2]  # before the client's streams take 0, 1 and 2
         saved_env, saved_cwd = dict(os.environ), os.getcwd()
         saved_argv = sys.argv[:]
+        saved_path, saved_modules, saved_tempdir = sys.path[:], set(sys.modules), tempfile.tempdir
         saved_mask = os.umask(0o077)
         null = os.open(os.devnull, os.O_RDWR)
         try:
@@ -388,6 +393,7 @@ class Server:
             os.environ.clear()
             os.environ.update({str(k): str(v) for k, v in message.get("env", {}).items()})
             sys.argv = ["microfit", *argv]
+            tempfile.tempdir = None  # tempfile caches it: chosen from this TMPDIR, as anew
             try:
                 os.chdir(message["cwd"])
             except (OSError, KeyError, TypeError) as err:
@@ -432,12 +438,27 @@ class Server:
                 os.close(copy)
             os.close(null)
             sys.stdout.reconfigure(line_buffering=os.isatty(1))
+            _forget_imports(saved_path, saved_modules)
+            tempfile.tempdir = saved_tempdir
             os.chdir(saved_cwd)
             os.environ.clear()
             os.environ.update(saved_env)
             os.umask(saved_mask)
             sys.argv = saved_argv
             self._restore_jax()
+
+
+def _forget_imports(saved_path, saved_modules):
+    """Put ``sys.path`` back to ``saved_path`` and forget the modules a request imported
+    from the folders it added there (``microfit bench --baseline DIR/FILE.py`` adds DIR), so
+    that the next request imports its own, as a new process would."""
+    added = tuple(os.path.join(os.path.abspath(p), "") for p in sys.path if p not in saved_path)
+    if added:
+        for name in set(sys.modules) - saved_modules:
+            where = getattr(sys.modules.get(name), "__file__", None)
+            if where and os.path.abspath(where).startswith(added):
+                del sys.modules[name]
+    sys.path[:] = saved_path
 
 
 def _exit_status(exc):
