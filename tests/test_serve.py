@@ -185,8 +185,8 @@ def test_path_errors_are_the_same_line(server, twins):
 @pytest.fixture(scope="module")
 def inputs(server, twins):
     """The twin folders get the same input bytes: a fit JSON (fitted once, copied), an 8 x 8
-    capture (as tests/test_maps*.py write them, copied), and a table with a word where a
-    number belongs on its line 7. The server then warms the 240-row programs of ``warmup``
+    capture (as tests/test_maps*.py write them, copied) with a second manifest that names a
+    missing image, and a table with a word where a number belongs on its line 7. The server then warms the 240-row programs of ``warmup``
     (into its memory and the executable cache), so that ``warmup`` compiles nothing served
     or in-process and prints the same count."""
     from data_synth.capture import write_capture
@@ -195,7 +195,10 @@ def inputs(server, twins):
     fitted = _run(["fit", "t.csv", "-o", "in.json", "-q"], dict(server, MICROFIT_SERVER="off"), a)
     assert fitted.returncode == 0, fitted.stderr
     shutil.copyfile(a / "in.json", b / "in.json")
-    write_capture(a / "cap", 8, seed=1)
+    manifest = write_capture(a / "cap", 8, seed=1)
+    doc = json.loads(manifest.read_text())
+    doc["images"][7]["file"] = "images/gone.exr"
+    (a / "cap" / "edited.json").write_text(json.dumps(doc))  # beside the images it names
     shutil.copytree(a / "cap", b / "cap")
     lines = (a / "t.csv").read_text().splitlines()
     header = next(i for i, line in enumerate(lines) if not line.startswith("#"))
@@ -234,6 +237,8 @@ EVERY_SUBCOMMAND = [
                  True, ["maps"], id="fit-maps"),
     pytest.param(["view", "in.json", "-o", "v.html"], True, ["v.html"], id="view"),
     pytest.param(["fit", "bad.csv", "-o", "x.json"], True, [], id="malformed-csv"),
+    pytest.param(["fit-maps", "cap/edited.json", "--out-dir", "m2"], True, [],
+                 id="manifest-names-a-missing-image"),
     pytest.param(["bench", "--help"], True, [], id="bench-help"),  # bench parses its own argv
     pytest.param(["stress", "--bogus"], True, [], id="stress-usage-error"),  # so does stress
     pytest.param(["--version"], False, [], id="version"),
