@@ -10,15 +10,14 @@ enabled as well, so that constants built at import time have the precision of th
 use them.
 
 Executable cache: the suite never touches the user's cache. ``MICROFIT_CACHE_DIR`` points at
-one fresh temporary folder for the whole run (subprocesses inherit it, so a CLI process loads
-what an earlier CLI process compiled). In this process microfit's persistent cache stays off
-(programs are shared between tests through the in-memory cache only) and is switched off again
-after every test that turned it on (an in-process CLI call does), so no test depends on the
-order the tests run in. (A session-wide persistent cache was
-tried and reverted in an earlier round after a segmentation fault inside XLA's compiler after
-~1,150 tests; the cause was the number of executables alive in one process, not the cache:
-see :func:`programs_released_after_module`.) ``@pytest.mark.cold_cache`` / :data:`COLD_CACHE` mark the tests
-that must see a cold path; with the cache off in-process they need nothing more.
+one fresh temporary folder for the whole run, shared by the xdist workers (the controller
+makes it, the workers inherit it) and by every CLI subprocess, and every test runs with
+microfit's persistent cache on in that folder: a program compiled once in the run is loaded
+(milliseconds) by any later test, file, worker or process instead of compiled again (seconds).
+The tests that must see a cold path are marked ``@pytest.mark.cold_cache`` (or listed in
+:data:`COLD_CACHE`); they run with the persistent cache off. After each test the cache is off
+again, so no test depends on the order the tests run in beyond what it loads. Executables
+held in memory are released after each module (:func:`programs_released_after_module`).
 """
 
 import os
@@ -27,7 +26,10 @@ import tempfile
 import jax
 import pytest
 
-SESSION_CACHE_DIR = tempfile.mkdtemp(prefix="microfit-test-cache-")
+#: The run's executable cache (made by the first process, the xdist controller; inherited).
+SESSION_CACHE_DIR = (os.environ.get("MICROFIT_TEST_SESSION_CACHE")
+                     or tempfile.mkdtemp(prefix="microfit-test-cache-"))
+os.environ["MICROFIT_TEST_SESSION_CACHE"] = SESSION_CACHE_DIR
 os.environ["MICROFIT_CACHE_DIR"] = SESSION_CACHE_DIR
 
 PRECISIONS = {"float64": True, "float32": False}
@@ -92,23 +94,45 @@ def programs_released_after_module():
 
 
 @pytest.fixture(autouse=True)
-def no_persistent_cache_left_on():
-    """The persistent executable cache off after each test (an in-process CLI call turns it
-    on), so that no test depends on the order the tests run in."""
-    yield
-    from microfit.cache import disable_persistent_cache
+def session_executable_cache(request):
+    """The run's persistent executable cache on during the test (off for ``cold_cache``
+    tests), and off after it (an in-process CLI call may have pointed it elsewhere)."""
+    from microfit.cache import disable_persistent_cache, enable_persistent_cache
 
+    if request.node.get_closest_marker("cold_cache") is None:
+        enable_persistent_cache(SESSION_CACHE_DIR)
+    yield
     disable_persistent_cache()
 
 
-def pytest_terminal_summary(terminalreporter):
-    """This process's compilations and executables loaded from the session's cache."""
+def pytest_sessionfinish(session):
+    """Each test process (an xdist worker, or the one process) leaves its counts of
+    compilations and loads in the run's cache folder, for :func:`pytest_terminal_summary`."""
+    import json
     import sys
 
-    compile_module = sys.modules.get("microfit.cache")
-    if compile_module is not None:
-        stats = compile_module.COMPILE_STATS
-        terminalreporter.write_line(
-            f"microfit executables: {stats['count']} compiled ({stats['seconds']:.1f} s), "
-            f"{stats.get('loaded', 0)} loaded from {SESSION_CACHE_DIR} "
-            f"({stats.get('load_seconds', 0.0):.1f} s)")
+    module = sys.modules.get("microfit.cache")
+    if module is None:
+        return
+    folder = os.path.join(SESSION_CACHE_DIR, "test-stats")
+    os.makedirs(folder, exist_ok=True)
+    with open(os.path.join(folder, f"{os.getpid()}.json"), "w") as f:
+        json.dump(module.COMPILE_STATS, f)
+
+
+def pytest_terminal_summary(terminalreporter):
+    """The run's compilations and executables loaded from its cache, over every process."""
+    import json
+
+    folder = os.path.join(SESSION_CACHE_DIR, "test-stats")
+    total = {"count": 0, "seconds": 0.0, "loaded": 0, "load_seconds": 0.0}
+    names = sorted(os.listdir(folder)) if os.path.isdir(folder) else []
+    for name in names:
+        with open(os.path.join(folder, name)) as f:
+            stats = json.load(f)
+        for key in total:
+            total[key] += stats.get(key, 0)
+    terminalreporter.write_line(
+        f"microfit executables ({len(names)} test processes): {total['count']} compiled "
+        f"({total['seconds']:.1f} s), {total['loaded']} loaded from {SESSION_CACHE_DIR} "
+        f"({total['load_seconds']:.1f} s)")
