@@ -60,3 +60,48 @@ def test_existing_page_is_kept_without_force(gold_page, capsys):
     proc = cli_in_process(["view", src, "-o", out], capsys)
     assert proc.returncode == 2 and proc.stderr.count("\n") == 1
     assert out.read_text() == "mine"
+
+
+def test_maps_page_shows_the_roughness_error_as_a_toggle(tmp_path, browser, capsys):  # noqa: F811
+    """A maps folder's page has the standard-error toggle; its ``#check-stderr`` drawing puts
+    on the quad the ramp colour of each texel's relative error of alpha (0.01 / alpha here:
+    10 % on the left half, 2 % on the right)."""
+    from test_export_maps import make_maps
+
+    from microfit import Model
+    from microfit.cli.view import ramp_colour, three_root
+
+    if three_root() is None:
+        pytest.skip("SKIPPED LOUDLY: three.js is not installed; run "
+                    "`npm install --prefix .tools three` (the README's test setup)")
+    h = w = 8
+    alpha = np.where(np.arange(w)[None, :] < w // 2, 0.1, 0.5) * np.ones((h, 1))
+    folder = make_maps(tmp_path / "maps", Model(), {"alpha": alpha,
+                                                   "f0": np.full((h, w, 3), 0.9)}, h, w)
+    out = tmp_path / "maps.html"
+    proc = cli_in_process(["view", folder, "-o", out, "--quiet"], capsys)
+    assert proc.returncode == 0, proc.stderr
+    assert 'id="stderr" type="checkbox"' in out.read_text()
+    assert "READY ERRORS []" in dump_dom(browser, out.as_uri())
+    dom = dump_dom(browser, out.as_uri() + "#check-stderr")
+    m = re.search(r"PIXELS (\d+) (\S+) ERRORS (\[.*?\])</pre>", dom, re.S)
+    assert m and m.group(3) == "[]", re.findall(r'<pre id="check">.{0,500}', dom)
+    n = int(m.group(1))
+    px = np.frombuffer(base64.b64decode(m.group(2)), np.float32).reshape(n, n, 4)[::-1, :, :3]
+    lit = px.sum(axis=-1) > 1e-4
+    cols = np.nonzero(lit.any(axis=0))[0]
+    centre = 0.5 * (cols.min() + cols.max())
+    xs = np.arange(n)[None, :] * np.ones((n, 1))
+    margin = 0.1 * (cols.max() - cols.min())  # away from the quad's edges and the halves' seam
+    left = lit & (xs < centre - margin) & (xs > cols.min() + margin)
+    right = lit & (xs > centre + margin) & (xs < cols.max() - margin)
+
+    def linear(srgb):
+        c = np.asarray(srgb, np.float64) / 255.0
+        return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4)
+
+    for half, rel in ((left, 0.1), (right, 0.02)):
+        assert half.sum() > 100
+        np.testing.assert_allclose(px[half].mean(axis=0), linear(ramp_colour(rel)), atol=0.01)
+    assert not np.allclose(ramp_colour(0.1), ramp_colour(0.02))
+    rs.figure("view_maps_stderr.png", [px])

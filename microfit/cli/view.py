@@ -2,12 +2,16 @@
 material -- its glTF export drawn by three.js (inlined from ``.tools/node_modules/three``; the
 page loads nothing from the network) on a sphere (a maps folder: on its quad) under a key and
 a fill light and a room environment the user turns, beside the fit report and the standard
-errors of the exported values (the export's sidecar).
+errors of the exported values (the export's sidecar). For a maps folder a toggle shows the
+relative standard error of the roughness on the quad instead of the material
+(:func:`stderr_overlay`: a colour ramp over 0.1 % - 100 %, unlit, from the roughness EXR's
+``stderr`` channel).
 
 The page's ``#check`` mode draws the render-check scene instead (orthographic camera from +z,
 one directional light, no environment) into a float render target and writes the linear
 radiance into the page (``<pre id="check">``, base64 float32), so a test can compare the
-page's own picture with microfit's render of the same view.
+page's own picture with microfit's render of the same view; ``#check-stderr`` draws the
+standard-error overlay the same way.
 """
 
 from __future__ import annotations
@@ -87,9 +91,61 @@ def import_map(root) -> dict:
     return out
 
 
-def page(gltf_doc, report, stderr_rows, title, check, quad=False) -> str:
+#: Relative standard errors at the two ends of the overlay's colour ramp (log scale).
+STDERR_RANGE = (1e-3, 1.0)
+#: The ramp's colours (sRGB bytes), low to high error: blue, cyan, green, yellow, red.
+RAMP = ((49, 54, 149), (69, 173, 209), (102, 189, 99), (254, 224, 70), (215, 48, 39))
+#: Texels without a fitted value or error (unfitted, masked): grey.
+NO_VALUE = (128, 128, 128)
+
+
+def ramp_colour(relative):
+    """sRGB bytes ``(..., 3)`` of the overlay for relative standard errors ``relative``:
+    piecewise linear in ``log10`` over :data:`STDERR_RANGE` through :data:`RAMP`, clamped at
+    both ends; :data:`NO_VALUE` where it is not a finite positive number."""
+    import numpy as np
+
+    rel = np.asarray(relative, np.float64)
+    ok = np.isfinite(rel) & (rel > 0)
+    lo, hi = np.log10(STDERR_RANGE[0]), np.log10(STDERR_RANGE[1])
+    t = np.clip((np.log10(np.where(ok, rel, 1.0)) - lo) / (hi - lo), 0.0, 1.0)
+    ramp = np.asarray(RAMP, np.float64)
+    x = t * (len(RAMP) - 1)
+    i = np.minimum(x.astype(int), len(RAMP) - 2)
+    w = (x - i)[..., None]
+    rgb = np.rint(ramp[i] * (1 - w) + ramp[i + 1] * w)
+    return np.where(ok[..., None], rgb, np.asarray(NO_VALUE, np.float64)).astype(np.uint8)
+
+
+def stderr_overlay(maps):
+    """The overlay of a maps folder (:class:`~microfit.export.gltf_maps.ParameterMaps`): the
+    relative standard error of its roughness (``alpha``, or ``alpha_x`` when anisotropic) per
+    texel as :func:`ramp_colour` RGBA rows (row 0 first), base64, for the page; ``None`` when
+    the roughness EXR has no ``stderr`` channel."""
+    import numpy as np
+
+    from ..io.exr import ExrError, exr_info, read_exr_rows
+
+    name = "alpha_x" if maps.model.anisotropic else "alpha"
+    try:
+        exr = maps.manifest_path.parent / str(maps.manifest["files"][name]["file"])
+        if "stderr.Y" not in exr_info(exr)[2]:
+            return None
+        err = read_exr_rows(exr, ["stderr.Y"], 0, maps.height - 1)[..., 0].astype(np.float64)
+    except (ExrError, KeyError, TypeError, OSError):
+        return None
+    with np.errstate(divide="ignore", invalid="ignore"):
+        rel = err.reshape(-1) / maps.params[name]
+    rgba = np.concatenate([ramp_colour(rel), np.full((rel.size, 1), 255, np.uint8)], axis=1)
+    return {"name": name, "width": maps.width, "height": maps.height,
+            "range": list(STDERR_RANGE),
+            "rgba": base64.b64encode(rgba.tobytes()).decode("ascii")}
+
+
+def page(gltf_doc, report, stderr_rows, title, check, quad=False, overlay=None) -> str:
     """The HTML text: ``gltf_doc`` (a glTF JSON dict with embedded buffers), the report text,
-    rows ``(name, value, stderr)``, the render-check scene ``check`` (light, irradiance)."""
+    rows ``(name, value, stderr)``, the render-check scene ``check`` (light, irradiance), the
+    maps' standard-error ``overlay`` (:func:`stderr_overlay`) or ``None``."""
     root = three_root()
     if root is None:
         raise CLIError("three.js not found: run `npm install --prefix .tools three` (or set "
@@ -98,10 +154,14 @@ def page(gltf_doc, report, stderr_rows, title, check, quad=False) -> str:
     rows = "\n".join(f"<tr><td>{_esc(n)}</td><td>{_esc(v)}</td><td>{_esc(s)}</td></tr>"
                      for n, v, s in stderr_rows)
     config = json.dumps({"gltf": gltf_doc, "light": list(check[0]), "irradiance": check[1],
-                         "quad": quad})
+                         "quad": quad, "stderr": overlay})
     head = "8-bit error (the stderr maps are in the EXR files)" if quad else "standard error"
+    toggle = "" if overlay is None else (
+        f'<label><input id="stderr" type="checkbox"> relative standard error of '
+        f'{_esc(overlay["name"])} (blue {overlay["range"][0]:.1%} to red '
+        f'{overlay["range"][1]:.0%}, log scale; grey: not fitted)</label>')
     return (_PAGE.replace("__TITLE__", _esc(title)).replace("__IMPORTS__", imports)
-            .replace("__ERRHEAD__", _esc(head))
+            .replace("__ERRHEAD__", _esc(head)).replace("__TOGGLE__", toggle)
             .replace("__REPORT__", _esc(report)).replace("__ROWS__", rows)
             .replace("__CONFIG__", config.replace("</", "<\\/")))
 
@@ -164,19 +224,20 @@ def run(args):
                 rows = [(k, "map", f"median 8-bit error {q['median_abs']:.3g}")
                         for k, q in result.material.quantisation.items()]
                 quad = True
+                overlay = stderr_overlay(result.maps)
             elif source.is_file():
                 fit = load_fit(source)
                 result = export(fit, "gltf", gltf_path)
                 report = fit.summary() + "\n\n" + result.summary().split("\n", 1)[-1]
                 rows = [(k, _fmt(result.values[k]), _fmt(result.stderr[k]))
                         for k in result.values]
-                quad = False
+                quad, overlay = False, None
             else:
                 raise CLIError(f"{source}: no such file or maps folder")
         except (UnsupportedExport, MapsExportError, ValueError, OSError) as err:
             raise CLIError(str(err))
         doc = json.loads(gltf_path.read_text(encoding="utf-8"))
-    html = page(doc, report, rows, source.name, check, quad=quad)
+    html = page(doc, report, rows, source.name, check, quad=quad, overlay=overlay)
     with write_outputs(files):
         atomic_write(out, html, force=args.force)
     if not args.quiet:
@@ -214,6 +275,7 @@ label { display: block; margin: 6px 0; }
 <div id="side"><h3>__TITLE__</h3>
 <label>environment turn <input id="turn" type="range" min="0" max="360" value="0"></label>
 <label>exposure <input id="exposure" type="range" min="-4" max="4" step="0.1" value="0"></label>
+__TOGGLE__
 <table><tr><td>glTF value</td><td>value</td><td>__ERRHEAD__</td></tr>__ROWS__</table>
 <pre id="report">__REPORT__</pre><pre id="check"></pre></div>
 <script id="config" type="application/json">__CONFIG__</script>
@@ -230,7 +292,22 @@ try {
   const { RoomEnvironment } = await import("three/examples/jsm/environments/RoomEnvironment.js");
   const config = JSON.parse(document.getElementById("config").textContent);
   const gltf = await new GLTFLoader().parseAsync(JSON.stringify(config.gltf), "");
-  const check = location.hash === "#check";
+  const check = location.hash === "#check" || location.hash === "#check-stderr";
+  // The standard-error overlay (maps): an unlit heat map in place of each mesh's material.
+  const originals = new Map();
+  gltf.scene.traverse((o) => { if (o.isMesh) originals.set(o, o.material); });
+  let heat = null;
+  if (config.stderr) {
+    const s = config.stderr;
+    const bytes = Uint8Array.from(atob(s.rgba), (c) => c.charCodeAt(0));
+    const tex = new THREE.DataTexture(bytes, s.width, s.height, THREE.RGBAFormat);
+    tex.colorSpace = THREE.SRGBColorSpace;  // ramp bytes are sRGB; rows as the glTF's textures
+    tex.magFilter = THREE.NearestFilter;
+    tex.needsUpdate = true;
+    heat = new THREE.MeshBasicMaterial({ map: tex });
+  }
+  const showStderr = (on) => originals.forEach((m, o) => { o.material = on && heat ? heat : m; });
+  showStderr(location.hash === "#check-stderr");
   const size = check ? 512 : 640;
   const renderer = new THREE.WebGLRenderer({ antialias: !check });
   renderer.setSize(size, size);
@@ -278,6 +355,8 @@ try {
       renderer.render(scene, camera);
     };
     controls.addEventListener("change", draw);
+    const box = document.getElementById("stderr");
+    if (box) box.addEventListener("change", () => { showStderr(box.checked); draw(); });
     turn.addEventListener("input", draw);
     exposure.addEventListener("input", draw);
     draw();
