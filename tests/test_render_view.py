@@ -17,11 +17,6 @@ from test_render_threejs import BOUND, browser, dump_dom  # noqa: F401 (fixture)
 
 @pytest.fixture(scope="module")
 def gold_page(tmp_path_factory):
-    from microfit.cli.view import three_root
-
-    if three_root() is None:
-        pytest.skip("SKIPPED LOUDLY: three.js is not installed; run "
-                    "`npm install --prefix .tools three` (the README's test setup)")
     root = tmp_path_factory.mktemp("view")
     fit = rs.bundled_fit("gold")
     src = root / "gold.json"
@@ -69,11 +64,8 @@ def test_maps_page_shows_the_roughness_error_as_a_toggle(tmp_path, browser, caps
     from test_export_maps import make_maps
 
     from microfit import Model
-    from microfit.cli.view import ramp_colour, three_root
+    from microfit.cli.view import ramp_colour
 
-    if three_root() is None:
-        pytest.skip("SKIPPED LOUDLY: three.js is not installed; run "
-                    "`npm install --prefix .tools three` (the README's test setup)")
     h = w = 8
     alpha = np.where(np.arange(w)[None, :] < w // 2, 0.1, 0.5) * np.ones((h, 1))
     folder = make_maps(tmp_path / "maps", Model(), {"alpha": alpha,
@@ -105,3 +97,12 @@ def test_maps_page_shows_the_roughness_error_as_a_toggle(tmp_path, browser, caps
         np.testing.assert_allclose(px[half].mean(axis=0), linear(ramp_colour(rel)), atol=0.01)
     assert not np.allclose(ramp_colour(0.1), ramp_colour(0.02))
     rs.figure("view_maps_stderr.png", [px])
+
+
+def test_a_bad_three_folder_is_one_line_and_nothing_written(gold_page, capsys, monkeypatch):
+    root, src, _ = gold_page
+    monkeypatch.setenv("MICROFIT_THREE", str(root / "nowhere"))
+    out = root / "bad.html"
+    proc = cli_in_process(["view", src, "-o", out], capsys)
+    assert proc.returncode == 2 and proc.stderr.count("\n") == 1
+    assert "MICROFIT_THREE" in proc.stderr and not out.exists()

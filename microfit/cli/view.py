@@ -1,6 +1,6 @@
 """``microfit view FIT.json|MAPS_DIR -o view.html``: one self-contained page to look at the
-material -- its glTF export drawn by three.js (inlined from ``.tools/node_modules/three``; the
-page loads nothing from the network) on a sphere (a maps folder: on its quad) under a key and
+material -- its glTF export drawn by three.js (bundled with microfit, :data:`THREE_VERSION`,
+inlined into the page; it loads nothing from the network) on a sphere (a maps folder: on its quad) under a key and
 a fill light and a room environment the user turns, beside the fit report and the standard
 errors of the exported values (the export's sidecar). For a maps folder a toggle shows the
 relative standard error of the roughness on the quad instead of the material
@@ -31,8 +31,10 @@ examples:
   microfit view maps/ -o maps.html
 """
 
-#: Where three.js is looked for (``npm install --prefix .tools three``), first found wins.
-THREE_DIRS = ("MICROFIT_THREE", ".tools/node_modules/three")
+#: The three.js release the page inlines, bundled with microfit (``microfit/data``, MIT
+#: licence inside; written by ``scripts/vendor_three``). ``$MICROFIT_THREE`` (a ``three``
+#: package folder) replaces it.
+THREE_VERSION = "0.187.0"
 #: The three.js modules the page uses (paths in the ``three`` package).
 ENTRIES = ("build/three.module.js", "examples/jsm/loaders/GLTFLoader.js",
            "examples/jsm/controls/OrbitControls.js",
@@ -40,33 +42,49 @@ ENTRIES = ("build/three.module.js", "examples/jsm/loaders/GLTFLoader.js",
 _IMPORT = re.compile(r"""(\bfrom\s*|\bimport\s*\(?\s*)(['"])([^'"]+)\2""")
 
 
-def three_root():
-    """The ``three`` package folder, or ``None``."""
-    import os
+def bundled_three() -> Path:
+    """The zip of three.js modules shipped with microfit."""
+    return Path(__file__).resolve().parents[1] / "data" / f"three-{THREE_VERSION}.zip"
 
-    here = Path(__file__).resolve().parents[2]
-    candidates = [os.environ.get("MICROFIT_THREE")] + [str(here / THREE_DIRS[1]),
-                                                      THREE_DIRS[1]]
-    for cand in candidates:
-        if cand and (Path(cand) / "build" / "three.module.js").is_file():
-            return Path(cand)
-    return None
+
+def three_reader():
+    """``read(rel) -> str`` of the three.js sources: ``$MICROFIT_THREE`` if set, else the
+    bundled zip. Raises :class:`CLIError` (one line) when neither can be read."""
+    import os
+    import zipfile
+
+    folder = os.environ.get("MICROFIT_THREE")
+    if folder:
+        if not (Path(folder) / ENTRIES[0]).is_file():
+            raise CLIError(f"MICROFIT_THREE={printable(folder)}: not a three package folder "
+                           f"(no {ENTRIES[0]})")
+        return lambda rel: (Path(folder) / rel).read_text(encoding="utf-8")
+    try:
+        archive = zipfile.ZipFile(bundled_three())
+    except (OSError, zipfile.BadZipFile) as exc:
+        raise CLIError(f"{bundled_three()}: the bundled three.js cannot be read ({exc}); "
+                       "reinstall microfit or set MICROFIT_THREE") from None
+    return lambda rel: archive.read(rel).decode("utf-8")
 
 
 def _key(rel):
     return "three" if rel == "build/three.module.js" else "three/" + rel
 
 
-def import_map(root) -> dict:
-    """Every module the :data:`ENTRIES` need, as ``specifier -> data: URL`` (relative imports
-    rewritten to the bare specifiers of this map), so the page needs no server and no
-    network."""
+def module_files(read) -> list:
+    """The paths of every module the :data:`ENTRIES` import, transitively."""
+    return list(_modules(read))
+
+
+def _modules(read) -> dict:
+    """``{path: text}`` of the :data:`ENTRIES` and what they import, relative imports
+    rewritten to the bare specifiers of :func:`import_map`."""
     out, todo = {}, list(ENTRIES)
     while todo:
         rel = todo.pop()
-        if _key(rel) in out:
+        if rel in out:
             continue
-        text = (root / rel).read_text(encoding="utf-8")
+        text = read(rel)
 
         def bare(match, rel=rel):
             spec = match.group(3)
@@ -85,10 +103,16 @@ def import_map(root) -> dict:
                 return match.group(0)
             return f"{match.group(1)}{match.group(2)}{spec}{match.group(2)}"
 
-        text = _IMPORT.sub(bare, text)
-        out[_key(rel)] = ("data:text/javascript;base64,"
-                          + base64.b64encode(text.encode("utf-8")).decode("ascii"))
+        out[rel] = _IMPORT.sub(bare, text)
     return out
+
+
+def import_map(read) -> dict:
+    """Every module the :data:`ENTRIES` need, as ``specifier -> data: URL``, so the page needs
+    no server and no network; ``read`` from :func:`three_reader`."""
+    return {_key(rel): "data:text/javascript;base64,"
+            + base64.b64encode(text.encode("utf-8")).decode("ascii")
+            for rel, text in _modules(read).items()}
 
 
 #: Relative standard errors at the two ends of the overlay's colour ramp (log scale).
@@ -146,11 +170,7 @@ def page(gltf_doc, report, stderr_rows, title, check, quad=False, overlay=None) 
     """The HTML text: ``gltf_doc`` (a glTF JSON dict with embedded buffers), the report text,
     rows ``(name, value, stderr)``, the render-check scene ``check`` (light, irradiance), the
     maps' standard-error ``overlay`` (:func:`stderr_overlay`) or ``None``."""
-    root = three_root()
-    if root is None:
-        raise CLIError("three.js not found: run `npm install --prefix .tools three` (or set "
-                       "MICROFIT_THREE to the three package folder)")
-    imports = json.dumps({"imports": import_map(root)})
+    imports = json.dumps({"imports": import_map(three_reader())})
     rows = "\n".join(f"<tr><td>{_esc(n)}</td><td>{_esc(v)}</td><td>{_esc(s)}</td></tr>"
                      for n, v, s in stderr_rows)
     config = json.dumps({"gltf": gltf_doc, "light": list(check[0]), "irradiance": check[1],
@@ -207,9 +227,7 @@ def run(args):
     from ..io.guard import write_outputs
 
     out = Path(args.output)
-    if three_root() is None:
-        raise CLIError("three.js not found: run `npm install --prefix .tools three` (or set "
-                       "MICROFIT_THREE to the three package folder)")
+    three_reader()  # a bad MICROFIT_THREE or a broken install: said before any work
     source = Path(args.source)
     check = (tuple(float(v) for v in pv.DEFAULT_LIGHT), 3.0)
     with tempfile.TemporaryDirectory() as tmp:
