@@ -8,7 +8,7 @@ with microfit's render over the inner disc (:func:`render_scene.log_rms`).
 Two references: the model the imported Principled BSDF is (its values read back from Blender,
 through :func:`microfit.export.blender.target_params`), which Cycles must draw; and glTF's own
 model of the file (:func:`microfit.export.gltf.target_params`), which the importer keeps for
-an isotropic metal and loses for anisotropy: Blender 5.0.1's importer
+an isotropic metal and a grey dielectric (its values) and loses for anisotropy: Blender 5.0.1's importer
 (io_scene_gltf2/blender/imp/KHR_materials_anisotropy.py, no ``anisotropyTexture``) copies
 ``anisotropyStrength`` into Principled ``Anisotropic``, whose mapping differs (glTF:
 ``alpha_t = mix(r^2, 1, s^2)``, :mod:`microfit.export.gltf`; Blender: ``aspect =
@@ -17,8 +17,8 @@ radial about the object's z, is the UV map's ``u`` direction on this sphere, not
 
 Measured (64 x 64, 64 samples, Blender 5.0.1; benchmarks/results/render/blender_gltf.md),
 log-RMS against the imported Principled | against glTF's model: gold 0.0081 | 0.0081, brushed
-0.0060 | 1.54 (the imported Principled itself is 1.54 from glTF's model). Bounds in
-:data:`BOUND` and :data:`GLTF_BOUND`.
+0.0060 | 1.54 (the imported Principled itself is 1.54 from glTF's model), plastic 0.039 |
+0.012. Bounds in :data:`BOUND` and :data:`GLTF_BOUND`.
 """
 
 from __future__ import annotations
@@ -38,9 +38,8 @@ from microfit.export.fidelity import hemisphere_grid
 bpy_python = blender_scene.bpy_python
 cycles_render = blender_scene.cycles_render
 
-#: The bundled fits rendered (the plastic is left out: its diffuse layering is the Blender
-#: export's own check, test_render_blender.py).
-LABELS = ("gold", "brushed")
+#: The bundled fits rendered.
+LABELS = ("gold", "brushed", "plastic")
 
 #: The build script :data:`test_render_blender.SCENE` runs: import the glTF, make its mesh the
 #: active object, and write the imported Principled BSDF's inputs as JSON.
@@ -73,11 +72,14 @@ def build():
 '''
 
 #: Cycles against microfit's render of the imported Principled BSDF, log-RMS (measured: gold
-#: 0.0081, brushed 0.0060 -- pixel sampling and the 96 x 48 mesh, its pole facing up).
-BOUND = {"gold": 0.015, "brushed": 0.015}
+#: 0.0081, brushed 0.0060 -- pixel sampling and the 96 x 48 mesh, its pole facing up; plastic
+#: 0.039: Cycles layers the dielectric over the diffuse base with albedo scaling, the target
+#: model microfit evaluates for the Principled BSDF adds the lobes, as test_render_blender).
+BOUND = {"gold": 0.015, "brushed": 0.015, "plastic": 0.06}
 #: Cycles against glTF's model of the file (measured: gold 0.0081; brushed 1.54, the
-#: importer's anisotropy mapping: its highlight is another shape).
-GLTF_BOUND = {"gold": 0.015, "brushed": 1.7}
+#: importer's anisotropy mapping: its highlight is another shape; plastic 0.012: Cycles'
+#: layering is near glTF's ``fresnel_mix``, closer than the additive model's 0.037 predicts).
+GLTF_BOUND = {"gold": 0.015, "brushed": 1.7, "plastic": 0.03}
 
 
 def principled_values(imported):
@@ -117,16 +119,19 @@ def renders(tmp_path_factory, bpy_python):
 
 
 @pytest.mark.parametrize("label", LABELS)
-def test_importer_keeps_the_metal(renders, label):
-    """Base colour = F0, metallic 1, the roughness, white specular tint, nothing linked (the
-    glTF metal model read as Principled metallic)."""
+def test_importer_keeps_the_material(renders, label):
+    """Base colour, metallic, roughness, white specular tint, nothing linked; the dielectric's
+    ``ior`` as IOR with the neutral Specular IOR Level 0.5 (Principled's F0 = that of IOR)."""
     r = renders[label]
     got, values = r["imported"], r["values"]
     np.testing.assert_allclose(got["Base Color"]["value"], values["baseColorFactor"], atol=1e-6)
-    assert got["Metallic"]["value"] == 1.0
+    assert got["Metallic"]["value"] == float(values["metallicFactor"])
     assert got["Roughness"]["value"] == pytest.approx(float(values["roughnessFactor"]), abs=1e-6)
     np.testing.assert_allclose(got["Specular Tint"]["value"], 1.0)
     assert not any(v["linked"] for v in got.values())
+    if "ior" in values:
+        assert got["IOR"]["value"] == pytest.approx(float(values["ior"]), abs=1e-6)
+        assert got["Specular IOR Level"]["value"] == 0.5
 
 
 def test_importer_copies_anisotropy_strength(renders):
