@@ -7,8 +7,8 @@ with microfit's render over the inner disc (:func:`render_scene.log_rms`).
 
 Two references: the model the imported Principled BSDF is (its values read back from Blender,
 through :func:`microfit.export.blender.target_params`), which Cycles must draw; and glTF's own
-model of the file (:func:`microfit.export.gltf.target_params`), which the importer keeps for
-an isotropic metal and a grey dielectric (its values) and loses for anisotropy: Blender 5.0.1's importer
+model of the file (:func:`microfit.export.gltf.target_params`). The importer keeps the values
+of an isotropic metal and of a grey dielectric, and loses anisotropy: Blender 5.0.1's importer
 (io_scene_gltf2/blender/imp/KHR_materials_anisotropy.py, no ``anisotropyTexture``) copies
 ``anisotropyStrength`` into Principled ``Anisotropic``, whose mapping differs (glTF:
 ``alpha_t = mix(r^2, 1, s^2)``, :mod:`microfit.export.gltf`; Blender: ``aspect =
