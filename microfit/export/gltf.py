@@ -90,6 +90,11 @@ def plan(result, refit=False) -> Plan:
         caveats.append("glTF's F90 (specularFactor) is grey: the largest channel is used")
     if metal and model.fresnel == "schlick" and np.any(f90 != 1.0):
         caveats.append("glTF's metals have F90 = 1")
+    if model.anisotropic:
+        # Measured: tests/test_render_blender_gltf.py (benchmarks/results/render/blender_gltf.md).
+        caveats.append("Blender 5.0's glTF importer copies anisotropyStrength into the "
+                       "Principled BSDF's Anisotropic, which means another roughness pair: "
+                       "the highlight's shape is lost there; for Blender use --to blender")
     target = TargetModel(
         Model(ndf="ggx", anisotropic=model.anisotropic, masking="smith-correlated",
               fresnel="schlick", diffuse=model.diffuse, multiscatter=False),
