@@ -71,3 +71,27 @@ def assert_calibrated(coverage, low=0.9, high=0.99):
     0.954; above ``high`` the stderr maps would be too wide)."""
     bad = {k: round(v, 3) for k, v in coverage.items() if not low <= v <= high}
     assert not bad, f"|z| < 2 outside [{low}, {high}]: {bad}"
+
+
+def frames_capture(folder, normals, tangents=None):
+    """A ``microfit.capture/1`` manifest in the new ``folder`` whose normal (and tangent) map
+    are ``normals`` (``tangents``), ``(H, W, 3)``, with one (unused) image: what the maps
+    exports read of a capture."""
+    import json
+
+    from microfit.io.exr import write_exr
+
+    h, w = normals.shape[:2]
+    folder.mkdir()
+    frames = {"normal": normals} if tangents is None else {"normal": normals,
+                                                           "tangent": tangents}
+    for name, arr in frames.items():
+        write_exr(folder / f"{name}.exr", {c: arr[..., k].astype(np.float32)
+                                           for k, c in enumerate("XYZ")})
+    write_exr(folder / "img.exr", {c: np.full((h, w), 0.1, np.float32) for c in "RGB"})
+    manifest = folder / "capture.json"
+    manifest.write_text(json.dumps({
+        "format": "microfit.capture/1", "width": w, "height": h, "channels": ["R", "G", "B"],
+        "images": [{"file": "img.exr", "light": [0, 0, 1], "view": [0.3, 0, 1]}],
+        **{f"{name}_map": f"{name}.exr" for name in frames}}))
+    return manifest

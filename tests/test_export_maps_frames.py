@@ -5,14 +5,13 @@ glTF metals (``metallic = 1``, ``baseColor = F0``), not one material-wide ior of
 
 from __future__ import annotations
 
-import json
 
 import numpy as np
 import pytest
+from maps_cases import frames_capture
 
 from microfit import Model
 from microfit.maps.capture import texel_frames
-from microfit.io.exr import write_exr
 from test_export_gltf import validate
 from test_export_maps import decoded, make_maps, read_gltf, texture
 
@@ -22,22 +21,12 @@ H, W = 12, 16
 def _capture(folder):
     """A capture manifest with tilted normals (up to ~25 deg) and a tangent map that turns
     the right half by 50 deg; one (unused) image."""
-    folder.mkdir()
     y, x = np.mgrid[0:H, 0:W]
     tilt = np.radians(25.0) * (x / (W - 1) - 0.5) * 2
     normals = np.stack([np.sin(tilt), 0.2 * np.sin(tilt) * (y / H), np.cos(tilt)], -1)
     turn = np.where(x >= W // 2, np.radians(50.0), 0.0)
     tangents = np.stack([np.cos(turn), np.sin(turn), np.zeros_like(turn)], -1)
-    for name, arr in (("normal", normals), ("tangent", tangents)):
-        write_exr(folder / f"{name}.exr", {c: arr[..., k].astype(np.float32)
-                                            for k, c in enumerate("XYZ")})
-    write_exr(folder / "img.exr", {c: np.full((H, W), 0.1, np.float32) for c in "RGB"})
-    manifest = folder / "capture.json"
-    manifest.write_text(json.dumps({
-        "format": "microfit.capture/1", "width": W, "height": H, "channels": ["R", "G", "B"],
-        "images": [{"file": "img.exr", "light": [0, 0, 1], "view": [0.3, 0, 1]}],
-        "normal_map": "normal.exr", "tangent_map": "tangent.exr"}))
-    return manifest, normals, tangents
+    return frames_capture(folder, normals, tangents), normals, tangents
 
 
 def _maps(folder, capture, params, model):

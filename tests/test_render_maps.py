@@ -25,18 +25,17 @@ SwiftShader; benchmarks/results/render_maps.md) in :data:`BOUND`."""
 
 from __future__ import annotations
 
-import json
 
 import numpy as np
 import pytest
 import render_scene as rs
 from test_export_gltf import validate
 from test_export_maps import decoded, make_maps, read_gltf, texture
+from maps_cases import frames_capture
 from test_render_threejs import browser, threejs_render  # noqa: F401 (a fixture)
 
 from microfit import Model
 from microfit.export import gltf
-from microfit.io.exr import write_exr
 
 H = W = 16
 TILT = np.radians(30.0)
@@ -61,19 +60,7 @@ def _normals():
 
 def _capture(folder, normals, tangents=None):
     """A capture manifest with the normal (and tangent) map and one (unused) image."""
-    folder.mkdir()
-    frames = {"normal": normals} if tangents is None else {"normal": normals,
-                                                           "tangent": tangents}
-    for name, arr in frames.items():
-        write_exr(folder / f"{name}.exr", {c: arr[..., k].astype(np.float32)
-                                           for k, c in enumerate("XYZ")})
-    write_exr(folder / "img.exr", {c: np.full((H, W), 0.1, np.float32) for c in "RGB"})
-    manifest = folder / "capture.json"
-    manifest.write_text(json.dumps({
-        "format": "microfit.capture/1", "width": W, "height": H, "channels": ["R", "G", "B"],
-        "images": [{"file": "img.exr", "light": [0, 0, 1], "view": [0.3, 0, 1]}],
-        **{f"{name}_map": f"{name}.exr" for name in frames}}))
-    return manifest
+    return frames_capture(folder, normals, tangents)
 
 
 def _export(root, model, params, capture):
