@@ -61,6 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..choices import LOSSES as LOSSES  # the valid names (one home, import-free)
+from ..solve.logloss import log_residual, log_term
 
 __all__ = ["LOSSES", "residual", "RobustStart", "robust_start", "downweighted"]
 
@@ -95,7 +96,7 @@ def normalised_log_residuals(table, model, params, log_floor=None):
 
     eps, scale = host_terms(table, "robust", log_floor)
     f = np.asarray(model.eval(model.params(**params), table.wi, table.wo))
-    t = np.log(f + eps) - np.log(table.values + eps)
+    t = log_residual(f, log_term(table.values, eps, xp=np), eps, xp=np)
     return t if scale is None else t * scale
 
 
@@ -157,14 +158,14 @@ def data_term(loss, data, eps):
     per table, not at every solver step.
     """
     if loss in ("log", "robust"):
-        return jnp.log(data + eps)
+        return log_term(data, eps)
     return data
 
 
 def residual_from_term(loss, model_values, term, eps, cos_i, scale, cauchy_c=None):
     """:func:`residual` with the data given as its :func:`data_term`."""
     if loss == "log":
-        r = jnp.log(model_values + eps) - term
+        r = log_residual(model_values, term, eps)
     elif loss == "relative":
         r = (model_values - term) / (term + eps)
     elif loss == "cosine":
@@ -172,7 +173,7 @@ def residual_from_term(loss, model_values, term, eps, cos_i, scale, cauchy_c=Non
     elif loss == "sigma":
         r = model_values - term
     elif loss == "robust":  # damped after the normalisation: c is in its units
-        r = (jnp.log(model_values + eps) - term) * scale
+        r = log_residual(model_values, term, eps) * scale
         u = (r / cauchy_c) ** 2
         small = u < 1e-8
         u_safe = jnp.where(small, 1.0, u)

@@ -66,6 +66,7 @@ import jax.numpy as jnp
 from ..model import Model, geometry
 from .arrow import Normal, inverse_parts, solve_arrow
 from .constants import LANE_ALPHA_MIN, LANE_ALPHAS, LOG_FLOOR, floor_eps, wrap_rotation
+from .logloss import log_residual, log_term
 from .verdict import step_rule, step_tolerance
 
 __all__ = ["SolverConfig", "TexelFit", "free_names", "to_params", "basis", "linearise",
@@ -288,7 +289,7 @@ def _normal_terms(model, shared, colour, lane):
     bs, ds, gs, gcs = [], [], [0.0] * s, []
     for c, (fc, jac) in enumerate(_channel_columns(model, shared, colour, lane.geo)):
         inv = lane.weight[c] / (fc + lane.eps[c])  # d log(f + eps) / df, times the weight
-        r = (jnp.log(fc + lane.eps[c]) - lane.term[c]) * lane.weight[c]  # the log loss
+        r = log_residual(fc, lane.term[c], lane.eps[c]) * lane.weight[c]
         cols = [d * inv for d in jac]
         rss = rss + jnp.sum(r * r)
         for i in range(s):
@@ -488,7 +489,7 @@ def _lane(y, weight, geo):
     # get a floor that XLA:CPU flushes to zero, and 0 / 0 in its degrees of freedom)
     eps = floor_eps(peak, jnp)
     ypos = jnp.where(weight > 0, jnp.maximum(y, 0.0), 1.0)
-    return _Lane(geo, jnp.log(ypos + eps[:, None]), weight, eps), ypos
+    return _Lane(geo, log_term(ypos, eps[:, None]), weight, eps), ypos
 
 
 def _dof(model, lane, ypos):
