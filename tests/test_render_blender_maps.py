@@ -70,18 +70,18 @@ BOUND = 0.005
 def quad(tmp_path_factory, bpy_python):
     root = tmp_path_factory.mktemp("render_blender_maps")
     H, W = maps_quad.H, maps_quad.W
-    normals = maps_quad._normals()
+    normals = maps_quad.tilted_normals()
     model = Model()
-    params, path = maps_quad._export(root, model, {
+    params, path = maps_quad.export_quad(root, model, {
         "alpha": np.full((H, W), 0.2), "f0": np.tile([1.0, 0.78, 0.34], (H, W, 1))},
-        maps_quad._capture(root / "capture", normals))
+        maps_quad.quad_capture(root / "capture", normals))
     script, info = root / "import.py", root / "imported.json"
     script.write_text(IMPORT.format(gltf=str(path), values=str(info)))
     theirs = blender_scene.cycles_render(bpy_python, script, root / "quad.exr")
     index = rs.quad_texels(H, W)
     uniform = rs.uniform_texels(normals, *params.values()).reshape(-1)
     _, values = decoded(path)
-    file_normals = maps_quad._file_normals(path)
+    file_normals = maps_quad.normals_in_file(path)
     held = {"alpha": values["roughnessFactor"] ** 2, "f0": values["baseColorFactor"]}
     return {"index": index, "imported": json.loads(info.read_text()), "theirs": theirs,
             "mask": (index >= 0) & uniform[np.maximum(index, 0)],
@@ -108,7 +108,7 @@ def test_cycles_draws_the_file_with_its_normal_map(quad):
     assert rs.log_rms(q["theirs"], q["target"], q["mask"]) < BOUND
     predicted = rs.log_rms(q["target"], q["single"], q["mask"])
     assert rs.log_rms(q["theirs"], q["single"], q["mask"]) < predicted + BOUND
-    ours, theirs = (np.log(maps_quad._quadrant_means(q[k], q["index"]))
+    ours, theirs = (np.log(maps_quad.quadrant_means(q[k], q["index"]))
                     for k in ("target", "theirs"))
     ours, theirs = ours[1:] - ours[0], theirs[1:] - theirs[0]
     assert np.all(np.abs(ours) > 0.3), ours

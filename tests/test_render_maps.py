@@ -47,7 +47,7 @@ TILT = np.radians(30.0)
 BOUND = 0.01
 
 
-def _normals():
+def tilted_normals():
     """The capture's normal map ``(H, W, 3)``: the four quadrants of the module notes."""
     half = np.asarray(rs.LIGHT) + [0.0, 0.0, 1.0]
     out = np.empty((H, W, 3))
@@ -58,12 +58,12 @@ def _normals():
     return out
 
 
-def _capture(folder, normals, tangents=None):
+def quad_capture(folder, normals, tangents=None):
     """A capture manifest with the normal (and tangent) map and one (unused) image."""
     return frames_capture(folder, normals, tangents)
 
 
-def _export(root, model, params, capture):
+def export_quad(root, model, params, capture):
     """The maps folder of ``params`` (float32, as fit-maps writes) and its ``.gltf``."""
     from microfit import cli
 
@@ -74,7 +74,7 @@ def _export(root, model, params, capture):
     return params, path
 
 
-def _file_normals(path):
+def normals_in_file(path):
     """The unit normals ``(H, W, 3)`` a viewer reads from the ``normalTexture`` (bytes
     ``/ 255 * 2 - 1``, x and y times ``scale``, normalised: glTF 2.0 sec. 3.9.3)."""
     doc, blob = read_gltf(path)
@@ -87,17 +87,17 @@ def _file_normals(path):
 @pytest.fixture(scope="module")
 def quad(tmp_path_factory, browser):  # noqa: F811 (the imported fixture)
     root = tmp_path_factory.mktemp("render_maps")
-    normals = _normals()
+    normals = tilted_normals()
     model = Model()
-    params, path = _export(root, model, {"alpha": np.full((H, W), 0.2),
+    params, path = export_quad(root, model, {"alpha": np.full((H, W), 0.2),
                                          "f0": np.tile([1.0, 0.78, 0.34], (H, W, 1))},
-                           _capture(root / "capture", normals))
+                           quad_capture(root / "capture", normals))
     index = rs.quad_texels(H, W)
     uniform = rs.uniform_texels(normals, *params.values()).reshape(-1)
     # What the file holds, read back as a viewer does.
     _, values = decoded(path)
     assert np.all(values["metallicFactor"] == 1.0)
-    file_normals = _file_normals(path)
+    file_normals = normals_in_file(path)
     held = {"alpha": values["roughnessFactor"] ** 2, "f0": values["baseColorFactor"]}
     flat = np.tile([0.0, 0.0, 1.0], (H, W, 1))
     return {"path": path, "index": index, "normals": normals, "file_normals": file_normals,
@@ -109,7 +109,7 @@ def quad(tmp_path_factory, browser):  # noqa: F811 (the imported fixture)
             "fit_flat": rs.maps_render(model, params, flat)}
 
 
-def _quadrant_means(image, index):
+def quadrant_means(image, index):
     """Mean radiance ``(4, 3)`` of the uniform texels' pixels per quadrant (flat, +x, +y,
     half vector)."""
     row, col = index // W, index % W
@@ -141,7 +141,7 @@ def test_threejs_draws_the_fit_within_the_predicted_difference(quad):
 def test_tilted_regions_are_not_drawn_flat(quad):
     """Each tilted quadrant's radiance over the flat one's: three.js's as the target model's
     (within the bound), and the fit's far from 1 (a quad drawn flat has ratio 1)."""
-    fit, target, theirs = (np.log(_quadrant_means(quad[k], quad["index"]))
+    fit, target, theirs = (np.log(quadrant_means(quad[k], quad["index"]))
                            for k in ("fit", "target", "theirs"))
     fit, target, theirs = fit[1:] - fit[0], target[1:] - target[0], theirs[1:] - theirs[0]
     assert np.all(np.abs(fit) > 0.3), fit
@@ -160,10 +160,10 @@ def brushed(tmp_path_factory, browser):  # noqa: F811 (the imported fixture)
     turn = np.where(np.arange(W) >= W // 2, np.radians(50.0), 0.0)[None, :] * np.ones((H, 1))
     tangents = np.stack([np.cos(turn), np.sin(turn), np.zeros_like(turn)], axis=-1)
     model = Model(anisotropic=True)
-    params, path = _export(root, model, {
+    params, path = export_quad(root, model, {
         "alpha_x": np.full((H, W), 0.3), "alpha_y": np.full((H, W), 0.03),
         "rotation": np.full((H, W), 1.2), "f0": np.tile([0.95, 0.95, 0.95], (H, W, 1))},
-        _capture(root / "capture", normals, tangents))
+        quad_capture(root / "capture", normals, tangents))
     _, values = decoded(path)
     # The file's values as microfit parameters: the direction in the quad's tangent space.
     held = {k: np.asarray(v, np.float64) for k, v in
