@@ -41,9 +41,10 @@ cycles_render = blender_scene.cycles_render
 #: The bundled fits rendered.
 LABELS = ("gold", "brushed", "plastic")
 
-#: The build script :data:`test_render_blender.SCENE` runs: import the glTF, make its mesh the
-#: active object, and write the imported Principled BSDF's inputs as JSON.
-IMPORT = r'''
+#: The start of a build script :data:`test_render_blender.SCENE` runs (``str.format`` with
+#: ``gltf``): import the glTF, make its one mesh the active object, find its one Principled BSDF
+#: (``bsdf[0]``, in the node tree ``tree``). :mod:`test_render_blender_maps` builds on it too.
+IMPORT_HEAD = r'''
 import json
 import bpy
 
@@ -52,7 +53,6 @@ def build():
     mesh = [o for o in bpy.context.scene.objects if o.type == "MESH"]
     assert len(mesh) == 1, [o.name for o in bpy.context.scene.objects]
     obj = mesh[0]
-    assert tuple(obj.matrix_world) == tuple(obj.matrix_world.Identity(4)), obj.matrix_world
     # The importer's objects rotate by quaternion: the driver sets rotation_euler.
     obj.rotation_mode = "XYZ"
     bpy.context.view_layer.objects.active = obj
@@ -60,6 +60,11 @@ def build():
     tree = obj.active_material.node_tree
     bsdf = [n for n in tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled"]
     assert len(bsdf) == 1, [n.bl_idname for n in tree.nodes]
+'''
+
+#: The build script: :data:`IMPORT_HEAD`, then the mesh's transform checked (identity) and the
+#: imported Principled BSDF's inputs written as JSON.
+IMPORT = IMPORT_HEAD + r'''    assert tuple(obj.matrix_world) == tuple(obj.matrix_world.Identity(4)), obj.matrix_world
     values = {{}}
     for name in ("Base Color", "Metallic", "Roughness", "IOR", "Anisotropic",
                  "Anisotropic Rotation", "Specular Tint", "Specular IOR Level", "Tangent"):

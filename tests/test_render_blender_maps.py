@@ -29,31 +29,16 @@ import render_scene as rs
 import test_render_blender as blender_scene
 import test_render_maps as maps_quad
 from test_export_maps import decoded
+from test_render_blender_gltf import IMPORT_HEAD
 
 from microfit import Model
 
 #: test_render_blender's fixture (skips loudly where bpy is missing).
 bpy_python = blender_scene.bpy_python
 
-#: The build script the driver runs: import the glTF, make its mesh the active object, write
-#: what the imported material is made of as JSON.
-IMPORT = r'''
-import json
-import bpy
-
-def build():
-    bpy.ops.import_scene.gltf(filepath={gltf!r})
-    mesh = [o for o in bpy.context.scene.objects if o.type == "MESH"]
-    assert len(mesh) == 1, [o.name for o in bpy.context.scene.objects]
-    obj = mesh[0]
-    # The importer's objects rotate by quaternion: the driver sets rotation_euler.
-    obj.rotation_mode = "XYZ"
-    bpy.context.view_layer.objects.active = obj
-    obj.select_set(True)
-    tree = obj.active_material.node_tree
-    bsdf = [n for n in tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled"]
-    assert len(bsdf) == 1, [n.bl_idname for n in tree.nodes]
-    out = {{"nodes": sorted(n.bl_idname for n in tree.nodes),
+#: The build script the driver runs: the glTF imported
+#: (:data:`test_render_blender_gltf.IMPORT_HEAD`), then what its material is made of, as JSON.
+IMPORT = IMPORT_HEAD + r'''    out = {{"nodes": sorted(n.bl_idname for n in tree.nodes),
             "distribution": bsdf[0].distribution,
             "linked": sorted(s.name for s in bsdf[0].inputs if s.is_linked),
             "interpolation": sorted({{n.interpolation for n in tree.nodes
