@@ -2,7 +2,8 @@
 
 For installs, CI images and cluster nodes: each configuration is fitted once to a synthetic
 table of each row count asked for (noise-free values of the model at typical parameters on
-random directions; by default one table per row bucket of the padded fitting programs), which
+random directions; by default one table of two row chunks, whose fit runs every program a
+table of any row count needs: the fitting programs take rows in fixed chunks), which
 leaves its compiled programs in the persistent cache (``$MICROFIT_CACHE_DIR``), so the first
 real ``microfit fit`` of that configuration does not compile them.
 """
@@ -16,9 +17,6 @@ import time
 from typing import NamedTuple
 
 from ._common import CLIError, enable_compilation_cache, integer_option
-
-#: Tables up to this many rows are covered by default (one fit per row bucket).
-DEFAULT_MAX_ROWS = 20000
 
 #: Typical values of every parameter a configuration may have (linear RGB, radians).
 _TYPICAL = {
@@ -67,11 +65,21 @@ def configurations(args):
                           args.multiscatter)]
 
 
-def default_rows():
-    """One row count per bucket of the padded fitting programs, up to
-    :data:`DEFAULT_MAX_ROWS`: a fit of any table of those sizes then compiles nothing."""
-    from ..fitting import bucket_size
+#: With an optimistix solver (its loop inside one program per row bucket), tables up to this
+#: many rows are covered by default (one fit per row bucket).
+DEFAULT_MAX_ROWS = 20000
 
+
+def default_rows(solver="lm"):
+    """The row counts warmed by default. ``"lm"``: one table of two row chunks
+    (:data:`~microfit.fitting.CHUNK_ROWS`), whose fit runs the one-chunk solve (the coarse
+    stage), the grid, the chunk loop and the chunked residuals, so that a fit of any other row
+    count compiles nothing. The optimistix solvers: one row count per row bucket up to
+    :data:`DEFAULT_MAX_ROWS`."""
+    from ..fitting import CHUNK_ROWS, bucket_size
+
+    if solver == "lm":
+        return [2 * CHUNK_ROWS]
     rows = [bucket_size(1)]
     while rows[-1] < DEFAULT_MAX_ROWS:
         rows.append(bucket_size(rows[-1] + 1))
@@ -128,7 +136,7 @@ def run(args):
     from .. import fit
     from ..cache import COMPILE_STATS
 
-    rows = args.rows or default_rows()
+    rows = args.rows or default_rows(args.solver)
     work = list(itertools.product(zip(configs, models), rows))
     t0 = time.perf_counter()
     before = COMPILE_STATS["count"]
@@ -177,8 +185,9 @@ def add_parser(sub):
     p.add_argument("--solver", choices=SOLVERS, default="lm")
     p.add_argument("--dtype", choices=("float64", "float32"), default="float64")
     p.add_argument("--rows", type=integer_option(16, 10**7), action="append",
-                   help="row count to warm (repeatable; default: one per row bucket up to "
-                   f"{DEFAULT_MAX_ROWS} rows, i.e. every table size up to that)")
+                   help="row count to warm (repeatable; default: one table that covers "
+                   "every row count, or with an optimistix --solver one per row bucket up to "
+                   f"{DEFAULT_MAX_ROWS} rows)")
     p.add_argument("-q", "--quiet", action="store_true", help="print nothing but errors")
     p.set_defaults(func=run, rows=None)
     return p

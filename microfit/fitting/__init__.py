@@ -3,7 +3,8 @@
 from ..cache import disable_persistent_cache as disable_persistent_cache
 from ..cache import enable_persistent_cache as enable_persistent_cache
 from ..cache import persistent_cache_dir as persistent_cache_dir
-from ._problem import bucket_size as bucket_size  # the row counts programs are compiled for
+from ._problem import CHUNK_ROWS as CHUNK_ROWS  # the rows of one program call (fit)
+from ._problem import bucket_size as bucket_size  # the row counts batch programs are compiled for
 from .batch import BatchFitResult as BatchFitResult
 from .batch import fit_batch as fit_batch
 from .lsq import SOLVERS as SOLVERS

@@ -29,7 +29,7 @@ from ..solve.verdict import (COMPONENT_MIN, FLOAT32_STEP_TOL, ILL_CONDITION, RAN
                              RANK_RTOL_F32, delta_covariance, floor_weights, judge, keep_eig,
                              take)
 from .. import cache
-from ._problem import prepare
+from ._problem import prepare_chunks
 from ._residual import residual
 from ._solver import message as solver_message
 
@@ -272,11 +272,15 @@ _residuals_jit = jax.jit(_residuals_impl, static_argnames=("model", "layout", "l
 
 def _row_terms(z, table, layout, model, fixed, options):
     """The fit's residuals on ``table`` and the floor weights of its loss."""
-    # Padded to the fit's row bucket, so a new row count inside the bucket compiles nothing.
-    problem = prepare(table, options.loss, fixed, options.log_floor, options.cauchy_c,
-                      options.dtype, pad=True)
-    r = cache.call(_residuals_jit, dict(model=model, layout=layout, loss=options.loss),
-                      jnp.asarray(z, options.dtype), problem)[: table.n_samples]
+    # By row chunks (one program for every row count).
+    chunks = prepare_chunks(table, options.loss, fixed, options.log_floor, options.cauchy_c,
+                            options.dtype)
+    static = dict(model=model, layout=layout, loss=options.loss)
+    z = np.asarray(z, options.dtype)
+    program = cache.compiled(_residuals_jit, static, z, chunks.parts[0])  # one for all chunks
+    parts = jax.device_get([program(z, part) for part in chunks.parts])
+    r = np.concatenate(parts)[: table.n_samples]
+    problem = chunks.parts[0]
     if options.loss in ("log", "relative", "robust"):
         w = _floor_weights(table, np.asarray(problem.eps, np.float64))
     else:

@@ -255,7 +255,7 @@ def best_start(table, model, fixed=None, loss="log", *, coarse=COARSE_SIZE, seed
     with jax.enable_x64(True):
         stage = table if coarse is None else subsample(table, coarse, seed)
         problem = prepare(grid_table(stage, seed), loss, fixed, log_floor, None, jnp.float64,
-                          pad=True)
+                          pad=GRID_ROWS)
         rough = stack_candidates(model, fixed, jnp.float64)
         zs, objs = cache.call(grid_starts_jit, dict(model=model, layout=layout, loss=loss),
                                  rough, problem)

@@ -22,9 +22,9 @@ from ..solve.constants import LOG_FLOOR, floor_eps
 from .. import cache
 from .losses import data_term
 
-__all__ = ["LOG_FLOOR", "COARSE_SIZE", "BATCH_AXES", "Problem", "prepare", "prepare_stacked",
-           "host_terms", "subsample", "subsample_rows", "to_device", "bucket_size",
-           "MIN_BUCKET"]
+__all__ = ["LOG_FLOOR", "COARSE_SIZE", "BATCH_AXES", "CHUNK_ROWS", "Problem", "Chunks",
+           "prepare", "prepare_chunks", "prepare_stacked", "host_terms", "subsample",
+           "subsample_rows", "to_device", "bucket_size", "MIN_BUCKET"]
 
 #: (``LOG_FLOOR``, the default log floor relative to each channel's largest value, is
 #: :data:`microfit.solve.constants.LOG_FLOOR`, re-exported here.)
@@ -66,6 +66,24 @@ class Problem(NamedTuple):
     n_res: object = 0.0
     """The number of residuals ``N C`` of the table (without padding)."""
 
+
+class Chunks(NamedTuple):
+    """A table's :class:`Problem` as consecutive chunks of :data:`CHUNK_ROWS` rows (the last
+    padded with zero-weight rows): the normal equations and every other sum over the rows are
+    sums over the chunks, so one program compiled for a chunk serves a table of any size."""
+
+    parts: tuple
+    """The chunks, a :class:`Problem` each (normalised by the whole table's ``N C``)."""
+    n_rows: int
+    """The table's row count (without padding)."""
+    n_res: float
+    """The table's residual count ``N C``."""
+
+
+#: The rows of one chunk (:func:`prepare_chunks`): a table of at most this many rows (the
+#: coarse stage's subsample of :data:`COARSE_SIZE` included) is one chunk, solved inside one
+#: program; a larger one is several, its solve looping on the host.
+CHUNK_ROWS = 2048
 
 #: vmap axes of the fields of a stacked :class:`Problem`.
 BATCH_AXES = Problem(None, 0, 0, 0, 0, 0, 0, None, None, 0, None)
@@ -113,9 +131,24 @@ def prepare(table, loss, fixed, log_floor, cauchy_c, dtype, *, pad=False):
 
     ``pad=True`` pads the rows to :func:`bucket_size` with copies of the first row of zero
     weight (``rows = 0``): every sum over the rows is unchanged, and the programs that take
-    the problem depend on the bucket, not on the table's row count.
+    the problem depend on the bucket, not on the table's row count. ``pad=n`` (an int) pads
+    to exactly ``n`` rows.
     """
     return _prepare([table], loss, fixed, log_floor, cauchy_c, dtype, stacked=False, pad=pad)
+
+
+def prepare_chunks(table, loss, fixed, log_floor, cauchy_c, dtype):
+    """:func:`prepare` of ``table`` as :class:`Chunks` of :data:`CHUNK_ROWS` rows (one
+    compiled preparation for every chunk of every table)."""
+    n, c = table.values.shape
+    size = -(-n // CHUNK_ROWS) * CHUNK_ROWS
+    matrix, eps, shared, spec = _host_data([table], loss, fixed, log_floor, cauchy_c, dtype,
+                                           stacked=False, size=size, mask=True)
+    eps, shared = jax.device_put((eps, shared))
+    blocks = jax.device_put([matrix[i:i + CHUNK_ROWS] for i in range(0, size, CHUNK_ROWS)])
+    program = cache.compiled(_device_terms, dict(loss=loss, spec=spec), blocks[0], eps, shared)
+    parts = tuple(program(block, eps, shared) for block in blocks)
+    return Chunks(parts=parts, n_rows=n, n_res=float(n * c))
 
 
 def prepare_stacked(tables, loss, fixed, log_floor, cauchy_c, dtype, *, pad=False):
@@ -132,8 +165,23 @@ def _padded(x, size):
 
 
 def _prepare(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, pad):
+    n = tables[0].n_samples
+    size = n if pad is False else bucket_size(n) if pad is True else int(pad)
+    if size < n:
+        raise ValueError(f"pad={pad} is less than the table's {n} rows")
+    # A fixed size (an int) always carries the row mask, so that its programs are the same
+    # whether or not this table needed padding.
+    *dynamic, spec = _host_data(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, size,
+                                mask=size > n or not isinstance(pad, bool))
+    dynamic = jax.device_put(tuple(dynamic))
+    program = _device_terms_stacked if stacked else _device_terms
+    return cache.call(program, dict(loss=loss, spec=spec), *dynamic)
+
+
+def _host_data(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, size, mask):
+    """The host arrays of :func:`_device_terms` (per-row matrix padded to ``size`` rows, with
+    the row mask if ``mask``; the log floor; the shared vector) and their static layout."""
     n, c = tables[0].values.shape
-    size = bucket_size(n) if pad else n
     host = [host_terms(t, loss, log_floor) for t in tables]
     npdt = np.dtype(dtype)
     stack = lambda xs: np.stack(xs) if stacked else xs[0]  # noqa: E731
@@ -147,7 +195,7 @@ def _prepare(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, pad):
                                       np.broadcast_to(s, (n, c)).astype(npdt), size)
                               for _, s in host]))
         names.append("scale")
-    if pad:
+    if mask:
         rows = np.zeros((size, 1), npdt)
         rows[:n] = 1.0
         columns.append(stack([rows] * len(tables)))
@@ -159,9 +207,7 @@ def _prepare(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, pad):
                             + [np.array([1.0 if cauchy_c is None else cauchy_c,
                                          1.0 / math.sqrt(n * c), n * c], npdt)])
     eps = stack([np.asarray(e, npdt) for e, _ in host])
-    dynamic = jax.device_put((np.concatenate(columns, axis=-1), eps, shared))
-    program = _device_terms_stacked if stacked else _device_terms
-    return cache.call(program, dict(loss=loss, spec=spec), *dynamic)
+    return np.concatenate(columns, axis=-1), eps, shared, spec
 
 
 def _device_terms_impl(matrix, eps, shared, *, loss, spec):

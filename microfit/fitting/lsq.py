@@ -34,11 +34,12 @@ from ..model import Model
 from .. import cache
 from ..solve import delta_covariance
 from ._assess import assess
-from ._init import GRID_ALPHAS, grid_minima, grid_starts_jit, grid_table, stack_candidates
+from ._init import (GRID_ALPHAS, GRID_ROWS, grid_minima, grid_starts_jit, grid_table,
+                    stack_candidates)
 from ._layout import Layout, as_fixed, layout_for, pack_jit
-from ._problem import COARSE_SIZE, LOG_FLOOR, host_terms, prepare, subsample
+from ._problem import COARSE_SIZE, LOG_FLOOR, Chunks, prepare, prepare_chunks, subsample
 from ._residual import objective_jit
-from ._solver import MAX_STEPS_CODES, SOLVERS, SUCCESS, Limits, solve
+from ._solver import MAX_STEPS_CODES, SOLVERS, SUCCESS, Limits, solve, solve_chunks
 from ._solver.lm import DAMPING
 from .losses import LOSSES, downweighted, robust_start
 from .result import FitResult
@@ -228,14 +229,21 @@ class _Solver:
         """One solve of at most ``max_steps`` (default the fit's) steps.
 
         ``"lm"`` takes the step cap and the damping as arrays (one compiled program for
-        every call); the optimistix solvers take the step cap as a static argument.
+        every call); the optimistix solvers take the step cap as a static argument. A
+        problem of one chunk is solved inside one program, one of several by
+        :func:`~._solver.solve_chunks` (the same rule, looping on the host).
         """
         solver = solver or self.options.solver
         max_steps = self.options.max_steps if max_steps is None else int(max_steps)
-        static = dict(self.static, solver=solver, max_steps=None if solver == "lm" else max_steps)
         limits = Limits(*self.tol, np.asarray(max_steps, np.int32),
                         np.asarray(damping, self.options.dtype))
-        out = cache.call(solve, static, limits, np.asarray(z0, self.options.dtype), problem)
+        z0 = np.asarray(z0, self.options.dtype)
+        if isinstance(problem, Chunks):
+            if len(problem.parts) > 1:
+                return solve_chunks(limits, z0, problem, **self.static)
+            problem = problem.parts[0]
+        static = dict(self.static, solver=solver, max_steps=None if solver == "lm" else max_steps)
+        out = cache.call(solve, static, limits, z0, problem)
         return jax.device_get(out)  # one host transfer; everything after it reads numpy
 
     def converged(self, out, table):
@@ -267,13 +275,19 @@ class _Solver:
         return out, total
 
 
-def _starts(stage_table, problem, model, fixed, layout, init, options, diagnostics):
-    """The grid's problem, starts and objectives, and the candidates to solve from
-    (``problem`` is the stage's: the grid's too when the stage has no more rows)."""
-    rows = grid_table(stage_table, options.seed)
-    grid = problem if rows is stage_table else prepare(
-        rows, options.loss, fixed, options.log_floor, options.cauchy_c, options.dtype,
-        pad=True)
+def _problem(table, fixed, options):
+    """The prepared ``table`` for the fit's solver: :class:`~._problem.Chunks` for ``"lm"``
+    (programs of one chunk, whatever the row count), one padded problem for the optimistix
+    solvers (whose loop is inside one program)."""
+    args = (table, options.loss, fixed, options.log_floor, options.cauchy_c, options.dtype)
+    return prepare_chunks(*args) if options.solver == "lm" else prepare(*args, pad=True)
+
+
+def _starts(stage_table, model, fixed, layout, init, options, diagnostics):
+    """The grid's problem, starts and objectives, and the candidates to solve from (the grid
+    always :data:`~._init.GRID_ROWS` rows, padded: one program for every table)."""
+    grid = prepare(grid_table(stage_table, options.seed), options.loss, fixed,
+                   options.log_floor, options.cauchy_c, options.dtype, pad=GRID_ROWS)
     rough = stack_candidates(model, fixed, options.dtype)
     zs, objs = cache.call(grid_starts_jit, dict(model=model, layout=layout,
                                                    loss=options.loss), rough, grid)
@@ -326,8 +340,7 @@ def _refine(solver, best, table, fixed, options):
     statistical error of the answer; the full solver runs only if the convergence check is
     not met after them.
     """
-    problem = prepare(table, options.loss, fixed, options.log_floor, options.cauchy_c,
-                      options.dtype, pad=True)
+    problem = _problem(table, fixed, options)
     if options.solver == "lm":  # stops as soon as the Gauss-Newton step is negligible
         # Nearly undamped: the coarse solution is already in the quadratic region.
         out = solver.run(best.z, problem, damping=REFINE_DAMPING)
@@ -370,10 +383,9 @@ def _fit_impl(table, model, fixed, layout, init, options):
     use_coarse = options.coarse is not None and table.n_samples > options.coarse
     stage_table = subsample(table, options.coarse, options.seed) if use_coarse else table
 
-    problem = prepare(stage_table, options.loss, fixed, options.log_floor, options.cauchy_c,
-                      options.dtype, pad=True)
-    grid, zs, objs, candidates = _starts(stage_table, problem, model, fixed, layout, init,
-                                         options, diagnostics)
+    problem = _problem(stage_table, fixed, options)
+    grid, zs, objs, candidates = _starts(stage_table, model, fixed, layout, init, options,
+                                         diagnostics)
     start = layout.unpack(jnp.asarray(candidates[0]), fixed)  # the report's "init" column
     diagnostics["init"] = {k: np.asarray(start[k], np.float64).tolist() for k in layout.names}
     solver = _Solver(model, layout, options, absolute=table.sigma is not None)

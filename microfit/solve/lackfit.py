@@ -103,16 +103,42 @@ def geometric_pairs(wi, wo, shifts=4, window=3):
             firsts.append(order[:-off])
             seconds.append(order[off:])
     i, j = np.concatenate(firsts), np.concatenate(seconds)
+    i, j = np.minimum(i, j), np.maximum(i, j)  # a pair's orientation plays no part
     d = np.sum((wi[i] - wi[j]) ** 2 + (wo[i] - wo[j]) ** 2, axis=1)
-    rank = np.lexsort((np.minimum(i, j), d))
-    free = np.ones(n, bool)
-    out_i, out_j = [], []
-    for a, b in zip(i[rank].tolist(), j[rank].tolist()):
-        if free[a] and free[b] and a != b:
-            free[a] = free[b] = False
-            out_i.append(a)
-            out_j.append(b)
-    return np.asarray(out_i, np.int64), np.asarray(out_j, np.int64)
+    rank = np.argsort(d)
+    a, b = rank[1:], rank[:-1]
+    if np.any((d[a] == d[b]) & ((i[a] != i[b]) | (j[a] != j[b]))):
+        rank = np.lexsort((j, i, d))  # exact ties between distinct pairs: broken by the rows
+    return greedy_matching(i[rank], j[rank], n)
+
+
+def greedy_matching(first, second, n):
+    """The greedy matching of the candidate pairs ``(first[k], second[k])`` taken in order
+    (a pair is kept when both rows are still free); returns ``(first, second)`` of the kept
+    pairs in that order.
+
+    Computed in rounds of locally dominant pairs (each the earliest remaining pair of both
+    its rows, which the greedy pass keeps; Preis 1999): the same pairs as the sequential pass,
+    with numpy work per round instead of a Python loop per candidate (10^5 rows: 1.2 million
+    candidates).
+    """
+    first, second = np.asarray(first, np.int64), np.asarray(second, np.int64)
+    order = np.flatnonzero(first != second)  # candidate positions still in play
+    a, b = first[order], second[order]
+    taken = []
+    while len(order):
+        earliest = np.full(n, len(first), np.int64)
+        np.minimum.at(earliest, a, order)
+        np.minimum.at(earliest, b, order)
+        dominant = (earliest[a] == order) & (earliest[b] == order)
+        taken.append(order[dominant])
+        matched = np.zeros(n, bool)
+        matched[a[dominant]] = True
+        matched[b[dominant]] = True
+        free = ~(matched[a] | matched[b])
+        order, a, b = order[free], a[free], b[free]
+    kept = np.sort(np.concatenate(taken)) if taken else np.zeros(0, np.int64)
+    return first[kept], second[kept]
 
 
 def duplicate_rows(wi, wo, values):

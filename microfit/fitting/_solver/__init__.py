@@ -2,7 +2,10 @@
 
 ``"lm"`` is microfit's Levenberg-Marquardt on the normal equations (:mod:`.lm`); the others
 are optimistix's (:mod:`.optx`, imported only when one of them is chosen, so that
-``import microfit`` never imports optimistix or lineax). Every solver returns a
+``import microfit`` never imports optimistix or lineax). A table of several row chunks
+(:class:`~.._problem.Chunks`) is solved by :func:`solve_chunks`: the same Levenberg-Marquardt
+rule looping on the host over one compiled chunk program (:data:`chunk_terms`), so no row
+count compiles anything new. Every solver returns a
 :class:`SolveOutput`; result codes are optimistix's numbering (:data:`SUCCESS`,
 :data:`MAX_STEPS_CODES`, :data:`NONFINITE`).
 """
@@ -13,12 +16,14 @@ from typing import NamedTuple
 
 import jax
 
+from ... import cache
 from ...solve.constants import MAX_STEPS_CODES, NONFINITE, SUCCESS
 from .._residual import normal_terms
 from ...choices import SOLVERS as SOLVERS  # the valid names (one home, import-free)
 
 __all__ = ["SOLVERS", "Limits", "SolveOutput", "SOLVE_STATIC", "solve", "solve_impl", "SUCCESS",
-           "MAX_STEPS_CODES", "NONFINITE", "message"]
+           "MAX_STEPS_CODES", "NONFINITE", "message", "ChunkTerms", "chunk_terms",
+           "solve_chunks"]
 
 
 # The result codes SUCCESS, MAX_STEPS_CODES, NONFINITE: :mod:`microfit.solve.constants`.
@@ -105,3 +110,49 @@ SOLVE_STATIC = ("model", "layout", "loss", "solver", "step_tol", "absolute", "ma
 
 #: :func:`solve_impl`, jitted (call it through :func:`microfit.fitting._compile.call`).
 solve = jax.jit(solve_impl, static_argnames=SOLVE_STATIC)
+
+
+class ChunkTerms(NamedTuple):
+    """The normal equations of one row chunk at ``z`` (sums over its rows), and the free
+    parameters at ``z``."""
+
+    jtj: object
+    g: object
+    rss: object
+    values: object
+    """The constrained free parameters (``{name: value}``)."""
+    dpdz: object
+    """``dp/dz`` of every entry."""
+
+
+def chunk_terms_impl(z, problem, *, model, layout, loss):
+    """:func:`~.._residual.normal_terms` of one chunk, as :class:`ChunkTerms`."""
+    jtj, g, rss = normal_terms(model, layout, loss, z, problem)
+    return ChunkTerms(jtj, g, rss, layout.unpack(z, {}), layout.jacobian_diag(z))
+
+
+#: :func:`chunk_terms_impl`, jitted (one program per configuration and dtype, any row count).
+chunk_terms = jax.jit(chunk_terms_impl, static_argnames=("model", "layout", "loss"))
+
+
+def solve_chunks(limits, z0, chunks, *, model, layout, loss, step_tol, absolute):
+    """``"lm"`` on a table of several row chunks: :func:`.lm.solve_host` with the normal
+    equations summed over the chunks (every chunk dispatched before the one transfer back);
+    returns a :class:`SolveOutput` of numpy arrays."""
+    from .lm import solve_host
+
+    # Every chunk has the same shapes: one executable, looked up once.
+    program = cache.compiled(chunk_terms, dict(model=model, layout=layout, loss=loss), z0,
+                             chunks.parts[0])
+
+    def at(z, parts):
+        return jax.device_get([program(z, part) for part in parts])
+
+    def terms(z):
+        outs = at(z, chunks.parts)
+        return tuple(sum(getattr(o, k) for o in outs) for k in ("jtj", "g", "rss"))
+
+    out = solve_host(limits, z0, terms, n_res=chunks.n_res, bounded=layout.bounded,
+                     absolute=absolute, step_tol=step_tol)
+    last = at(out.z, chunks.parts[:1])[0]
+    return out._replace(values=last.values, dpdz=last.dpdz)

@@ -1,12 +1,14 @@
 """The statistical convergence check in JAX: is the remaining Gauss-Newton step negligible?
 
 The rule is :func:`microfit.solve.verdict.step_rule` (the verdict of every entry point),
-evaluated inside the solver (one problem; vmapped in batch fits).
+evaluated inside the solver (one problem; vmapped in batch fits) or, with ``xp=numpy``, by the
+host loop over row chunks.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
+import numpy as np
 
 from ...solve.constants import resolution
 from ...solve.verdict import step_rule
@@ -14,15 +16,22 @@ from ...solve.verdict import step_rule
 __all__ = ["resolution", "equilibrated_inv", "gauss_newton_check"]
 
 
-def equilibrated_inv(a):
+def equilibrated_inv(a, xp=jnp):
     """Inverse of a symmetric positive definite ``a`` via its unit-diagonal scaling
     ``D^-1/2 a D^-1/2``: in float32 the plain inverse of ``J^T J`` (condition ~1e6 here) lost
-    the convergence check's step to rounding, the scaled one is a correlation matrix."""
-    d = jnp.sqrt(jnp.maximum(jnp.diagonal(a), jnp.finfo(a.dtype).tiny))
-    return jnp.linalg.inv(a / (d[:, None] * d[None, :])) / (d[:, None] * d[None, :])
+    the convergence check's step to rounding, the scaled one is a correlation matrix.
+    ``xp``: ``jax.numpy`` inside a program, ``numpy`` in the host loop."""
+    d = xp.sqrt(xp.maximum(xp.diagonal(a), xp.finfo(a.dtype).tiny))
+    dd = d[:, None] * d[None, :]
+    if xp is jnp:
+        return jnp.linalg.inv(a / dd) / dd
+    try:  # numpy raises where XLA returns non-finite entries
+        return np.linalg.inv(a / dd) / dd
+    except np.linalg.LinAlgError:
+        return np.full_like(a, np.nan)
 
 
-def gauss_newton_check(z, jtj, g, rss, *, n_res, absolute, step_tol, bounded):
+def gauss_newton_check(z, jtj, g, rss, *, n_res, absolute, step_tol, bounded, xp=jnp):
     """Returns ``(ok, step)``: whether the remaining Gauss-Newton step is below ``step_tol``
     standard errors (or negligible) for every entry not held on a bound, and that step.
 
@@ -31,12 +40,12 @@ def gauss_newton_check(z, jtj, g, rss, *, n_res, absolute, step_tol, bounded):
     entry whether its transform has bounds (:attr:`~.._layout.Layout.bounded`).
     """
     p = z.shape[0]
-    bound = jnp.asarray(bounded) & (jnp.abs(jnp.cos(z)) < 1e-3)
+    bound = xp.asarray(bounded) & (xp.abs(xp.cos(z)) < 1e-3)
     keep = ~bound
-    a = jnp.where(keep[:, None] & keep[None, :], jtj, jnp.eye(p, dtype=jtj.dtype))
-    inv = equilibrated_inv(a)
-    step = -inv @ jnp.where(keep, g, 0.0)
-    var = jnp.diag(inv) / n_res if absolute else jnp.diag(inv) * rss / jnp.maximum(n_res - p, 1)
-    sd = jnp.sqrt(jnp.maximum(var, 0.0))
-    ok, _, _ = step_rule(step, sd, z, bound, step_tol, z.dtype, xp=jnp)
-    return ok & jnp.isfinite(rss), step
+    a = xp.where(keep[:, None] & keep[None, :], jtj, xp.eye(p, dtype=jtj.dtype))
+    inv = equilibrated_inv(a, xp)
+    step = -inv @ xp.where(keep, g, 0.0)
+    var = xp.diag(inv) / n_res if absolute else xp.diag(inv) * rss / xp.maximum(n_res - p, 1)
+    sd = xp.sqrt(xp.maximum(var, 0.0))
+    ok, _, _ = step_rule(step, sd, z, bound, step_tol, z.dtype, xp=xp)
+    return ok & xp.isfinite(rss), step

@@ -1,5 +1,12 @@
 """microfit's Levenberg-Marquardt on the normal equations: one pass over the data per step.
 
+One step rule, two loops: :func:`solve` runs it inside one program (a ``while_loop`` over a
+problem of one row chunk, and vmapped over a batch of tables); :func:`solve_host` runs the
+same rule in numpy on the host, with the normal equations summed over as many row chunks as a
+table has (one compiled chunk program serves every row count). :class:`LMState`,
+:func:`trial_step` and :func:`advance` are the rule, written once for both (``xp`` is
+``jax.numpy`` or ``numpy``).
+
 References
 ----------
 K. Levenberg (1944), D. Marquardt (1963); K. Madsen, H. B. Nielsen, O. Tingleff, "Methods
@@ -9,15 +16,18 @@ for Non-Linear Least Squares Problems", 2nd ed., DTU 2004 (algorithm 3.16).
 from __future__ import annotations
 
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from .._residual import normal_terms
 from . import MAX_STEPS_CODES, NONFINITE, SolveOutput
 from .check import equilibrated_inv, gauss_newton_check
 
-__all__ = ["solve", "DAMPING", "DAMPING_FLOOR"]
+__all__ = ["solve", "solve_host", "LMState", "trial_step", "advance", "DAMPING",
+           "DAMPING_FLOOR"]
 
 #: Initial damping ``mu`` of a solve from a start that is not known to be close.
 DAMPING = 1e-3
@@ -28,69 +38,129 @@ DAMPING = 1e-3
 DAMPING_FLOOR = 1e-2
 
 
+class LMState(NamedTuple):
+    """The state of a Levenberg-Marquardt solve between two passes."""
+
+    z: object
+    """The current iterate (unconstrained)."""
+    jtj: object
+    """``J^T J`` at ``z``."""
+    g: object
+    """``J^T r`` at ``z``."""
+    rss: object
+    """``r^T r`` at ``z``."""
+    mu: object
+    """The damping."""
+    nu: object
+    """Nielsen's damping growth factor."""
+    k: object
+    """Passes so far (the first only evaluates the start)."""
+    done: object
+    """Whether a stopping rule holds."""
+
+
+def start(z0, damping, xp=jnp):
+    """The state before the first pass (which evaluates the normal equations at ``z0``)."""
+    dtype = z0.dtype
+    p = z0.shape[0]
+    return LMState(z=z0, jtj=xp.eye(p, dtype=dtype), g=xp.zeros(p, dtype),
+                   rss=xp.asarray(xp.inf, dtype), mu=xp.asarray(damping, dtype),
+                   nu=xp.asarray(2.0, dtype), k=xp.asarray(0), done=xp.asarray(False))
+
+
+def trial_step(s, xp=jnp):
+    """The damped step ``h`` solving ``(J^T J + mu diag(J^T J)) h = -J^T r`` (Marquardt's
+    scaling, floored at :data:`DAMPING_FLOOR`); zero on the first pass."""
+    tiny = xp.asarray(xp.finfo(s.z.dtype).tiny, s.z.dtype)
+    diag = xp.diagonal(s.jtj)
+    scale = xp.maximum(diag, DAMPING_FLOOR * xp.max(diag, initial=0.0) + tiny)
+    h = -equilibrated_inv(s.jtj + s.mu * xp.diag(scale), xp) @ s.g
+    return xp.where(s.k == 0, xp.zeros_like(h), h).astype(s.z.dtype)
+
+
+def advance(s, h, trial, limits, check, xp=jnp):
+    """The state after evaluating the normal equations ``trial = (J^T J, J^T r, r^T r)`` at
+    ``z + h``: the step accepted or not by its gain ratio, ``mu`` by Nielsen's update, and the
+    stopping rules (``check``: the statistical rule, :func:`~.check.gauss_newton_check`)."""
+    dtype = s.z.dtype
+    tiny = xp.asarray(xp.finfo(dtype).tiny, dtype)
+    p = s.z.shape[0]
+    jtj_n, g_n, rss_n = trial
+    first = s.k == 0
+    z_new = s.z + h
+    predicted = -(2.0 * (h @ s.g) + h @ (s.jtj @ h))
+    actual = s.rss - rss_n
+    gain = actual / xp.maximum(predicted, tiny)
+    accept = first | (xp.isfinite(rss_n) & (gain > 0))
+    mu_acc = xp.where(first, s.mu, s.mu * xp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3))
+    pick = lambda new, old: xp.where(accept, new, old)  # noqa: E731
+    z, jtj, g, rss = pick(z_new, s.z), pick(jtj_n, s.jtj), pick(g_n, s.g), pick(rss_n, s.rss)
+    ok, _ = check(z, jtj, g, rss)
+    step = xp.max(xp.abs(h), initial=0.0)
+    size = 1.0 + xp.max(xp.abs(z), initial=0.0)
+    small = (xp.abs(actual) <= limits.rtol * rss) & (predicted <= limits.rtol * rss) & (
+        step <= limits.rtol * size)
+    stalled = step <= 1e-15 * size
+    gradient_small = xp.max(xp.abs(g), initial=0.0) <= limits.atol
+    done = xp.where(first, ok | gradient_small | (p == 0),
+                    (accept & (ok | small)) | gradient_small | stalled)
+    return LMState(z=z.astype(dtype), jtj=jtj.astype(dtype), g=g.astype(dtype),
+                   rss=xp.asarray(rss, dtype), mu=xp.where(accept, mu_acc, s.mu * s.nu).astype(dtype),
+                   nu=xp.where(accept, 2.0, 2.0 * s.nu).astype(dtype), k=s.k + 1, done=done)
+
+
+def _output(s, xp):
+    code = xp.where(s.done, 0, MAX_STEPS_CODES[1])
+    code = xp.where(xp.isfinite(s.rss), code, NONFINITE)
+    return SolveOutput(s.z, code, s.k - 1, s.jtj, s.g, s.rss)
+
+
 def solve(limits, z0, problem, *, model, layout, loss, step_tol, absolute):
-    """Levenberg-Marquardt from ``z0``; returns a :class:`~microfit.fitting._solver.SolveOutput`.
+    """Levenberg-Marquardt from ``z0`` inside one program; returns a
+    :class:`~microfit.fitting._solver.SolveOutput`.
 
     ``limits`` (:class:`~microfit.fitting._solver.Limits`) are arrays: the tolerances, the
     step cap and the initial damping change nothing that is compiled.
 
-    Each step solves ``(J^T J + mu diag(J^T J)) h = -J^T r`` (Marquardt's scaling, so the
-    damping is invariant to the units of the parameters) and evaluates
-    :func:`~microfit.fitting._residual.normal_terms` at the trial point, which are reused as
-    the next linearisation when the step is accepted. ``mu`` follows Nielsen's gain-ratio
-    update (Madsen, Nielsen & Tingleff 2004, algorithm 3.16). Stops when the remaining
-    Gauss-Newton step is below ``step_tol`` standard errors
-    (:func:`~.check.gauss_newton_check`), when the relative reduction of ``r^T r`` and the
-    step are below ``rtol``, when the gradient is below ``atol``, or at ``max_steps``.
+    Each pass evaluates :func:`~microfit.fitting._residual.normal_terms` at the trial point
+    (:func:`trial_step`), which are the next linearisation when the step is accepted
+    (:func:`advance`). ``mu`` follows Nielsen's gain-ratio update (Madsen, Nielsen & Tingleff
+    2004, algorithm 3.16). Stops when the remaining Gauss-Newton step is below ``step_tol``
+    standard errors (:func:`~.check.gauss_newton_check`), when the relative reduction of
+    ``r^T r`` and the step are below ``rtol``, when the gradient is below ``atol``, or at
+    ``max_steps``.
     """
-    rtol, atol, max_steps = limits.rtol, limits.atol, limits.max_steps
     terms = partial(normal_terms, model, layout, loss)
     check = partial(gauss_newton_check, n_res=problem.n_res, absolute=absolute, step_tol=step_tol,
                     bounded=layout.bounded)
-    dtype = z0.dtype
-    p = z0.shape[0]
-    tiny = jnp.asarray(jnp.finfo(dtype).tiny, dtype)
 
     # The linearisation is traced once, in the loop's body: its first pass (k = 0) only
-    # evaluates the terms at z0 (a zero step, always accepted), the later ones at the trial
-    # point. Tracing it a second time before the loop doubled the program (and its compile
-    # time) for one evaluation; the iterates are the same.
-    def cond(state):
-        return (state["k"] <= max_steps) & ~state["done"]
+    # evaluates the terms at z0 (a zero step, always accepted). Tracing it a second time
+    # before the loop doubled the program (and its compile time) for one evaluation.
+    def body(s):
+        h = trial_step(s)
+        return advance(s, h, terms(s.z + h, problem), limits, check)
 
-    def body(state):
-        z, jtj, g, rss, mu, nu = (state[k] for k in ("z", "jtj", "g", "rss", "mu", "nu"))
-        first = state["k"] == 0
-        diag = jnp.diagonal(jtj)
-        scale = jnp.maximum(diag, DAMPING_FLOOR * jnp.max(diag) + tiny)
-        h = jnp.where(first, 0.0, -equilibrated_inv(jtj + mu * jnp.diag(scale)) @ g)
-        z_new = z + h
-        jtj_n, g_n, rss_n = terms(z_new, problem)
-        predicted = -(2.0 * (h @ g) + h @ (jtj @ h))
-        actual = rss - rss_n
-        gain = actual / jnp.maximum(predicted, tiny)
-        accept = first | (jnp.isfinite(rss_n) & (gain > 0))
-        mu_acc = jnp.where(first, mu, mu * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3))
-        pick = lambda new, old: jnp.where(accept, new, old)  # noqa: E731
-        z, jtj, g, rss = pick(z_new, z), pick(jtj_n, jtj), pick(g_n, g), pick(rss_n, rss)
-        ok, _ = check(z, jtj, g, rss)
-        small = (jnp.abs(actual) <= rtol * rss) & (predicted <= rtol * rss) & (
-            jnp.max(jnp.abs(h)) <= rtol * (1.0 + jnp.max(jnp.abs(z))))
-        stalled = jnp.max(jnp.abs(h)) <= 1e-15 * (1.0 + jnp.max(jnp.abs(z)))
-        gradient_small = jnp.max(jnp.abs(g), initial=0.0) <= atol
-        done = jnp.where(first, ok | gradient_small | (p == 0),
-                         (accept & (ok | small)) | gradient_small | stalled)
-        return dict(z=z, jtj=jtj, g=g, rss=rss, mu=jnp.where(accept, mu_acc, mu * nu),
-                    nu=jnp.where(accept, 2.0, 2.0 * nu).astype(dtype), k=state["k"] + 1,
-                    done=done)
-
-    state = dict(z=z0, jtj=jnp.eye(p, dtype=dtype), g=jnp.zeros(p, dtype),
-                 rss=jnp.asarray(jnp.inf, dtype), mu=jnp.asarray(limits.damping, dtype),
-                 nu=jnp.asarray(2.0, dtype), k=jnp.asarray(0), done=jnp.asarray(False))
     # One while loop, its body traced once: unrolling the first steps (as before 2026-12-16)
     # cost more compile time than it saved (benchmarks/results/fit_solver_notes.md).
-    state = jax.lax.while_loop(cond, body, state)
-    state["k"] = state["k"] - 1
-    code = jnp.where(state["done"], 0, MAX_STEPS_CODES[1])
-    code = jnp.where(jnp.isfinite(state["rss"]), code, NONFINITE)
-    return SolveOutput(state["z"], code, state["k"], state["jtj"], state["g"], state["rss"])
+    s = jax.lax.while_loop(lambda s: (s.k <= limits.max_steps) & ~s.done, body,
+                           start(z0, limits.damping))
+    return _output(s, jnp)
+
+
+def solve_host(limits, z0, terms, *, n_res, bounded, absolute, step_tol):
+    """:func:`solve`'s rule with the loop on the host: ``terms(z)`` returns the normal
+    equations ``(J^T J, J^T r, r^T r)`` as numpy arrays (summed over a table's row chunks by
+    the caller); returns a :class:`~microfit.fitting._solver.SolveOutput` of numpy arrays
+    (without ``values`` and ``dpdz``)."""
+    check = partial(gauss_newton_check, n_res=n_res, absolute=absolute, step_tol=step_tol,
+                    bounded=bounded, xp=np)
+    z0 = np.asarray(z0)
+    dtype = z0.dtype
+    s = start(z0, np.asarray(limits.damping, dtype), np)
+    with np.errstate(all="ignore"):  # non-finite trials are rejected by the rule
+        while int(s.k) <= int(limits.max_steps) and not bool(s.done):
+            h = trial_step(s, np)
+            trial = tuple(np.asarray(t, dtype) for t in terms(s.z + h))
+            s = advance(s, h, trial, limits, check, np)
+    return _output(s, np)

@@ -1,0 +1,120 @@
+"""Row counts as data: a table is prepared in chunks of ``CHUNK_ROWS`` rows, and one compiled
+chunk program serves a table of any size (:func:`microfit.fitting._problem.prepare_chunks`,
+:func:`microfit.fitting._solver.solve_chunks`). Proven by sums and compile counts, never by
+the clock.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import microfit
+from microfit import cache
+from microfit.cli.warmup import default_rows, synthetic_table
+from microfit.fitting import CHUNK_ROWS
+from microfit.fitting._layout import layout_for
+from microfit.fitting._problem import prepare, prepare_chunks
+from microfit.fitting._residual import normal_terms
+from microfit.fitting._solver import Limits, solve, solve_chunks
+from microfit.solve.lackfit import geometric_pairs, greedy_matching
+from fit_cases import fit_quiet
+
+pytestmark = pytest.mark.precision("float64")
+
+MODEL = microfit.Model()
+
+
+def _table(n, seed, sigma=False):
+    from microfit.frames import uniform_hemisphere
+
+    rng = np.random.default_rng(seed)
+    wi = uniform_hemisphere(n, rng, min_elevation_deg=3.0)
+    wo = uniform_hemisphere(n, rng, min_elevation_deg=3.0)
+    truth = MODEL.params(alpha=0.15, f0=[0.9, 0.6, 0.4], dtype=jnp.float64)
+    f = np.asarray(MODEL.eval(truth, wi, wo))
+    y = f * np.exp(0.02 * rng.standard_normal(f.shape))
+    return microfit.MeasurementTable.from_arrays(wi, wo, y, sigma=0.02 * y if sigma else None)
+
+
+@pytest.mark.parametrize("loss, sigma", [("log", False), ("relative", True)])
+def test_the_chunks_normal_equations_sum_to_the_whole_tables(loss, sigma):
+    """Summed over its chunks (the last one padded), ``J^T J``, ``J^T r`` and ``r^T r`` are
+    the unchunked table's (1e-12 relative)."""
+    table = _table(2 * CHUNK_ROWS + 37, 1, sigma=sigma)
+    layout = layout_for(MODEL, {}, 3)
+    whole = prepare(table, loss, {}, None, None, jnp.float64)
+    chunks = prepare_chunks(table, loss, {}, None, None, jnp.float64)
+    assert len(chunks.parts) == 3 and chunks.n_rows == table.n_samples
+    assert {p.y[0].shape for p in chunks.parts} == {(CHUNK_ROWS,)}
+    z = layout.pack({"alpha": 0.2, "f0": jnp.asarray([0.8, 0.5, 0.5])})
+    expected = normal_terms(MODEL, layout, loss, z, whole)
+    parts = [normal_terms(MODEL, layout, loss, z, p) for p in chunks.parts]
+    for k, want in enumerate(expected):
+        got = sum(np.asarray(p[k]) for p in parts)
+        np.testing.assert_allclose(got, np.asarray(want), rtol=1e-12, atol=0)
+
+
+def test_the_host_loop_over_chunks_is_the_device_loops_solve():
+    """The same Levenberg-Marquardt rule on the host over three chunks and inside one program
+    over the whole table: the same steps and result code, the same solution (1e-10)."""
+    table = _table(2 * CHUNK_ROWS + 500, 2)
+    layout = layout_for(MODEL, {}, 3)
+    static = dict(model=MODEL, layout=layout, loss="log", step_tol=0.01, absolute=False)
+    limits = Limits(np.float64(1e-8), np.float64(1e-10), np.int32(256), np.float64(1e-3))
+    z0 = np.asarray(layout.pack({"alpha": 0.4, "f0": jnp.asarray([0.5, 0.5, 0.5])}))
+    whole = prepare(table, "log", {}, None, None, jnp.float64, pad=True)
+    one = cache.call(solve, dict(static, solver="lm", max_steps=None), limits, z0, whole)
+    two = solve_chunks(limits, z0, prepare_chunks(table, "log", {}, None, None, jnp.float64),
+                       **static)
+    assert int(one.steps) == int(two.steps) > 3 and int(one.code) == int(two.code) == 0
+    for field in ("z", "jtj", "rss", "dpdz"):
+        np.testing.assert_allclose(np.asarray(getattr(two, field)),
+                                   np.asarray(getattr(one, field)), rtol=1e-10, atol=1e-300)
+
+
+def test_after_the_warmups_table_no_row_count_compiles_anything():
+    """One fit of ``microfit warmup``'s default table, then tables of 100 to 9,001 rows (one
+    chunk, the coarse-to-fine stages, several chunks, the whole table from the start): no
+    program is compiled, and every fit converges."""
+    (rows,) = default_rows()
+    fit_quiet(synthetic_table(MODEL, rows), MODEL)
+    before = cache.COMPILE_STATS["count"]
+    for n, options in [(100, {}), (1999, {}), (2049, {}), (5000, {}), (9001, {}),
+                       (4100, {"coarse": None})]:
+        result, _ = fit_quiet(_table(n, n), MODEL, **options)
+        assert result.converged, (n, result.diagnostics["message"])
+        assert result.diagnostics["n_samples"] == n
+    assert cache.COMPILE_STATS["count"] == before
+
+
+def _sequential(first, second, n):
+    free = np.ones(n, bool)
+    out = []
+    for a, b in zip(first.tolist(), second.tolist()):
+        if a != b and free[a] and free[b]:
+            free[a] = free[b] = False
+            out.append((a, b))
+    return out
+
+
+@pytest.mark.parametrize("n, m", [(2, 3), (40, 300), (2000, 30000)])
+def test_the_matching_in_rounds_is_the_sequential_greedy_one(n, m):
+    """Rounds of locally dominant pairs keep exactly the pairs of the one-by-one greedy pass
+    (repeated rows, self pairs and duplicate candidates included)."""
+    rng = np.random.default_rng(n)
+    first, second = rng.integers(0, n, m), rng.integers(0, n, m)
+    got = greedy_matching(first, second, n)
+    assert list(zip(got[0].tolist(), got[1].tolist())) == _sequential(first, second, n)
+
+
+def test_geometric_pairs_are_disjoint_and_close():
+    """Every row in at most one pair; pairs much closer than random rows."""
+    rng = np.random.default_rng(5)
+    wi, wo = (microfit.frames.uniform_hemisphere(4000, rng) for _ in range(2))
+    i, j = geometric_pairs(wi, wo)
+    assert len(np.unique(np.concatenate([i, j]))) == 2 * len(i) > 0.8 * 4000
+    d = np.sum((wi[i] - wi[j]) ** 2 + (wo[i] - wo[j]) ** 2, axis=1)
+    d_random = np.sum((wi[i] - wi[::-1][i]) ** 2 + (wo[i] - wo[::-1][i]) ** 2, axis=1)
+    assert np.median(d) < 0.05 * np.median(d_random)
