@@ -13,6 +13,7 @@ messages and warnings (:class:`FitQualityWarning`) of :class:`Assessment`.
 from __future__ import annotations
 
 import math
+from functools import partial
 import warnings
 from dataclasses import dataclass, field
 
@@ -29,7 +30,7 @@ from ..solve.verdict import (COMPONENT_MIN, FLOAT32_STEP_TOL, ILL_CONDITION, RAN
                              RANK_RTOL_F32, delta_covariance, floor_weights, judge, keep_eig,
                              take)
 from .. import cache
-from ._problem import prepare_chunks
+from ._problem import BATCH_AXES, prepare_chunks
 from ._residual import residual
 from ._solver import message as solver_message
 
@@ -114,7 +115,7 @@ class Assessment:
 
 
 def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, fixed=None,
-           options=None, diagnostics=None):
+           options=None, diagnostics=None, rows=None):
     """The :class:`Assessment` of solver output ``out`` on ``table``.
 
     ``step_tol`` is the largest remaining Gauss-Newton step (in standard errors) of a
@@ -123,7 +124,8 @@ def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, f
     ``dtype``), the fit's residuals are evaluated on ``table`` for the floor weights and the
     lack-of-fit test of a table without sigma, and the assessment's warnings are issued
     (:class:`FitQualityWarning`); without them the floor weights come from the data alone
-    (the default floor) and that test is not run. ``diagnostics`` (a dict), if given, is
+    (the default floor) and that test is not run, unless ``rows`` gives the residuals
+    (:func:`batch_row_terms`: a batch's). ``diagnostics`` (a dict), if given, is
     updated with :attr:`Assessment.diagnostics`. The rules are :func:`microfit.solve.judge`'s
     (the verdict of every entry point); this adds the messages.
     """
@@ -132,8 +134,7 @@ def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, f
     absolute = table.sigma is not None
     labels = layout.labels
     bound = np.array([bool(at_bound(name, zi)) for name, zi in zip(layout.entry_names, z)])
-    rows = None
-    if model is not None and options is not None:
+    if rows is None and model is not None and options is not None:
         rows = _row_terms(out.z, table, layout, model, fixed or {}, options)
     weights = None if absolute else (rows.weights if rows is not None else _floor_weights(table))
     n_eff = float(n_res) if absolute else float(np.sum(weights * weights))
@@ -241,7 +242,7 @@ def _combination(v, names):
 
 # ---------------------------------------------------------------------- residual terms
 @dataclass
-class _RowTerms:
+class RowTerms:
     residuals: np.ndarray
     """``(N, C)`` residuals of the fit in the loss's units (not scaled by ``1/sqrt(N C)``)."""
     weights: np.ndarray
@@ -270,6 +271,23 @@ def _residuals_impl(z, problem, *, model, layout, loss):
 _residuals_jit = jax.jit(_residuals_impl, static_argnames=("model", "layout", "loss"))
 
 
+@partial(jax.jit, static_argnames=("model", "layout", "loss"))
+def residuals_stacked(z, problem, *, model, layout, loss):
+    """The residuals ``(T, N, C)`` (loss units, padding rows 0) of a stack of solutions ``z``
+    ``(T, P)`` on a stacked problem (:func:`~._problem.prepare_stacked`)."""
+    one = partial(_residuals_impl, model=model, layout=layout, loss=loss)
+    return jax.vmap(one, in_axes=(0, BATCH_AXES))(z, problem)
+
+
+def batch_row_terms(residuals, table, loss, eps):
+    """The :class:`RowTerms` of one table of a batch from its residuals ``(N, C)`` and its log
+    floor ``eps`` (:func:`residuals_stacked`): the batch's own lack-of-fit test."""
+    w = (_floor_weights(table, np.asarray(eps, np.float64))
+         if loss in ("log", "relative", "robust") else np.ones(table.values.shape))
+    return RowTerms(np.asarray(residuals, np.float64)[: table.n_samples], w,
+                    np.asarray(table.wi), np.asarray(table.wo), np.asarray(table.values))
+
+
 def _row_terms(z, table, layout, model, fixed, options):
     """The fit's residuals on ``table`` and the floor weights of its loss."""
     # By row chunks (one program for every row count).
@@ -285,5 +303,5 @@ def _row_terms(z, table, layout, model, fixed, options):
         w = _floor_weights(table, np.asarray(problem.eps, np.float64))
     else:
         w = np.ones(table.values.shape)
-    return _RowTerms(np.asarray(r, np.float64), w, np.asarray(table.wi), np.asarray(table.wo),
-                     np.asarray(table.values))
+    return RowTerms(np.asarray(r, np.float64), w, np.asarray(table.wi), np.asarray(table.wo),
+                    np.asarray(table.values))

@@ -27,7 +27,7 @@ import numpy as np
 from ..params import SPECS
 from .. import cache
 from ..solve import delta_covariance, wrap_rotation
-from ._assess import assess
+from ._assess import assess, batch_row_terms, residuals_stacked
 from ._init import grid_problem_stacked, grid_starts_stacked, stack_candidates
 from ._layout import as_fixed, layout_for
 from ._problem import BATCH_AXES, prepare_stacked
@@ -159,11 +159,16 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
 
 class GeneralSolve(NamedTuple):
     """The general engine's solver outputs: one :class:`~._solver.SolveOutput` per table
-    (numpy), the steps each took, the pool chunks run."""
+    (numpy), the steps each took, the pool chunks run, and every table's residuals at its
+    solution with its log floor (for the lack-of-fit test)."""
 
     final: list
     steps: np.ndarray
     chunks: int
+    residuals: np.ndarray
+    """``(T, N, C)`` in the loss's units (row padding cut)."""
+    eps: np.ndarray
+    """``(T, C)`` the log floor of each table."""
 
 
 def _fit_general(tables, model, loss, fix, *, solver, dtype, rtol, atol, max_steps,
@@ -174,22 +179,24 @@ def _fit_general(tables, model, loss, fix, *, solver, dtype, rtol, atol, max_ste
     fixed = as_fixed(model, fix, tables[0].n_channels)
     layout = layout_for(model, fixed, tables[0].n_channels)
     n_tables = len(tables)
-    final, steps, chunks = _solve_general(tables, model, loss, fixed, layout, solver=solver,
-                                          dtype=dtype, rtol=rtol, atol=atol,
-                                          max_steps=max_steps, chunk_steps=chunk_steps,
-                                          pool=pool, step_tol=step_tol, log_floor=log_floor)
+    solved = _solve_general(tables, model, loss, fixed, layout, solver=solver, dtype=dtype,
+                            rtol=rtol, atol=atol, max_steps=max_steps, chunk_steps=chunk_steps,
+                            pool=pool, step_tol=step_tol, log_floor=log_floor)
+    final, steps, chunks = solved.final, solved.steps, solved.chunks
     compile_s = cache.COMPILE_STATS["seconds"] - compile_before
 
     items = []
     for lane, table in enumerate(tables):
-        check = assess(final[lane], table, layout, step_tol, allow_max_steps=True)
+        rows = batch_row_terms(solved.residuals[lane], table, loss, solved.eps[lane])
+        check = assess(final[lane], table, layout, step_tol, allow_max_steps=True, rows=rows)
         cov = delta_covariance(check.cov_z, final[lane].dpdz)
         diag = dict(solver=solver, loss=loss, dtype=dtype, n_free=layout.size,
                     converged=check.converged, message=check.message,
                     solver_result=int(check.code), steps=int(steps[lane]),
                     objective=float(check.rss), residual_rms=float(np.sqrt(check.rss)),
                     n_samples=table.n_samples, n_channels=table.n_channels,
-                    at_bound=check.at_bound, batch=True, engine="general")
+                    at_bound=check.at_bound, batch=True, engine="general",
+                    **check.diagnostics)
         items.append(FitResult.build(model, layout, check.z, cov, fixed, table, diag,
                                      values=final[lane].values))
     names = items[0].params.keys()
@@ -261,7 +268,13 @@ def _solve_general(tables, model, loss, fixed, layout, *, solver, dtype, rtol, a
                     z_slots[k] = z[slots[k]]
                 else:
                     active[k] = False
-    return GeneralSolve(final, steps, chunks)
+        z_all = np.stack([np.asarray(f.z) for f in final]).astype(jdtype)
+        residuals = cache.call(residuals_stacked, dict(model=model, layout=layout, loss=loss),
+                               z_all, problem)
+        residuals, eps = jax.device_get((residuals, problem.eps))
+    n = tables[0].n_samples
+    return GeneralSolve(final, steps, chunks, np.asarray(residuals)[:, :n],
+                        np.broadcast_to(np.asarray(eps), (n_tables, tables[0].n_channels)))
 
 
 def _fit_texels(tables, model, *, dtype, step_tol, refit):
