@@ -81,8 +81,8 @@ class Chunks(NamedTuple):
 
 
 #: The rows of one chunk (:func:`prepare_chunks`): a table of at most this many rows (the
-#: coarse stage's subsample of :data:`COARSE_SIZE` included) is one chunk, solved inside one
-#: program; a larger one is several, its solve looping on the host.
+#: coarse stage's subsample of :data:`COARSE_SIZE` included) is one chunk, a larger one
+#: several; the solve loops on the host over one compiled chunk program either way.
 CHUNK_ROWS = 2048
 
 #: vmap axes of the fields of a stacked :class:`Problem`.

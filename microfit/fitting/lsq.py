@@ -228,10 +228,9 @@ class _Solver:
     def run(self, z0, problem, max_steps=None, damping=DAMPING, solver=None):
         """One solve of at most ``max_steps`` (default the fit's) steps.
 
-        ``"lm"`` takes the step cap and the damping as arrays (one compiled program for
-        every call); the optimistix solvers take the step cap as a static argument. A
-        problem of one chunk is solved inside one program, one of several by
-        :func:`~._solver.solve_chunks` (the same rule, looping on the host).
+        ``"lm"`` runs :func:`~._solver.solve_chunks` (its loop on the host, one compiled
+        chunk program for every row count, step cap and damping); the optimistix solvers
+        run inside one program and take the step cap as a static argument.
         """
         solver = solver or self.options.solver
         max_steps = self.options.max_steps if max_steps is None else int(max_steps)
@@ -239,9 +238,10 @@ class _Solver:
                         np.asarray(damping, self.options.dtype))
         z0 = np.asarray(z0, self.options.dtype)
         if isinstance(problem, Chunks):
-            if len(problem.parts) > 1:
-                return solve_chunks(limits, z0, problem, **self.static)
-            problem = problem.parts[0]
+            # Measured (a cold brushed-aluminium fit, 2,320 rows, aniso): the loop on the host
+            # compiles only the chunk's normal equations, 15 s of compiling where the loop
+            # inside a program (for one chunk) took 23 s; warm fits within ~20 ms of it.
+            return solve_chunks(limits, z0, problem, **self.static)
         static = dict(self.static, solver=solver, max_steps=None if solver == "lm" else max_steps)
         out = cache.call(solve, static, limits, z0, problem)
         return jax.device_get(out)  # one host transfer; everything after it reads numpy

@@ -2,10 +2,11 @@
 
 ``"lm"`` is microfit's Levenberg-Marquardt on the normal equations (:mod:`.lm`); the others
 are optimistix's (:mod:`.optx`, imported only when one of them is chosen, so that
-``import microfit`` never imports optimistix or lineax). A table of several row chunks
-(:class:`~.._problem.Chunks`) is solved by :func:`solve_chunks`: the same Levenberg-Marquardt
-rule looping on the host over one compiled chunk program (:data:`chunk_terms`), so no row
-count compiles anything new. Every solver returns a
+``import microfit`` never imports optimistix or lineax). One table, prepared in row chunks
+(:class:`~.._problem.Chunks`), is solved by :func:`solve_chunks`: the Levenberg-Marquardt rule
+looping on the host over one compiled chunk program (:data:`chunk_terms`), so no row count,
+step cap or damping compiles anything new; :data:`solve` runs the same rule inside one
+program (vmapped over the lanes of :func:`microfit.fit_batch`). Every solver returns a
 :class:`SolveOutput`; result codes are optimistix's numbering (:data:`SUCCESS`,
 :data:`MAX_STEPS_CODES`, :data:`NONFINITE`).
 """
@@ -136,9 +137,9 @@ chunk_terms = jax.jit(chunk_terms_impl, static_argnames=("model", "layout", "los
 
 
 def solve_chunks(limits, z0, chunks, *, model, layout, loss, step_tol, absolute):
-    """``"lm"`` on a table of several row chunks: :func:`.lm.solve_host` with the normal
-    equations summed over the chunks (every chunk dispatched before the one transfer back);
-    returns a :class:`SolveOutput` of numpy arrays."""
+    """``"lm"`` on one table's row chunks: :func:`.lm.solve_host` with the normal equations
+    summed over the chunks (every chunk dispatched before the one transfer back); returns a
+    :class:`SolveOutput` of numpy arrays."""
     from .lm import solve_host
 
     # Every chunk has the same shapes: one executable, looked up once.
