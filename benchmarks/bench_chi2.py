@@ -1,14 +1,14 @@
 """The full chi-square matrix of the samplers and the harness's power checks (a measurement).
 
-The suite (``tests/test_sampling.py``) runs a covering subset of 10 cases; this runs all 90
+The suite (``tests/core/test_sampling.py``) runs a covering subset of 10 cases; this runs all 90
 (every sampler x iso/aniso x alpha in {0.05, 0.3, 1} x theta_o in {20, 60, 85} degrees) at a
 Sidak-corrected family-wise level of 0.01 over the 90, and three wrong pdfs that must be
 rejected (the suite keeps one of them). Prints a markdown table; exit status 1 if a case fails.
 
 Run from the repository root::
 
-    PYTHONPATH=tests python -m benchmarks.bench_chi2            # ~3-5 min on 2 cores
-    PYTHONPATH=tests python -m benchmarks.bench_chi2 --quick    # the suite's 10 cases and the power checks
+    PYTHONPATH=tests:tests/core python -m benchmarks.bench_chi2            # ~3-5 min on 2 cores
+    PYTHONPATH=tests:tests/core python -m benchmarks.bench_chi2 --quick    # the suite's 10 cases and the power checks
 """
 
 from __future__ import annotations

@@ -12,7 +12,7 @@ optimistix's; then gauss-newton, dogleg, bfgs):
   separately: ``diagnostics["compile_time_s"]`` and the cold wall time), then timed;
 - microfit ``lm`` from a given start (``init=``): the same start as the scipy rows;
 - scipy ``least_squares`` on the plain-numpy model (``numpy_model.py``, proven equal to
-  microfit's BRDF by ``tests/test_numpy_model.py``) with the same log loss (same ``eps``),
+  microfit's BRDF by ``tests/core/test_numpy_model.py``) with the same log loss (same ``eps``),
   from microfit's grid start (the best candidate of microfit's own grid, computed once): method
   ``lm`` and ``trf`` (with bounds) with scipy's default finite differences, and ``lm`` with
   the exact analytic Jacobian (the strongest baseline). scipy's ``nfev`` (and ``njev``) are

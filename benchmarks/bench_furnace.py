@@ -1,7 +1,7 @@
 """White furnace without compensation: the table of ``benchmarks/results/core_furnace.md``.
 
 A measurement (printed, markdown); the figures quoted in the docs are asserted by
-``tests/test_model.py::test_furnace_figures_of_the_docs``. Directional albedo
+``tests/core/test_model.py::test_furnace_figures_of_the_docs``. Directional albedo
 ``E(mu_o) = integral of f cos(theta_i) dwi`` of the single-scattering model (F = 1), by the
 slope-space quadrature of ``tests/helpers.py`` with 2 x 256 x 256 nodes.
 

@@ -5,7 +5,7 @@
     vmapped JAX log-probability of :mod:`microfit.fitting.posterior` (``vectorize=True``: one call
     per half ensemble), in float64 and float32, against a numpy log-probability called per
     walker (``vectorize=False``), built on the benchmarks' plain-numpy BRDF
-    (``benchmarks/numpy_model.py``, proven equal to microfit's by tests/test_numpy_model.py).
+    (``benchmarks/numpy_model.py``, proven equal to microfit's by tests/core/test_numpy_model.py).
     The three samplers start from the same walkers with the same random state and run side by
     side, in interleaved blocks of steps, so a shared machine's load falls on all of them
     alike; every step is timed, medians and totals are reported.

@@ -1,14 +1,14 @@
 """Noise-free recovery over the whole pairwise covering array of model options (a measurement).
 
-``tests/test_recovery.py`` fits 4 of the 13 rows of its covering array (every option value at
-least once); this fits all 13 (every pair of option values) and prints, per configuration,
+``tests/fitting/test_recovery.py`` fits 4 of the 13 rows of its covering array (every option value
+at least once); this fits all 13 (every pair of option values) and prints, per configuration,
 whether the fit converged, the worst parameter error (relative; rotation absolute) and the
 wall time of the first fit (compile included) and of a second one. Exit status 1 if a row
 misses ``REL_TOL``.
 
 Run from the repository root::
 
-    PYTHONPATH=tests python -m benchmarks.bench_recovery      # ~2-3 min on a quiet 2-core machine
+    PYTHONPATH=tests:tests/fitting python -m benchmarks.bench_recovery      # ~2-3 min on a quiet 2-core machine
 """
 
 from __future__ import annotations

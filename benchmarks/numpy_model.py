@@ -1,7 +1,7 @@
 """A plain-numpy microfacet BRDF: the baseline of the benchmarks.
 
 Written from the papers, not from microfit's code, so that a benchmark compares microfit with
-an independent implementation of the same BRDF (``tests/test_numpy_model.py`` proves that the
+an independent implementation of the same BRDF (``tests/core/test_numpy_model.py`` proves that the
 two agree to 1e-10 in float64, values and derivatives):
 
 ``f(wi, wo) = F(wi.h) D(h) G2(wi, wo) / (4 cos(theta_i) cos(theta_o)) [+ rho / pi]``

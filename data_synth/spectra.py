@@ -144,7 +144,7 @@ def _integrator():
     to_rgb = np.asarray(colour.RGB_COLOURSPACES["sRGB"].matrix_XYZ_to_RGB, dtype=np.float64)
     # colour.sd_to_XYZ(method="Integration") is X = k sum(S xbar R dlambda) with
     # k = 100 / sum(S ybar dlambda): linear in R, so its per-wavelength weights are S xbar k.
-    # (tests/test_synth_presets.py checks this against sd_to_XYZ itself.)
+    # (tests/synth/test_synth_presets.py checks this against sd_to_XYZ itself.)
     s_cmf = np.asarray(cmfs.values, np.float64) * np.asarray(illuminant.values, np.float64)[:, None]
     xyz_weights = (s_cmf / np.sum(s_cmf[:, 1])).T  # (3, L); a perfect reflector has Y = 1
     weights = to_rgb @ xyz_weights

@@ -2,7 +2,7 @@
 
 Precision: every test runs inside ``jax.enable_x64(...)`` chosen by its ``precision`` marker:
 ``@pytest.mark.precision("float32")`` runs it with JAX's 32-bit defaults (the float32 lane,
-``tests/test_float32.py``), ``@pytest.mark.precision("float64")`` (or no marker) with 64-bit
+``tests/fitting/test_float32.py``), ``@pytest.mark.precision("float64")`` (or no marker) with 64-bit
 ones. The unmarked default is float64 because that is the library's documented dtype for
 fitting (../shared/DESIGN.md, "dtype"); a module states its choice with
 ``pytestmark = pytest.mark.precision(...)``. Module-level code (collection) runs with float64
@@ -38,9 +38,9 @@ PRECISIONS = {"float64": True, "float32": False}
 #: start or read the cache's default state, in files whose owners did not mark them; a test
 #: file may instead carry ``pytest.mark.cold_cache`` itself.
 COLD_CACHE = (
-    "tests/test_compile_cache.py",  # its own folders; the default-off state
-    "tests/test_posterior.py::test_one_compilation_one_call_per_half_ensemble",
-    "tests/test_maps_solver.py::test_one_compile_per_configuration_and_shape",
+    "tests/house/test_compile_cache.py",  # its own folders; the default-off state
+    "tests/fitting/test_posterior.py::test_one_compilation_one_call_per_half_ensemble",
+    "tests/maps/test_maps_solver.py::test_one_compile_per_configuration_and_shape",
 )
 
 jax.config.update("jax_enable_x64", True)

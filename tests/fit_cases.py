@@ -167,3 +167,34 @@ def near_normal_table(f_of, n, max_theta_deg, seed, noise):
     f = np.asarray(f_of(wi, wo), np.float64)
     e = rng.standard_normal(f.shape)
     return microfit.MeasurementTable.from_arrays(wi, wo, noise(f, e)), f, e
+
+
+#: Samples of a noise-free recovery table (:func:`noise_free_table`).
+N_NOISE_FREE = 300
+
+
+def _directions(rng, n, min_cos=0.1):
+    z = rng.uniform(min_cos, 1.0, n)
+    phi = rng.uniform(-math.pi, math.pi, n)
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
+
+
+def noise_free_table(model, truth, n=N_NOISE_FREE, seed=0):
+    """A monochrome table of ``model`` at ``truth`` on random directions (float64)."""
+    rng = np.random.default_rng(seed)
+    wi, wo = _directions(rng, n), _directions(rng, n)
+    values = np.asarray(model.eval(model.params(**truth), wi, wo), np.float64)
+    return microfit.MeasurementTable.from_arrays(wi, wo, values)
+
+
+def recovery_errors(result, truth):
+    """``{name: error}``: relative for every free parameter, absolute for the rotation."""
+    errors = {}
+    for name, value in truth.items():
+        got = float(np.ravel(result.params[name])[0])
+        if name == "rotation":
+            errors[name] = abs(math.remainder(got - value, math.pi))
+        else:
+            errors[name] = abs(got / value - 1.0)
+    return errors

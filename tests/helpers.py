@@ -1,4 +1,5 @@
-"""Shared cases of the core test suite: configurations, parameters, quadratures, grids.
+"""Shared cases of the core test suite: configurations, parameters, quadratures, grids (the
+stress grid among them), an independent complex-arithmetic Fresnel reference.
 
 Every quadrature here is built in numpy (float64) and only *evaluates* microfit's functions
 at its nodes, so an error in microfit cannot leak into the rule that checks it.
@@ -20,7 +21,7 @@ Sources
   ~1e-7, far inside the tests' 1e-4).
 - Gauss-Legendre nodes: ``numpy.polynomial.legendre.leggauss``.
 - White furnace: the closed form ``E = 1 - ln 2`` of GGX at alpha = 1 and normal incidence
-  checks the furnace quadrature (tests/test_model.py).
+  checks the furnace quadrature (tests/core/test_model.py).
 - Reflection Jacobian ``dw_i = 4 (wo.h) dw_h`` (Walter et al. 2007, eq. 14).
 """
 
@@ -31,6 +32,7 @@ import math
 import subprocess
 from functools import lru_cache
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -262,6 +264,96 @@ def stress_roughness(anisotropic):
         dict(alpha_x=ax, alpha_y=ay, rotation=rotations[i % len(rotations)])
         for i, (ax, ay) in enumerate(pairs)
     ]
+
+
+#: A covering set of configurations (running all 96 in two dtypes would take minutes): every
+#: ndf x anisotropic pair meets a Smith and a Schlick-k masking, every masking appears twice,
+#: every Fresnel at least twice, diffuse on and off. The ~50 other combinations reuse the
+#: same component functions; tests/core/test_model.py runs all 96 for values and gradients.
+STRESS_CONFIGS = [
+    dict(ndf="ggx", anisotropic=False, masking="smith-correlated", fresnel="schlick",
+         diffuse=True),
+    dict(ndf="ggx", anisotropic=True, masking="smith-separable", fresnel="conductor",
+         diffuse=False),
+    dict(ndf="ggx", anisotropic=False, masking="schlick-ibl", fresnel="dielectric", diffuse=False),
+    dict(ndf="ggx", anisotropic=True, masking="schlick-direct", fresnel="schlick", diffuse=True),
+    dict(ndf="beckmann", anisotropic=False, masking="smith-separable", fresnel="conductor",
+         diffuse=True),
+    dict(ndf="beckmann", anisotropic=True, masking="smith-correlated", fresnel="dielectric",
+         diffuse=False),
+    dict(ndf="beckmann", anisotropic=False, masking="schlick-direct", fresnel="schlick",
+         diffuse=False),
+    dict(ndf="beckmann", anisotropic=True, masking="schlick-ibl", fresnel="conductor",
+         diffuse=True),
+]
+
+
+#: Monochrome colours (one channel: the channels are the same code, unrolled, so one keeps
+#: the compiled programs small). The dielectrics: one with total internal reflection.
+STRESS_COLOURS = {
+    "schlick": dict(f0=0.9, f90=0.95),
+    "conductor": dict(eta=0.2, k=3.5),
+    "dielectric": dict(eta=1.5),
+}
+
+
+def stacked_params(model, config, dtype):
+    colours = dict(STRESS_COLOURS[config["fresnel"]])
+    if config["fresnel"] == "dielectric" and config["anisotropic"]:
+        colours["eta"] = 0.7  # TIR beyond 44 degrees
+    if config["diffuse"]:
+        colours["diffuse_albedo"] = 0.3
+    sets = [
+        model.params(dtype=dtype, **colours, **r) for r in stress_roughness(config["anisotropic"])
+    ]
+    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *sets)
+
+
+def checker(model):
+    """``(outputs, run)``: values, per-point jacfwd and per-point grad over the grid, and a
+    jitted reduction of them to all-finite flags and the largest value below the horizon."""
+
+    def one(params, wi, wo):
+        value = model.eval(params, wi, wo)
+        jac = jax.jacfwd(lambda p: model.eval(p, wi, wo))(params)
+        grad = jax.vmap(
+            jax.grad(lambda p, a, b: jnp.sum(model.eval(p, a, b))), in_axes=(None, 0, 0)
+        )(params, wi, wo)
+        return value, jac, grad
+
+    def outputs(stacked, wi, wo):
+        return jax.vmap(one, in_axes=(0, None, None))(stacked, wi, wo)
+
+    @jax.jit
+    def run(stacked, wi, wo):
+        value, jac, g_params = outputs(stacked, wi, wo)
+        below = (wi[:, 2] <= 0) | (wo[:, 2] <= 0)
+        finite = {"value": jnp.all(jnp.isfinite(value))}
+        finite.update({f"jacfwd[{k}]": jnp.all(jnp.isfinite(v)) for k, v in jac.items()})
+        finite.update({f"grad[{k}]": jnp.all(jnp.isfinite(v)) for k, v in g_params.items()})
+        below_max = jnp.max(jnp.abs(jnp.where(below[None, :, None], value, 0.0)))
+        return finite, below_max, jnp.sum(below)
+
+    return outputs, run
+
+
+# ----------------------------------------------------------------------------- fresnel
+
+def fresnel_complex(cos_i, n_complex):
+    """Unpolarised reflectance from the Fresnel equations in complex arithmetic (numpy).
+
+    Incident medium of index 1; ``n cos_t = sqrt(n^2 - sin^2)`` (principal branch, Re >= 0,
+    Im >= 0 for an absorbing medium); ``rs = (cos_i - n cos_t) / (cos_i + n cos_t)``,
+    ``rp = (n^2 cos_i - n cos_t) / (n^2 cos_i + n cos_t)``; ``R = (|rs|^2 + |rp|^2) / 2``
+    (Born & Wolf, Principles of Optics, sec. 1.5.2 and 14.4.1).
+    """
+    cos_i = np.asarray(cos_i, dtype=np.complex128)
+    n = np.asarray(n_complex, dtype=np.complex128)
+    sin2 = 1.0 - cos_i * cos_i
+    n_cos_t = np.sqrt(n * n - sin2)
+    rs = (cos_i - n_cos_t) / (cos_i + n_cos_t)
+    rp = (n * n * cos_i - n_cos_t) / (n * n * cos_i + n_cos_t)
+    return 0.5 * (np.abs(rs) ** 2 + np.abs(rp) ** 2)
 
 
 # ----------------------------------------------------------------------------- white furnace

@@ -1,11 +1,14 @@
 """Shared cases of the maps tests: the unresolved (tilted mirror) region, z-score coverage of
-fitted maps against the truth of a synthetic capture."""
+fitted maps against the truth of a synthetic capture, a capture of given frames, and a finished
+maps folder written by the real writer (:func:`make_maps`; the export and view checks')."""
 
 import math
 
 import numpy as np
 
 from microfit.io.exr import read_exr_rows
+from microfit.maps.tiles import Tile
+from microfit.maps.writer import write_maps
 
 #: Tilt of the unresolved region's normal (towards +y): every light/view pair of the
 #: synthetic dome then has its half vector >= 46 deg from the texel's normal, ...
@@ -95,3 +98,38 @@ def frames_capture(folder, normals, tangents=None):
         "images": [{"file": "img.exr", "light": [0, 0, 1], "view": [0.3, 0, 1]}],
         **{f"{name}_map": f"{name}.exr" for name in frames}}))
     return manifest
+
+
+class _Checkpoint:
+    """The arrays of one finished tile, as :func:`write_maps` loads them."""
+
+    def __init__(self, arrays):
+        self.arrays = arrays
+
+    def load(self, index, key):
+        return self.arrays[key]
+
+
+def make_maps(folder, model, params, height, width, source="synthetic (test)"):
+    """A finished maps folder written by the real writer (``params``: name -> ``(H, W[, 3])``;
+    ``source``: the capture it names)."""
+    n = height * width
+    arrays = {"objective": np.ones(n), "dof": np.full(n, 20), "converged": np.ones(n),
+              "identifiable": np.ones(n), "max_vif": np.ones(n), "unfitted": np.zeros(n)}
+    for name, value in params.items():
+        v = np.asarray(value, np.float64)
+        v = v.reshape(n) if v.ndim == 2 else v.reshape(n, 3)
+        arrays[name] = v
+        arrays[name + ".stderr"] = np.full_like(v, 0.01)
+    folder.mkdir()
+    write_maps(folder, model, height, width, ("R", "G", "B"), [Tile(0, 0, height - 1)],
+               _Checkpoint(arrays), {"source": {"capture": source}})
+    return folder
+
+
+def metal_params():
+    """Isotropic metal, alpha over the whole range (8 x 8)."""
+    alpha = np.geomspace(0.002, 0.9, 64).reshape(8, 8)
+    f0 = np.stack([np.linspace(0.6, 1.0, 64), np.linspace(0.5, 0.8, 64),
+                   np.linspace(0.2, 0.4, 64)], axis=-1).reshape(8, 8, 3)
+    return {"alpha": alpha, "f0": f0}

@@ -19,7 +19,7 @@ from pathlib import Path
 import pytest
 from helpers import cli_in_process
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 GOLD = ROOT / "examples" / "data" / "gold_goniometer.csv"
 PLASTIC = ROOT / "examples" / "data" / "rough_plastic_random.csv"
 CMD = [sys.executable, "-m", "microfit.cli"]

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import pytest
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 CASES = json.loads((ROOT / "tests" / "data" / "cli" / "cases.json").read_text())["cases"]
 GOLD = ROOT / "examples" / "data" / "gold_goniometer.csv"
 PLASTIC = ROOT / "examples" / "data" / "rough_plastic_random.csv"

@@ -9,7 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-CLOCK = Path(__file__).resolve().parents[1] / "microfit" / "cli" / "_clock.py"
+CLOCK = Path(__file__).resolve().parents[2] / "microfit" / "cli" / "_clock.py"
 PROBE = ("import importlib.util as u; s = u.spec_from_file_location('clock', %r); "
          "m = u.module_from_spec(s); s.loader.exec_module(m); e = m.since_start(); "
          "print(e.since, e.seconds)" % str(CLOCK))

@@ -11,7 +11,7 @@ import pytest
 
 from data_synth import cli as synth_cli
 from microfit.cli import main
-from test_export_cases import make_fit
+from export_cases import make_fit
 
 
 def test_data_synth_truth_is_x_truth_json(tmp_path, capsys):

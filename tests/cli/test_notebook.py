@@ -12,7 +12,7 @@ from pathlib import Path
 import nbclient
 import nbformat
 
-NOTEBOOK = Path(__file__).resolve().parents[1] / "examples" / "uncertainty.ipynb"
+NOTEBOOK = Path(__file__).resolve().parents[2] / "examples" / "uncertainty.ipynb"
 
 
 def test_uncertainty_notebook_executes():

@@ -5,7 +5,7 @@ import re
 import warnings
 from pathlib import Path
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 
 
 def test_readme_api_tour_runs_as_written(monkeypatch, tmp_path):

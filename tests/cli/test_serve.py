@@ -185,7 +185,7 @@ def test_path_errors_are_the_same_line(server, twins):
 @pytest.fixture(scope="module")
 def inputs(server, twins):
     """The twin folders get the same input bytes: a fit JSON (fitted once, copied), an 8 x 8
-    capture (as tests/test_maps*.py write them, copied) with a second manifest that names a
+    capture (as tests/maps/test_maps*.py write them, copied) with a second manifest that names a
     missing image, and a table with a word where a number belongs on its line 7. The server then warms the 240-row programs of ``warmup``
     (into its memory and the executable cache), so that ``warmup`` compiles nothing served
     or in-process and prints the same count."""

@@ -16,7 +16,7 @@ from microfit.frames import spherical_to_vector
 
 import chi2
 from helpers import directional_albedo, sph
-from test_fresnel import fresnel_complex
+from helpers import fresnel_complex
 
 pytestmark = pytest.mark.precision("float64")
 
@@ -253,7 +253,7 @@ def test_fresnel_averages():
 
 def _f_avg_reference(n_complex):
     """``2 integral_0^1 R(mu) mu dmu`` of the complex-arithmetic Fresnel equations
-    (tests/test_fresnel.py), by scipy's adaptive quadrature."""
+    (tests/core/test_fresnel.py), by scipy's adaptive quadrature."""
     from scipy.integrate import quad
 
     value, err = quad(lambda mu: 2.0 * mu * float(fresnel_complex(mu, n_complex)), 0.0, 1.0,

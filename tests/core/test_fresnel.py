@@ -5,29 +5,13 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from helpers import fresnel_complex
 
 from microfit import fresnel
 
 pytestmark = pytest.mark.precision("float64")
 
 COS = np.linspace(0.0, 1.0, 201)
-
-
-def fresnel_complex(cos_i, n_complex):
-    """Unpolarised reflectance from the Fresnel equations in complex arithmetic (numpy).
-
-    Incident medium of index 1; ``n cos_t = sqrt(n^2 - sin^2)`` (principal branch, Re >= 0,
-    Im >= 0 for an absorbing medium); ``rs = (cos_i - n cos_t) / (cos_i + n cos_t)``,
-    ``rp = (n^2 cos_i - n cos_t) / (n^2 cos_i + n cos_t)``; ``R = (|rs|^2 + |rp|^2) / 2``
-    (Born & Wolf, Principles of Optics, sec. 1.5.2 and 14.4.1).
-    """
-    cos_i = np.asarray(cos_i, dtype=np.complex128)
-    n = np.asarray(n_complex, dtype=np.complex128)
-    sin2 = 1.0 - cos_i * cos_i
-    n_cos_t = np.sqrt(n * n - sin2)
-    rs = (cos_i - n_cos_t) / (cos_i + n_cos_t)
-    rp = (n * n * cos_i - n_cos_t) / (n * n * cos_i + n_cos_t)
-    return 0.5 * (np.abs(rs) ** 2 + np.abs(rp) ** 2)
 
 
 @pytest.mark.parametrize("eta, k", [(0.18, 3.4), (0.27, 2.8), (1.1, 1.3), (2.9, 0.5), (1.5, 0.0)])

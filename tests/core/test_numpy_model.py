@@ -21,7 +21,7 @@ import pytest
 
 import microfit
 
-_PATH = pathlib.Path(__file__).resolve().parents[1] / "benchmarks" / "numpy_model.py"
+_PATH = pathlib.Path(__file__).resolve().parents[2] / "benchmarks" / "numpy_model.py"
 _spec = importlib.util.spec_from_file_location("numpy_model", _PATH)
 numpy_model = importlib.util.module_from_spec(_spec)
 _spec.loader.exec_module(numpy_model)

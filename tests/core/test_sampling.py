@@ -37,7 +37,8 @@ THETAS_O = (20.0, 60.0, 85.0)
 #: Anisotropic cases use (alpha_x, alpha_y) = (alpha, ANISO_RATIO * alpha).
 ANISO_RATIO = 0.4
 
-#: The full matrix (90 cases): run by ``PYTHONPATH=tests python -m benchmarks.bench_chi2``.
+#: The full matrix (90 cases): run by
+#: ``PYTHONPATH=tests:tests/core python -m benchmarks.bench_chi2``.
 ALL_CASES = list(itertools.product(SAMPLERS, (False, True), ALPHAS, THETAS_O))
 #: The suite's covering subset: every sampler isotropic and anisotropic, every alpha and every
 #: theta_o met by every NDF (10 cases; the other 80 are the benchmark's).

@@ -13,80 +13,9 @@ import numpy as np
 import pytest
 
 import microfit
-from helpers import config_id, stress_direction_pairs, stress_roughness
+from helpers import STRESS_CONFIGS, checker, config_id, stacked_params, stress_direction_pairs
 
 pytestmark = pytest.mark.precision("float64")
-
-#: A covering set of configurations (running all 96 in two dtypes would take minutes): every
-#: ndf x anisotropic pair meets a Smith and a Schlick-k masking, every masking appears twice,
-#: every Fresnel at least twice, diffuse on and off. The ~50 other combinations reuse the
-#: same component functions; tests/test_model.py runs all 96 for values and gradients.
-STRESS_CONFIGS = [
-    dict(ndf="ggx", anisotropic=False, masking="smith-correlated", fresnel="schlick",
-         diffuse=True),
-    dict(ndf="ggx", anisotropic=True, masking="smith-separable", fresnel="conductor",
-         diffuse=False),
-    dict(ndf="ggx", anisotropic=False, masking="schlick-ibl", fresnel="dielectric", diffuse=False),
-    dict(ndf="ggx", anisotropic=True, masking="schlick-direct", fresnel="schlick", diffuse=True),
-    dict(ndf="beckmann", anisotropic=False, masking="smith-separable", fresnel="conductor",
-         diffuse=True),
-    dict(ndf="beckmann", anisotropic=True, masking="smith-correlated", fresnel="dielectric",
-         diffuse=False),
-    dict(ndf="beckmann", anisotropic=False, masking="schlick-direct", fresnel="schlick",
-         diffuse=False),
-    dict(ndf="beckmann", anisotropic=True, masking="schlick-ibl", fresnel="conductor",
-         diffuse=True),
-]
-
-
-#: Monochrome colours (one channel: the channels are the same code, unrolled, so one keeps
-#: the compiled programs small). The dielectrics: one with total internal reflection.
-STRESS_COLOURS = {
-    "schlick": dict(f0=0.9, f90=0.95),
-    "conductor": dict(eta=0.2, k=3.5),
-    "dielectric": dict(eta=1.5),
-}
-
-
-def stacked_params(model, config, dtype):
-    colours = dict(STRESS_COLOURS[config["fresnel"]])
-    if config["fresnel"] == "dielectric" and config["anisotropic"]:
-        colours["eta"] = 0.7  # TIR beyond 44 degrees
-    if config["diffuse"]:
-        colours["diffuse_albedo"] = 0.3
-    sets = [
-        model.params(dtype=dtype, **colours, **r) for r in stress_roughness(config["anisotropic"])
-    ]
-    return jax.tree.map(lambda *leaves: jnp.stack(leaves), *sets)
-
-
-def checker(model):
-    """``(outputs, run)``: values, per-point jacfwd and per-point grad over the grid, and a
-    jitted reduction of them to all-finite flags and the largest value below the horizon."""
-
-    def one(params, wi, wo):
-        value = model.eval(params, wi, wo)
-        jac = jax.jacfwd(lambda p: model.eval(p, wi, wo))(params)
-        grad = jax.vmap(
-            jax.grad(lambda p, a, b: jnp.sum(model.eval(p, a, b))), in_axes=(None, 0, 0)
-        )(params, wi, wo)
-        return value, jac, grad
-
-    def outputs(stacked, wi, wo):
-        return jax.vmap(one, in_axes=(0, None, None))(stacked, wi, wo)
-
-    @jax.jit
-    def run(stacked, wi, wo):
-        value, jac, g_params = outputs(stacked, wi, wo)
-        below = (wi[:, 2] <= 0) | (wo[:, 2] <= 0)
-        finite = {"value": jnp.all(jnp.isfinite(value))}
-        finite.update({f"jacfwd[{k}]": jnp.all(jnp.isfinite(v)) for k, v in jac.items()})
-        finite.update({f"grad[{k}]": jnp.all(jnp.isfinite(v)) for k, v in g_params.items()})
-        below_max = jnp.max(jnp.abs(jnp.where(below[None, :, None], value, 0.0)))
-        return finite, below_max, jnp.sum(below)
-
-    return outputs, run
-
 
 @pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64], ids=["float32", "float64"])
 @pytest.mark.parametrize("config", STRESS_CONFIGS, ids=[config_id(c) for c in STRESS_CONFIGS])

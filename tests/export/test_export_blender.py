@@ -14,10 +14,10 @@ import pytest
 import microfit
 from microfit import roughness
 from microfit.export import blender
-from test_export_cases import make_fit
+from export_cases import make_fit
 from testtools import tool
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 BPY_PYTHON = ROOT / ".tools" / "bpy" / "bin" / "python"
 READBACK = """
 import json, runpy, sys

@@ -5,8 +5,6 @@ from __future__ import annotations
 
 import json
 import math
-import shutil
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -15,32 +13,11 @@ import pytest
 import microfit
 from microfit import roughness
 from microfit.export import gltf
-from test_export_cases import CASES, make_fit
-from testtools import tool
+from export_cases import CASES, make_fit
+from gltf_files import validate
 
-ROOT = Path(__file__).resolve().parents[1]
-VALIDATOR = ROOT / ".tools" / "node_modules" / "gltf-validator"
-RUNNER = """
-const fs = require('fs');
-const validator = require(process.argv[1]);
-const paths = process.argv.slice(2);
-Promise.all(paths.map(p => validator.validateBytes(new Uint8Array(fs.readFileSync(p)),
-                                                   {uri: p, maxIssues: 100})))
-  .then(rs => console.log(JSON.stringify(rs.map(r => r.issues))))
-  .catch(e => { console.error(String(e)); process.exit(3); });
-"""
-
+ROOT = Path(__file__).resolve().parents[2]
 GGX_CASES = [c for c in CASES if CASES[c][0].get("ndf", "ggx") == "ggx"]
-
-
-def validate(paths):
-    """The validator's issue summaries of ``paths`` (one node process for all)."""
-    tool("gltf-validator", VALIDATOR)
-    if shutil.which("node") is None:
-        pytest.fail("node is not on PATH (the glTF validator runs in it)")
-    run = subprocess.run(["node", "-e", RUNNER, str(VALIDATOR), *map(str, paths)],
-                         capture_output=True, text=True, timeout=60, check=True)
-    return json.loads(run.stdout)
 
 
 @pytest.fixture(scope="module")

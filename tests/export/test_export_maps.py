@@ -5,52 +5,21 @@ input exits 2 without writing."""
 
 from __future__ import annotations
 
-import base64
-import io
 import json
 import math
-import struct
 import subprocess
 
 import numpy as np
 import pytest
+from gltf_files import decoded, read_gltf, texture, validate
 from helpers import cli_in_process
+from maps_cases import make_maps, metal_params
 
 from microfit import Model, roughness
 from microfit.export import gltf
 from microfit.export.gltf_maps import read_maps
-from microfit.maps.tiles import Tile
-from microfit.maps.writer import write_maps
-from test_export_gltf import validate
 
 H, W = 12, 16  # not square: a transposed texture would not fit
-
-
-class _Checkpoint:
-    """The arrays of one finished tile, as :func:`write_maps` loads them."""
-
-    def __init__(self, arrays):
-        self.arrays = arrays
-
-    def load(self, index, key):
-        return self.arrays[key]
-
-
-def make_maps(folder, model, params, height, width, source="synthetic (test)"):
-    """A finished maps folder written by the real writer (``params``: name -> ``(H, W[, 3])``;
-    ``source``: the capture it names)."""
-    n = height * width
-    arrays = {"objective": np.ones(n), "dof": np.full(n, 20), "converged": np.ones(n),
-              "identifiable": np.ones(n), "max_vif": np.ones(n), "unfitted": np.zeros(n)}
-    for name, value in params.items():
-        v = np.asarray(value, np.float64)
-        v = v.reshape(n) if v.ndim == 2 else v.reshape(n, 3)
-        arrays[name] = v
-        arrays[name + ".stderr"] = np.full_like(v, 0.01)
-    folder.mkdir()
-    write_maps(folder, model, height, width, ("R", "G", "B"), [Tile(0, 0, height - 1)],
-               _Checkpoint(arrays), {"source": {"capture": source}})
-    return folder
 
 
 def halves(top_left, top_right, bottom_left, bottom_right, height=H, width=W):
@@ -77,14 +46,6 @@ def brushed_params():
     return {"alpha_x": ax, "alpha_y": ay, "rotation": rot, "f0": f0, "diffuse_albedo": diffuse}
 
 
-def metal_params():
-    """Isotropic metal, alpha over the whole range (8 x 8)."""
-    alpha = np.geomspace(0.002, 0.9, 64).reshape(8, 8)
-    f0 = np.stack([np.linspace(0.6, 1.0, 64), np.linspace(0.5, 0.8, 64),
-                   np.linspace(0.2, 0.4, 64)], axis=-1).reshape(8, 8, 3)
-    return {"alpha": alpha, "f0": f0}
-
-
 CASES = {
     "brushed": (Model(anisotropic=True, diffuse=True), brushed_params, (H, W)),
     "metal": (Model(), metal_params, (8, 8)),
@@ -109,63 +70,6 @@ def exported(tmp_path_factory):
                              "--quiet"]) == 0
         out[label] = {"folder": folder, "params": params, "files": outs, "shape": (h, w)}
     return out
-
-
-def read_gltf(path):
-    """``(document, buffer bytes)`` of a .glb (GLB chunks) or a .gltf (data URI)."""
-    data = path.read_bytes()
-    if path.suffix == ".glb":
-        magic, version, total = struct.unpack_from("<4sII", data, 0)
-        assert (magic, version, total) == (b"glTF", 2, len(data))
-        n_json, kind = struct.unpack_from("<I4s", data, 12)
-        assert kind == b"JSON"
-        doc = json.loads(data[20:20 + n_json])
-        n_bin, kind = struct.unpack_from("<I4s", data, 20 + n_json)
-        assert kind == b"BIN\0"
-        return doc, data[28 + n_json:28 + n_json + n_bin]
-    doc = json.loads(data)
-    uri = doc["buffers"][0]["uri"]
-    return doc, base64.b64decode(uri.split(",", 1)[1])
-
-
-def texture(doc, blob, info):
-    """The pixels (``uint8 (H, W, C)``, row 0 first) of a material's ``textureInfo``."""
-    from PIL import Image
-
-    image = doc["images"][doc["textures"][info["index"]]["source"]]
-    view = doc["bufferViews"][image["bufferView"]]
-    png = blob[view["byteOffset"]:view["byteOffset"] + view["byteLength"]]
-    assert image["mimeType"] == "image/png"
-    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
-
-
-def decoded(path):
-    """What a glTF viewer reads: the material's per-texel glTF values from the PNG bytes."""
-    from colour.models import eotf_sRGB
-
-    doc, blob = read_gltf(path)
-    m = doc["materials"][0]
-    pbr, ext = m["pbrMetallicRoughness"], m.get("extensions", {})
-    mr = texture(doc, blob, pbr["metallicRoughnessTexture"]) / 255.0
-    values = {"roughnessFactor": mr[..., 1] * pbr["roughnessFactor"],
-              "metallicFactor": mr[..., 2] * pbr["metallicFactor"],
-              "baseColorFactor": eotf_sRGB(texture(doc, blob, pbr["baseColorTexture"]) / 255.0)
-              * np.asarray(pbr["baseColorFactor"][:3])}
-    if "KHR_materials_anisotropy" in ext:
-        a = ext["KHR_materials_anisotropy"]
-        t = texture(doc, blob, a["anisotropyTexture"]) / 255.0
-        d = 2.0 * t[..., :2] - 1.0
-        values["anisotropyRotation"] = np.arctan2(d[..., 1], d[..., 0]) + a["anisotropyRotation"]
-        values["anisotropyStrength"] = t[..., 2] * a["anisotropyStrength"]
-    if "KHR_materials_ior" in ext:
-        values["ior"] = ext["KHR_materials_ior"]["ior"]
-    if "KHR_materials_specular" in ext:
-        s = ext["KHR_materials_specular"]
-        values["specularFactor"] = s["specularFactor"]
-        values["specularColorFactor"] = eotf_sRGB(
-            texture(doc, blob, s["specularColorTexture"]) / 255.0) * np.asarray(
-            s["specularColorFactor"])
-    return doc, values
 
 
 def canonical(p):
@@ -391,7 +295,7 @@ def test_blender_imports_the_textures_in_place(exported):
     """Blender's own glTF importer (bpy, ``.tools/bpy``) wires every texture to its
     Principled BSDF input with the right colour space, and at each corner of the imported
     quad samples the texel of that corner of the maps."""
-    from test_export_blender import BPY_PYTHON
+    from blender_scene import BPY_PYTHON
     from testtools import tool
 
     tool("bpy", BPY_PYTHON)

@@ -8,12 +8,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from maps_cases import frames_capture
+from gltf_files import decoded, read_gltf, texture, validate
+from maps_cases import frames_capture, make_maps
 
 from microfit import Model
 from microfit.maps.capture import texel_frames
-from test_export_gltf import validate
-from test_export_maps import decoded, make_maps, read_gltf, texture
 
 H, W = 12, 16
 
@@ -30,7 +29,7 @@ def _capture(folder):
 
 
 def _maps(folder, capture, params, model):
-    """A finished maps folder of ``capture`` (the writer's own fake tile: test_export_maps)."""
+    """A finished maps folder of ``capture`` (the writer's own fake tile: :func:`maps_cases.make_maps`)."""
     return make_maps(folder, model, params, H, W, source=str(capture))
 
 

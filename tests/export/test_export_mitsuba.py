@@ -13,7 +13,7 @@ import microfit
 from microfit.export import mitsuba as mts
 from microfit.export.fidelity import hemisphere_grid
 from helpers import require_module
-from test_export_cases import make_fit
+from export_cases import make_fit
 
 mi = require_module("mitsuba", "pip install -e '.[dev]' (README install command)")
 

@@ -12,7 +12,7 @@ import microfit
 from microfit import roughness
 from microfit.export import openpbr
 from helpers import require_module
-from test_export_cases import make_fit
+from export_cases import make_fit
 
 mx = require_module("MaterialX", "pip install -e '.[dev]' (README install command)")
 

@@ -10,7 +10,7 @@ import microfit
 from microfit.cli import main
 from microfit.export import gltf
 from microfit.export.fidelity import hemisphere_grid
-from test_export_cases import make_fit
+from export_cases import make_fit
 
 NOISE = 0.02  # lognormal, relative
 

@@ -17,7 +17,7 @@ from helpers import cli_in_process
 import microfit
 from microfit.export import TARGETS, UnsupportedExport, target_module
 from microfit.export.base import ETA_MAX
-from test_export_cases import CASES, make_fit
+from export_cases import CASES, make_fit
 
 CASES.setdefault("diffuse-f0-zero", (dict(diffuse=True),
                                      dict(alpha=0.2, f0=[0.0, 0.0, 0.0],
@@ -97,7 +97,7 @@ def test_out_of_range_value_names_the_parameter(tmp_path):
     ("f0", 5.0, "f0 = 5 at row 0, column 0 is outside [0, 1]"),
 ])
 def test_maps_out_of_range_exit_2_and_write_nothing(tmp_path, capsys, name, value, fragment):
-    from test_export_maps import make_maps, metal_params
+    from maps_cases import make_maps, metal_params
 
     params = metal_params()
     params[name] = np.array(params[name])

@@ -12,7 +12,7 @@ from PIL import Image
 import microfit
 from microfit.cli import main
 from microfit.export import preview
-from test_export_cases import make_fit
+from export_cases import make_fit
 
 
 def test_environment_term_is_the_directional_albedo():
@@ -79,7 +79,7 @@ def test_measured_and_fitted_halves_are_labelled(tmp_path):
     fit_path = tmp_path / "a.json"
     make_fit("iso-schlick").to_json(fit_path)
     png = tmp_path / "side.png"
-    data = Path(__file__).resolve().parents[1] / "examples" / "data" / "gold_goniometer.csv"
+    data = Path(__file__).resolve().parents[2] / "examples" / "data" / "gold_goniometer.csv"
     assert main(["preview", str(fit_path), "-o", str(png), "--size", "64", "--samples", "2",
                  "--data", str(data), "-q"]) == 0
     pixels = np.asarray(Image.open(png))

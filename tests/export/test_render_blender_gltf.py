@@ -1,6 +1,6 @@
 """Render check, Blender's glTF importer: ``microfit export FIT.json --to gltf`` (sphere mesh
 and material) imported with ``bpy.ops.import_scene.gltf`` and rendered by Cycles (CPU; the
-``bpy`` wheel in ``.tools/bpy``) in the shared scene of :mod:`test_render_blender` (its
+``bpy`` wheel in ``.tools/bpy``) in the shared scene of :mod:`blender_scene` (its
 ``SCENE`` driver: the importer bakes glTF's y-up into the mesh as z-up, which the driver's
 quarter turn about x undoes, so the sphere's frame is microfit's); compared in linear radiance
 with microfit's render over the inner disc (:func:`render_scene.log_rms`).
@@ -25,42 +25,22 @@ from __future__ import annotations
 
 import json
 
+import blender_scene
 import numpy as np
 import pytest
 import render_scene as rs
-import test_render_blender as blender_scene
+from blender_scene import IMPORT_HEAD
 
 import microfit
 from microfit.export import blender, gltf
 from microfit.export.fidelity import hemisphere_grid
 
-#: test_render_blender's fixture (skips loudly where bpy is missing) and its Cycles driver.
+#: :mod:`blender_scene`'s fixture (skips loudly where bpy is missing) and its Cycles driver.
 bpy_python = blender_scene.bpy_python
 cycles_render = blender_scene.cycles_render
 
 #: The bundled fits rendered.
 LABELS = ("gold", "brushed", "plastic")
-
-#: The start of a build script :data:`test_render_blender.SCENE` runs (``str.format`` with
-#: ``gltf``): import the glTF, make its one mesh the active object, find its one Principled BSDF
-#: (``bsdf[0]``, in the node tree ``tree``). :mod:`test_render_blender_maps` builds on it too.
-IMPORT_HEAD = r'''
-import json
-import bpy
-
-def build():
-    bpy.ops.import_scene.gltf(filepath={gltf!r})
-    mesh = [o for o in bpy.context.scene.objects if o.type == "MESH"]
-    assert len(mesh) == 1, [o.name for o in bpy.context.scene.objects]
-    obj = mesh[0]
-    # The importer's objects rotate by quaternion: the driver sets rotation_euler.
-    obj.rotation_mode = "XYZ"
-    bpy.context.view_layer.objects.active = obj
-    obj.select_set(True)
-    tree = obj.active_material.node_tree
-    bsdf = [n for n in tree.nodes if n.bl_idname == "ShaderNodeBsdfPrincipled"]
-    assert len(bsdf) == 1, [n.bl_idname for n in tree.nodes]
-'''
 
 #: The build script: :data:`IMPORT_HEAD`, then the mesh's transform checked (identity) and the
 #: imported Principled BSDF's inputs written as JSON.

@@ -1,7 +1,7 @@
 """Render check, Blender's glTF importer on the maps glTF: the tilted gold quad of
-:mod:`test_render_maps` (a maps folder written by the real writer, a capture with a normal map;
+:mod:`maps_quad` (a maps folder written by the real writer, a capture with a normal map;
 ``microfit export MAPS --to gltf``) imported with ``bpy.ops.import_scene.gltf`` and rendered by
-Cycles (CPU; ``.tools/bpy``) in the shared scene of :mod:`test_render_blender` (its driver's
+Cycles (CPU; ``.tools/bpy``) in the shared scene of :mod:`blender_scene` (its driver's
 quarter turn about x undoes the importer's y-up to z-up, so the quad faces ``+z`` as the
 sphere's scene, texel row 0 at the top), against microfit's render of the file's own values
 (:func:`render_scene.maps_render` of the normals, roughness and F0 read back from its 8-bit
@@ -23,21 +23,21 @@ from __future__ import annotations
 
 import json
 
+import blender_scene
+import maps_quad
 import numpy as np
 import pytest
 import render_scene as rs
-import test_render_blender as blender_scene
-import test_render_maps as maps_quad
-from test_export_maps import decoded
-from test_render_blender_gltf import IMPORT_HEAD
+from blender_scene import IMPORT_HEAD
+from gltf_files import decoded
 
 from microfit import Model
 
-#: test_render_blender's fixture (skips loudly where bpy is missing).
+#: :mod:`blender_scene`'s fixture (skips loudly where bpy is missing).
 bpy_python = blender_scene.bpy_python
 
 #: The build script the driver runs: the glTF imported
-#: (:data:`test_render_blender_gltf.IMPORT_HEAD`), then what its material is made of, as JSON.
+#: (:data:`blender_scene.IMPORT_HEAD`), then what its material is made of, as JSON.
 IMPORT = IMPORT_HEAD + r'''    out = {{"nodes": sorted(n.bl_idname for n in tree.nodes),
             "distribution": bsdf[0].distribution,
             "linked": sorted(s.name for s in bsdf[0].inputs if s.is_linked),

@@ -1,6 +1,6 @@
 """Render check of the maps glTF, three.js: a fit-maps folder of a 16 x 16 capture with a
 normal map exported to glTF (:mod:`microfit.export.gltf_maps`), drawn by three.js in headless
-Chromium (the machinery of :mod:`test_render_threejs`) in the shared scene
+Chromium (the machinery of :mod:`threejs_scene`) in the shared scene
 (:mod:`render_scene`: orthographic camera from ``+z``, one directional light), against
 microfit's own render of the same quad (each texel shaded in its own frame), in linear
 radiance over the texels that bilinear filtering leaves alone.
@@ -29,59 +29,20 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import render_scene as rs
-from test_export_gltf import validate
-from test_export_maps import decoded, make_maps, read_gltf, texture
-from maps_cases import frames_capture
-from test_render_threejs import browser, threejs_render  # noqa: F401 (a fixture)
+from gltf_files import decoded, validate
+from maps_quad import (H, W, export_quad, normals_in_file, quad_capture, quadrant_means,
+                       tilted_normals)
+from threejs_scene import browser, threejs_render  # noqa: F401 (a fixture)
 
 from microfit import Model
 from microfit.export import gltf
 
-H = W = 16
-TILT = np.radians(30.0)
 #: three.js against the target model over the uniform texels (576 of the 64 x 64 pixels),
 #: log-RMS. Measured 0.0018 (quadrant means within 0.32 %); against the fit's render 0.0503,
 #: the target model predicting 0.0486 of it (three.js's compensation); drawn flat, 1.93.
 #: The brushed quad (672 pixels): 0.0001 against the target, 0.0283 against the fit where
 #: 0.0284 is predicted; with the tangent map ignored, 3.90.
 BOUND = 0.01
-
-
-def tilted_normals():
-    """The capture's normal map ``(H, W, 3)``: the four quadrants of the module notes."""
-    half = np.asarray(rs.LIGHT) + [0.0, 0.0, 1.0]
-    out = np.empty((H, W, 3))
-    out[:H // 2, :W // 2] = [0.0, 0.0, 1.0]
-    out[:H // 2, W // 2:] = [np.sin(TILT), 0.0, np.cos(TILT)]
-    out[H // 2:, :W // 2] = [0.0, np.sin(TILT), np.cos(TILT)]
-    out[H // 2:, W // 2:] = half / np.linalg.norm(half)
-    return out
-
-
-def quad_capture(folder, normals, tangents=None):
-    """A capture manifest with the normal (and tangent) map and one (unused) image."""
-    return frames_capture(folder, normals, tangents)
-
-
-def export_quad(root, model, params, capture):
-    """The maps folder of ``params`` (float32, as fit-maps writes) and its ``.gltf``."""
-    from microfit import cli
-
-    params = {k: v.astype(np.float32).astype(np.float64) for k, v in params.items()}
-    folder = make_maps(root / "maps", model, params, H, W, source=str(capture))
-    path = root / "quad.gltf"
-    assert cli.main(["export", str(folder), "--to", "gltf", "-o", str(path), "--quiet"]) == 0
-    return params, path
-
-
-def normals_in_file(path):
-    """The unit normals ``(H, W, 3)`` a viewer reads from the ``normalTexture`` (bytes
-    ``/ 255 * 2 - 1``, x and y times ``scale``, normalised: glTF 2.0 sec. 3.9.3)."""
-    doc, blob = read_gltf(path)
-    info = doc["materials"][0]["normalTexture"]
-    n = texture(doc, blob, info) / 255.0 * 2.0 - 1.0
-    n[..., :2] *= info.get("scale", 1.0)
-    return n / np.linalg.norm(n, axis=-1, keepdims=True)
 
 
 @pytest.fixture(scope="module")
@@ -107,19 +68,6 @@ def quad(tmp_path_factory, browser):  # noqa: F811 (the imported fixture)
                 held["f0"], held["alpha"], file_normals)),
             "fit": rs.maps_render(model, params, normals),
             "fit_flat": rs.maps_render(model, params, flat)}
-
-
-def quadrant_means(image, index):
-    """Mean radiance ``(4, 3)`` of the uniform texels' pixels per quadrant (flat, +x, +y,
-    half vector)."""
-    row, col = index // W, index % W
-    inner = (index >= 0) & (row % (H // 2) > 0) & (row % (H // 2) < H // 2 - 1) \
-        & (col % (W // 2) > 0) & (col % (W // 2) < W // 2 - 1)
-    out = []
-    for top, left in ((True, True), (True, False), (False, True), (False, False)):
-        m = inner & ((row < H // 2) == top) & ((col < W // 2) == left)
-        out.append(image[m].mean(axis=0))
-    return np.asarray(out)
 
 
 def test_normal_texture_holds_the_capture_normals(quad):

@@ -1,7 +1,7 @@
 """``microfit view``: the page is one self-contained file (three.js inlined, no URL to fetch),
 loads in headless Chromium from ``file://`` with no console error, and in its ``#check`` mode
 its canvas draws what microfit renders of the fit in the shared scene (:mod:`render_scene`),
-within the three.js bound of :mod:`test_render_threejs`."""
+within the three.js bound of :mod:`threejs_scene`."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import render_scene as rs
 from helpers import cli_in_process
-from test_render_threejs import BOUND, browser, dump_dom  # noqa: F401 (fixture)
+from threejs_scene import BOUND, browser, dump_dom  # noqa: F401 (fixture)
 
 
 @pytest.fixture(scope="module")
@@ -61,7 +61,7 @@ def test_maps_page_shows_the_roughness_error_as_a_toggle(tmp_path, browser, caps
     """A maps folder's page has the standard-error toggle; its ``#check-stderr`` drawing puts
     on the quad the ramp colour of each texel's relative error of alpha (0.01 / alpha here:
     10 % on the left half, 2 % on the right)."""
-    from test_export_maps import make_maps
+    from maps_cases import make_maps
 
     from microfit import Model
     from microfit.cli.view import ramp_colour

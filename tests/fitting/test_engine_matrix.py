@@ -5,7 +5,7 @@ Each problem is a handful of small tables on one shared geometry; each entry poi
 must reach the same optimum (within 0.05 standard errors), the same converged flags and the
 same standard errors (1e-3 relative) as the general engine. Tables of 64 rows, few tables
 per problem: the programs dominate the cost (each model configuration is its own programs
-today), so each problem compiles once per engine; float32 is tests/test_float32.py's.
+today), so each problem compiles once per engine; float32 is tests/fitting/test_float32.py's.
 """
 
 import jax
@@ -16,7 +16,7 @@ import microfit
 from microfit.frames import uniform_hemisphere
 from microfit.maps import SolverConfig, fit_texels
 
-ROWS, NOISE = 64, 0.05  # (64 rows: the row bucket of tests/test_batch_engine.py)
+ROWS, NOISE = 64, 0.05  # (64 rows: the row bucket of tests/fitting/test_batch_engine.py)
 
 
 def _tables(model, n, seed, alpha=(0.06, 0.4), same_direction=False, f0=None):

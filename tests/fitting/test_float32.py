@@ -9,7 +9,7 @@ Every test here runs under ``jax.enable_x64(False)`` (the ``precision("float32")
   float64 fit ([trust] item 7: the gold table used to stop at "a Gauss-Newton step would
   still move f0[0] by 0.0129 standard errors").
 - Noise-free recovery in float32 to :data:`F32_REL_TOL`.
-- The stress grid of ``tests/test_stability.py`` (values, jacfwd and grad at ~10^5 points)
+- The stress grid of ``tests/core/test_stability.py`` (values, jacfwd and grad at ~10^5 points)
   stays finite and float32.
 """
 
@@ -24,14 +24,12 @@ import numpy as np
 import pytest
 
 import microfit
-import test_stability as stab
-from fit_cases import fit_quiet
-from helpers import config_id, stress_direction_pairs
-from test_recovery import noise_free_table, recovery_errors
+from fit_cases import fit_quiet, noise_free_table, recovery_errors
+from helpers import STRESS_CONFIGS, checker, config_id, stacked_params, stress_direction_pairs
 
 pytestmark = pytest.mark.precision("float32")
 
-EXAMPLES = sorted((Path(__file__).resolve().parents[1] / "examples" / "data").glob("*.csv"))
+EXAMPLES = sorted((Path(__file__).resolve().parents[2] / "examples" / "data").glob("*.csv"))
 
 #: Noise-free recovery tolerance in float32 (relative; 16-bit-ish margin over float32's
 #: 1.2e-7 resolution for the conditioning of these fits).
@@ -75,17 +73,18 @@ def test_noise_free_recovery_in_float32():
     assert max(errors.values()) < F32_REL_TOL, errors
 
 
-#: Two of test_stability's covering configurations (GGX and Beckmann, iso and aniso, Smith
-#: and Schlick-k masking, every Fresnel between them) re-run under 32-bit defaults.
-F32_STRESS = [stab.STRESS_CONFIGS[0], stab.STRESS_CONFIGS[7]]
+#: Two of the stress grid's covering configurations (``helpers.STRESS_CONFIGS``: GGX and
+#: Beckmann, iso and aniso, Smith and Schlick-k masking, every Fresnel between them) re-run
+#: under 32-bit defaults.
+F32_STRESS = [STRESS_CONFIGS[0], STRESS_CONFIGS[7]]
 
 
 @pytest.mark.parametrize("config", F32_STRESS, ids=[config_id(c) for c in F32_STRESS])
 def test_stress_grid_is_finite_in_float32(config):
     model = microfit.Model(**config)
-    stacked = stab.stacked_params(model, config, jnp.float32)
+    stacked = stacked_params(model, config, jnp.float32)
     wi, wo = (jnp.asarray(w, jnp.float32) for w in stress_direction_pairs())
-    outputs, run = stab.checker(model)
+    outputs, run = checker(model)
     shapes = jax.eval_shape(outputs, stacked, wi, wo)
     assert all(s.dtype == jnp.float32 for s in jax.tree.leaves(shapes))
     finite, below_max, n_below = run(stacked, wi, wo)

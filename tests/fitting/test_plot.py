@@ -20,7 +20,7 @@ MODEL = Model()
 
 @pytest.fixture(scope="module")
 def fitted():
-    # The table of tests/test_posterior.py (same shape: the compiled fit is reused).
+    # The table of tests/fitting/test_posterior.py (same shape: the compiled fit is reused).
     tb = synthesize("copper", geometry="goniometer", samples=400, noise="lognormal:sigma=0.03",
                     seed=11)
     table = MeasurementTable.from_arrays(tb.wi, tb.wo, tb.values, sigma=tb.sigma)

@@ -7,7 +7,7 @@ which every pair of option values that can occur together does (checked by
 :func:`test_pairwise_array_covers_every_pair`). Each configuration compiles its own fit
 (~10 s on a quiet 2-core machine), so the suite fits :data:`SUITE_ROWS`, 4 rows of the array
 in which every value of every option occurs at least once, and
-``PYTHONPATH=tests python -m benchmarks.bench_recovery`` fits all 13.
+``PYTHONPATH=tests:tests/fitting python -m benchmarks.bench_recovery`` fits all 13.
 
 Tables: 300 monochrome samples, directions uniform in solid angle with cos(theta) >= 0.1,
 values from the truth model in float64 (noise-free: a perfect fit exists). Every free
@@ -17,13 +17,11 @@ parameter is recovered to :data:`REL_TOL` relative (rotation: absolute, radians)
 from __future__ import annotations
 
 import itertools
-import math
 
-import numpy as np
 import pytest
 
 import microfit
-from fit_cases import fit_quiet
+from fit_cases import fit_quiet, noise_free_table, recovery_errors
 
 pytestmark = pytest.mark.precision("float64")
 
@@ -67,7 +65,6 @@ TRUTH_DIFFUSE = 0.3
 
 #: Noise-free tolerance on every free parameter (relative; rotation absolute).
 REL_TOL = 1e-5
-N_SAMPLES = 300
 
 
 def config_id(config):
@@ -83,33 +80,6 @@ def truth_of(config):
     if config["diffuse"]:
         kw["diffuse_albedo"] = TRUTH_DIFFUSE
     return microfit.Model(**config), kw
-
-
-def _directions(rng, n, min_cos=0.1):
-    z = rng.uniform(min_cos, 1.0, n)
-    phi = rng.uniform(-math.pi, math.pi, n)
-    r = np.sqrt(1.0 - z * z)
-    return np.stack([r * np.cos(phi), r * np.sin(phi), z], axis=-1)
-
-
-def noise_free_table(model, truth, n=N_SAMPLES, seed=0):
-    """A monochrome table of ``model`` at ``truth`` on random directions (float64)."""
-    rng = np.random.default_rng(seed)
-    wi, wo = _directions(rng, n), _directions(rng, n)
-    values = np.asarray(model.eval(model.params(**truth), wi, wo), np.float64)
-    return microfit.MeasurementTable.from_arrays(wi, wo, values)
-
-
-def recovery_errors(result, truth):
-    """``{name: error}``: relative for every free parameter, absolute for the rotation."""
-    errors = {}
-    for name, value in truth.items():
-        got = float(np.ravel(result.params[name])[0])
-        if name == "rotation":
-            errors[name] = abs(math.remainder(got - value, math.pi))
-        else:
-            errors[name] = abs(got / value - 1.0)
-    return errors
 
 
 def test_pairwise_array_covers_every_pair():

@@ -213,7 +213,7 @@ def test_disabled_by_default(tmp_path):
 _WORKER = textwrap.dedent("""
     import json, sys
     import jax, jax.numpy as jnp, numpy as np
-    sys.path.insert(0, {tests!r})
+    sys.path[:0] = {folders!r}  # this file's folder and tests/ (its helpers)
     import test_compile_cache as t
     from microfit import cache as _compile
     from microfit.cache import programs
@@ -235,7 +235,8 @@ def test_concurrent_processes_then_fresh_process(store, tmp_path):
     """Two processes fill one folder at once; a third loads everything, LAPACK included."""
     import pathlib
 
-    code = _WORKER.format(tests=str(pathlib.Path(__file__).parent), root=str(tmp_path))
+    here = pathlib.Path(__file__).resolve().parent
+    code = _WORKER.format(folders=[str(here), str(here.parent)], root=str(tmp_path))
     runs = [subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE,
                              stderr=subprocess.PIPE, text=True) for _ in range(2)]
     results = []

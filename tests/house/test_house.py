@@ -33,7 +33,7 @@ import numpy as np
 import pytest
 from helpers import loaded_packages
 
-ROOT = Path(__file__).resolve().parent.parent
+ROOT = Path(__file__).resolve().parents[2]
 TREES = ("microfit", "data_synth", "benchmarks", "examples", "scripts", "tests")
 PACKAGES = ("microfit", "data_synth")
 
@@ -108,8 +108,9 @@ def _project_name(name: str) -> bool:
 
 
 def _test_may_reach(path: Path, module: str) -> bool:
-    """A test file named after the module (``test_compile*.py`` for ``..._compile``)."""
-    if path.parent.name != "tests":
+    """A test file named after the module (``test_compile*.py`` for ``..._compile``), in any
+    folder of ``tests/``."""
+    if path.relative_to(ROOT).parts[0] != "tests":
         return False
     stem = path.stem.removeprefix("test_")
     last = module.split(".")[-1].lstrip("_")

@@ -10,7 +10,7 @@ import pytest
 
 from microfit.data import MeasurementError, MeasurementTable, MeasurementWarning
 
-CORPUS = Path(__file__).parent / "data" / "malformed"
+CORPUS = Path(__file__).parent.parent / "data" / "malformed"
 
 # file name -> (line, column, fragment of the message); line/column None when the error is
 # about the whole file. Every message must also name the file.

@@ -23,7 +23,7 @@ import pytest
 
 from tests.helpers import cli_in_process
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 FIT_ISO = ROOT / "tests" / "data" / "fit_json" / "valid_iso.json"
 FIT_ANISO = ROOT / "tests" / "data" / "fit_json" / "valid_aniso.json"
 TABLE = ROOT / "examples" / "data" / "gold_goniometer.csv"

@@ -20,7 +20,7 @@ import pytest
 import microfit
 from microfit.io import fit_json
 
-DATA = Path(__file__).resolve().parent / "data" / "fit_json"
+DATA = Path(__file__).resolve().parents[1] / "data" / "fit_json"
 CASES = json.loads((DATA / "expected.json").read_text())["cases"]
 VALID = sorted(p.name for p in DATA.glob("valid_*.json"))
 

@@ -1,4 +1,4 @@
-"""Calibration of the stderr maps with the Beckmann NDF (GGX: tests/test_maps.py): every map of
+"""Calibration of the stderr maps with the Beckmann NDF (GGX: tests/maps/test_maps.py): every map of
 a synthetic Beckmann capture within noise of the truth, anisotropic with a diffuse lobe, and
 isotropic on a bare metal (no diffuse: its diffuse map is GGX's test's), where many samples
 of the smooth region lie under the log floor.

@@ -15,7 +15,7 @@ import data_synth
 from data_synth import cli
 from data_synth.generate import generate, synthesize
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 
 def _validate(sidecar):
