@@ -7,8 +7,8 @@ rejected (the suite keeps one of them). Prints a markdown table; exit status 1 i
 
 Run from the repository root::
 
-    PYTHONPATH=tests:tests/core python -m benchmarks.bench_chi2            # ~3-5 min on 2 cores
-    PYTHONPATH=tests:tests/core python -m benchmarks.bench_chi2 --quick    # the suite's 10 cases and the power checks
+    PYTHONPATH=tests:tests/core python -m benchmarks.bench_chi2          # ~3-5 min on 2 cores
+    PYTHONPATH=tests:tests/core python -m benchmarks.bench_chi2 --quick  # 10 cases, power checks
 """
 
 from __future__ import annotations

@@ -8,7 +8,7 @@ misses ``REL_TOL``.
 
 Run from the repository root::
 
-    PYTHONPATH=tests:tests/fitting python -m benchmarks.bench_recovery      # ~2-3 min on a quiet 2-core machine
+    PYTHONPATH=tests:tests/fitting python -m benchmarks.bench_recovery  # ~2-3 min, 2 quiet cores
 """
 
 from __future__ import annotations

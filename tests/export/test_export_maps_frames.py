@@ -29,7 +29,8 @@ def _capture(folder):
 
 
 def _maps(folder, capture, params, model):
-    """A finished maps folder of ``capture`` (the writer's own fake tile: :func:`maps_cases.make_maps`)."""
+    """A finished maps folder of ``capture`` (the writer's own fake tile:
+    :func:`maps_cases.make_maps`)."""
     return make_maps(folder, model, params, H, W, source=str(capture))
 
 
