@@ -13,9 +13,9 @@ float64, at N direction pairs (default 10^6), this times
 - ``value + Jacobian``: with respect to every free parameter of the model (P = 4 isotropic:
   alpha and F0 RGB; P = 6 anisotropic: alpha_x, alpha_y, rotation and F0 RGB), via
   ``jax.jacfwd`` over the parameter vector, and via the fit's own structured Jacobian
-  (``microfit.fitting._residual.residual`` + ``jacobian``: log residual and its Jacobian in the
+  (``microfit.fitting.internals.residual`` + ``jacobian``: log residual and its Jacobian in the
   unconstrained variables, per channel) and its normal terms (``normal_terms``), both on the
-  data of ``_problem.prepare`` (geometry and data terms precomputed once, not timed); numpy:
+  data of ``internals.prepare`` (geometry and data terms precomputed once, not timed); numpy:
   the hand-derived analytic Jacobian and the forward finite differences scipy would use
   (P + 1 evaluations), geometry included.
 
@@ -41,7 +41,7 @@ import numpy as np  # noqa: E402
 
 import microfit  # noqa: E402
 from microfit.io.atomic import check_target  # noqa: E402
-from microfit.fitting import _layout, _problem, _residual  # noqa: E402
+from microfit.fitting import internals  # noqa: E402
 from microfit.model import geometry  # noqa: E402
 from microfit.frames import uniform_hemisphere  # noqa: E402
 from benchmarks.common import RESULTS, markdown_table, timed, write_result  # noqa: E402,F401
@@ -157,20 +157,20 @@ def bench_case(label, dtype, n, repeats, quick, rng):
 
     # The fit's structured Jacobian: log residual + per-channel (N, P) Jacobians, on the
     # fit's data (geometry and log data precomputed by `prepare`, outside the timing).
-    layout = _layout.Layout(tuple(model.param_names),
+    layout = internals.Layout(tuple(model.param_names),
                         tuple(3 if n == "f0" else 1 for n in model.param_names))
     y = ref.astype(np_dtype) * np.exp(0.01 * rng.standard_normal(ref.shape)).astype(np_dtype)
     table = microfit.MeasurementTable.from_arrays(wi64, wo64, y.astype(np.float64))
-    args = _problem.prepare(table, "log", {}, None, None, jdt)
+    args = internals.prepare(table, "log", {}, None, None, jdt)
     z = layout.pack(params).astype(jdt)
-    fit_jac = jax.jit(lambda z, args: (_residual.residual(model, layout, "log", z, args),
-                                       _residual.jacobian(model, layout, "log", z, args)))
+    fit_jac = jax.jit(lambda z, args: (internals.residual(model, layout, "log", z, args),
+                                       internals.jacobian(model, layout, "log", z, args)))
     r, js = fit_jac(z, args)
     assert js[0].dtype == np_dtype and js[0].shape == (n, p_count)
     row("value+J", "microfit fit `residual` + `jacobian` (log residual; geometry "
         "precomputed)",
         timed(lambda: jax.block_until_ready(fit_jac(z, args)), repeats), p_count)
-    normal = jax.jit(lambda z, args: _residual.normal_terms(model, layout, "log", z, args))
+    normal = jax.jit(lambda z, args: internals.normal_terms(model, layout, "log", z, args))
     row("value+J", "microfit fit `normal_terms` (J^T J, J^T r, r^T r; geometry "
         "precomputed)",
         timed(lambda: jax.block_until_ready(normal(z, args)), repeats), p_count)

@@ -59,13 +59,11 @@ import microfit  # noqa: E402
 from microfit.fitting import batch as mf_batch  # noqa: E402
 from microfit.frames import uniform_hemisphere  # noqa: E402
 from microfit import cache as _compile  # noqa: E402
-from microfit.fitting import _init, _problem, _residual, lsq  # noqa: E402
+from microfit.fitting import internals, lsq  # noqa: E402
 from microfit.fitting import result as mf_result  # noqa: E402
-from microfit.fitting._layout import Layout  # noqa: E402
-from microfit.fitting._problem import BATCH_AXES, prepare, prepare_stacked  # noqa: E402
-from microfit.fitting._solver import Limits  # noqa: E402
-from microfit.fitting._solver import solve as mf_solve  # noqa: E402
-from microfit.fitting._solver.lm import DAMPING  # noqa: E402
+from microfit.fitting.internals import BATCH_AXES, DAMPING, Layout, Limits  # noqa: E402
+from microfit.fitting.internals import prepare, prepare_stacked  # noqa: E402
+from microfit.fitting.internals import solve as mf_solve  # noqa: E402
 from benchmarks.numpy_model import LogResidualProblem, NumpyBRDF  # noqa: E402
 
 TRUTH = dict(alpha=0.1225, f0=np.array([0.95, 0.64, 0.54]))
@@ -112,8 +110,8 @@ def problem_for(table, wi, wo, y, **kw):
 
 
 def grid_start(table, model=MODEL):
-    """The start microfit's grid picks (the best candidate, :func:`_init.best_start`)."""
-    return _init.best_start(table, model)
+    """The start microfit's grid picks (the best candidate, :func:`internals.best_start`)."""
+    return internals.best_start(table, model)
 
 
 # ---------------------------------------------------------------------- the runners
@@ -245,8 +243,9 @@ def random_truths(count, rng):
 
 
 def batch_grid_starts(tables, model=MODEL):
-    """Per-table grid starts, as ``fit_batch`` picks them (:func:`_init.best_starts_stacked`)."""
-    return _init.best_starts_stacked(tables, model)
+    """Per-table grid starts, as ``fit_batch`` picks them
+    (:func:`~microfit.fitting.internals.best_starts_stacked`)."""
+    return internals.best_starts_stacked(tables, model)
 
 
 def bench_batch(count, n, repeats, scipy_count, seed=12345):
@@ -517,10 +516,10 @@ def _timed_both(fn, repeats):
     return statistics.median(wall), statistics.median(cpu)
 
 
-def step_costs(table, n_coarse=_problem.COARSE_SIZE, repeats=5, coarse=True):
+def step_costs(table, n_coarse=internals.COARSE_SIZE, repeats=5, coarse=True):
     """Cost of the pieces of one solver step on the full table (and the coarse subsample).
 
-    microfit's own functions on the prepared problem (``_problem.prepare``: its geometry and data
+    microfit's own functions on the prepared problem (``internals.prepare``: its geometry and data
     terms are computed once per table; its cost is a row too), and one solve per solver as
     the fit compiles it, per step: microfit's ``lm`` (normal equations, one pass over the
     data per step), optimistix's (``optimistix-lm``) and ``gauss-newton`` (the refine of the
@@ -528,7 +527,7 @@ def step_costs(table, n_coarse=_problem.COARSE_SIZE, repeats=5, coarse=True):
     """
     layout = Layout(("alpha", "f0"), (1, 3))
     out = []
-    tabs = [("full", table)] + ([("coarse", _problem.subsample(table, n_coarse, 0))]
+    tabs = [("full", table)] + ([("coarse", internals.subsample(table, n_coarse, 0))]
                                 if coarse else [])
     with jax.enable_x64(True):
         for label, tab in tabs:
@@ -539,14 +538,14 @@ def step_costs(table, n_coarse=_problem.COARSE_SIZE, repeats=5, coarse=True):
             out.append((label, tab.n_samples,
                         "`prepare` (geometry and data terms, once per table)", w, c))
             fns = {
-                "residual `residual`": jax.jit(lambda z, a: _residual.residual(
+                "residual `residual`": jax.jit(lambda z, a: internals.residual(
                     MODEL, layout, "log", z, a)),
                 "sparse columns `columns` (r and the nonzero dr_c/dz per channel)": jax.jit(
-                    lambda z, a: _residual.columns(MODEL, layout, "log", z, a)),
+                    lambda z, a: internals.columns(MODEL, layout, "log", z, a)),
                 "Jacobian `jacobian` (stacked (N, P) per channel)": jax.jit(
-                    lambda z, a: _residual.jacobian(MODEL, layout, "log", z, a)),
+                    lambda z, a: internals.jacobian(MODEL, layout, "log", z, a)),
                 "`normal_terms` (J^T J, J^T r, r^T r)": jax.jit(
-                    lambda z, a: _residual.normal_terms(MODEL, layout, "log", z, a)),
+                    lambda z, a: internals.normal_terms(MODEL, layout, "log", z, a)),
             }
             for name, fn in fns.items():
                 w, c = _timed_both(lambda: jax.block_until_ready(fn(z, args)), repeats)
@@ -626,7 +625,7 @@ def batch_step_costs(tables, repeats):
         w, c = _timed_both(solve, repeats * 3)
         rows.append((f"`solve`: one table x {k_one} lm steps, unbatched, times {lanes}",
                      w * lanes, c * lanes))
-        nt = jax.jit(jax.vmap(lambda zz, a: _residual.normal_terms(MODEL, layout, "log", zz, a),
+        nt = jax.jit(jax.vmap(lambda zz, a: internals.normal_terms(MODEL, layout, "log", zz, a),
                               in_axes=(0, BATCH_AXES)))
         w, c = _timed_both(lambda: jax.block_until_ready(nt(z, args)), repeats)
         rows.append((f"vmapped `normal_terms` over {lanes} lanes (one linearisation each)",

@@ -13,7 +13,7 @@
 ``kernels``
     One half-ensemble call (16 walkers x 10^4 samples), best of interleaved rounds: the
     machine's uncontended speed of microfit's log-probability (float64, float32; the
-    parameter-independent geometry is computed once per problem, in ``_problem.prepare``) and
+    parameter-independent geometry is computed once per problem, in ``internals.prepare``) and
     of numpy per walker (its geometry computed once too).
 
 ``calibration``
@@ -72,7 +72,7 @@ import numpy as np  # noqa: E402
 import microfit  # noqa: E402
 from data_synth.generate import synthesize  # noqa: E402
 from microfit import MeasurementTable, Model  # noqa: E402
-from microfit.fitting import _ensemble, _logprob  # noqa: E402
+from microfit.fitting import internals  # noqa: E402
 from microfit.fitting import posterior as P  # noqa: E402
 from microfit.fitting.lsq import ConvergenceWarning  # noqa: E402
 
@@ -140,16 +140,16 @@ def speed(args):
     model = Model(anisotropic=True)
     result = microfit.fit(table, model)
     fixed = {}
-    problems = {dt: _logprob.build_target(table, model, result, "log", fixed, None, None,
+    problems = {dt: internals.build_target(table, model, result, "log", fixed, None, None,
                                           None, 4.0, None, dt) for dt in ("float64", "float32")}
     batch = (walkers + 1) // 2
     t0 = time.perf_counter()
-    jax_lp = {dt: _logprob.batched(p, batch) for dt, p in problems.items()}
+    jax_lp = {dt: internals.batched(p, batch) for dt, p in problems.items()}
     compile_s = time.perf_counter() - t0
     np_lp = NumpyLogProb(problems["float64"], table)
 
     rng = np.random.default_rng(1)
-    p0, lp0 = _ensemble.initial_positions(problems["float64"], result, walkers, rng,
+    p0, lp0 = internals.initial_positions(problems["float64"], result, walkers, rng,
                                           jax_lp["float64"], 1.0)
     # Agreement of the three log-probabilities on the starting walkers.
     ref = jax_lp["float64"](p0)
@@ -263,12 +263,12 @@ def kernels(args):
     model = Model(anisotropic=True)
     result = microfit.fit(table, model)
     batch = 16
-    problems = {dt: _logprob.build_target(table, model, result, "log", {}, None, None, None,
+    problems = {dt: internals.build_target(table, model, result, "log", {}, None, None, None,
                                           4.0, None, dt) for dt in ("float64", "float32")}
     rng = np.random.default_rng(1)
-    theta, _ = _ensemble.initial_positions(problems["float64"], result, batch, rng,
-                                           _logprob.batched(problems["float64"], batch), 1.0)
-    calls = {f"microfit {dt}": _logprob.batched(p, batch) for dt, p in problems.items()}
+    theta, _ = internals.initial_positions(problems["float64"], result, batch, rng,
+                                           internals.batched(problems["float64"], batch), 1.0)
+    calls = {f"microfit {dt}": internals.batched(p, batch) for dt, p in problems.items()}
     np_lp = NumpyLogProb(problems["float64"], table)
     calls["numpy, 16 calls of one walker"] = lambda th: np.array([np_lp(t) for t in th])
     ref = calls["microfit float64"](theta)
@@ -449,20 +449,20 @@ def gaussian(args):
 
     with jax.enable_x64(True):
         dyn = (jnp.asarray(mean), jnp.asarray(prec))
-        compiled = _logprob.compile_log_prob(log_gauss, {}, jnp.zeros((16, 3)), *dyn)
-    approx = _ensemble.Laplace(mean + 0.5 * sd, np.linalg.cholesky(1.5 * cov))
+        compiled = internals.compile_log_prob(log_gauss, {}, jnp.zeros((16, 3)), *dyn)
+    approx = internals.Laplace(mean + 0.5 * sd, np.linalg.cholesky(1.5 * cov))
     lines = [f"Step cap {args.steps}; 32 walkers; converged = longer than 50 tau.", "",
              "| moves | steps | tau max | converged | max mean error (sd) | "
              "max sd error | max corr error |", "|---|---|---|---|---|---|---|"]
     for moves in args.moves:
-        lp = _logprob.BatchedLogProb(compiled, dyn, 16, jnp.float64)
+        lp = internals.BatchedLogProb(compiled, dyn, 16, jnp.float64)
         rng = np.random.default_rng(3)
         start = lambda: (mean + 0.1 * sd * rng.standard_normal((32, 3)), None)  # noqa: E731
-        settings = _ensemble.RunSettings(walkers=32, steps=args.steps, seed=2, progress=False,
+        settings = internals.RunSettings(walkers=32, steps=args.steps, seed=2, progress=False,
                                          chain_path=None, tau_factor=50.0, check_every=50,
                                          save_every=1e9, moves=moves)
-        run = _ensemble.run_ensemble(lp, start, ("a", "b", "c"), settings, {}, approx=approx)
-        flat = _ensemble.reduce_run(run, ("a", "b", "c"), 50.0, None).flat
+        run = internals.run_ensemble(lp, start, ("a", "b", "c"), settings, {}, approx=approx)
+        flat = internals.reduce_run(run, ("a", "b", "c"), 50.0, None).flat
         lines.append(
             f"| {moves} | {run.n} | {np.max(run.tau):.1f} | {run.converged} | "
             f"{np.max(np.abs(flat.mean(axis=0) - mean) / sd):.3f} | "

@@ -17,8 +17,7 @@ from scipy.optimize import least_squares
 from benchmarks.numpy_model import LogResidualProblem, NumpyBRDF  # noqa: E402
 
 from microfit import Model  # noqa: E402
-from microfit.fitting._init import best_start  # noqa: E402
-from microfit.fitting._problem import host_terms  # noqa: E402
+from microfit.fitting.internals import best_start, host_terms  # noqa: E402
 
 _MODEL = Model()
 

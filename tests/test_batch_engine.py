@@ -13,9 +13,8 @@ import pytest
 
 import microfit
 from microfit import cache as _compile
-from microfit.fitting._layout import layout_for
-from microfit.fitting._texel_batch import (assess_one, assess_stacked, fit_texel_batch,
-                                           linearise_stacked, stack_tables, unsupported)
+from microfit.fitting.internals import (assess_one, assess_stacked, fit_texel_batch, layout_for,
+                                        linearise_stacked, stack_tables, unsupported)
 
 MODEL = microfit.Model()
 N_TABLES, N_ROWS, NOISE = 128, 64, 0.05

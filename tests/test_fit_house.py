@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import microfit
-from microfit.fitting._derived import derived_names, derived_source, derived_values
+from microfit.fitting.internals import derived_names, derived_source, derived_values
 
 pytestmark = pytest.mark.precision("float64")
 

@@ -1,7 +1,7 @@
 """Programs that depend on the configuration only: padded row buckets, compile counts.
 
 A table is padded to a row bucket with zero-weight copies of its first row
-(:func:`microfit.fitting._problem.prepare` with ``pad=True``): every sum over the rows is the
+(:func:`microfit.fitting.internals.prepare` with ``pad=True``): every sum over the rows is the
 one of the unpadded table, so the answer is the same, and a table of another row count in
 the same bucket runs the programs already compiled (counted, never timed).
 """
@@ -14,10 +14,8 @@ import pytest
 
 import microfit
 from microfit import cache as _compile
-from microfit.fitting._layout import layout_for
-from microfit.fitting._problem import MIN_BUCKET, bucket_size, prepare
-from microfit.fitting._residual import normal_terms
-from microfit.fitting._solver import Limits, solve
+from microfit.fitting.internals import (MIN_BUCKET, Limits, bucket_size, layout_for,
+                                        normal_terms, prepare, solve)
 from fit_cases import fit_quiet
 
 pytestmark = pytest.mark.precision("float64")

@@ -9,8 +9,11 @@
 * No module imports another package's private module (``microfit.fitting._compile`` from
   ``microfit/maps/``, ``benchmarks/`` or a test): every import counts, inside functions too.
   A private module is the home of its own package's internal API; what another package needs
-  gets a public face. Checked per importing area, so that the areas another issue is still
-  reshaping are marked ``xfail(strict=True)`` with their owner, and the lead flips them.
+  gets a public face (the fitting engine's parts for benchmarks and tests:
+  :mod:`microfit.fitting.internals`). A package's own tests are part of it: a test file named
+  after the package (``test_cli.py``, ``test_cache_*.py``) may import its private modules, as
+  one named after a module may import that module. Checked per importing area, so that the
+  areas another issue is still reshaping are marked ``xfail(strict=True)`` with their owner.
 * No import circle among microfit's modules (the graph of module-level imports, from the AST),
   and none among its packages (``microfit.fitting`` <-> ``microfit.maps``), where every import
   counts, inside functions too: a lazy import hides a circle from Python, not from a reader.
@@ -300,15 +303,26 @@ def _area(path: Path) -> str:
     return parts[0]
 
 
+def _package_test(path: Path, package: str) -> bool:
+    """A test file named after the package (``test_cli.py``, ``test_cli_*.py`` for
+    ``microfit.cli``): the package's own test, part of it."""
+    if path.parent.name != "tests":
+        return False
+    stem, last = path.stem.removeprefix("test_"), package.split(".")[-1]
+    return stem == last or stem.startswith(last + "_")
+
+
 def private_module_imports(path: Path) -> list[str]:
     """Every import of another package's private module in the file at ``path`` (a test may
-    import the private module its file is named after)."""
+    import the private modules of the package, or the private module, its file is named
+    after)."""
     importer = _module_name(path)
     rel = path.relative_to(ROOT).as_posix()
     found = []
     for name in sorted(all_imports(path)):
         private = _private_module(name)
-        if private is None or _inside(importer, private[0]) or _test_may_reach(path, private[1]):
+        if (private is None or _inside(importer, private[0]) or _package_test(path, private[0])
+                or _test_may_reach(path, private[1])):
             continue
         found.append(f"{rel}: {private[1]}")
     return sorted(set(found))
@@ -317,15 +331,9 @@ def private_module_imports(path: Path) -> list[str]:
 AREAS = sorted({_area(p) for p in _python_files()})
 
 #: Areas that import another package's private module today, with the issue that removes the
-#: imports (the executable cache leaves fitting/_compile.py for microfit.cache: [guard-maps]
-#: 21/23; the benchmarks' and tests' fitting internals get a public face: [engine] 22).
-PRIVATE_IMPORTS_PENDING = {
-    "benchmarks": "fitting._init/_problem/_residual/_layout/_solver/_ensemble/_logprob/_compile:"
-                  " a public (unstable) internals module, [engine] issue 22",
-    "tests": "fitting._compile/_layout/_problem/_solver/_assess/_derived/_texel_batch, "
-             "maps._solver, cli._common/_clock: each owner's test files ([engine] 22, "
-             "[guard-maps] 23, [guard-cli] 21)",
-}
+#: imports. Empty is the goal, and today's state: benchmarks and tests reach the fitting
+#: engine through :mod:`microfit.fitting.internals` ([house] issue 23).
+PRIVATE_IMPORTS_PENDING: dict[str, str] = {}
 
 
 @pytest.mark.parametrize("area", [
@@ -346,6 +354,26 @@ def test_the_private_import_detector_finds_function_level_imports(monkeypatch):
         "microfit/maps/_house_sample.py: microfit.cli._common",
         "microfit/maps/_house_sample.py: microfit.fitting._assess",
         "microfit/maps/_house_sample.py: microfit.fitting._problem"]
+
+
+#: The private modules a sample file imports, and those a test file of each name may not.
+_SAMPLE_PRIVATE = ("microfit.cache._jax_compat", "microfit.cli._clock",
+                   "microfit.fitting._derived")
+
+
+@pytest.mark.parametrize("test_file, refused", [
+    ("test_cli.py", ["microfit.cache._jax_compat", "microfit.fitting._derived"]),
+    ("test_cache_trust.py", ["microfit.cli._clock", "microfit.fitting._derived"]),
+    ("test_client.py", list(_SAMPLE_PRIVATE)),
+    ("test_fit_house.py", list(_SAMPLE_PRIVATE))])
+def test_a_packages_own_tests_may_import_its_private_modules(monkeypatch, test_file, refused):
+    """``test_cli.py`` is the cli package's own test; ``test_client.py`` is not (the whole
+    name, not a prefix of it), nor is ``test_fit_house.py`` the fitting package's."""
+    sample = ROOT / "tests" / test_file
+    code = ("import microfit.cli._clock\nfrom microfit.cache import _jax_compat\n"
+            "from microfit.fitting._derived import derived_names\n")
+    monkeypatch.setattr(Path, "read_text", lambda self, encoding=None: code)
+    assert private_module_imports(sample) == [f"tests/{test_file}: {m}" for m in refused]
 
 
 def package_graph(package="microfit"):

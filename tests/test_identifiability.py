@@ -19,8 +19,8 @@ import pytest
 import microfit
 from data_synth.generate import synthesize
 from fit_cases import fit_quiet
-from microfit.fitting import _assess
-from microfit.fitting._solver import SUCCESS, SolveOutput
+from microfit.fitting import internals
+from microfit.fitting.internals import SUCCESS, SolveOutput
 from microfit.frames import spherical_to_vector
 
 pytestmark = pytest.mark.precision("float64")
@@ -71,9 +71,7 @@ def _output(jtj, rss=1e-4, z=None):
 
 
 def _layout(names=("alpha", "f0"), sizes=(1, 1)):
-    from microfit.fitting._layout import Layout
-
-    return Layout(tuple(names), tuple(sizes))
+    return internals.Layout(tuple(names), tuple(sizes))
 
 
 def _table(n):
@@ -84,7 +82,7 @@ def _table(n):
 
 def test_assessment_reports_rank_condition_and_dof():
     """A well-conditioned J^T J: full rank, its equilibrated condition, dof = N C - P."""
-    a = _assess.assess(_output([[4.0, 1.0], [1.0, 2.0]]), _table(100), _layout(), 0.01)
+    a = internals.assess(_output([[4.0, 1.0], [1.0, 2.0]]), _table(100), _layout(), 0.01)
     assert a.converged and a.identified and a.rank == 2
     assert a.dof == pytest.approx(98, abs=1e-3)  # N C - P (w = y / (y + eps) ~ 1 - 1e-6)
     c = np.array([[1.0, 1.0 / math.sqrt(8.0)], [1.0 / math.sqrt(8.0), 1.0]])
@@ -98,7 +96,7 @@ def test_assessment_reports_rank_condition_and_dof():
 def test_assessment_names_the_undetermined_combination():
     """Columns proportional: rank 1, the combination alpha - f0 (equilibrated) named, and
     its entries' variances infinite."""
-    a = _assess.assess(_output([[1.0, 2.0], [2.0, 4.0]]), _table(100), _layout(), 0.01)
+    a = internals.assess(_output([[1.0, 2.0], [2.0, 4.0]]), _table(100), _layout(), 0.01)
     assert not a.converged and a.rank == 1 and math.isinf(a.condition)
     assert a.undetermined == ["0.71 alpha - 0.71 f0[0]"] or a.undetermined == [
         "0.71 f0[0] - 0.71 alpha"]
@@ -110,9 +108,9 @@ def test_ill_conditioned_but_finite_is_a_warning():
     """Correlation 1 - 1e-7 (condition ~2e7 > ILL_CONDITION): converged, finite error bars,
     and a warning naming the poorly determined combination."""
     rho = 1.0 - 1e-7
-    a = _assess.assess(_output([[1.0, rho], [rho, 1.0]]), _table(100), _layout(), 0.01)
+    a = internals.assess(_output([[1.0, rho], [rho, 1.0]]), _table(100), _layout(), 0.01)
     assert a.converged and a.identified and a.rank == 2
-    assert a.condition > _assess.ILL_CONDITION
+    assert a.condition > internals.ILL_CONDITION
     assert np.all(np.isfinite(np.diag(a.cov_z)))
     assert a.warnings and "ill-determined" in a.warnings[0] and "alpha" in a.warnings[0]
 
