@@ -415,8 +415,6 @@ LONG_FILES_PENDING = {
     "microfit/fitting/report.py": "the report and compare's table by concern, [newcomer] 24",
     "microfit/export/gltf_maps.py": "the maps glTF (frames, metals, textures) by concern, "
                                     "[render] issue 25",
-    "microfit/io/fit_json.py": "the fit and maps document readers apart, [house] issue 23",
-    "microfit/io/atomic.py": "the set writer and the folder swap apart, [house] issue 23",
 }
 
 

@@ -25,96 +25,40 @@ name of its own (OpenEXR), :func:`atomic_path`. Each of them
 On any error (including ``KeyboardInterrupt``) the temporary file is removed and the target
 is left as it was.
 
-Sets of files and folders:
+Sets of files and folders (their own modules, their names re-exported here):
 
-* inside :func:`atomic_set` every write above is *staged* (its temporary file finished and
-  synced) and all of them are moved into place together when the block ends without error;
-  an error anywhere in the block leaves every target as it was, and a failure while moving
-  them in puts back the ones already moved (the replaced files were kept as hard links), so
-  a command never leaves half of its outputs written;
-* :func:`atomic_directory` gives a fresh sibling folder to fill; when the block ends without
-  error it takes the place of the target folder (the old one, with ``force``, is removed
-  only after the swap), so a failed run leaves the previous finished folder intact.
+* :func:`atomic_set` (:mod:`microfit.io.atomic_set`) writes several files as one: every write
+  above inside its block is staged and all are moved into place together, or none;
+* :func:`atomic_directory` (:mod:`microfit.io.folder_swap`) gives a fresh sibling folder to
+  fill, swapped in for the target folder when the block ends without error.
 """
 
 from __future__ import annotations
 
 import contextlib
-import contextvars
 import errno
 import os
 import secrets
-import shutil
 import stat
-from pathlib import Path
-from typing import NamedTuple
 
 from ..errors import SpecialFileError, file_kind, os_error, printable
+from .atomic_rename import TEMP_NAME_TRIES, lookup, require_folder
+from .atomic_set import UndeclaredOutputError as UndeclaredOutputError  # re-exported
+from .atomic_set import atomic_set as atomic_set
+from .atomic_set import current_set, finish
+from .folder_swap import atomic_directory as atomic_directory  # re-exported
+from .folder_swap import exchange_directories as exchange_directories
 
 __all__ = ["UndeclaredOutputError", "atomic_directory", "atomic_output", "atomic_path",
            "atomic_set", "atomic_write", "check_target", "exchange_directories"]
 
 #: Permission bits asked for a new file; the kernel takes the umask off, as for ``open``.
 _NEW_FILE_MODE = 0o666
-#: Attempts at a fresh temporary name before giving up (names are 64 random bits each).
-_TEMP_NAME_TRIES = 16
-
-
-class UndeclaredOutputError(RuntimeError):
-    """A write inside :func:`atomic_set` to a file the set did not declare (a program error)."""
-
-
-class _Staged(NamedTuple):
-    """A finished temporary file waiting for the end of its :func:`atomic_set` block."""
-
-    tmp: Path
-    real: Path
-    path: object
-    keep_mode: int | None
-    force: bool
-
-
-class _Transaction:
-    """The staged writes of one :func:`atomic_set` block."""
-
-    def __init__(self, allowed):
-        self.allowed = allowed
-        self.staged = []
-
-    def admit(self, real, path):
-        if self.allowed is not None and os.path.realpath(real) not in self.allowed:
-            raise UndeclaredOutputError(f"{printable(os.fspath(path))}: written but not "
-                                        "declared as an output of this command")
-        if any(s.real == real for s in self.staged):
-            raise UndeclaredOutputError(f"{printable(os.fspath(path))}: written twice in one "
-                                        "set of outputs")
-
-
-#: The :func:`atomic_set` block in progress (None: writes commit at once).
-_TRANSACTION = contextvars.ContextVar("microfit_atomic_set", default=None)
-
-
-def _lookup(path):
-    """``(shown, real, st)``: the path as messages show it, with links followed, and its
-    ``os.stat`` (None when it does not exist yet)."""
-    real = Path(os.path.realpath(path))
-    try:
-        st = os.stat(real)
-    except FileNotFoundError:
-        st = None
-    return printable(os.fspath(path)), real, st
-
-
-def _parent_exists(shown, real):
-    """The target's folder exists (else ``FileNotFoundError`` naming it)."""
-    if not real.parent.is_dir():
-        raise os_error(FileNotFoundError, errno.ENOENT,
-                       f"{shown}: folder {printable(real.parent)} does not exist")
 
 
 def _target(path, force):
     """The file to replace (symlinks followed) and the mode to give it (None: from umask)."""
-    shown, real, st = _lookup(path)
+    shown, real, st = lookup(path)
     if st is not None:
         if stat.S_ISDIR(st.st_mode):
             raise os_error(IsADirectoryError, errno.EISDIR, f"{shown}: is a directory, not a file")
@@ -124,7 +68,7 @@ def _target(path, force):
         if not force:
             raise os_error(FileExistsError, errno.EEXIST, f"{shown}: already exists (use "
                          f"--force / force=True to overwrite)")
-    _parent_exists(shown, real)
+    require_folder(shown, real)
     return real, (None if st is None else stat.S_IMODE(st.st_mode))
 
 
@@ -143,7 +87,7 @@ def check_target(path, *, force=False) -> None:
 
 def _open_temp(real):
     """Create a fresh temporary file beside ``real`` (mode 0666 less the umask)."""
-    for _ in range(_TEMP_NAME_TRIES):
+    for _ in range(TEMP_NAME_TRIES):
         tmp = real.parent / f".{real.name}.{secrets.token_hex(8)}.tmp"
         try:
             fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL | getattr(os, "O_CLOEXEC", 0),
@@ -153,233 +97,6 @@ def _open_temp(real):
         return fd, tmp
     raise os_error(FileExistsError, errno.EEXIST,
                  f"{printable(real)}: no free temporary file name in {printable(real.parent)}")
-
-
-def _fsync_dir(folder):
-    try:
-        fd = os.open(folder, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass  # some file systems cannot sync a folder; the rename itself is already atomic
-    finally:
-        os.close(fd)
-
-
-def _commit(tmp, real, path, keep_mode, force):
-    """Move the finished temporary file into place (see the module notes)."""
-    if keep_mode is not None:
-        os.chmod(tmp, keep_mode)
-    if force:
-        os.replace(tmp, real)
-    else:
-        try:
-            os.link(tmp, real)
-        except FileExistsError:
-            raise os_error(FileExistsError, errno.EEXIST, f"{printable(os.fspath(path))}: "
-                         f"already exists (use --force / force=True to overwrite)") from None
-        except OSError:  # no hard links here (e.g. FAT, some network file systems)
-            os.replace(tmp, real)
-        else:
-            os.unlink(tmp)
-    _fsync_dir(real.parent)
-
-
-def _finish(tx, tmp, real, path, keep_mode, force):
-    """Commit now, or stage for the end of the :func:`atomic_set` block; True if staged."""
-    if tx is None:
-        _commit(tmp, real, path, keep_mode, force)
-        return False
-    tx.staged.append(_Staged(tmp, real, path, keep_mode, force))
-    return True
-
-
-def _backup(real):
-    """A hard link to the file about to be replaced (None: nothing there, or no links here)."""
-    if not os.path.lexists(real):
-        return None
-    for _ in range(_TEMP_NAME_TRIES):
-        keep = real.parent / f".{real.name}.{secrets.token_hex(8)}.old"
-        try:
-            os.link(real, keep)
-        except FileExistsError:
-            continue
-        except OSError:
-            return None
-        return keep
-    return None
-
-
-def _commit_all(staged):
-    """Move every staged file into place; on a failure, put back the ones already moved."""
-    done = []
-    try:
-        for s in staged:
-            keep = _backup(s.real) if s.force else None
-            try:
-                _commit(s.tmp, s.real, s.path, s.keep_mode, s.force)
-            except BaseException:
-                if keep is not None:
-                    os.unlink(keep)
-                raise
-            done.append((s, keep))
-    except BaseException:
-        for s, keep in reversed(done):
-            with contextlib.suppress(OSError):
-                if keep is not None:
-                    os.replace(keep, s.real)
-                else:
-                    os.unlink(s.real)
-        raise
-    finally:
-        for s in staged:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(s.tmp)
-    for _, keep in done:
-        if keep is not None:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(keep)
-
-
-@contextlib.contextmanager
-def atomic_set(declared=None):
-    """Write several files as one: all of them, or (on any error) none.
-
-    Every :func:`atomic_write`, :func:`atomic_output` and :func:`atomic_path` inside the
-    block is staged (checked, written to its temporary file and synced) and the staged files
-    are moved into place together when the block ends without error. An error in the block
-    removes every temporary file and changes no target; a failure while moving them (a file
-    that appeared meanwhile, without ``force``) puts back the targets already moved.
-
-    Parameters
-    ----------
-    declared : iterable of path, optional
-        The only files the block may write (compared with symbolic links followed); a write
-        to any other file raises :class:`UndeclaredOutputError` before anything is moved.
-        ``None``: any file.
-
-    Raises
-    ------
-    UndeclaredOutputError
-        A write to an undeclared file, or to one file twice.
-    """
-    allowed = None if declared is None else {os.path.realpath(p) for p in declared}
-    tx = _Transaction(allowed)
-    token = _TRANSACTION.set(tx)
-    try:
-        yield
-    except BaseException:
-        _TRANSACTION.reset(token)
-        for s in tx.staged:
-            with contextlib.suppress(FileNotFoundError):
-                os.unlink(s.tmp)
-        raise
-    _TRANSACTION.reset(token)
-    _commit_all(tx.staged)
-
-
-def _check_directory_target(path, force):
-    """The folder to replace (symlinks followed) and whether it exists."""
-    shown, real, st = _lookup(path)
-    if st is not None:
-        if not stat.S_ISDIR(st.st_mode):
-            raise os_error(FileExistsError if stat.S_ISREG(st.st_mode) else SpecialFileError,
-                           errno.ENOTDIR, f"{shown}: is {file_kind(st.st_mode)}, not a "
-                           "folder; refusing to replace it")
-        if not force:
-            raise os_error(FileExistsError, errno.EEXIST, f"{shown}: already exists (use "
-                           "--force / force=True to replace it)")
-    _parent_exists(shown, real)
-    return real, st is not None
-
-
-def exchange_directories(a, b):
-    """Swap the folders ``a`` and ``b``: afterwards ``a`` holds what ``b`` held and back.
-
-    Atomic where the system has ``renameat2(RENAME_EXCHANGE)`` (Linux): a reader of ``b``
-    sees the old folder or the new one, never neither. Elsewhere three renames (``b`` briefly
-    absent). The one folder swap of microfit (:func:`atomic_directory`, ``fit-maps``).
-    """
-    a, b = Path(a), Path(b)
-    try:
-        import ctypes
-
-        libc = ctypes.CDLL(None, use_errno=True)
-        renameat2 = libc.renameat2
-    except (OSError, AttributeError):
-        renameat2 = None
-    if renameat2 is not None:
-        at_fdcwd, rename_exchange = -100, 2
-        if renameat2(at_fdcwd, os.fsencode(a), at_fdcwd, os.fsencode(b), rename_exchange) == 0:
-            return
-        code = ctypes.get_errno()
-        if code not in (errno.EINVAL, errno.ENOSYS, errno.ENOTSUP):
-            raise OSError(code, os.strerror(code), str(b))
-    aside = b.parent / f".{b.name}.{secrets.token_hex(8)}.old"
-    os.rename(b, aside)
-    try:
-        os.rename(a, b)
-    except BaseException:
-        os.rename(aside, b)
-        raise
-    os.rename(aside, a)
-
-
-@contextlib.contextmanager
-def atomic_directory(path, *, force=False):
-    """A fresh sibling folder to fill; on success it takes the place of the folder ``path``.
-
-    "Write into a fresh sibling folder, then swap it in": the block gets an empty folder
-    ``.NAME.<random>.new`` beside ``path`` (mode 0777 less the umask). When the block ends
-    without error the existing folder (only with ``force``) is renamed aside, the new one
-    renamed to ``path`` and only then the old one removed; on any error the new folder is
-    removed and ``path`` is left as it was, so a failed run keeps the previous finished one.
-
-    Parameters
-    ----------
-    path : str or os.PathLike
-        The folder to create or replace (a symbolic link to a folder: the folder it names).
-    force : bool
-        Replace an existing folder.
-
-    Yields
-    ------
-    pathlib.Path
-        The fresh folder.
-
-    Raises
-    ------
-    FileExistsError
-        ``path`` exists and ``force`` is false, or it is a file.
-    SpecialFileError
-        ``path`` is a FIFO, device or socket.
-    FileNotFoundError
-        The parent folder does not exist.
-    """
-    real, exists = _check_directory_target(path, force)
-    for _ in range(_TEMP_NAME_TRIES):
-        fresh = real.parent / f".{real.name}.{secrets.token_hex(8)}.new"
-        try:
-            os.mkdir(fresh, 0o777)
-        except FileExistsError:
-            continue
-        break
-    else:
-        raise os_error(FileExistsError, errno.EEXIST,
-                       f"{printable(real)}: no free folder name in {printable(real.parent)}")
-    try:
-        yield fresh
-        if exists:
-            exchange_directories(fresh, real)  # ``fresh`` now holds the old folder
-            shutil.rmtree(fresh, ignore_errors=True)
-        else:
-            os.rename(fresh, real)  # fails if a non-empty folder appeared meanwhile
-        _fsync_dir(real.parent)
-    finally:
-        if fresh.exists():
-            shutil.rmtree(fresh, ignore_errors=True)
 
 
 @contextlib.contextmanager
@@ -411,7 +128,7 @@ def atomic_path(path, *, force=False):
         The folder does not exist.
     """
     real, keep_mode = _target(path, force)
-    tx = _TRANSACTION.get()
+    tx = current_set()
     if tx is not None:
         tx.admit(real, path)
     fd, tmp = _open_temp(real)
@@ -427,7 +144,7 @@ def atomic_path(path, *, force=False):
             os.fsync(fd)
         finally:
             os.close(fd)
-        staged = _finish(tx, tmp, real, path, keep_mode, force)
+        staged = finish(tx, tmp, real, path, keep_mode, force)
     finally:
         if not staged:
             with contextlib.suppress(FileNotFoundError):
@@ -469,7 +186,7 @@ def atomic_output(path, mode="w", *, force=False):
     if mode not in ("w", "wb"):
         raise ValueError(f"atomic_output: mode must be 'w' or 'wb', got {mode!r}")
     real, keep_mode = _target(path, force)
-    tx = _TRANSACTION.get()
+    tx = current_set()
     if tx is not None:
         tx.admit(real, path)
     fd, tmp = _open_temp(real)
@@ -480,7 +197,7 @@ def atomic_output(path, mode="w", *, force=False):
             yield f
             f.flush()
             os.fsync(f.fileno())
-        staged = _finish(tx, tmp, real, path, keep_mode, force)
+        staged = finish(tx, tmp, real, path, keep_mode, force)
     finally:
         if not staged:
             with contextlib.suppress(FileNotFoundError):

@@ -35,11 +35,13 @@ in 1/sr, not multiplied by cos theta. Documents of ``microfit.fit/1`` written be
 ``conventions`` field existed follow the same conventions and are read as well.
 
 :func:`read_fit_document` trusts nothing it reads: a size limit on the file, on every array
-and on the nesting depth, strict JSON (no ``NaN``/``Infinity``, no duplicate keys), the schema,
-then the values (bounds, shapes, finite numbers, the model's parameter names, derived entries
+and on the nesting depth, strict JSON (no ``NaN``/``Infinity``, no duplicate keys; the reader
+it shares with the maps document, :mod:`microfit.io.strict_json`), the schema, then the
+values (bounds, shapes, finite numbers, the model's parameter names, derived entries
 consistent with their source, a square covariance over free entries). Every error is a
 :class:`FitDocumentError` naming the file and the JSON path, e.g.
-``fit.json: parameters.f0.value[1]: 5.0 outside [0, 1]``.
+``fit.json: parameters.f0.value[1]: 5.0 outside [0, 1]``. The maps folder's ``maps.json``
+has its own reader, :mod:`microfit.io.maps_json` (its names re-exported here).
 """
 
 from __future__ import annotations
@@ -51,9 +53,18 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import printable
 from ..params import SPECS
 from .atomic import atomic_write
+from .maps_json import MAPS_FORMAT as MAPS_FORMAT  # the maps document's reader, re-exported
+from .maps_json import MAX_MAP_SIDE as MAX_MAP_SIDE
+from .maps_json import read_maps_document as read_maps_document
+from .maps_json import validate_maps_document as validate_maps_document
+from .strict_json import MAX_ARRAY_LENGTH as MAX_ARRAY_LENGTH  # the strict reader, re-exported
+from .strict_json import MAX_CHANNELS as MAX_CHANNELS
+from .strict_json import MAX_DEPTH as MAX_DEPTH
+from .strict_json import MAX_DOCUMENT_BYTES as MAX_DOCUMENT_BYTES
+from .strict_json import FitDocumentError as FitDocumentError
+from .strict_json import check_structure, json_path, read_strict_json
 
 __all__ = [
     "CONVENTIONS",
@@ -75,10 +86,6 @@ __all__ = [
 ]
 
 SCHEMA = "microfit.fit/1"
-#: The format tag of a ``microfit fit-maps`` folder's ``maps.json``.
-MAPS_FORMAT = "microfit.maps/1"
-#: Texels per side a maps document may describe.
-MAX_MAP_SIDE = 1 << 16
 #: Schema tags the reader accepts.
 READABLE_SCHEMAS = ("microfit.fit/1",)
 SCHEMA_PATH = Path(__file__).with_name("fit.schema.json")
@@ -95,37 +102,8 @@ CONVENTIONS = {
     "brdf_unit": "1/sr",
 }
 
-#: A fit document is tens of kilobytes; a larger file is refused before it is parsed.
-MAX_DOCUMENT_BYTES = 4 << 20
-#: No array of a fit document is longer (channels, covariance rows, diagnostics lists).
-MAX_ARRAY_LENGTH = 4096
-#: Objects and arrays nested deeper than this are refused (the schema needs about 6).
-MAX_DEPTH = 32
-#: Channels of a table a document may describe.
-MAX_CHANNELS = 64
 #: Relative tolerance of a derived entry against its source (written from one float64).
 _DERIVED_RTOL = 1e-9
-
-
-class FitDocumentError(ValueError):
-    """A fit document that is not a valid ``microfit.fit/1`` document.
-
-    The message is ``"<file>: <JSON path>: <reason>"`` (the path omitted for the whole
-    document), each part escaped for the terminal.
-
-    Attributes
-    ----------
-    path : str
-        The file (or a description of the source).
-    where : str
-        The JSON path, e.g. ``parameters.f0.value[1]`` (empty for the document as a whole).
-    reason : str
-    """
-
-    def __init__(self, path, where, reason):
-        self.path, self.where, self.reason = str(path), where, reason
-        parts = [printable(self.path)] + ([printable(where)] if where else [])
-        super().__init__(": ".join(parts + [printable(reason)]))
 
 
 # ---------------------------------------------------------------------- writing
@@ -158,45 +136,6 @@ def write_fit_document(doc, path, *, force=False):
 
 
 # ---------------------------------------------------------------------- reading
-def _where(parts):
-    """A JSON path as text: ``parameters.f0.value[1]``."""
-    out = ""
-    for part in parts:
-        out += f"[{part}]" if isinstance(part, int) else (f".{part}" if out else str(part))
-    return out
-
-
-def _no_constant(name):
-    raise ValueError(f"{name} is not JSON (non-finite numbers are written as null)")
-
-
-def _unique_keys(pairs):
-    obj = {}
-    for key, value in pairs:
-        if key in obj:
-            raise ValueError(f"key {key!r} appears twice in one object")
-        obj[key] = value
-    return obj
-
-
-def _check_structure(doc, source):
-    """Depth, array lengths and finite numbers, iteratively (no recursion on hostile input)."""
-    stack = [(doc, (), 1)]
-    while stack:
-        value, parts, depth = stack.pop()
-        if isinstance(value, (dict, list)) and depth > MAX_DEPTH:
-            raise FitDocumentError(source, _where(parts), f"nested deeper than {MAX_DEPTH}")
-        if isinstance(value, dict):
-            stack.extend((v, parts + (k,), depth + 1) for k, v in value.items())
-        elif isinstance(value, list):
-            if len(value) > MAX_ARRAY_LENGTH:
-                raise FitDocumentError(source, _where(parts), f"array of {len(value)} entries "
-                                       f"(at most {MAX_ARRAY_LENGTH})")
-            stack.extend((v, parts + (i,), depth + 1) for i, v in enumerate(value))
-        elif isinstance(value, float) and not math.isfinite(value):
-            raise FitDocumentError(source, _where(parts), "number too large for a float")
-
-
 def _schema_error(doc, source):
     """The first JSON Schema violation of ``doc`` (best match), as a FitDocumentError."""
     import jsonschema
@@ -206,7 +145,7 @@ def _schema_error(doc, source):
     error = jsonschema.exceptions.best_match(validator.iter_errors(doc))
     if error is None:
         return None
-    where = _where(error.absolute_path)
+    where = json_path(error.absolute_path)
     if error.validator in ("required", "additionalProperties", "propertyNames", "const",
                            "enum"):
         message = error.message if len(error.message) <= 200 else error.message[:197] + "..."
@@ -367,7 +306,7 @@ def validate_fit_document(doc, source="<document>", *, finite=False):
     FitDocumentError
         Naming ``source`` and the JSON path of the first problem found.
     """
-    _check_structure(doc, source)
+    check_structure(doc, source)
     if not isinstance(doc, dict):
         raise FitDocumentError(source, "", f"a JSON {type(doc).__name__}, not an object")
     if doc.get("schema") not in READABLE_SCHEMAS:
@@ -408,131 +347,6 @@ def read_fit_document(path, *, finite=False):
         :func:`microfit.io.inputs.read_input`).
     """
     source = os.fspath(path)
-    return validate_fit_document(_read_strict_json(path, source), source, finite=finite)
+    return validate_fit_document(read_strict_json(path, source), source, finite=finite)
 
 
-def _read_strict_json(path, source):
-    """The parsed document at ``path``: size-limited, UTF-8, strict JSON, unique keys,
-    nesting and arrays bounded (a :class:`FitDocumentError` otherwise)."""
-    from .inputs import read_input
-
-    try:
-        size = os.stat(path).st_size
-    except OSError:
-        size = 0  # read_input reports it
-    if size > MAX_DOCUMENT_BYTES:
-        raise FitDocumentError(source, "", f"{size} bytes (a fit document is at most "
-                               f"{MAX_DOCUMENT_BYTES})")
-    data = read_input(path)
-    if len(data) > MAX_DOCUMENT_BYTES:
-        raise FitDocumentError(source, "", f"more than {MAX_DOCUMENT_BYTES} bytes")
-    try:
-        text = data.decode("utf-8")
-    except UnicodeDecodeError as err:
-        raise FitDocumentError(source, "", f"not UTF-8 text (byte {err.start})") from None
-    try:
-        doc = json.loads(text, parse_constant=_no_constant, object_pairs_hook=_unique_keys)
-    except json.JSONDecodeError as err:
-        raise FitDocumentError(source, "", f"not valid JSON (line {err.lineno}, column "
-                               f"{err.colno}: {err.msg})") from None
-    except ValueError as err:
-        raise FitDocumentError(source, "", f"not valid JSON ({err})") from None
-    except RecursionError:
-        raise FitDocumentError(source, "", f"nested deeper than {MAX_DEPTH}") from None
-    _check_structure(doc, source)
-    return doc
-
-
-# ---------------------------------------------------------------------- maps.json
-def _expect(doc, source, parts, kind, test=None, reason=None):
-    """The value at ``parts`` if it is of ``kind`` (and passes ``test``); else an error."""
-    value = doc
-    for i, part in enumerate(parts):
-        present = (isinstance(value, dict) and part in value) or (
-            isinstance(value, list) and isinstance(part, int) and part < len(value))
-        if not present:
-            raise FitDocumentError(source, _where(parts[:i + 1]), "missing")
-        value = value[part]
-    ok = isinstance(value, kind) and (kind is bool or not isinstance(value, bool))
-    if not ok:
-        shown = "null" if value is None else json.dumps(value)[:40]
-        name = {int: "an integer", bool: "true or false", str: "a string", dict: "an object",
-                list: "an array"}.get(kind, "of the right type")
-        raise FitDocumentError(source, _where(parts), f"{shown} is not {name}")
-    if test is not None and not test(value):
-        raise FitDocumentError(source, _where(parts), f"{json.dumps(value)[:40]} {reason}")
-    return value
-
-
-def _relative_file(name):
-    """A file name inside the maps folder: relative, no ``..``, no NUL or control character."""
-    parts = Path(name).parts
-    return (bool(name) and not Path(name).is_absolute() and ".." not in parts
-            and all(ch.isprintable() for ch in name))
-
-
-def validate_maps_document(doc, source="<document>", *, complete=True):
-    """Check a parsed ``maps.json`` (``microfit.maps/1``) before any of it is used.
-
-    Types and ranges of what a reader uses: ``format``, ``complete`` (must be ``true`` when
-    ``complete``), ``width``/``height`` (integers in [1, 65536]), ``channels`` (strings),
-    ``model`` (ndf, masking, fresnel strings; anisotropic, diffuse, multiscatter booleans)
-    and ``files`` (each ``{"file": a relative name inside the folder, "channels": [...]}``).
-
-    Returns
-    -------
-    dict
-        ``doc``.
-
-    Raises
-    ------
-    FitDocumentError
-        Naming the file and the JSON path, e.g. ``maps.json: width: null is not an integer``.
-    """
-    if not isinstance(doc, dict):
-        raise FitDocumentError(source, "", f"a JSON {type(doc).__name__}, not an object")
-    fmt = _expect(doc, source, ("format",), str)
-    if fmt != MAPS_FORMAT:
-        raise FitDocumentError(source, "format", f"{fmt!r}, expected {MAPS_FORMAT!r}")
-    done = _expect(doc, source, ("complete",), bool)
-    if complete and not done:
-        raise FitDocumentError(source, "complete", "false: not marked complete; the fit "
-                               "has not finished")
-    for key in ("width", "height"):
-        _expect(doc, source, (key,), int, lambda v: 1 <= v <= MAX_MAP_SIDE,
-                f"is outside [1, {MAX_MAP_SIDE}]")
-    channels = _expect(doc, source, ("channels",), list,
-                       lambda v: 1 <= len(v) <= MAX_CHANNELS, f"needs 1 to {MAX_CHANNELS} names")
-    for i in range(len(channels)):
-        _expect(doc, source, ("channels", i), str)
-    for key in ("ndf", "masking", "fresnel"):
-        _expect(doc, source, ("model", key), str)
-    for key in ("anisotropic", "diffuse", "multiscatter"):
-        _expect(doc, source, ("model", key), bool)
-    files = _expect(doc, source, ("files",), dict)
-    for name in files:
-        _expect(doc, source, ("files", name), dict)
-        _expect(doc, source, ("files", name, "file"), str, _relative_file,
-                "is not a file name inside the maps folder")
-        chans = _expect(doc, source, ("files", name, "channels"), list)
-        for i in range(len(chans)):
-            _expect(doc, source, ("files", name, "channels", i), str)
-    return doc
-
-
-def read_maps_document(path, *, complete=True):
-    """The validated ``maps.json`` at ``path`` (:func:`validate_maps_document`), as a dict.
-
-    The file is read as a fit document is: regular files only, at most
-    ``MAX_DOCUMENT_BYTES``, strict UTF-8 JSON without duplicate keys, nesting and arrays
-    bounded (no ``RecursionError``), every number finite.
-
-    Raises
-    ------
-    FitDocumentError
-        Naming the file and the JSON path.
-    OSError
-        The file cannot be read (:func:`microfit.io.inputs.read_input`).
-    """
-    source = os.fspath(path)
-    return validate_maps_document(_read_strict_json(path, source), source, complete=complete)
