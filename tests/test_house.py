@@ -413,8 +413,6 @@ LONG_FILES_PENDING = {
     "microfit/solve/lanes.py": "the lane engine and the general one become one step loop, "
                                "[engine] issue 22",
     "microfit/fitting/report.py": "the report and compare's table by concern, [newcomer] 24",
-    "microfit/export/gltf_maps.py": "the maps glTF (frames, metals, textures) by concern, "
-                                    "[render] issue 25",
 }
 
 

@@ -1,5 +1,5 @@
-"""What every target shares: the unsupported-combination error, roughness axes, normal-incidence
-reflectance, and the edge tint of the fitted Fresnel curve.
+"""What every target shares: the unsupported-combination and maps errors, roughness axes,
+normal-incidence reflectance, and the edge tint of the fitted Fresnel curve.
 """
 
 from __future__ import annotations
@@ -13,9 +13,10 @@ import numpy as np
 from .. import fresnel as _fresnel
 from .. import roughness as _roughness
 
-__all__ = ["Plan", "UnsupportedExport", "ExportValueError", "Range", "check_values", "ETA_MAX",
-           "F0_ETA_MAX", "param_ranges", "conductor_from_f0_tint", "disney_axes", "axes",
-           "reflectance", "f0_f90", "edge_tint", "rgb", "channels", "target_dict"]
+__all__ = ["Plan", "UnsupportedExport", "ExportValueError", "MapsExportError", "Range",
+           "check_values", "ETA_MAX", "F0_ETA_MAX", "param_ranges", "conductor_from_f0_tint",
+           "disney_axes", "axes", "reflectance", "f0_f90", "edge_tint", "rgb", "channels",
+           "target_dict"]
 
 #: The angle of Hoffman's F82-tint model (OpenPBR, Blender's Principled metals): 82 degrees.
 F82_COS = math.cos(math.radians(82.0))
@@ -23,6 +24,10 @@ F82_COS = math.cos(math.radians(82.0))
 
 class UnsupportedExport(ValueError):
     """A fit the target cannot represent (without ``--refit``); the message is one line."""
+
+
+class MapsExportError(ValueError):
+    """A maps folder that cannot be exported; the message is one line naming the file."""
 
 
 class ExportValueError(UnsupportedExport):

@@ -50,6 +50,12 @@ linear terms near black. Measured on the synthetic 64 x 64 capture (``data-synth
 0.57 % relative; rotation 5.3e-3 / 1.9e-3 rad; F0 4.1e-3 / 1.4e-3 and diffuse albedo
 2.2e-3 / 5.2e-4 absolute.
 
+Modules: this one reads the folder (:func:`read_maps`) and writes the file
+(:func:`export_maps`); :mod:`~microfit.export.gltf_maps_frames` the capture's frames,
+:mod:`~microfit.export.gltf_maps_material` the metals per texel and the 8-bit textures,
+:mod:`~microfit.export.gltf_maps_quad` the quad and its glTF document (their names re-exported
+here).
+
 References
 ----------
 Khronos, glTF 2.0 specification, section 3.9 "Materials" and Appendix B; the extensions
@@ -58,15 +64,11 @@ Khronos, glTF 2.0 specification, section 3.9 "Materials" and Appendix B; the ext
 
 from __future__ import annotations
 
-import base64
-import dataclasses
 import json
-import math
 import os
 from pathlib import Path
 from typing import NamedTuple
 
-import jax.numpy as jnp
 import numpy as np
 
 from ..io.atomic import atomic_write
@@ -75,18 +77,19 @@ from ..maps.writer import MANIFEST_NAME, MAPS_FORMAT
 from ..model import Model
 from ..params import SPECS
 from . import gltf
-from .base import UnsupportedExport, check_values, param_ranges
-from .textures import dequantise, encode_png, quantise, srgb_decode, srgb_encode
+from .base import MapsExportError as MapsExportError  # re-exported: the names of this export
+from .base import check_values, param_ranges
+from .gltf_maps_frames import TexelFrames as TexelFrames
+from .gltf_maps_frames import read_frames as read_frames
+from .gltf_maps_material import MapsMaterial as MapsMaterial
+from .gltf_maps_material import material as material
+from .gltf_maps_quad import Quad as Quad
+from .gltf_maps_quad import document as document
+from .gltf_maps_quad import quad as quad
 
 __all__ = ["MapsExportError", "ParameterMaps", "TexelFrames", "read_frames", "MapsMaterial",
-           "MapsExport", "is_maps", "read_maps", "material", "quad", "document", "export_maps"]
-
-#: Sampler: linear filtering, clamped at the edges (no wrap-around bleeding).
-_SAMPLER = {"magFilter": 9729, "minFilter": 9987, "wrapS": 33071, "wrapT": 33071}
-
-
-class MapsExportError(ValueError):
-    """A maps folder that cannot be exported; the message is one line naming the file."""
+           "MapsExport", "is_maps", "read_maps", "material", "Quad", "quad", "document",
+           "export_maps"]
 
 
 class ParameterMaps(NamedTuple):
@@ -118,49 +121,6 @@ class ParameterMaps(NamedTuple):
     frames_note: str = ""
 
 
-class TexelFrames(NamedTuple):
-    """Per-texel shading frames of the capture the maps were fitted from, in its base frame
-    (``x`` along increasing columns, ``y`` towards row 0, ``z`` the sample's normal), by the
-    rule of :func:`microfit.maps.capture.texel_frames`; ``(H * W, 3)`` each.
-
-    Attributes
-    ----------
-    normal, tangent, bitangent : ndarray
-    source : str
-        The normal (and tangent) map files.
-    """
-
-    normal: np.ndarray
-    tangent: np.ndarray
-    bitangent: np.ndarray
-    source: str
-
-
-class MapsMaterial(NamedTuple):
-    """The glTF material of a :class:`ParameterMaps`: textures, factors and their accuracy.
-
-    Attributes
-    ----------
-    plan : microfit.export.base.Plan
-        glTF's model and the choices (metal, specular, anisotropic) for the whole material.
-    images : dict
-        Texture role (``"metallicRoughness"``, ``"baseColor"``, ``"anisotropy"``,
-        ``"specularColor"``) -> ``uint8 (H, W, 3)``.
-    factors : dict
-        Material-wide glTF values (``ior``, ``specularFactor``).
-    quantisation : dict
-        Parameter -> ``{"max_abs", "median_abs"[, "max_rel", "median_rel"]}``.
-    metal : ndarray of bool
-        Per texel (row-major): exported with the glTF metal model.
-    """
-
-    plan: object
-    images: dict
-    factors: dict
-    quantisation: dict
-    metal: np.ndarray = None
-
-
 class MapsExport(NamedTuple):
     """What :func:`export_maps` wrote."""
 
@@ -189,7 +149,7 @@ def _manifest_path(path) -> Path:
 def export_maps_files(source, output=None, *, force=False):
     """Every file :func:`export_maps` reads and writes, checked (:mod:`microfit.io.guard`).
 
-    Inputs: the ``maps.json`` (validated: :func:`microfit.io.fit_json.read_maps_document`)
+    Inputs: the ``maps.json`` (validated: :func:`microfit.io.maps_json.read_maps_document`)
     and every map it names; output: the glTF (default the folder's name with ``.glb``).
 
     Raises
@@ -200,7 +160,7 @@ def export_maps_files(source, output=None, *, force=False):
         A path the file policy refuses (e.g. the output is one of the maps).
     """
     from ..io import guard
-    from ..io.fit_json import FitDocumentError, read_maps_document
+    from ..io.maps_json import FitDocumentError, read_maps_document
 
     maps_path = _manifest_path(source)
     if not os.path.lexists(maps_path):
@@ -255,7 +215,7 @@ def read_maps(path, capture=None) -> ParameterMaps:
     if not manifest_path.is_file():
         raise MapsExportError(f"{manifest_path}: not found; a maps folder without "
                               f"{MANIFEST_NAME} is not a finished microfit fit-maps output")
-    from ..io.fit_json import FitDocumentError, read_maps_document
+    from ..io.maps_json import FitDocumentError, read_maps_document
 
     try:
         doc = read_maps_document(manifest_path)
@@ -306,325 +266,6 @@ def read_maps(path, capture=None) -> ParameterMaps:
             params[name] = data[:, 0]
     frames, note = read_frames(doc, manifest_path, height, width, capture)
     return ParameterMaps(manifest_path, doc, model, height, width, params, frames, note)
-
-
-def _capture_path(doc, manifest_path, capture):
-    if capture is not None:
-        return Path(capture)
-    source = doc.get("source") if isinstance(doc.get("source"), dict) else {}
-    name = source.get("capture")
-    if not isinstance(name, str) or not name.endswith(".json"):
-        return None
-    for cand in (Path(name), manifest_path.parent / name,
-                 manifest_path.parent / Path(name).name):
-        if cand.is_file():
-            return cand
-    return None
-
-
-def read_frames(doc, manifest_path, height, width, capture=None):
-    """``(frames, note)``: the per-texel :class:`TexelFrames` of the capture behind a maps
-    manifest, or ``None`` where the capture has no normal map (a tangent map without a
-    normal map is not used by the fit either), is not found (an arrays/NPZ capture, a moved
-    folder; ``note`` empty) or cannot be read (``note`` says why).
-
-    Raises
-    ------
-    MapsExportError
-        The capture's frame maps are of another size than the maps, or hold a texel without
-        a frame (a zero or non-finite normal).
-    """
-    from ..maps.capture import CaptureError, read_capture, texel_frames
-    from ..io.exr import ExrError, read_exr_rows
-
-    path = _capture_path(doc, manifest_path, capture)
-    if path is None:
-        return None, ""
-    try:
-        cap = read_capture(path)
-        if cap.normal_map is None:
-            return None, ""
-        normals = read_exr_rows(cap.normal_map, ("X", "Y", "Z"), 0, cap.height - 1)
-        tangents = None if cap.tangent_map is None else read_exr_rows(
-            cap.tangent_map, ("X", "Y", "Z"), 0, cap.height - 1)
-    except (CaptureError, ExrError, OSError) as exc:
-        return None, f"the capture's frames were not read ({exc}): exported flat"
-    if (cap.height, cap.width) != (height, width):
-        raise MapsExportError(f"{path}: {cap.height} x {cap.width} pixels, "
-                              f"{manifest_path} says {height} x {width}")
-    with np.errstate(invalid="ignore", divide="ignore"):
-        n, t, b = texel_frames(np.asarray(normals, np.float64).reshape(-1, 3),
-                               None if tangents is None else
-                               np.asarray(tangents, np.float64).reshape(-1, 3))
-    bad = ~np.all(np.isfinite(np.concatenate([n, t, b], axis=1)), axis=1) | (n[:, 2] <= 0)
-    if bad.any():
-        i = int(np.flatnonzero(bad)[0])
-        raise MapsExportError(f"{cap.normal_map}: texel at row {i // width}, column "
-                              f"{i % width} has no frame (normal zero, not finite, facing away, "
-                              "or along its tangent)")
-    names = ", ".join(str(m) for m in (cap.normal_map, cap.tangent_map) if m is not None)
-    return TexelFrames(n, t, b, names), ""
-
-
-class _MapsFit(NamedTuple):
-    """What :func:`microfit.export.gltf.plan` reads of a fit, with per-texel parameters."""
-
-    model: Model
-    params: dict
-
-
-def _canonical(model, p):
-    """``(alpha_t, alpha_b, rotation)`` with ``alpha_t >= alpha_b`` (the BRDF is pi-periodic
-    in the rotation, and ``(ax, ay, r)`` equals ``(ay, ax, r + pi/2)``)."""
-    if not model.anisotropic:
-        return {"alpha": np.asarray(p["alpha"])}
-    ax, ay, rot = (np.asarray(p[k], np.float64) for k in ("alpha_x", "alpha_y", "rotation"))
-    swap = ay > ax
-    return {"alpha_x": np.where(swap, ay, ax), "alpha_y": np.where(swap, ax, ay),
-            "rotation": rot + np.where(swap, 0.5 * math.pi, 0.0)}
-
-
-def _stats(name, got, want):
-    err = np.abs(got - want)
-    if name == "rotation":  # pi-periodic
-        err = np.abs(np.remainder(got - want + 0.5 * math.pi, math.pi) - 0.5 * math.pi)
-    out = {"max_abs": float(err.max()), "median_abs": float(np.median(err))}
-    if name.startswith("alpha"):
-        rel = err / np.maximum(np.abs(want), 1e-12)
-        out.update(max_rel=float(rel.max()), median_rel=float(np.median(rel)))
-    return out
-
-
-def material(maps: ParameterMaps) -> MapsMaterial:
-    """Convert every texel with :func:`microfit.export.gltf.convert`, quantise to 8-bit
-    textures, and measure what the quantisation changes (the round trip through the bytes).
-
-    Raises
-    ------
-    UnsupportedExport
-        A Beckmann fit (glTF is GGX only), or colours that are not 1 or 3 channels.
-    """
-    model = maps.model
-    if model.ndf != "ggx":
-        raise UnsupportedExport(f"glTF 2.0 has no {model.ndf} distribution (GGX only): fit the "
-                                "maps with --ndf ggx to export them to glTF")
-    plan = gltf.plan(_MapsFit(model, maps.params))
-    p = {k: jnp.asarray(v) for k, v in maps.params.items()}
-    n = maps.height * maps.width
-    # Per texel: a metal (glTF's metal model, metallic = 1, baseColor = F0) where the fit has
-    # no diffuse lobe, or where its F0 needs an ior above ETA_MAX; else a dielectric.
-    if plan.choices["metal"]:
-        metal = np.ones(n, bool)
-    else:
-        metal = np.max(np.atleast_2d(maps.params["f0"]), axis=-1) > gltf.F0_IOR_MAX
-        metal = np.broadcast_to(metal, (n,))
-    as_metal = plan._replace(choices={**plan.choices, "metal": True})
-    as_dielectric = plan._replace(choices={**plan.choices, "metal": False})
-    values = {}
-    if metal.any():
-        values = {k: np.asarray(v, np.float64) for k, v in gltf.convert(
-            model, as_metal, p).items()}
-    if not metal.all():
-        # The material-wide ior from the dielectric texels only.
-        pd = dict(p, f0=jnp.where(jnp.asarray(metal)[:, None], 0.0, p["f0"]))
-        diel = {k: np.asarray(v, np.float64) for k, v in gltf.convert(
-            model, as_dielectric, pd).items()}
-        for k, v in diel.items():
-            if k in values and np.ndim(v) and np.shape(v)[0] == n:
-                mask = metal.reshape((n,) + (1,) * (np.ndim(v) - 1))
-                values[k] = np.where(mask, values[k], v)
-            elif k not in values:
-                values[k] = v
-        values["metallicFactor"] = metal.astype(np.float64)
-    else:
-        values["metallicFactor"] = np.ones(n)
-    check_values("gltf", values, gltf.RANGES,
-                 where=lambda _, flat, w=maps.width: f" at texel {flat}")
-    shape = (maps.height, maps.width, 3)
-    ones = np.full(n, 255, np.uint8)
-    rough_q = quantise(values["roughnessFactor"])
-    metal_q = np.where(metal, 255, 0).astype(np.uint8)
-    images = {"metallicRoughness": np.stack([ones, rough_q, metal_q], axis=-1).reshape(shape)}
-    base_q = quantise(srgb_encode(values["baseColorFactor"]))
-    images["baseColor"] = base_q.reshape(shape)
-    seen = {"roughnessFactor": dequantise(rough_q),
-            "baseColorFactor": srgb_decode(dequantise(base_q))}
-    factors = {}
-    frames = maps.frames
-    if frames is not None:
-        normal_q = quantise(0.5 * (frames.normal + 1.0))
-        images["normal"] = normal_q.reshape(shape)
-    if plan.choices["anisotropic"]:
-        rot = np.asarray(values["anisotropyRotation"], np.float64)
-        if frames is not None:
-            # The direction relative to the texel's own tangent, as an angle in the quad's
-            # tangent space (base x, y): the in-plane angle of cos(r) t + sin(r) b.
-            d = np.cos(rot)[:, None] * frames.tangent + np.sin(rot)[:, None] * frames.bitangent
-            rot = np.arctan2(d[:, 1], d[:, 0])
-        rot = _half_turn(rot, values["anisotropyStrength"])
-        aniso_q = quantise(np.stack([0.5 * (np.cos(rot) + 1.0), 0.5 * (np.sin(rot) + 1.0),
-                                     values["anisotropyStrength"]], axis=-1))
-        images["anisotropy"] = aniso_q.reshape(shape)
-        d = 2.0 * dequantise(aniso_q[:, :2]) - 1.0
-        seen_rot = np.arctan2(d[:, 1], d[:, 0])
-        if frames is not None:  # back to the texel's tangent frame, as the viewer shades
-            seen_rot = _frame_angle(seen_rot, frames)
-        seen["anisotropyRotation"] = seen_rot
-        seen["anisotropyStrength"] = dequantise(aniso_q[:, 2])
-    if not metal.all():
-        factors["ior"] = float(np.max(values["ior"]))
-        # Per texel, as the other values (one ior for uniform F0 would make F0 (3,)).
-        seen["ior"] = np.broadcast_to(np.asarray(values["ior"], np.float64), (n,))
-    if plan.choices["specular"] and not metal.all():
-        spec_q = quantise(srgb_encode(values["specularColorFactor"]))
-        images["specularColor"] = spec_q.reshape(shape)
-        factors["specularFactor"] = float(np.max(values["specularFactor"]))
-        seen["specularFactor"] = values["specularFactor"]
-        seen["specularColorFactor"] = srgb_decode(dequantise(spec_q))
-    back = gltf.material_params(seen, True, model.anisotropic, False)
-    if not metal.all():
-        diel = gltf.material_params(seen, False, model.anisotropic, model.diffuse)
-        as_metal_too = {"f90": 1.0, "diffuse_albedo": 0.0}
-        for k, v in diel.items():
-            v = np.asarray(v, np.float64)
-            m = np.broadcast_to(np.asarray(back.get(k, as_metal_too.get(k)), np.float64),
-                                v.shape) if v.ndim else np.asarray(back.get(k, v))
-            if v.ndim and v.shape[0] == n:
-                back[k] = np.where(metal.reshape((n,) + (1,) * (v.ndim - 1)), m, v)
-            else:
-                back.setdefault(k, v)
-    back = {k: np.asarray(v, np.float64) for k, v in back.items()}
-    want, got = _canonical(model, maps.params), _canonical(model, back)
-    quant = {k: _stats(k, got[k], want[k]) for k in want}
-    for k in ("f0", "diffuse_albedo"):
-        if k in maps.params:
-            quant[k] = _stats(k, np.broadcast_to(back[k], maps.params[k].shape),
-                              maps.params[k])
-    caveats = []
-    if metal.any() and not metal.all():
-        dropped = np.max(maps.params["diffuse_albedo"][metal]) if model.diffuse else 0.0
-        caveats.append(f"{int(metal.sum())} of {n} texels with F0 above {gltf.F0_IOR_MAX:.3g} "
-                       "(an ior above 10) exported as metal (metallic = 1, baseColor = F0); "
-                       f"their diffuse albedo (up to {dropped:.3g}) is dropped")
-    if maps.frames_note:
-        caveats.append(maps.frames_note)
-    elif frames is None and model.anisotropic:
-        caveats.append("no normal map found for the maps' capture: the quad is flat and the "
-                       "anisotropy directions are relative to its tangent")
-    plan = plan._replace(target=dataclasses.replace(
-        plan.target, caveats=tuple(plan.target.caveats) + tuple(caveats)))
-    return MapsMaterial(plan, images, factors, quant, metal)
-
-
-def _frame_angle(angle, frames):
-    """The rotation from the texel's tangent of the tangent-plane direction whose in-plane
-    (base ``x``, ``y``) angle is ``angle``: the direction lifted along ``z`` onto the
-    texel's tangent plane (the inverse of the projection :func:`material` stores)."""
-    n = frames.normal
-    v = np.stack([np.cos(angle), np.sin(angle), np.zeros_like(angle)], axis=-1)
-    v[:, 2] = -(v[:, 0] * n[:, 0] + v[:, 1] * n[:, 1]) / n[:, 2]
-    return np.arctan2(np.sum(v * frames.bitangent, axis=-1), np.sum(v * frames.tangent, axis=-1))
-
-
-def _half_turn(rotation, strength):
-    """The rotations, modulo pi, in the half turn centred on their strength-weighted axial
-    mean: the lobe is pi-periodic but the texture's direction vector is not, and filtering
-    (linear, mipmaps) averages neighbouring vectors, so ``r`` and ``r + pi`` side by side
-    would cancel. Centred on the mean, a map's directions flip only where they lie about
-    pi/2 from it (Mardia & Jupp, "Directional Statistics", 2000, sec. 9.3: axial data)."""
-    w = np.asarray(strength, np.float64) ** 2
-    centre = 0.5 * math.atan2(float(np.sum(w * np.sin(2 * rotation))),
-                              float(np.sum(w * np.cos(2 * rotation))))
-    return centre + np.remainder(rotation - centre + 0.5 * math.pi, math.pi) - 0.5 * math.pi
-
-
-class Quad(NamedTuple):
-    """A textured rectangle (float32 vertex arrays, uint32 indices)."""
-
-    positions: np.ndarray  # (4, 3)
-    normals: np.ndarray  # (4, 3)
-    tangents: np.ndarray  # (4, 4)
-    uv: np.ndarray  # (4, 2)
-    indices: np.ndarray  # (6,)
-
-
-def quad(height, width) -> Quad:
-    """The quad of ``height x width`` texels in the ``xy`` plane facing ``+z``, its longer
-    side 1, UV ``(0, 0)`` at the top-left corner (see the module notes)."""
-    a = 0.5 * width / max(height, width)
-    b = 0.5 * height / max(height, width)
-    # top-left, top-right, bottom-left, bottom-right
-    uv = np.array([[0, 0], [1, 0], [0, 1], [1, 1]], np.float32)
-    positions = np.stack([-a + 2 * a * uv[:, 0], b - 2 * b * uv[:, 1], np.zeros(4)], axis=-1)
-    normals = np.tile([0.0, 0.0, 1.0], (4, 1))
-    tangents = np.tile([1.0, 0.0, 0.0, 1.0], (4, 1))
-    indices = np.array([0, 2, 1, 1, 2, 3], np.uint32)  # counter-clockwise seen from +z
-    return Quad(positions.astype(np.float32), normals.astype(np.float32),
-                tangents.astype(np.float32), uv, indices)
-
-
-def _texture(doc, blob, role, pixels):
-    """Append a PNG image, its texture and bufferView; the texture's index."""
-    png = encode_png(pixels)
-    blob.extend(b"\0" * (-len(blob) % 4))
-    doc["bufferViews"].append({"buffer": 0, "byteOffset": len(blob), "byteLength": len(png)})
-    blob.extend(png)
-    doc["images"].append({"bufferView": len(doc["bufferViews"]) - 1, "mimeType": "image/png",
-                          "name": role})
-    doc["textures"].append({"sampler": 0, "source": len(doc["images"]) - 1, "name": role})
-    return {"index": len(doc["textures"]) - 1}
-
-
-def document(maps: ParameterMaps, mat: MapsMaterial, *, binary=False, extras=None):
-    """The glTF 2.0 document of the textured quad: a JSON dict with the buffer as a data URI,
-    or, with ``binary``, ``(dict without the URI, buffer bytes)`` for a ``.glb``."""
-    name = maps.manifest_path.parent.name or "microfit maps"
-    doc = {"asset": {"version": "2.0", "generator": "microfit export (maps)"}, "scene": 0,
-           "scenes": [{"nodes": [0]}], "nodes": [{"mesh": 0, "name": name}],
-           "bufferViews": [], "accessors": [], "images": [], "textures": [],
-           "samplers": [dict(_SAMPLER)]}
-    blob = bytearray()
-    q = quad(maps.height, maps.width)
-    attributes = {
-        "POSITION": gltf.accessor(doc, blob, q.positions, "VEC3", 34962, minmax=True),
-        "NORMAL": gltf.accessor(doc, blob, q.normals, "VEC3", 34962),
-        "TANGENT": gltf.accessor(doc, blob, q.tangents, "VEC4", 34962),
-        "TEXCOORD_0": gltf.accessor(doc, blob, q.uv, "VEC2", 34962),
-    }
-    indices = gltf.accessor(doc, blob, q.indices, "SCALAR", 34963)
-    doc["meshes"] = [{"name": name, "primitives": [
-        {"attributes": attributes, "indices": indices, "material": 0, "mode": 4}]}]
-    tex = {role: _texture(doc, blob, role, px) for role, px in mat.images.items()}
-    # The per-texel frames: the tangent-space normal (glTF: +x the vertex tangent, +y the
-    # bitangent, +z the vertex normal; the quad's are the capture's base frame).
-    blob.extend(b"\0" * (-len(blob) % 4))
-    doc["buffers"] = [{"byteLength": len(blob)}]
-    if not binary:
-        doc["buffers"][0]["uri"] = ("data:application/octet-stream;base64,"
-                                    + base64.b64encode(bytes(blob)).decode("ascii"))
-    pbr = {"baseColorFactor": [1.0, 1.0, 1.0, 1.0], "baseColorTexture": tex["baseColor"],
-           "metallicFactor": 1.0, "roughnessFactor": 1.0,
-           "metallicRoughnessTexture": tex["metallicRoughness"]}
-    material_ = {"name": name, "pbrMetallicRoughness": pbr}
-    if "normal" in tex:
-        material_["normalTexture"] = dict(tex["normal"], scale=1.0)
-    ext = {}
-    if "ior" in mat.factors:
-        ext["KHR_materials_ior"] = {"ior": mat.factors["ior"]}
-    if "specularColor" in tex:
-        ext["KHR_materials_specular"] = {"specularFactor": mat.factors["specularFactor"],
-                                         "specularColorFactor": [1.0, 1.0, 1.0],
-                                         "specularColorTexture": tex["specularColor"]}
-    if "anisotropy" in tex:
-        ext["KHR_materials_anisotropy"] = {"anisotropyStrength": 1.0, "anisotropyRotation": 0.0,
-                                           "anisotropyTexture": tex["anisotropy"]}
-    if ext:
-        material_["extensions"] = ext
-        doc["extensionsUsed"] = sorted(ext)
-    if extras:
-        material_["extras"] = extras
-    doc["materials"] = [material_]
-    return (doc, bytes(blob)) if binary else doc
 
 
 def _extras(maps, mat):

@@ -78,6 +78,7 @@ __all__ = [
     "fit_document_text",
     "json_safe",
     "MAPS_FORMAT",
+    "MAX_MAP_SIDE",
     "read_fit_document",
     "read_maps_document",
     "validate_fit_document",
@@ -348,5 +349,3 @@ def read_fit_document(path, *, finite=False):
     """
     source = os.fspath(path)
     return validate_fit_document(read_strict_json(path, source), source, finite=finite)
-
-
