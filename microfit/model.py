@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from functools import partial
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -29,7 +30,7 @@ from ._numerics import clamp_alpha, clamp_cos
 from .frames import components, rotate_z
 from .params import SPECS
 
-__all__ = ["Model", "geometry"]
+__all__ = ["Geometry", "Model", "geometry"]
 
 _INV_PI = 1.0 / math.pi
 
@@ -338,7 +339,7 @@ class Model:
         Every intermediate is an array of the batch shape, never an ``(..., 3)`` array,
         which XLA:CPU handles much better.
         """
-        wi, wo, h = geo["wi"], geo["wo"], geo["h"]
+        wi, wo, h = geo.wi, geo.wo, geo.h
         if self.anisotropic:
             ax, ay = params["alpha_x"], params["alpha_y"]
             # Express the directions in the tangent frame rotated by `rotation` (the half
@@ -346,16 +347,16 @@ class Model:
             wi, wo, h = (rotate_z(w, params["rotation"], inverse=True) for w in (wi, wo, h))
         else:
             ax, ay = params["alpha"], None
-        valid, cos_d = geo["valid"], geo["cos_d"]
+        valid, cos_d = geo.valid, geo.cos_d
         d = _ndf.D(h, ax, ay, ndf=self.ndf)
         g = self._G(wi, wo, ax, ay)
-        spec = d * g * geo["inv_4cc"]
+        spec = d * g * geo.inv_4cc
         if self.multiscatter:
             # Kulla-Conty 2017; anisotropic: the isotropic table at sqrt(alpha_x alpha_y).
             alpha_ms = clamp_alpha(ax)
             if ay is not None:
                 alpha_ms = jnp.sqrt(alpha_ms * clamp_alpha(ay))
-            lobe_ms = _energy.f_ms(geo["cos_i"], geo["cos_o"], alpha_ms, ndf=self.ndf)
+            lobe_ms = _energy.f_ms(geo.cos_i, geo.cos_o, alpha_ms, ndf=self.ndf)
             e_avg = _energy.albedo_avg(alpha_ms, ndf=self.ndf)
         out = []
         for ch in range(self._channels(params)):
@@ -391,16 +392,35 @@ class Model:
         return _fresnel.evaluate(self.fresnel, cos_d, params)
 
 
-def geometry(wi, wo, dtype=None):
-    """The parameter-independent part of the BRDF of direction pairs (structure of arrays).
+class Geometry(NamedTuple):
+    """The parameter-independent part of the BRDF of direction pairs (structure of arrays,
+    a pytree; :func:`geometry` computes it, :meth:`Model.traced_eval_geometry` reads it).
 
-    Returns a dict: ``valid`` (both directions above the horizon), the components ``wi``,
-    ``wo`` and the unit half vector ``h`` (tuples of three arrays), ``cos_i``, ``cos_o``
-    (clamped), ``cos_d = wi.h`` and ``inv_4cc = 1 / (4 cos_i cos_o)``. Invalid pairs are
-    replaced by the normal pair before any arithmetic (the double where of
-    :mod:`microfit._numerics`), so every entry is finite. Rotating the tangent frame acts on
-    the x/y components only.
+    Every field is finite: invalid pairs were replaced by the normal pair before any
+    arithmetic (the double where of :mod:`microfit._numerics`). Rotating the tangent frame
+    acts on the x/y components only.
     """
+
+    valid: object
+    """Both directions above the horizon (bool)."""
+    wi: tuple
+    """The components ``(x, y, z)`` of the incident direction."""
+    wo: tuple
+    """The components of the outgoing direction."""
+    h: tuple
+    """The components of the unit half vector."""
+    cos_i: object
+    """``cos theta_i``, clamped."""
+    cos_o: object
+    """``cos theta_o``, clamped."""
+    cos_d: object
+    """``wi . h``."""
+    inv_4cc: object
+    """``1 / (4 cos_i cos_o)``."""
+
+
+def geometry(wi, wo, dtype=None) -> Geometry:
+    """The parameter-independent part of the BRDF of direction pairs: a :class:`Geometry`."""
     if dtype is None:
         dtype = jnp.result_type(*jax.tree_util.tree_leaves((wi, wo)), float)
     ix, iy, iz = (jnp.asarray(c, dtype) for c in components(wi))
@@ -412,16 +432,9 @@ def geometry(wi, wo, dtype=None):
     hx, hy, hz = ix + ox, iy + oy, iz + oz  # hz > 0 for valid pairs
     inv_len = 1.0 / jnp.sqrt(hx * hx + hy * hy + hz * hz)
     hx, hy, hz = hx * inv_len, hy * inv_len, hz * inv_len
-    return {
-        "valid": valid,
-        "wi": (ix, iy, iz),
-        "wo": (ox, oy, oz),
-        "h": (hx, hy, hz),
-        "cos_i": cos_i,
-        "cos_o": cos_o,
-        "cos_d": ix * hx + iy * hy + iz * hz,
-        "inv_4cc": 1.0 / (4.0 * cos_i * cos_o),
-    }
+    return Geometry(valid=valid, wi=(ix, iy, iz), wo=(ox, oy, oz), h=(hx, hy, hz),
+                    cos_i=cos_i, cos_o=cos_o, cos_d=ix * hx + iy * hy + iz * hz,
+                    inv_4cc=1.0 / (4.0 * cos_i * cos_o))
 
 
 @partial(jax.jit, static_argnums=0)

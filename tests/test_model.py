@@ -180,6 +180,22 @@ def test_zero_below_the_horizon():
         assert np.all(np.asarray(model.eval(p, up, below)) == 0.0)
 
 
+def test_geometry_is_a_named_record_finite_below_the_horizon():
+    """:func:`microfit.model.geometry`: a :class:`~microfit.model.Geometry` (a pytree of named
+    fields), ``h`` the unit half vector and ``cos_d = wi . h`` of a valid pair, every field
+    finite for a pair below the horizon."""
+    from microfit.model import Geometry, geometry
+
+    wi, wo = np.stack([sph(0.4, 0.3), sph(2.0, 0.3)]), np.stack([sph(0.9, 2.0), sph(0.4, 0.3)])
+    geo = geometry(wi, wo, jnp.float64)
+    assert isinstance(geo, Geometry) and np.asarray(geo.valid).tolist() == [True, False]
+    h = wi[0] + wo[0]
+    h /= np.linalg.norm(h)
+    np.testing.assert_allclose([float(c[0]) for c in geo.h], h, rtol=1e-14)
+    np.testing.assert_allclose(float(geo.cos_d[0]), wi[0] @ h, rtol=1e-14)
+    assert all(np.all(np.isfinite(np.asarray(leaf))) for leaf in jax.tree_util.tree_leaves(geo))
+
+
 # ============================================================================ gradients
 
 
