@@ -9,8 +9,6 @@ by ``import microfit``.
 """
 
 import importlib as _importlib
-import sys as _sys
-import types as _types
 
 __version__ = "0.1.0"
 
@@ -25,7 +23,7 @@ _LAZY = {
     "sampling": (".sampling", None),
     "MeasurementError": (".data", "MeasurementError"),
     "MeasurementTable": (".data", "MeasurementTable"),
-    "export": (".export", "export"),  # the function; targets import their tools on use
+    "export": (".export", None),  # the package, callable as its export(); targets load on use
     "Model": (".model", "Model"),
     "ConvergenceWarning": (".fitting", "ConvergenceWarning"),
     "FitResult": (".fitting", "FitResult"),
@@ -52,18 +50,6 @@ def __getattr__(name):
 def __dir__():
     return sorted(set(globals()) | set(_LAZY))
 
-
-class _Face(_types.ModuleType):
-    """The package module: ``microfit.export`` stays the function once the subpackage
-    ``microfit.export`` is imported (the import system would bind the module there)."""
-
-    def __setattr__(self, name, value):
-        if name == "export" and isinstance(value, _types.ModuleType):
-            return
-        super().__setattr__(name, value)
-
-
-_sys.modules[__name__].__class__ = _Face
 
 __all__ = [
     "ConvergenceWarning",

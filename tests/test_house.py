@@ -21,6 +21,8 @@
   docstring (a line starting ``Length:``).
 * The core package never imports the harnesses (``microfit.tools``) and ``import microfit``
   stays without them.
+* A package is what its name reaches: ``microfit.export`` is the export package (callable as
+  its ``export`` function), not a function of the same name hiding it.
 * Every file the project writes has the mode of an ordinary file: 0644 under umask 022.
 """
 
@@ -443,6 +445,25 @@ def test_the_core_never_imports_the_harnesses():
     assert not reach, reach
     # The suite's one import probe: after import microfit, .model, .data, .fitting.
     assert loaded_packages("core", ("microfit.tools",)) == []
+
+
+# ----------------------------------------------------------------------------- package faces
+def test_import_microfit_export_yields_the_package():
+    """``from .export import export`` made ``microfit.export`` the function and hid the
+    package ([house] issue 23): the package is what every spelling reaches, and calling it is
+    :func:`microfit.export.export` (same signature)."""
+    import inspect
+    import sys
+    import types
+
+    import microfit
+    import microfit.export as by_import
+    from microfit import export as by_from
+
+    package = sys.modules["microfit.export"]
+    assert by_import is by_from is microfit.export is package
+    assert isinstance(package, types.ModuleType) and callable(package)
+    assert inspect.signature(package) == inspect.signature(package.export)
 
 
 # ----------------------------------------------------------------------------- file modes

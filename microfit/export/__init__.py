@@ -9,6 +9,11 @@ itself, so that the renderer gets the best it can show.
 
 Nothing heavy is imported here: MaterialX, mitsuba and pygltflib are imported by the target
 modules only when they write or read.
+
+The package is callable: ``microfit.export(fit, to=...)`` is :func:`export`, and
+``microfit.export`` is this package however it is reached (``import microfit.export as m``,
+``from microfit import export``), so ``microfit.export.gltf`` and the other targets are its
+modules ([house] issue 23: a function of the package's name used to shadow the package).
 """
 
 from __future__ import annotations
@@ -16,6 +21,8 @@ from __future__ import annotations
 import importlib
 import json
 import os
+import sys
+import types
 from pathlib import Path
 from typing import NamedTuple
 
@@ -315,3 +322,15 @@ def _sidecar(to, fit, prop, fid, refit_info, plan, ranges):
     from ..io.fit_json import json_safe
 
     return json_safe(doc)
+
+
+class _CallablePackage(types.ModuleType):
+    """This package's module type: calling the package calls :func:`export`."""
+
+    def __call__(self, fit, to, output=None, *, refit=None, force=False,
+                 directions=None) -> ExportResult:
+        """:func:`export` (``microfit.export(fit, to=...)``)."""
+        return export(fit, to, output, refit=refit, force=force, directions=directions)
+
+
+sys.modules[__name__].__class__ = _CallablePackage
