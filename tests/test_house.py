@@ -358,7 +358,7 @@ def test_the_private_import_detector_finds_function_level_imports(monkeypatch):
         "microfit/maps/_house_sample.py: microfit.fitting._problem"]
 
 
-#: The private modules a sample file imports, and those a test file of each name may not.
+#: The private modules of three packages, all imported by the sample file below.
 _SAMPLE_PRIVATE = ("microfit.cache._jax_compat", "microfit.cli._clock",
                    "microfit.fitting._derived")
 
