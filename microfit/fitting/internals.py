@@ -27,11 +27,14 @@ from ._logprob import batched as batched
 from ._logprob import build_target as build_target
 from ._logprob import compile_log_prob as compile_log_prob
 from ._problem import BATCH_AXES as BATCH_AXES  # the prepared problem
+from ._problem import CHUNK_ROWS as CHUNK_ROWS
 from ._problem import COARSE_SIZE as COARSE_SIZE
+from ._problem import Chunks as Chunks
 from ._problem import MIN_BUCKET as MIN_BUCKET
 from ._problem import bucket_size as bucket_size
 from ._problem import host_terms as host_terms
 from ._problem import prepare as prepare
+from ._problem import prepare_chunks as prepare_chunks
 from ._problem import prepare_stacked as prepare_stacked
 from ._problem import subsample as subsample
 from ._residual import columns as columns  # the residual, its Jacobian, the normal terms
@@ -42,6 +45,7 @@ from ._solver import SUCCESS as SUCCESS  # the solvers
 from ._solver import Limits as Limits
 from ._solver import SolveOutput as SolveOutput
 from ._solver import solve as solve
+from ._solver import solve_chunks as solve_chunks
 from ._solver.lm import DAMPING as DAMPING  # the LM solver's initial damping
 from ._texel_batch import assess_one as assess_one  # the texel batch engine
 from ._texel_batch import assess_stacked as assess_stacked
@@ -51,12 +55,13 @@ from ._texel_batch import stack_tables as stack_tables
 from ._texel_batch import unsupported as unsupported
 
 __all__ = [
-    "BATCH_AXES", "COARSE_SIZE", "DAMPING", "ILL_CONDITION", "MIN_BUCKET", "SUCCESS",
+    "BATCH_AXES", "CHUNK_ROWS", "COARSE_SIZE", "Chunks", "DAMPING", "ILL_CONDITION", "MIN_BUCKET", "SUCCESS",
     "BatchedLogProb", "Laplace", "Layout", "Limits", "RunSettings", "SolveOutput",
     "assess", "assess_one", "assess_stacked", "batched", "best_start", "best_starts_stacked",
     "bucket_size", "build_target", "columns", "compile_log_prob", "derived_names",
     "derived_source", "derived_values", "fit_texel_batch", "host_terms", "initial_positions",
-    "jacobian", "layout_for", "linearise_stacked", "normal_terms", "prepare", "prepare_stacked",
-    "reduce_run", "residual", "run_ensemble", "solve", "stack_tables", "subsample",
+    "jacobian", "layout_for", "linearise_stacked", "normal_terms", "prepare", "prepare_chunks",
+    "prepare_stacked",
+    "reduce_run", "residual", "run_ensemble", "solve", "solve_chunks", "stack_tables", "subsample",
     "unsupported",
 ]

@@ -1,6 +1,6 @@
 """Row counts as data: a table is prepared in chunks of ``CHUNK_ROWS`` rows, and one compiled
-chunk program serves a table of any size (:func:`microfit.fitting._problem.prepare_chunks`,
-:func:`microfit.fitting._solver.solve_chunks`). Proven by sums and compile counts, never by
+chunk program serves a table of any size (``prepare_chunks``, ``solve_chunks`` of
+:mod:`microfit.fitting.internals`). Proven by sums and compile counts, never by
 the clock.
 """
 
@@ -13,11 +13,8 @@ import pytest
 import microfit
 from microfit import cache
 from microfit.cli.warmup import default_rows, synthetic_table
-from microfit.fitting import CHUNK_ROWS
-from microfit.fitting._layout import layout_for
-from microfit.fitting._problem import prepare, prepare_chunks
-from microfit.fitting._residual import normal_terms
-from microfit.fitting._solver import Limits, solve, solve_chunks
+from microfit.fitting.internals import (CHUNK_ROWS, Limits, layout_for, normal_terms, prepare,
+                                        prepare_chunks, solve, solve_chunks)
 from microfit.solve.lackfit import geometric_pairs, greedy_matching
 from fit_cases import fit_quiet
 
