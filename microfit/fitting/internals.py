@@ -55,13 +55,12 @@ from ._texel_batch import stack_tables as stack_tables
 from ._texel_batch import unsupported as unsupported
 
 __all__ = [
-    "BATCH_AXES", "CHUNK_ROWS", "COARSE_SIZE", "Chunks", "DAMPING", "ILL_CONDITION", "MIN_BUCKET", "SUCCESS",
-    "BatchedLogProb", "Laplace", "Layout", "Limits", "RunSettings", "SolveOutput",
+    "BATCH_AXES", "CHUNK_ROWS", "COARSE_SIZE", "Chunks", "DAMPING", "ILL_CONDITION", "MIN_BUCKET",
+    "SUCCESS", "BatchedLogProb", "Laplace", "Layout", "Limits", "RunSettings", "SolveOutput",
     "assess", "assess_one", "assess_stacked", "batched", "best_start", "best_starts_stacked",
     "bucket_size", "build_target", "columns", "compile_log_prob", "derived_names",
     "derived_source", "derived_values", "fit_texel_batch", "host_terms", "initial_positions",
     "jacobian", "layout_for", "linearise_stacked", "normal_terms", "prepare", "prepare_chunks",
-    "prepare_stacked",
-    "reduce_run", "residual", "run_ensemble", "solve", "solve_chunks", "stack_tables", "subsample",
-    "unsupported",
+    "prepare_stacked", "reduce_run", "residual", "run_ensemble", "solve", "solve_chunks",
+    "stack_tables", "subsample", "unsupported",
 ]
