@@ -27,6 +27,7 @@ import numpy as np
 from ..params import SPECS
 from .. import cache
 from ..solve import delta_covariance, wrap_rotation
+from ..solve.lackfit import FAIL, WARNING, lack_of_fit, lack_text
 from ._assess import assess, batch_row_terms, residuals_stacked
 from ._init import grid_problem_stacked, grid_starts_stacked, stack_candidates
 from ._layout import as_fixed, layout_for
@@ -304,6 +305,12 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
     converged = check.converged.copy()
     messages = np.full(len(tables), "converged", dtype=object)
     covs = check.cov
+    # The lack-of-fit test of every table, as the general engine runs it (one verdict).
+    verdicts = _texel_verdicts(tables, model, layout, batch, check, dtype)
+    for k, v in enumerate(verdicts):
+        if converged[k] and v.lack_of_fit is not None and v.lack_of_fit["flag"] == FAIL:
+            converged[k] = False
+            messages[k] = "lack of fit: " + lack_text(v.lack_of_fit)
     # Tables that fail the rule: the general engine's own assessment, for its message.
     for k in np.flatnonzero(~converged):
         one, cov = assess_one(batch, k, tables[k], layout, step_tol)
@@ -336,7 +343,7 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
                         residual_rms=float(np.sqrt(batch.rss[k])),
                         n_samples=table.n_samples, n_channels=table.n_channels,
                         at_bound=[lab for lab, b in zip(labels, check.bound[k]) if b],
-                        batch=True, engine=engines[k])
+                        batch=True, engine=engines[k], **verdicts[k].diagnostics)
             items.append(FitResult(
                 model=model,
                 params={n: v[k].copy() if v.ndim > 1 else float(v[k]) for n, v in params.items()},
@@ -358,6 +365,55 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
                          refitted=int(fails.size) if refit is not None else 0),
         _build=build,
     )
+
+
+def _texel_verdicts(tables, model, layout, batch, check, dtype):
+    """Per table, the :class:`~._assess.Assessment` parts the texel engine's stacked verdict
+    lacks: the lack-of-fit test (residuals of every table in one vmapped program, the
+    geometric pairs computed once per distinct geometry), identifiability and warnings."""
+    x64 = dtype == "float64"
+    with jax.enable_x64(x64):
+        problem = prepare_stacked(tables, "log", {}, None, None,
+                                  jnp.float64 if x64 else jnp.float32, pad=True)
+        residuals = cache.call(residuals_stacked, dict(model=model, layout=layout, loss="log"),
+                               np.asarray(batch.z), problem)
+        residuals, eps = jax.device_get((residuals, problem.eps))
+    out = []
+    for k, table in enumerate(tables):
+        rows = batch_row_terms(residuals[k], table, "log", eps[k])
+        n_eff = float(np.sum(rows.weights ** 2))
+        lack = lack_of_fit(float(batch.rss[k]), table.n_samples * table.n_channels,
+                           float(check.dof[k]), False, rows)
+        out.append(TexelVerdict(lack, int(check.rank[k]), float(check.condition[k]),
+                                float(check.dof[k]), table.n_samples * table.n_channels,
+                                n_eff, layout.size))
+    return out
+
+
+class TexelVerdict(NamedTuple):
+    """One table's lack-of-fit test and identifiability on the texel engine."""
+
+    lack_of_fit: dict | None
+    rank: int
+    condition: float
+    dof: float
+    n_residuals: int
+    n_effective: float
+    n_free: int
+
+    @property
+    def diagnostics(self):
+        """The keys :attr:`~._assess.Assessment.diagnostics` gives the general engine's."""
+        notes = []
+        if self.lack_of_fit is not None and self.lack_of_fit["flag"] == WARNING:
+            notes.append("lack of fit: " + lack_text(self.lack_of_fit))
+        return {"identifiability": {"n_residuals": self.n_residuals,
+                                    "n_effective": self.n_effective, "n_free": self.n_free,
+                                    "dof": self.dof, "rank": self.rank,
+                                    "condition": self.condition,
+                                    "undetermined": [] if self.rank >= self.n_free else
+                                    ["(not named by the texel engine)"]},
+                "lack_of_fit": self.lack_of_fit, "warnings": notes}
 
 
 def _refit_general(tables, model, batch, rows, *, dtype, step_tol, options):

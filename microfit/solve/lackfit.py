@@ -92,6 +92,21 @@ def geometric_pairs(wi, wo, shifts=4, window=3):
     table plays no part (a shuffled table gives the same pairs).
     """
     wi, wo = np.asarray(wi, np.float64), np.asarray(wo, np.float64)
+    key = (wi.shape, hash(wi.tobytes()), hash(wo.tobytes()), shifts, window)
+    if key in _PAIRS:  # a batch of tables on one geometry: paired once
+        return _PAIRS[key]
+    pairs = _pairs(wi, wo, shifts, window)
+    if len(_PAIRS) >= 8:
+        _PAIRS.pop(next(iter(_PAIRS)))
+    _PAIRS[key] = pairs
+    return pairs
+
+
+#: The last geometries paired (:func:`geometric_pairs`), by their bytes.
+_PAIRS = {}
+
+
+def _pairs(wi, wo, shifts, window):
     x = np.concatenate([wi[:, :2], wo[:, :2]], axis=1)
     n = len(x)
     firsts, seconds = [], []

@@ -308,8 +308,8 @@ def _area(path: Path) -> str:
 
 def _package_test(path: Path, package: str) -> bool:
     """A test file named after the package (``test_cli.py``, ``test_cli_*.py`` for
-    ``microfit.cli``): the package's own test, part of it."""
-    if path.parent.name != "tests":
+    ``microfit.cli``), in any folder of ``tests/``: the package's own test, part of it."""
+    if path.relative_to(ROOT).parts[0] != "tests":
         return False
     stem, last = path.stem.removeprefix("test_"), package.split(".")[-1]
     return stem == last or stem.startswith(last + "_")
