@@ -89,7 +89,7 @@ SAMPLINGS = ("vndf", "ndf", "vndf-caps")
 #: starting points of :func:`_beckmann_visible_slope_x`, 9 steps reach the float64
 #: resolution of the CDF (absolute residual 4e-16) over a grid of ``theta`` in [0, 90)
 #: degrees and ``u`` in [0, 1) including ``1e-15`` and ``1 - 1e-15``; 8 steps leave 5e-12.
-#: One more step is kept as a margin (tests/test_sampling.py checks a residual < 1e-13).
+#: One more step is kept as a margin (tests/core/test_sampling.py checks a residual < 1e-13).
 BECKMANN_VNDF_ITERATIONS = 10
 
 #: Beckmann slopes are confined to ``[-_SLOPE_MAX, _SLOPE_MAX]`` (standard configuration,

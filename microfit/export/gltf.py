@@ -91,7 +91,7 @@ def plan(result, refit=False) -> Plan:
     if metal and model.fresnel == "schlick" and np.any(f90 != 1.0):
         caveats.append("glTF's metals have F90 = 1")
     if model.anisotropic:
-        # Measured: tests/test_render_blender_gltf.py (benchmarks/results/render/blender_gltf.md).
+        # Measured: tests/export/test_render_blender_gltf.py (benchmarks/results/render/blender_gltf.md).
         caveats.append("Blender 5.0's glTF importer copies anisotropyStrength into the "
                        "Principled BSDF's Anisotropic, which means another roughness pair: "
                        "the highlight's shape is lost there; for Blender use --to blender")
