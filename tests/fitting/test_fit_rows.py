@@ -15,7 +15,7 @@ from microfit import cache
 from microfit.cli.warmup import default_rows, synthetic_table
 from microfit.fitting.internals import (CHUNK_ROWS, Limits, layout_for, normal_terms, prepare,
                                         prepare_chunks, solve, solve_chunks)
-from microfit.solve.lackfit import geometric_pairs, greedy_matching
+from microfit.solve.lackfit import distinct_rows, geometric_pairs, greedy_matching
 from fit_cases import fit_quiet
 
 pytestmark = pytest.mark.precision("float64")
@@ -115,3 +115,20 @@ def test_geometric_pairs_are_disjoint_and_close():
     d = np.sum((wi[i] - wi[j]) ** 2 + (wo[i] - wo[j]) ** 2, axis=1)
     d_random = np.sum((wi[i] - wi[::-1][i]) ** 2 + (wo[i] - wo[::-1][i]) ** 2, axis=1)
     assert np.median(d) < 0.05 * np.median(d_random)
+
+
+def test_distinct_rows_by_hash_are_numpys_unique_rows():
+    """Hashing rows finds exactly the rows ``np.unique(axis=0)`` keeps: planted copies (rows
+    sharing a hash are compared exactly), a ``-0.0`` against ``0.0``, runs of copies."""
+    rng = np.random.default_rng(3)
+    n = 3000
+    wi, wo, v = rng.normal(size=(n, 3)), rng.normal(size=(n, 3)), rng.uniform(size=(n, 3))
+    src, dst = rng.integers(0, n, 300), rng.integers(0, n, 300)
+    wi[dst], wo[dst], v[dst] = wi[src], wo[src], v[src]
+    wi[0, 0] = 0.0
+    wi[1], wo[1], v[1] = wi[0], wo[0], v[0]
+    wi[1, 0] = -0.0
+    _, expected = np.unique(np.concatenate([wi, wo, v], axis=1), axis=0, return_index=True)
+    np.testing.assert_array_equal(distinct_rows(wi, wo, v), np.sort(expected))
+    few = np.repeat(rng.normal(size=(4, 3)), 5, axis=0)  # 20 rows, 4 distinct
+    assert len(distinct_rows(few, few, few)) == 4
