@@ -173,7 +173,8 @@ def _start_server(runtime, env):
     os.chmod(runtime, 0o700)
     env = dict(env, XDG_RUNTIME_DIR=str(runtime))
     env.pop("MICROFIT_SERVER", None)
-    _wall([sys.executable, "-m", "microfit.cli", "serve", "--detach", "--idle-timeout", "900"],
+    # A long idle timeout: a starved scipy loop between two requests must not outlive it.
+    _wall([sys.executable, "-m", "microfit.cli", "serve", "--detach", "--idle-timeout", "7200"],
           env)
     status = _wall([sys.executable, "-m", "microfit.cli", "serve", "--status"], env)[1].stdout
     return env, int(status.split("pid ")[1].split()[0])
@@ -184,8 +185,13 @@ def _cpu(pid=None):
     if pid is None:
         usage = resource.getrusage(resource.RUSAGE_CHILDREN)
         return usage.ru_utime + usage.ru_stime
-    with open(f"/proc/{pid}/stat") as f:
-        fields = f.read().rsplit(")", 1)[1].split()
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            fields = f.read().rsplit(")", 1)[1].split()
+    except FileNotFoundError:
+        raise RuntimeError(
+            f"the benchmark's server (pid {pid}) exited: it stops when microfit's source files "
+            "change or after its idle timeout; rerun on an unchanged tree") from None
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
