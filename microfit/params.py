@@ -10,8 +10,9 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
-__all__ = ["ParamSpec", "SPECS"]
+__all__ = ["ParamSpec", "SPECS", "Label", "parse_label"]
 
 
 @dataclass(frozen=True)
@@ -121,3 +122,26 @@ def at_bound(name, z, tol=1e-3):
     if name == "rotation":
         return np.zeros(np.shape(z), dtype=bool)
     return np.abs(np.cos(np.asarray(z))) < tol
+
+
+class Label(NamedTuple):
+    """One entry of a parameter vector: the parameter and, for a colour, its channel index
+    (``str(Label("f0", 1))`` is ``"f0[1]"``, the form results and JSON documents carry)."""
+
+    name: str
+    index: int | None = None
+
+    def __str__(self):
+        return self.name if self.index is None else f"{self.name}[{self.index}]"
+
+    @property
+    def position(self):
+        """The entry's index in its parameter's values (0 for a scalar)."""
+        return 0 if self.index is None else self.index
+
+
+def parse_label(text):
+    """The :class:`Label` of an entry label such as ``"alpha"`` or ``"f0[2]"`` (the one
+    parser of the form)."""
+    name, _, idx = str(text).partition("[")
+    return Label(name, int(idx[:-1]) if idx else None)

@@ -12,7 +12,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from ..params import SPECS, d_from_unconstrained, from_unconstrained, to_unconstrained
+from ..params import SPECS, Label, d_from_unconstrained, from_unconstrained, to_unconstrained
 
 __all__ = ["Layout", "as_fixed", "layout_for", "pack_values", "pack_jit"]
 
@@ -39,13 +39,18 @@ class Layout:
         return tuple(name != "rotation" for name in self.entry_names)
 
     @property
-    def labels(self):
-        """One label per entry of the vector, e.g. ``("alpha", "f0[0]", "f0[1]", "f0[2]")``."""
+    def entries(self):
+        """One :class:`~microfit.params.Label` per entry of the vector."""
         out = []
         for name, size in zip(self.names, self.sizes):
             colour = SPECS[name].colour
-            out += [f"{name}[{i}]" for i in range(size)] if colour else [name]
+            out += [Label(name, i) for i in range(size)] if colour else [Label(name)]
         return tuple(out)
+
+    @property
+    def labels(self):
+        """One label per entry of the vector, e.g. ``("alpha", "f0[0]", "f0[1]", "f0[2]")``."""
+        return tuple(str(label) for label in self.entries)
 
     def split(self, z):
         """The vector as ``{name: slice of z}`` (scalars 0-d, colours 1-d)."""

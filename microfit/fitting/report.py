@@ -48,7 +48,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ..params import SPECS
+from ..params import SPECS, parse_label
 
 __all__ = ["FitStatistics", "ParameterRow", "Verdict", "fit_statistics", "model_words",
            "comparison_table", "parameter_rows", "report", "report_dict", "verdict"]
@@ -108,10 +108,9 @@ def _channel_names(result):
 
 def _label_words(label, channels):
     """``"f0[1]"`` -> ``"f0 G"``."""
-    name, _, idx = label.partition("[")
-    if not idx:
+    name, i = parse_label(label)
+    if i is None:
         return name
-    i = int(idx[:-1])
     return f"{name} {channels[i] if i < len(channels) else i}"
 
 
@@ -219,7 +218,7 @@ def _log_prior_volume(labels):
     """``log`` of the volume of the default (uniform-within-bounds) prior of these entries."""
     total = 0.0
     for label in labels:
-        spec = SPECS[label.partition("[")[0]]
+        spec = SPECS[parse_label(label).name]
         total += math.log(spec.upper - spec.lower)
     return total
 

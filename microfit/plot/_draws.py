@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..params import parse_label
+
 
 def evaluate(model, params, wi, wo):
     import jax
@@ -32,21 +34,21 @@ def laplace_draws(result, n, seed):
         return [base]
     mean = []
     for label in labels:
-        name, _, idx = label.partition("[")
-        value = np.atleast_1d(base[name])
-        mean.append(value[int(idx[:-1])] if idx else float(value[0]))
+        entry = parse_label(label)
+        value = np.atleast_1d(base[entry.name])
+        mean.append(value[entry.index] if entry.index is not None else float(value[0]))
     rng = np.random.default_rng(seed)
     draws = rng.multivariate_normal(np.array(mean), cov, size=n, method="eigh")
     out = []
     for row in draws:
         params = {k: np.array(v, dtype=np.float64) for k, v in base.items()}
         for label, value in zip(labels, row):
-            name, _, idx = label.partition("[")
+            name, index = parse_label(label)
             spec = SPECS[name]
             if name != "rotation":
                 value = min(max(value, max(spec.lower, 1e-6)), spec.upper)
-            if idx:
-                params[name][int(idx[:-1])] = value
+            if index is not None:
+                params[name][index] = value
             else:
                 params[name] = np.array(value)
         out.append(params)

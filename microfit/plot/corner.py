@@ -11,6 +11,8 @@ import math
 
 import numpy as np
 
+from ..params import parse_label
+
 from ._canvas import CHANNEL_WORDS, check_output, new_figure, save_figure
 
 __all__ = ["corner_plot"]
@@ -28,11 +30,10 @@ def _truth_vector(truth, labels, centre):
         return vec
     out = np.full(len(labels), np.nan)
     for i, label in enumerate(labels):
-        name, _, idx = label.partition("[")
+        name, k = parse_label(label).name, parse_label(label).position
         if name not in truth:
             continue
         value = np.atleast_1d(np.asarray(truth[name], dtype=np.float64))
-        k = int(idx[:-1]) if idx else 0
         out[i] = value[k] if value.size > k else value[0]
         if name == "rotation":
             out[i] += math.pi * np.round((centre[i] - out[i]) / math.pi)
@@ -41,11 +42,10 @@ def _truth_vector(truth, labels, centre):
 
 def _axis_label(label, channels=("r", "g", "b")):
     """``"f0[1]"`` -> ``"f0 G"``; ``"rotation"`` -> ``"rotation (deg)"``."""
-    name, _, idx = label.partition("[")
+    name, i = parse_label(label)
     if name == "rotation":
         return "rotation (deg)"
-    if idx:
-        i = int(idx[:-1])
+    if i is not None:
         channel = channels[i] if i < len(channels) else str(i)
         return f"{name} {CHANNEL_WORDS.get(channel, channel)}"
     return name
@@ -109,7 +109,7 @@ def corner_plot(posterior, truth=None, *, labels=None, bins=30, level=0.9, max_p
     true = _truth_vector(truth, names, centre)
     samples = samples.copy()
     for i, name in enumerate(names):  # the rotation in degrees
-        if name.partition("[")[0] == "rotation":
+        if parse_label(name).name == "rotation":
             samples[:, i] = np.degrees(samples[:, i])
             centre[i] = math.degrees(centre[i])
             if true is not None:

@@ -14,6 +14,7 @@ import numpy as np
 
 from data_synth.noise import LogNormal
 from microfit.frames import uniform_hemisphere
+from microfit.params import parse_label
 
 from ..stress import canonical_truth
 
@@ -111,10 +112,10 @@ def param_errors(result, model, truth):
     se = np.sqrt(np.clip(np.diag(result.covariance), 0, None))
     rel, in_se = 0.0, 0.0
     for i, label in enumerate(result.covariance_names):
-        name, _, idx = label.partition("[")
-        v = np.atleast_1d(result.params[name])[int(idx[:-1]) if idx else 0]
+        name, k = parse_label(label).name, parse_label(label).position
+        v = np.atleast_1d(result.params[name])[k]
         tv = np.atleast_1d(t[name])
-        tv = float(tv[min(int(idx[:-1]) if idx else 0, tv.size - 1)])
+        tv = float(tv[min(k, tv.size - 1)])
         err = abs(float(v) - tv)
         if name == "rotation":
             err = abs((float(v) - tv + math.pi / 2) % math.pi - math.pi / 2)
@@ -139,8 +140,7 @@ class PosteriorRow:
         self.params = dict(lsq_result.params)
         sd = []
         for label in self.covariance_names:
-            name, _, idx = label.partition("[")
-            k = int(idx[:-1]) if idx else 0
+            name, k = parse_label(label).name, parse_label(label).position
             stats = post.summary[name]
             self.params[name] = np.atleast_1d(np.asarray(stats["median"], float))
             sd.append(float(np.atleast_1d(np.asarray(stats["std"], float))[k]))

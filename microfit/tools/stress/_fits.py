@@ -10,6 +10,7 @@ import numpy as np
 
 from data_synth.noise import LogNormal
 from microfit.frames import uniform_hemisphere
+from microfit.params import parse_label
 
 from ..progress import Progress
 from ._grid import ABS_FLOOR, BOUND_TOL, FALSE_SE, NOISE_SIGMA, config_name, direction
@@ -82,11 +83,10 @@ def judge_fit(result, model, truth, sigma=NOISE_SIGMA):
     bound = set(d.get("at_bound", []))
     se_all = np.sqrt(np.clip(np.diag(result.covariance), 0, None))
     for i, label in enumerate(result.covariance_names):
-        name, _, idx = label.partition("[")
+        name, j = parse_label(label).name, parse_label(label).position
         value = np.atleast_1d(result.params[name])
         true = np.atleast_1d(np.broadcast_to(t[name], value.shape) if np.ndim(t[name])
                              else t[name])
-        j = int(idx[:-1]) if idx else 0
         v, tv = float(value[j]), float(true[min(j, true.size - 1)])
         err = abs(v - tv)
         if name == "rotation":
