@@ -412,7 +412,6 @@ LONG_FILES = sorted(p for p in (ROOT / "microfit").rglob("*.py")
 
 #: Long files another issue is reshaping, with the owner.
 LONG_FILES_PENDING = {
-    "microfit/fitting/posterior.py": "the fitting package's split, [engine] issue 22",
     "microfit/solve/lanes.py": "the lane engine and the general one become one step loop, "
                                "[engine] issue 22",
     "microfit/fitting/report.py": "the report and compare's table by concern, [newcomer] 24",
