@@ -30,7 +30,7 @@ from ..solve.verdict import (COMPONENT_MIN, FLOAT32_STEP_TOL, ILL_CONDITION, RAN
                              RANK_RTOL_F32, delta_covariance, floor_weights, judge, keep_eig,
                              take)
 from .. import cache
-from ._problem import BATCH_AXES, prepare_chunks
+from ._problem import BATCH_AXES, host_terms, prepare_chunks
 from ._residual import residual
 from ._solver import message as solver_message
 
@@ -135,7 +135,7 @@ def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, f
     labels = layout.labels
     bound = np.array([bool(at_bound(name, zi)) for name, zi in zip(layout.entry_names, z)])
     if rows is None and model is not None and options is not None:
-        rows = _row_terms(out.z, table, layout, model, fixed or {}, options)
+        rows = _row_terms(out, table, layout, model, fixed or {}, options)
     weights = None if absolute else (rows.weights if rows is not None else _floor_weights(table))
     n_eff = float(n_res) if absolute else float(np.sum(weights * weights))
     v = judge(z[None], np.asarray(out.jtj)[None], np.asarray(out.g)[None],
@@ -288,19 +288,21 @@ def batch_row_terms(residuals, table, loss, eps):
                     np.asarray(table.wi), np.asarray(table.wo), np.asarray(table.values))
 
 
-def _row_terms(z, table, layout, model, fixed, options):
-    """The fit's residuals on ``table`` and the floor weights of its loss."""
-    # By row chunks (one program for every row count).
-    chunks = prepare_chunks(table, options.loss, fixed, options.log_floor, options.cauchy_c,
-                            options.dtype)
-    static = dict(model=model, layout=layout, loss=options.loss)
-    z = np.asarray(z, options.dtype)
-    program = cache.compiled(_residuals_jit, static, z, chunks.parts[0])  # one for all chunks
-    parts = jax.device_get([program(z, part) for part in chunks.parts])
-    r = np.concatenate(parts)[: table.n_samples]
-    problem = chunks.parts[0]
+def _row_terms(out, table, layout, model, fixed, options):
+    """The fit's residuals on ``table`` (the solver output's own, else by row chunks) and the
+    floor weights of its loss."""
+    r = getattr(out, "residuals", None)
+    if r is None:
+        chunks = prepare_chunks(table, options.loss, fixed, options.log_floor,
+                                options.cauchy_c, options.dtype)
+        static = dict(model=model, layout=layout, loss=options.loss)
+        z = np.asarray(out.z, options.dtype)
+        program = cache.compiled(_residuals_jit, static, z, chunks.parts[0])  # every chunk
+        r = np.concatenate(jax.device_get([program(z, part) for part in chunks.parts]))
+    r = np.asarray(r)[: table.n_samples]
+    eps, _ = host_terms(table, options.loss, options.log_floor)
     if options.loss in ("log", "relative", "robust"):
-        w = _floor_weights(table, np.asarray(problem.eps, np.float64))
+        w = _floor_weights(table, np.asarray(eps, np.float64))
     else:
         w = np.ones(table.values.shape)
     return RowTerms(np.asarray(r, np.float64), w, np.asarray(table.wi), np.asarray(table.wo),

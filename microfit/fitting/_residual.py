@@ -16,7 +16,7 @@ from ..params import SPECS
 from .losses import residual_from_term
 
 __all__ = ["model_values", "residual", "columns", "jacobian", "residual_with_jacobian",
-           "normal_terms", "objective", "objective_jit"]
+           "normal_terms", "normal_equations", "objective", "objective_jit"]
 
 
 def model_values(model, params, geo):
@@ -134,15 +134,18 @@ def normal_terms(model, layout, loss, z, problem):
     fuses with the computation of the columns (a stacked ``(N, P)`` matrix product was
     slower here, and the dense form sums products of columns known to be zero).
     """
-    p = layout.size
-    dtype = z.dtype
+    return normal_equations(columns(model, layout, loss, z, problem), layout.size, z.dtype)
+
+
+def normal_equations(cols, p, dtype):
+    """``(J^T J, J^T r, r^T r)`` from :func:`columns`' output ``cols`` (``p`` entries)."""
     jtj = [[jnp.zeros((), dtype)] * p for _ in range(p)]
     g = [jnp.zeros((), dtype)] * p
     rss = jnp.zeros((), dtype)
-    for r, cols in columns(model, layout, loss, z, problem):
-        for a, (ia, ca) in enumerate(cols):
+    for r, entries in cols:
+        for a, (ia, ca) in enumerate(entries):
             g[ia] = g[ia] + jnp.sum(ca * r)
-            for ib, cb in cols[a:]:
+            for ib, cb in entries[a:]:
                 v = jnp.sum(ca * cb)
                 jtj[ia][ib] = jtj[ia][ib] + v
                 if ib != ia:

@@ -16,10 +16,11 @@ from __future__ import annotations
 from typing import NamedTuple
 
 import jax
+import numpy as np
 
 from ... import cache
 from ...solve.constants import MAX_STEPS_CODES, NONFINITE, SUCCESS
-from .._residual import normal_terms
+from .._residual import columns, normal_equations, normal_terms
 from ...choices import SOLVERS as SOLVERS  # the valid names (one home, import-free)
 
 __all__ = ["SOLVERS", "Limits", "SolveOutput", "SOLVE_STATIC", "solve", "solve_impl", "SUCCESS",
@@ -71,6 +72,9 @@ class SolveOutput(NamedTuple):
     """The constrained free parameters at ``z`` (``{name: value}``)."""
     dpdz: object = None
     """``dp/dz`` of every entry at ``z`` (the delta method's diagonal Jacobian)."""
+    residuals: object = None
+    """``(N, C)`` the residual at ``z`` in the loss's units (:func:`solve_chunks`; ``None``
+    from a solve inside one program)."""
 
 
 def message(code):
@@ -124,12 +128,17 @@ class ChunkTerms(NamedTuple):
     """The constrained free parameters (``{name: value}``)."""
     dpdz: object
     """``dp/dz`` of every entry."""
+    residuals: object
+    """``(CHUNK_ROWS, C)`` the residual in the loss's units (0 on padding rows): the verdict's
+    lack-of-fit test reads it at the solution, without another program."""
 
 
 def chunk_terms_impl(z, problem, *, model, layout, loss):
-    """:func:`~.._residual.normal_terms` of one chunk, as :class:`ChunkTerms`."""
-    jtj, g, rss = normal_terms(model, layout, loss, z, problem)
-    return ChunkTerms(jtj, g, rss, layout.unpack(z, {}), layout.jacobian_diag(z))
+    """:func:`~.._residual.normal_terms` of one chunk and its residual, as :class:`ChunkTerms`."""
+    cols = columns(model, layout, loss, z, problem)
+    jtj, g, rss = normal_equations(cols, layout.size, z.dtype)
+    residuals = jax.numpy.stack([r for r, _ in cols], axis=-1) / problem.norm
+    return ChunkTerms(jtj, g, rss, layout.unpack(z, {}), layout.jacobian_diag(z), residuals)
 
 
 #: :func:`chunk_terms_impl`, jitted (one program per configuration and dtype, any row count).
@@ -155,5 +164,6 @@ def solve_chunks(limits, z0, chunks, *, model, layout, loss, step_tol, absolute)
 
     out = solve_host(limits, z0, terms, n_res=chunks.n_res, bounded=layout.bounded,
                      absolute=absolute, step_tol=step_tol)
-    last = at(out.z, chunks.parts[:1])[0]
-    return out._replace(values=last.values, dpdz=last.dpdz)
+    last = at(out.z, chunks.parts)
+    rows = np.concatenate([part.residuals for part in last])[: chunks.n_rows]
+    return out._replace(values=last[0].values, dpdz=last[0].dpdz, residuals=rows)
