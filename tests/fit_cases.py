@@ -198,3 +198,23 @@ def recovery_errors(result, truth):
         else:
             errors[name] = abs(got / value - 1.0)
     return errors
+
+
+def gold_like_table(n, seed, sigma=False, weight=False):
+    """A default-model table (alpha 0.15, F0 (0.9, 0.6, 0.4)) of ``n`` uniform random pairs
+    above 3 deg elevation with 2 % log-normal noise; ``sigma``: the noise's own sigma column;
+    ``weight``: random weights in [0.5, 2] (the row-count tests' table)."""
+    import jax.numpy as jnp
+
+    from microfit.frames import uniform_hemisphere
+
+    model = microfit.Model()
+    rng = np.random.default_rng(seed)
+    wi = uniform_hemisphere(n, rng, min_elevation_deg=3.0)
+    wo = uniform_hemisphere(n, rng, min_elevation_deg=3.0)
+    truth = model.params(alpha=0.15, f0=[0.9, 0.6, 0.4], dtype=jnp.float64)
+    f = np.asarray(model.eval(truth, wi, wo))
+    y = f * np.exp(0.02 * rng.standard_normal(f.shape))
+    return microfit.MeasurementTable.from_arrays(
+        wi, wo, y, sigma=0.02 * y if sigma else None,
+        weight=rng.uniform(0.5, 2.0, n) if weight else None)

@@ -16,25 +16,14 @@ import microfit
 from microfit import cache as _compile
 from microfit.fitting.internals import (MIN_BUCKET, Limits, bucket_size, layout_for,
                                         normal_terms, prepare, solve)
-from fit_cases import fit_quiet
+from fit_cases import fit_quiet, gold_like_table
 
 pytestmark = pytest.mark.precision("float64")
 
 MODEL = microfit.Model()
 
 
-def _table(n, seed, sigma=False, weight=False):
-    from microfit.frames import uniform_hemisphere
-
-    rng = np.random.default_rng(seed)
-    wi = uniform_hemisphere(n, rng, min_elevation_deg=3.0)
-    wo = uniform_hemisphere(n, rng, min_elevation_deg=3.0)
-    truth = MODEL.params(alpha=0.15, f0=[0.9, 0.6, 0.4], dtype=jnp.float64)
-    f = np.asarray(MODEL.eval(truth, wi, wo))
-    y = f * np.exp(0.02 * rng.standard_normal(f.shape))
-    return microfit.MeasurementTable.from_arrays(
-        wi, wo, y, sigma=0.02 * y if sigma else None,
-        weight=rng.uniform(0.5, 2.0, n) if weight else None)
+_table = gold_like_table
 
 
 def test_bucket_sizes():

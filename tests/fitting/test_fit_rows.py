@@ -16,23 +16,14 @@ from microfit.cli.warmup import default_rows, synthetic_table
 from microfit.fitting.internals import (CHUNK_ROWS, Limits, layout_for, normal_terms, prepare,
                                         prepare_chunks, solve, solve_chunks)
 from microfit.solve.lackfit import distinct_rows, geometric_pairs, greedy_matching
-from fit_cases import fit_quiet
+from fit_cases import fit_quiet, gold_like_table
 
 pytestmark = pytest.mark.precision("float64")
 
 MODEL = microfit.Model()
 
 
-def _table(n, seed, sigma=False):
-    from microfit.frames import uniform_hemisphere
-
-    rng = np.random.default_rng(seed)
-    wi = uniform_hemisphere(n, rng, min_elevation_deg=3.0)
-    wo = uniform_hemisphere(n, rng, min_elevation_deg=3.0)
-    truth = MODEL.params(alpha=0.15, f0=[0.9, 0.6, 0.4], dtype=jnp.float64)
-    f = np.asarray(MODEL.eval(truth, wi, wo))
-    y = f * np.exp(0.02 * rng.standard_normal(f.shape))
-    return microfit.MeasurementTable.from_arrays(wi, wo, y, sigma=0.02 * y if sigma else None)
+_table = gold_like_table
 
 
 @pytest.mark.parametrize("loss, sigma", [("log", False), ("relative", True)])
