@@ -99,19 +99,27 @@ class Assessment:
     @property
     def diagnostics(self):
         """The JSON-ready diagnostics of the assessment (``FitResult.diagnostics`` keys)."""
-        return {
-            "identifiability": {
-                "n_residuals": int(self.n_residuals),
-                "n_effective": float(self.n_effective),
-                "n_free": int(len(self.z)),
-                "dof": float(self.dof),
-                "rank": int(self.rank),
-                "condition": float(self.condition),
-                "undetermined": list(self.undetermined),
-            },
-            "lack_of_fit": self.lack_of_fit,
-            "warnings": list(self.warnings),
-        }
+        return verdict_diagnostics(self.n_residuals, self.n_effective, len(self.z), self.dof,
+                                   self.rank, self.condition, self.undetermined,
+                                   self.lack_of_fit, self.warnings)
+
+
+def verdict_diagnostics(n_residuals, n_effective, n_free, dof, rank, condition, undetermined,
+                        lack_of_fit, notes):
+    """The verdict's JSON-ready keys of ``FitResult.diagnostics`` (every entry point's)."""
+    return {
+        "identifiability": {
+            "n_residuals": int(n_residuals),
+            "n_effective": float(n_effective),
+            "n_free": int(n_free),
+            "dof": float(dof),
+            "rank": int(rank),
+            "condition": float(condition),
+            "undetermined": list(undetermined),
+        },
+        "lack_of_fit": lack_of_fit,
+        "warnings": list(notes),
+    }
 
 
 def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, fixed=None,

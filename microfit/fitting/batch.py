@@ -28,7 +28,7 @@ from ..params import SPECS
 from .. import cache
 from ..solve import delta_covariance, wrap_rotation
 from ..solve.lackfit import FAIL, WARNING, lack_of_fit, lack_text
-from ._assess import assess, batch_row_terms, residuals_stacked
+from ._assess import assess, batch_row_terms, residuals_stacked, verdict_diagnostics
 from ._init import grid_problem_stacked, grid_starts_stacked, stack_candidates
 from ._layout import as_fixed, layout_for
 from ._problem import BATCH_AXES, prepare_stacked
@@ -381,12 +381,11 @@ def _texel_verdicts(tables, model, layout, batch, check, dtype):
     out = []
     for k, table in enumerate(tables):
         rows = batch_row_terms(residuals[k], table, "log", eps[k])
-        n_eff = float(np.sum(rows.weights ** 2))
         lack = lack_of_fit(float(batch.rss[k]), table.n_samples * table.n_channels,
                            float(check.dof[k]), False, rows)
         out.append(TexelVerdict(lack, int(check.rank[k]), float(check.condition[k]),
                                 float(check.dof[k]), table.n_samples * table.n_channels,
-                                n_eff, layout.size))
+                                float(np.sum(rows.weights ** 2)), layout.size))
     return out
 
 
@@ -407,13 +406,10 @@ class TexelVerdict(NamedTuple):
         notes = []
         if self.lack_of_fit is not None and self.lack_of_fit["flag"] == WARNING:
             notes.append("lack of fit: " + lack_text(self.lack_of_fit))
-        return {"identifiability": {"n_residuals": self.n_residuals,
-                                    "n_effective": self.n_effective, "n_free": self.n_free,
-                                    "dof": self.dof, "rank": self.rank,
-                                    "condition": self.condition,
-                                    "undetermined": [] if self.rank >= self.n_free else
-                                    ["(not named by the texel engine)"]},
-                "lack_of_fit": self.lack_of_fit, "warnings": notes}
+        undetermined = [] if self.rank >= self.n_free else ["(not named by the texel engine)"]
+        return verdict_diagnostics(self.n_residuals, self.n_effective, self.n_free, self.dof,
+                                   self.rank, self.condition, undetermined, self.lack_of_fit,
+                                   notes)
 
 
 def _refit_general(tables, model, batch, rows, *, dtype, step_tol, options):

@@ -30,7 +30,8 @@ def _truth_vector(truth, labels, centre):
         return vec
     out = np.full(len(labels), np.nan)
     for i, label in enumerate(labels):
-        name, k = parse_label(label).name, parse_label(label).position
+        entry = parse_label(label)
+        name, k = entry.name, entry.position
         if name not in truth:
             continue
         value = np.atleast_1d(np.asarray(truth[name], dtype=np.float64))

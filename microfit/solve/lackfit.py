@@ -96,6 +96,8 @@ def geometric_pairs(wi, wo, shifts=4, window=3):
     if key in _PAIRS:  # a batch of tables on one geometry: paired once
         return _PAIRS[key]
     pairs = _pairs(wi, wo, shifts, window)
+    for index in pairs:  # shared by every caller of the same geometry
+        index.setflags(write=False)
     if len(_PAIRS) >= 8:
         _PAIRS.pop(next(iter(_PAIRS)))
     _PAIRS[key] = pairs

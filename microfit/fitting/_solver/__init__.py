@@ -155,15 +155,12 @@ def solve_chunks(limits, z0, chunks, *, model, layout, loss, step_tol, absolute)
     program = cache.compiled(chunk_terms, dict(model=model, layout=layout, loss=loss), z0,
                              chunks.parts[0])
 
-    def at(z, parts):
-        return jax.device_get([program(z, part) for part in parts])
-
-    def terms(z):
-        outs = at(z, chunks.parts)
-        return tuple(sum(getattr(o, k) for o in outs) for k in ("jtj", "g", "rss"))
+    def terms(z):  # per step only the normal equations come back to the host
+        outs = jax.device_get([program(z, part)[:3] for part in chunks.parts])
+        return tuple(sum(o[k] for o in outs) for k in range(3))
 
     out = solve_host(limits, z0, terms, n_res=chunks.n_res, bounded=layout.bounded,
                      absolute=absolute, step_tol=step_tol)
-    last = at(out.z, chunks.parts)
+    last = jax.device_get([program(out.z, part) for part in chunks.parts])
     rows = np.concatenate([part.residuals for part in last])[: chunks.n_rows]
     return out._replace(values=last[0].values, dpdz=last[0].dpdz, residuals=rows)

@@ -112,7 +112,8 @@ def param_errors(result, model, truth):
     se = np.sqrt(np.clip(np.diag(result.covariance), 0, None))
     rel, in_se = 0.0, 0.0
     for i, label in enumerate(result.covariance_names):
-        name, k = parse_label(label).name, parse_label(label).position
+        entry = parse_label(label)
+        name, k = entry.name, entry.position
         v = np.atleast_1d(result.params[name])[k]
         tv = np.atleast_1d(t[name])
         tv = float(tv[min(k, tv.size - 1)])
@@ -140,7 +141,8 @@ class PosteriorRow:
         self.params = dict(lsq_result.params)
         sd = []
         for label in self.covariance_names:
-            name, k = parse_label(label).name, parse_label(label).position
+            entry = parse_label(label)
+            name, k = entry.name, entry.position
             stats = post.summary[name]
             self.params[name] = np.atleast_1d(np.asarray(stats["median"], float))
             sd.append(float(np.atleast_1d(np.asarray(stats["std"], float))[k]))

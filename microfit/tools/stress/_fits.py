@@ -83,7 +83,8 @@ def judge_fit(result, model, truth, sigma=NOISE_SIGMA):
     bound = set(d.get("at_bound", []))
     se_all = np.sqrt(np.clip(np.diag(result.covariance), 0, None))
     for i, label in enumerate(result.covariance_names):
-        name, j = parse_label(label).name, parse_label(label).position
+        entry = parse_label(label)
+        name, j = entry.name, entry.position
         value = np.atleast_1d(result.params[name])
         true = np.atleast_1d(np.broadcast_to(t[name], value.shape) if np.ndim(t[name])
                              else t[name])
