@@ -1,8 +1,11 @@
 """The fit report: what a fit says, in words and numbers (terminal text and a JSON-ready dict).
 
-:func:`report` is the text ``FitResult.summary()`` returns and ``microfit fit`` prints;
-:func:`report_dict` holds the same facts for a JSON document; :func:`fit_statistics` the
-goodness-of-fit and model-selection numbers that :mod:`microfit.compare` ranks by.
+:func:`report` is the text ``FitResult.summary()`` returns and ``microfit fit`` prints.
+The facts it states have their homes beside it, and are importable from here too:
+:mod:`.report_facts` (the parameter rows, the verdict, :func:`report_dict`: the same facts
+for a JSON document), :mod:`.statistics` (:func:`fit_statistics`: the goodness-of-fit and
+model-selection numbers, with the definitions of AIC, BIC and the Laplace evidence) and
+:mod:`.comparison_table` (the ranking that :mod:`microfit.comparison` prints).
 
 What is reported, after lmfit's ``fit_report`` (Newville et al.):
 
@@ -15,60 +18,39 @@ What is reported, after lmfit's ``fit_report`` (Newville et al.):
 * n (residuals: samples x channels), free parameters, degrees of freedom; chi-square and
   reduced chi-square when the table has sigmas, otherwise the residual RMS in the loss's
   units (for the default log loss: the typical relative scatter of data around the fit);
-* AIC, BIC and a Laplace-approximation log evidence (:func:`fit_statistics`);
+* AIC, BIC and a Laplace-approximation log evidence (:mod:`.statistics`);
 * convergence and the assessment diagnostics that are present (identifiability, lack of fit);
 * with a posterior: median and 5-95 % interval next to each Laplace value, the
   autocorrelation time tau and the number of independent samples.
 
-Information criteria
---------------------
-With per-sample sigmas the likelihood is Gaussian in the loss's residual ``r`` (already divided
-by sigma), so ``-2 log L = chi2`` up to a constant; without sigmas the residual scale is
-estimated too and ``-2 log L = n log(RSS / n)`` up to a constant (lmfit's convention). Then
-``AIC = -2 log L + 2 k`` (Akaike 1974) and ``BIC = -2 log L + k log n`` (Schwarz 1978), with
-``k`` the free parameters and ``n`` the residuals. The constants are the same for every model
-fitted to one table with one loss, so differences are meaningful, absolute values are not.
-The Laplace evidence (MacKay 2003, ch. 28) is
-``log Z = log L + log prior + k/2 log(2 pi) + 1/2 log det C`` with the fit's covariance ``C``
-and the sampler's default prior, uniform within each parameter's bounds.
-
 References
 ----------
 M. Newville et al., LMFIT: Non-Linear Least-Squares Minimization and Curve-Fitting for Python
-(``fit_report``; AIC/BIC convention).
-H. Akaike, "A new look at the statistical model identification", IEEE TAC 19(6), 1974.
-G. Schwarz, "Estimating the dimension of a model", Ann. Statist. 6(2), 1978.
-D. J. C. MacKay, *Information Theory, Inference, and Learning Algorithms*, CUP 2003, ch. 28.
+(``fit_report``).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from ..params import SPECS, parse_label
+from ..params import SPECS
+from .comparison_table import comparison_table as comparison_table
+from .report_facts import (CONVENTION_WORDS, channel_names, correlations, label_words,
+                           posterior_facts)
+from .report_facts import CORRELATION_THRESHOLD as CORRELATION_THRESHOLD
+from .report_facts import ParameterRow as ParameterRow
+from .report_facts import Verdict as Verdict
+from .report_facts import model_words as model_words
+from .report_facts import parameter_rows as parameter_rows
+from .report_facts import report_dict as report_dict
+from .report_facts import verdict as verdict
+from .statistics import FitStatistics as FitStatistics
+from .statistics import fit_statistics as fit_statistics
 
 __all__ = ["FitStatistics", "ParameterRow", "Verdict", "fit_statistics", "model_words",
            "comparison_table", "parameter_rows", "report", "report_dict", "verdict"]
-
-#: Correlations printed: |r| above this.
-CORRELATION_THRESHOLD = 0.5
-
-_NDF_WORDS = {"ggx": "GGX (Trowbridge-Reitz)", "beckmann": "Beckmann"}
-_MASKING_WORDS = {
-    "smith-correlated": "height-correlated Smith masking-shadowing",
-    "smith-separable": "separable Smith masking-shadowing",
-    "schlick-direct": "Schlick-k Smith masking (direct-lighting k)",
-    "schlick-ibl": "Schlick-k Smith masking (image-based-lighting k)",
-}
-_FRESNEL_WORDS = {
-    "schlick": "Schlick Fresnel (F0)",
-    "conductor": "conductor Fresnel (complex IOR eta + i k)",
-    "dielectric": "dielectric Fresnel (IOR eta)",
-}
-_CONVENTION_WORDS = {"squared": "alpha = r^2", "linear": "alpha = r"}
 
 #: What the residual RMS of each loss means when the table has no sigma.
 _RMS_WORDS = {
@@ -79,290 +61,7 @@ _RMS_WORDS = {
     "robust": "RMS of the Cauchy-damped log residual (log units)",
 }
 
-_ORDER = ("alpha", "alpha_x", "alpha_y", "rotation", "roughness", "roughness_x", "roughness_y",
-          "f0", "f90", "eta", "k", "diffuse_albedo")
-_TRUST_KEYS = ("identifiability", "lack_of_fit", "rank", "condition", "condition_number",
-               "warnings")
 
-
-def model_words(model) -> str:
-    """The model configuration in words, e.g. ``"GGX (Trowbridge-Reitz), isotropic, ..."``."""
-    parts = [
-        _NDF_WORDS.get(model.ndf, model.ndf) + " microfacet",
-        "anisotropic (alpha_x, alpha_y, rotation)" if model.anisotropic else "isotropic",
-        _MASKING_WORDS.get(model.masking, model.masking),
-        _FRESNEL_WORDS.get(model.fresnel, model.fresnel),
-        "with a Lambertian diffuse lobe" if model.diffuse else "no diffuse lobe",
-    ]
-    if model.multiscatter:
-        parts.append("Kulla-Conty multiple-scattering compensation")
-    parts.append(f"perceptual roughness r: {_CONVENTION_WORDS.get(model.roughness_convention)}")
-    return ", ".join(parts)
-
-
-def _channel_names(result):
-    channels = list(result.data.get("channels") or [])
-    names = {"r": "R", "g": "G", "b": "B"}
-    return [names.get(c, c) for c in channels]
-
-
-def _label_words(label, channels):
-    """``"f0[1]"`` -> ``"f0 G"``."""
-    name, i = parse_label(label)
-    if i is None:
-        return name
-    return f"{name} {channels[i] if i < len(channels) else i}"
-
-
-@dataclass(frozen=True)
-class ParameterRow:
-    """One reported value: a scalar parameter or one channel of a colour parameter.
-
-    ``value``/``stderr`` are in report units (``unit``: degrees for the rotation);
-    ``posterior`` holds ``median``, ``q05``, ``q95`` in the same units when sampled.
-    """
-
-    name: str
-    label: str
-    value: float
-    stderr: float | None
-    unit: str
-    fixed: bool
-    at_bound: bool
-    derived: bool
-    posterior: dict | None
-
-    @property
-    def relative(self):
-        """``stderr / |value|`` (None when undefined)."""
-        if self.stderr is None or not math.isfinite(self.stderr) or self.value == 0:
-            return None
-        return abs(self.stderr / self.value)
-
-
-def _shown_names(result):
-    model = result.model
-    names = [n for n in _ORDER if n in result.params]
-    if not model.anisotropic:  # alpha_x = alpha_y = alpha: shown once
-        names = [n for n in names if n not in ("alpha_x", "alpha_y")]
-    return names
-
-
-def parameter_rows(result):
-    """The parameters as :class:`ParameterRow` (report units), in display order."""
-    channels = _channel_names(result)
-    bound = set(result.diagnostics.get("at_bound") or ())
-    posterior = result.posterior or {}
-    derived_from = {"roughness": "alpha", "roughness_x": "alpha_x", "roughness_y": "alpha_y"}
-    if not result.model.anisotropic:
-        derived_from.update(alpha_x="alpha", alpha_y="alpha")
-    rows = []
-    for name in _shown_names(result):
-        scale = 180.0 / math.pi if name == "rotation" else 1.0
-        unit = "deg" if name == "rotation" else "-"
-        values = np.atleast_1d(np.asarray(result.params[name], dtype=np.float64))
-        errs = result.stderr.get(name)
-        errs = None if errs is None else np.atleast_1d(np.asarray(errs, dtype=np.float64))
-        colour = name in SPECS and SPECS[name].colour
-        source = derived_from.get(name)
-        fixed = name in result.fixed or (source in result.fixed)
-        for i, value in enumerate(values):
-            label = f"{name}[{i}]" if colour else name
-            err = None if errs is None or fixed else float(errs[min(i, len(errs) - 1)]) * scale
-            post = posterior.get(name)
-            if post is not None:
-                post = {k: float(np.atleast_1d(post[k])[i if colour else 0]) * scale
-                        for k in ("median", "q05", "q95") if k in post}
-            rows.append(ParameterRow(
-                name=name,
-                label=_label_words(label, channels) if colour else name,
-                value=float(value) * scale,
-                stderr=err,
-                unit=unit,
-                fixed=fixed,
-                at_bound=label in bound,
-                derived=source is not None,
-                posterior=post,
-            ))
-    return rows
-
-
-@dataclass(frozen=True)
-class FitStatistics:
-    """Goodness of fit and model-selection numbers of one fit (see the module docstring).
-
-    ``chi2``/``reduced_chi2`` are set only when the table has sigmas (``absolute``);
-    ``residual_rms`` always (in the loss's units). ``dof`` is the assessment's
-    (``diagnostics["identifiability"]["dof"]``: residuals under the log floor not counted)
-    when the fit has one, else ``n - n_free``.
-    """
-
-    n: int
-    n_samples: int
-    n_channels: int
-    n_free: int
-    dof: float
-    rss: float
-    residual_rms: float
-    absolute: bool
-    chi2: float | None
-    reduced_chi2: float | None
-    neg2_log_likelihood: float
-    aic: float
-    bic: float
-    log_evidence: float
-    loss: str
-
-
-def _log_prior_volume(labels):
-    """``log`` of the volume of the default (uniform-within-bounds) prior of these entries."""
-    total = 0.0
-    for label in labels:
-        spec = SPECS[parse_label(label).name]
-        total += math.log(spec.upper - spec.lower)
-    return total
-
-
-def fit_statistics(result) -> FitStatistics:
-    """n, degrees of freedom, chi-square or residual RMS, AIC, BIC and the Laplace evidence.
-
-    Parameters
-    ----------
-    result : FitResult
-
-    Returns
-    -------
-    FitStatistics
-    """
-    d = result.diagnostics
-    n_samples = int(d.get("n_samples", result.data.get("n_samples", 0)) or 0)
-    n_channels = int(d.get("n_channels", len(result.data.get("channels") or [1])) or 1)
-    n = max(n_samples * n_channels, 1)
-    k = int(d.get("n_free", len(result.covariance_names)))
-    # The assessment's degrees of freedom when present (residuals under the log floor carry
-    # no noise and are not counted there), else n - k.
-    ident = d.get("identifiability") or {}
-    dof = ident.get("dof") or (n - k)
-    dof = max(float(dof), 1.0)
-    mean_square = d.get("objective")
-    if mean_square is None:
-        mean_square = float(d.get("residual_rms", float("nan"))) ** 2
-    rss = float(mean_square) * n
-    absolute = str(d.get("covariance", "")).startswith("absolute")
-    if absolute:
-        chi2, reduced = rss, rss / dof
-        neg2 = rss
-        log_like = -0.5 * rss
-    else:
-        chi2 = reduced = None
-        neg2 = n * math.log(max(rss / n, 1e-300))
-        log_like = -0.5 * n * (math.log(2 * math.pi * max(rss / n, 1e-300)) + 1.0)
-    # Entries on a bound have no Laplace covariance (NaN): they count as held there (their
-    # Occam factor is left out of log Z; the AIC/BIC count them as free).
-    kc = len(result.covariance_names)
-    cov = np.asarray(result.covariance, dtype=np.float64).reshape(kc, kc)
-    finite = np.isfinite(np.diag(cov))
-    sub = cov[np.ix_(finite, finite)]
-    sign, logdet = np.linalg.slogdet(sub) if sub.size else (1.0, 0.0)
-    kk = int(np.sum(finite))
-    free = [lab for lab, ok in zip(result.covariance_names, finite) if ok]
-    log_z = (log_like - _log_prior_volume(free) + 0.5 * kk * math.log(2 * math.pi)
-             + 0.5 * logdet) if sign > 0 else float("nan")
-    return FitStatistics(
-        n=n, n_samples=n_samples, n_channels=n_channels, n_free=k, dof=dof, rss=rss,
-        residual_rms=math.sqrt(rss / n), absolute=absolute, chi2=chi2, reduced_chi2=reduced,
-        neg2_log_likelihood=neg2, aic=neg2 + 2 * k, bic=neg2 + k * math.log(n),
-        log_evidence=float(log_z), loss=str(d.get("loss", "log")),
-    )
-
-
-def _correlations(result, threshold=CORRELATION_THRESHOLD):
-    """``[(label_a, label_b, r)]`` with ``|r| > threshold``, largest first."""
-    labels = list(result.covariance_names)
-    if not labels:
-        return []
-    corr = np.asarray(result.correlation, dtype=np.float64)
-    channels = _channel_names(result)
-    out = []
-    for i in range(len(labels)):
-        for j in range(i + 1, len(labels)):
-            r = corr[i, j]
-            if np.isfinite(r) and abs(r) > threshold:
-                out.append((_label_words(labels[i], channels), _label_words(labels[j], channels),
-                            float(r)))
-    return sorted(out, key=lambda item: -abs(item[2]))
-
-
-def _posterior_facts(result):
-    """Tau, chain length and independent samples of the posterior run (or None)."""
-    d = result.diagnostics.get("posterior")
-    if not d:
-        return None
-    tau = d.get("tau") or {}
-    tau_max = d.get("tau_max")
-    if tau_max is None and tau:
-        tau_max = max(tau.values())
-    n_steps, burn = d.get("n_steps", 0), d.get("burn_in", 0)
-    walkers = d.get("walkers", 0)
-    independent = None
-    if tau_max and math.isfinite(tau_max) and tau_max > 0:
-        independent = int(max(n_steps - burn, 0) * walkers / tau_max)
-    return {
-        "converged": bool(d.get("converged", False)),
-        "walkers": walkers,
-        "n_steps": n_steps,
-        "burn_in": burn,
-        "tau": tau,
-        "tau_max": tau_max,
-        "independent_samples": independent,
-        "acceptance_fraction": d.get("acceptance_fraction"),
-        "warnings": list(d.get("warnings") or []),
-    }
-
-
-def _trust(result):
-    """The assessment diagnostics present in ``result.diagnostics`` (name -> value)."""
-    return {k: result.diagnostics[k] for k in _TRUST_KEYS if result.diagnostics.get(k)}
-
-
-def report_dict(result) -> dict:
-    """The facts of :func:`report` as a JSON-ready dict (radians for the rotation).
-
-    Keys: ``model`` (configuration and ``words``), ``parameters`` (list of rows with
-    ``name``, ``label``, ``value``, ``stderr``, ``relative_error``, ``unit``, ``fixed``,
-    ``at_bound``, ``derived``, ``posterior``), ``correlations`` (``[a, b, r]``, ``|r| > 0.5``),
-    ``statistics`` (:class:`FitStatistics`), ``convergence``, ``assessment``, ``posterior``.
-    """
-    rows = []
-    for row in parameter_rows(result):
-        to_json = math.pi / 180.0 if row.unit == "deg" else 1.0
-        rows.append({
-            "name": row.name, "label": row.label, "value": row.value * to_json,
-            "stderr": None if row.stderr is None else row.stderr * to_json,
-            "relative_error": row.relative,
-            "unit": "rad" if row.unit == "deg" else row.unit,
-            "fixed": row.fixed, "at_bound": row.at_bound, "derived": row.derived,
-            "posterior": None if row.posterior is None
-            else {k: v * to_json for k, v in row.posterior.items()},
-        })
-    m = result.model
-    d = result.diagnostics
-    return {
-        "model": {"ndf": m.ndf, "anisotropic": m.anisotropic, "masking": m.masking,
-                  "fresnel": m.fresnel, "diffuse": m.diffuse, "multiscatter": m.multiscatter,
-                  "roughness_convention": m.roughness_convention, "words": model_words(m)},
-        "parameters": rows,
-        "correlations": [list(c) for c in _correlations(result)],
-        "statistics": asdict(fit_statistics(result)),
-        "convergence": {"converged": bool(d.get("converged", False)),
-                        "message": d.get("message"), "steps": d.get("steps"),
-                        "solver": d.get("solver"), "loss": d.get("loss")},
-        "assessment": dict(_trust(result), verdict=asdict(verdict(result))),
-        "posterior": _posterior_facts(result),
-    }
-
-
-# ---------------------------------------------------------------------- text
 def _num(x, digits=6):
     if x is None or (isinstance(x, float) and not math.isfinite(x)):
         return "-"
@@ -384,46 +83,6 @@ def _fixed_summary(result, rows):
         else:
             out.append(f"{name} = {_num(values[0])}{unit}")
     return out
-
-
-def _hints(model):
-    """What to try when ``model`` does not fit: the variants ``microfit compare`` ranks."""
-    hints = []
-    if not model.diffuse:
-        hints.append("a diffuse lobe (--diffuse)")
-    if not model.anisotropic:
-        hints.append("anisotropy (--anisotropic)")
-    hints.append(f"another NDF (--ndf {'beckmann' if model.ndf == 'ggx' else 'ggx'})")
-    return ("try " + ", ".join(hints) + "; `microfit compare DATA.csv` fits these variants "
-            "and ranks them by BIC")
-
-
-@dataclass(frozen=True)
-class Verdict:
-    """The fit's outcome in words: ``kind`` is ``"converged"``, ``"solver"`` (the solver did
-    not converge), ``"identifiability"`` (the data do not determine a parameter) or
-    ``"lack of fit"`` (the solver converged, the model does not describe the data)."""
-
-    kind: str
-    text: str
-
-
-def verdict(result) -> Verdict:
-    """Split "not converged" into its causes, each with its reason and, where one exists, a
-    hint (see :class:`Verdict`)."""
-    d = result.diagnostics
-    message = str(d.get("message") or "-")
-    if d.get("converged"):
-        return Verdict("converged", "fit converged")
-    if message.startswith("lack of fit"):
-        reason = message.partition(":")[2].strip()
-        return Verdict("lack of fit", f"model does not fit the data (lack of fit): {reason}. "
-                       f"Hint: {_hints(result.model)}")
-    if message.startswith("not identifiable") or "singular" in message:
-        return Verdict("identifiability", "the data do not determine every parameter: "
-                       f"{message}. Hint: fix one of them (--fix NAME=VALUE) or measure more "
-                       "directions")
-    return Verdict("solver", f"solver did not converge: {message}")
 
 
 def _identifiability_text(ident):
@@ -491,7 +150,7 @@ def _init_value(result, row, scale):
 def _channel_index(result, row):
     if " " not in row.label:
         return 0
-    channels = _channel_names(result)
+    channels = channel_names(result)
     tail = row.label.split()[-1]
     return channels.index(tail) if tail in channels else int(tail)
 
@@ -594,7 +253,7 @@ def report(result) -> str:
         marks = [m for m, on in (("at bound", row.at_bound), ("fixed", row.fixed),
                                  ("derived", row.derived)) if on]
         if row.derived and row.name.startswith("roughness"):
-            convention = _CONVENTION_WORDS[result.model.roughness_convention]
+            convention = CONVENTION_WORDS[result.model.roughness_convention]
             marks[-1] = f"derived: perceptual, {convention}"
         lines.append((line + ("  (" + ", ".join(marks) + ")" if marks else "")).rstrip())
     fixed = _fixed_summary(result, rows)
@@ -603,17 +262,17 @@ def report(result) -> str:
     lines.append("    units: dimensionless unless marked; rotation in degrees here (radians in "
                  "the JSON); colours linear Rec.709")
 
-    corr = _correlations(result)
+    corr = correlations(result)
     lines.append(f"[[Correlations]] (|r| > {CORRELATION_THRESHOLD})")
     if corr:
         lines += [f"    C({a}, {b}) = {r:+.3f}" for a, b, r in corr]
     else:
         lines.append("    none")
 
-    facts = _posterior_facts(result)
+    facts = posterior_facts(result)
     if facts:
         lines.append("[[Posterior]]")
-        tau = ", ".join(f"{_label_words(k, _channel_names(result))} {v:.3g}"
+        tau = ", ".join(f"{label_words(k, channel_names(result))} {v:.3g}"
                         for k, v in facts["tau"].items())
         lines.append(f"    converged = {facts['converged']}; {facts['walkers']} walkers x "
                      f"{facts['n_steps']} steps, burn-in {facts['burn_in']}")
@@ -634,71 +293,3 @@ def _trust_text(value):
     if isinstance(value, float):
         return _num(value, 4)
     return str(value)
-
-
-# ---------------------------------------------------------------------- model comparison
-def _short_parameters(result):
-    """The fitted values in one short cell: ``alpha 0.09; f0 (1, 0.78, 0.34)``."""
-    parts = []
-    for name in ("alpha", "alpha_x", "alpha_y", "rotation", "f0", "eta", "k", "diffuse_albedo"):
-        if name not in result.params or name in result.fixed:
-            continue
-        if name in ("alpha_x", "alpha_y") and not result.model.anisotropic:
-            continue
-        if name == "alpha" and result.model.anisotropic:
-            continue
-        values = np.atleast_1d(np.asarray(result.params[name], np.float64))
-        if name == "rotation":
-            values = np.degrees(values)
-        text = ", ".join(f"{v:.3g}" for v in values)
-        parts.append(f"{name} {text if len(values) == 1 else '(' + text + ')'}"
-                     + (" deg" if name == "rotation" else ""))
-    return "; ".join(parts)
-
-
-def _fixed_width(value):
-    """Every criterion in one format: fixed point, thousands separated, one decimal."""
-    return "-" if value is None or not math.isfinite(value) else f"{value:,.1f}"
-
-
-def comparison_table(comparison) -> str:
-    """The text of :meth:`microfit.comparison.Comparison.table`.
-
-    One row a variant, best first: ``k`` (its free parameters), BIC and AIC with their
-    differences to the best (all in one fixed-point format), the Laplace log evidence, whether
-    it converged, its fitted parameters; a variant with a parameter on a bound is marked and
-    named under the table (its criteria are those of the bounded fit, not of the variant's
-    best fit, so its rank says little about the variant).
-    """
-    rows = [("rank", "variant", "k", "BIC", "dBIC", "AIC", "dAIC", "log Z", "converged",
-             "parameters")]
-    bounded = []
-    for i, r in enumerate(comparison.ranking, 1):
-        s = r.statistics
-        at_bound = list(r.result.diagnostics.get("at_bound") or ())
-        mark = " *" if at_bound else ""
-        if at_bound:
-            bounded.append(f"  * {r.name}: {', '.join(at_bound)} at a bound")
-        rows.append((str(i), r.name + mark, str(s.n_free), _fixed_width(s.bic),
-                     _fixed_width(r.delta_bic), _fixed_width(s.aic), _fixed_width(r.delta_aic),
-                     _fixed_width(s.log_evidence), "yes" if r.result.converged else "no",
-                     _short_parameters(r.result)))
-    right = {2, 3, 4, 5, 6, 7}
-    widths = [max(len(row[j]) for row in rows) for j in range(len(rows[0]))]
-    lines = ["  ".join((c.rjust(w) if j in right or j == 0 else c.ljust(w))
-                       for j, (c, w) in enumerate(zip(row, widths))).rstrip() for row in rows]
-    for name, message in comparison.failed:
-        lines.append(f"   -  {name}  failed: {message}")
-    stats = comparison.ranking[0].statistics if comparison.ranking else None
-    if stats is not None:
-        basis = ("chi-square (the table's sigmas)" if stats.absolute else
-                 f"n ln(RSS / n) of the {stats.loss} loss (no sigmas)")
-        lines.append(f"k: free parameters; BIC = -2 log L + k ln n, AIC = -2 log L + 2 k on n = "
-                     f"{stats.n} residuals, -2 log L from {basis}; dBIC, dAIC: difference to "
-                     "the best; log Z: Laplace approximation, uniform priors within the bounds")
-    if bounded:
-        lines.append("variants with a parameter on its bound (the fit could not move it "
-                     "further; treat their criteria with care):")
-        lines += bounded
-    lines.append(comparison.verdict())
-    return "\n".join(lines)

@@ -5,7 +5,8 @@ floor, the start grids, the alpha floor of the lane engine, the rotation wrap, t
 codes), the verdict on a solution (:mod:`.verdict`: converged, identified, rank, condition,
 effective degrees of freedom, covariance, the delta method; batched over a leading axis) and
 the lack-of-fit test (:mod:`.lackfit`); the lane engine for many small tables
-(:mod:`.lanes`, its algebra :mod:`.arrow`, its runner :func:`run_lanes`). ``fitting`` and
+(:mod:`.lanes`: its step loop; :mod:`.lane_records`, :mod:`.lane_model`, :mod:`.lane_start`,
+:mod:`.lane_verdict`; its algebra :mod:`.arrow`, its runner :func:`run_lanes`). ``fitting`` and
 ``maps`` import this package; it imports neither.
 """
 
@@ -15,8 +16,8 @@ from . import verdict as verdict
 from .constants import LOG_FLOOR as LOG_FLOOR
 from .constants import floor_eps as floor_eps
 from .constants import wrap_rotation as wrap_rotation
-from .lanes import SolverConfig as SolverConfig
-from .lanes import TexelFit as TexelFit
+from .lane_records import SolverConfig as SolverConfig
+from .lane_records import TexelFit as TexelFit
 from .texels import run_lanes as run_lanes
 from .verdict import Verdict as Verdict
 from .verdict import delta_covariance as delta_covariance

@@ -19,7 +19,8 @@ from functools import lru_cache, partial
 import jax
 import numpy as np
 
-from .lanes import LANE_CHUNK, SolverConfig, fit_lanes, fit_lanes_impl
+from .lane_records import SolverConfig
+from .lanes import LANE_CHUNK, fit_lanes, fit_lanes_impl
 
 __all__ = ["run_lanes", "cpu_workers"]
 

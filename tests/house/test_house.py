@@ -411,11 +411,7 @@ LONG_FILES = sorted(p for p in (ROOT / "microfit").rglob("*.py")
                     if len(p.read_text(encoding="utf-8").splitlines()) > MAX_LINES)
 
 #: Long files another issue is reshaping, with the owner.
-LONG_FILES_PENDING = {
-    "microfit/solve/lanes.py": "the lane engine and the general one become one step loop, "
-                               "[engine] issue 22",
-    "microfit/fitting/report.py": "the report and compare's table by concern, [newcomer] 24",
-}
+LONG_FILES_PENDING: dict[str, str] = {}
 
 
 def _stated_length_reason(path: Path) -> bool:
