@@ -240,16 +240,16 @@ def _fit_one(job, plan, args, say):
             except ValueError as err:
                 raise CLIError(f"{path}: {err}") from None
             result.posterior = post.summary
-            result.diagnostics["posterior"] = post.diagnostics
+            result.diagnostics.posterior = post.diagnostics
     diag = result.diagnostics
-    diag["load_time_s"] = load_s
-    diag["fit_time_s"] = diag.get("wall_time_s", 0.0) - diag.get("compile_time_s", 0.0)
+    diag.load_time_s = load_s
+    diag.fit_time_s = (diag.wall_time_s or 0.0) - (diag.compile_time_s or 0.0)
     # Programs compiled by this run and executables loaded from the persistent cache instead.
-    diag["compiles"] = COMPILE_STATS["count"] - stats_before["count"]
-    diag["executables_loaded"] = COMPILE_STATS.get("loaded", 0) - stats_before.get("loaded", 0)
+    diag.compiles = COMPILE_STATS["count"] - stats_before["count"]
+    diag.executables_loaded = COMPILE_STATS.get("loaded", 0) - stats_before.get("loaded", 0)
     elapsed = since_start()
-    diag["end_to_end_s"] = elapsed.seconds
-    diag["end_to_end_from"] = elapsed.since
+    diag.end_to_end_s = elapsed.seconds
+    diag.end_to_end_from = elapsed.since
     given, result.data["path"] = result.data.get("path"), data_path_from(job.output.target, path)
     try:
         result.to_json(job.output.target, force=args.force)
@@ -293,7 +293,7 @@ def _summary_table(outcomes):
         r = o.result
         alpha = (f"{r.params['alpha_x']:.4g}/{r.params['alpha_y']:.4g}" if r.model.anisotropic
                  else f"{r.params['alpha']:.4g}")
-        rms = r.diagnostics.get("residual_rms")
+        rms = r.diagnostics.residual_rms
         rows.append((str(o.job.data), str(r.data.get("n_samples")), str(r.converged), alpha,
                      "-" if rms is None else f"{rms:.3g}", f"{o.seconds:.2f}",
                      str(o.job.output.path)))

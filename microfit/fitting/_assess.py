@@ -33,6 +33,7 @@ from .. import cache
 from ._problem import BATCH_AXES, host_terms, prepare_chunks
 from ._residual import residual
 from ._solver import message as solver_message
+from .diagnostics import FitDiagnostics
 
 __all__ = ["Assessment", "FitQualityWarning", "assess", "delta_covariance",
            "RANK_RTOL", "RANK_RTOL_F32", "ILL_CONDITION", "LACK_OF_FIT_P", "LACK_OF_FIT_MIN_RMS",
@@ -98,7 +99,8 @@ class Assessment:
 
     @property
     def diagnostics(self):
-        """The JSON-ready diagnostics of the assessment (``FitResult.diagnostics`` keys)."""
+        """The assessment's fields of :class:`~.diagnostics.FitDiagnostics` (a record with
+        ``identifiability``, ``lack_of_fit`` and ``warnings`` set)."""
         return verdict_diagnostics(self.n_residuals, self.n_effective, len(self.z), self.dof,
                                    self.rank, self.condition, self.undetermined,
                                    self.lack_of_fit, self.warnings)
@@ -106,9 +108,10 @@ class Assessment:
 
 def verdict_diagnostics(n_residuals, n_effective, n_free, dof, rank, condition, undetermined,
                         lack_of_fit, notes):
-    """The verdict's JSON-ready keys of ``FitResult.diagnostics`` (every entry point's)."""
-    return {
-        "identifiability": {
+    """The verdict's fields of :class:`~.diagnostics.FitDiagnostics` (every entry point's):
+    a record with ``identifiability``, ``lack_of_fit`` and ``warnings`` set."""
+    return FitDiagnostics(
+        identifiability={
             "n_residuals": int(n_residuals),
             "n_effective": float(n_effective),
             "n_free": int(n_free),
@@ -117,9 +120,9 @@ def verdict_diagnostics(n_residuals, n_effective, n_free, dof, rank, condition, 
             "condition": float(condition),
             "undetermined": list(undetermined),
         },
-        "lack_of_fit": lack_of_fit,
-        "warnings": list(notes),
-    }
+        lack_of_fit=lack_of_fit,
+        warnings=list(notes),
+    )
 
 
 def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, fixed=None,
@@ -133,8 +136,9 @@ def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, f
     lack-of-fit test of a table without sigma, and the assessment's warnings are issued
     (:class:`FitQualityWarning`); without them the floor weights come from the data alone
     (the default floor) and that test is not run, unless ``rows`` gives the residuals
-    (:func:`batch_row_terms`: a batch's). ``diagnostics`` (a dict), if given, is
-    updated with :attr:`Assessment.diagnostics`. The rules are :func:`microfit.solve.judge`'s
+    (:func:`batch_row_terms`: a batch's). ``diagnostics`` (a
+    :class:`~.diagnostics.FitDiagnostics`), if given, gets the fields of
+    :attr:`Assessment.diagnostics`. The rules are :func:`microfit.solve.judge`'s
     (the verdict of every entry point); this adds the messages.
     """
     z = np.asarray(out.z)

@@ -130,7 +130,7 @@ def laplace_moments(target, fit_result):
                 cov[i, j] = src[names.index(li), names.index(lj)]
     if target.nuisance:
         # Residual scale of the fit: its objective is the mean square of the same residual.
-        rss = fit_result.diagnostics.get("objective")
+        rss = fit_result.diagnostics.objective
         n = target.n_res
         s_hat = math.sqrt(rss * n / max(n - k, 1)) if rss and math.isfinite(rss) else 1.0
         centre[k] = min(max(s_hat, 2 * NUISANCE_BOUNDS[0]), 0.5 * NUISANCE_BOUNDS[1])

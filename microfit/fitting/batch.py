@@ -39,6 +39,7 @@ from ._texel_batch import (COMPILE_SECONDS, ENGINES, TEXEL_ALPHA_MIN, assess_one
                            assess_stacked, canonical_axes, fit_texel_batch, linearise_stacked,
                            stack_tables, take_rows, unsupported)
 from ._derived import add_derived
+from .diagnostics import FitDiagnostics
 from .losses import LOSSES
 from .result import FitResult
 
@@ -125,7 +126,7 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
     it serves the batch, else the general one, and says why in
     ``diagnostics["engine_reason"]``; on the texel engine, the tables it leaves unconverged
     are fitted again by the general engine (``diagnostics["refitted"]`` counts them; each
-    result's ``diagnostics["engine"]`` names its engine). Returns a :class:`BatchFitResult`.
+    result's ``diagnostics.engine`` names its engine). Returns a :class:`BatchFitResult`.
     """
     tables = list(tables)
     if not tables:
@@ -191,13 +192,13 @@ def _fit_general(tables, model, loss, fix, *, solver, dtype, rtol, atol, max_ste
         rows = batch_row_terms(solved.residuals[lane], table, loss, solved.eps[lane])
         check = assess(final[lane], table, layout, step_tol, allow_max_steps=True, rows=rows)
         cov = delta_covariance(check.cov_z, final[lane].dpdz)
-        diag = dict(solver=solver, loss=loss, dtype=dtype, n_free=layout.size,
-                    converged=check.converged, message=check.message,
-                    solver_result=int(check.code), steps=int(steps[lane]),
-                    objective=float(check.rss), residual_rms=float(np.sqrt(check.rss)),
-                    n_samples=table.n_samples, n_channels=table.n_channels,
-                    at_bound=check.at_bound, batch=True, engine="general",
-                    **check.diagnostics)
+        diag = FitDiagnostics(solver=solver, loss=loss, dtype=dtype, n_free=layout.size,
+                              converged=check.converged, message=check.message,
+                              solver_result=int(check.code), steps=int(steps[lane]),
+                              objective=float(check.rss), residual_rms=float(np.sqrt(check.rss)),
+                              n_samples=table.n_samples, n_channels=table.n_channels,
+                              at_bound=check.at_bound, batch=True, engine="general",
+                              **check.diagnostics)
         items.append(FitResult.build(model, layout, check.z, cov, fixed, table, diag,
                                      values=final[lane].values))
     names = items[0].params.keys()
@@ -336,14 +337,14 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
     def build():
         items = []
         for k, table in enumerate(tables):
-            diag = dict(solver="lm", loss="log", dtype=dtype, n_free=layout.size,
-                        converged=bool(converged[k]), message=messages[k],
-                        solver_result=int(batch.codes[k]), steps=int(batch.steps[k]),
-                        objective=float(batch.rss[k]),
-                        residual_rms=float(np.sqrt(batch.rss[k])),
-                        n_samples=table.n_samples, n_channels=table.n_channels,
-                        at_bound=[lab for lab, b in zip(labels, check.bound[k]) if b],
-                        batch=True, engine=engines[k], **verdicts[k].diagnostics)
+            diag = FitDiagnostics(solver="lm", loss="log", dtype=dtype, n_free=layout.size,
+                                  converged=bool(converged[k]), message=messages[k],
+                                  solver_result=int(batch.codes[k]), steps=int(batch.steps[k]),
+                                  objective=float(batch.rss[k]),
+                                  residual_rms=float(np.sqrt(batch.rss[k])),
+                                  n_samples=table.n_samples, n_channels=table.n_channels,
+                                  at_bound=[lab for lab, b in zip(labels, check.bound[k]) if b],
+                                  batch=True, engine=engines[k], **verdicts[k].diagnostics)
             items.append(FitResult(
                 model=model,
                 params={n: v[k].copy() if v.ndim > 1 else float(v[k]) for n, v in params.items()},
@@ -402,7 +403,7 @@ class TexelVerdict(NamedTuple):
 
     @property
     def diagnostics(self):
-        """The keys :attr:`~._assess.Assessment.diagnostics` gives the general engine's."""
+        """The fields :attr:`~._assess.Assessment.diagnostics` gives the general engine's."""
         notes = []
         if self.lack_of_fit is not None and self.lack_of_fit["flag"] == WARNING:
             notes.append("lack of fit: " + lack_text(self.lack_of_fit))

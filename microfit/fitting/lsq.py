@@ -34,6 +34,7 @@ from ..model import Model
 from .. import cache
 from ..solve import delta_covariance
 from ._assess import assess
+from .diagnostics import FitDiagnostics
 from ._init import (GRID_ALPHAS, GRID_ROWS, grid_minima, grid_starts_jit, grid_table,
                     stack_candidates)
 from ._layout import Layout, as_fixed, layout_for, pack_jit
@@ -141,7 +142,7 @@ def fit(
         (:func:`microfit.fitting._init.grid_minima`; one start per basin, so a unimodal
         problem gets one) are refined on the coarse subsample. The best grid start is solved
         to convergence; each further one gets ``PROBE_STEPS`` steps and is abandoned
-        (``diagnostics["starts"][i]["abandoned"]``) if it is still worse than the best so far.
+        (``diagnostics.starts[i]["abandoned"]``) if it is still worse than the best so far.
     coarse : int or None
         Subsample size of the coarse stage (tables larger than this are fitted coarse to
         fine); ``None`` fits the whole table from the start.
@@ -196,12 +197,13 @@ def fit(
                        seed=seed, step_tol=float(step_tol), refine_steps=refine_steps)
     with jax.enable_x64(x64):
         result = _fit_impl(table, model, fixed, layout, init, options)
+    diagnostics = result.diagnostics
     if loss == "robust":
-        result.diagnostics["robust_downweighted"] = downweighted(
+        diagnostics.robust_downweighted = downweighted(
             table, model, _public(result.params, model), robust_scale, log_floor)
-    result.diagnostics["wall_time_s"] = time.perf_counter() - t_start
-    if not result.diagnostics["converged"]:
-        message = f"fit did not converge: {result.diagnostics['message']}"
+    diagnostics.wall_time_s = time.perf_counter() - t_start
+    if not diagnostics.converged:
+        message = f"fit did not converge: {diagnostics.message}"
         if strict:
             raise RuntimeError(message)
         warnings.warn(message, ConvergenceWarning, stacklevel=2)
@@ -303,7 +305,7 @@ def _starts(stage_table, model, fixed, layout, init, options, diagnostics):
     else:
         # The best `starts` distinct minima of the grid (one per basin).
         minima = grid_minima(model, objs)
-        diagnostics["grid_minima"] = len(minima)
+        diagnostics.grid_minima = len(minima)
         candidates = [np.asarray(zs[i]) for i in minima[: max(1, options.starts)]]
     return grid, zs, objs, candidates
 
@@ -377,8 +379,8 @@ def _local_minimum_message(model, layout, fixed, grid, zs, objs, z, options):
 
 
 def _fit_impl(table, model, fixed, layout, init, options):
-    diagnostics = {"solver": options.solver, "loss": options.loss,
-                   "dtype": np.dtype(options.dtype).name, "n_free": layout.size}
+    diagnostics = FitDiagnostics(solver=options.solver, loss=options.loss,
+                                 dtype=np.dtype(options.dtype).name, n_free=layout.size)
     compile_before = cache.COMPILE_STATS["seconds"]
     use_coarse = options.coarse is not None and table.n_samples > options.coarse
     stage_table = subsample(table, options.coarse, options.seed) if use_coarse else table
@@ -387,11 +389,11 @@ def _fit_impl(table, model, fixed, layout, init, options):
     grid, zs, objs, candidates = _starts(stage_table, model, fixed, layout, init, options,
                                          diagnostics)
     start = layout.unpack(jnp.asarray(candidates[0]), fixed)  # the report's "init" column
-    diagnostics["init"] = {k: np.asarray(start[k], np.float64).tolist() for k in layout.names}
+    diagnostics.init = {k: np.asarray(start[k], np.float64).tolist() for k in layout.names}
     solver = _Solver(model, layout, options, absolute=table.sigma is not None)
     runs = _multi_start(solver, candidates, problem, stage_table, options)
     best = runs[0][1]
-    diagnostics["starts"] = [
+    diagnostics.starts = [
         {"objective": float(obj), "steps": int(n), "result": int(o.code), "abandoned": ab}
         for obj, o, n, ab in runs
     ]
@@ -401,13 +403,13 @@ def _fit_impl(table, model, fixed, layout, init, options):
         best, n = _refine(solver, best, table, fixed, options)
         steps += n
         jax.block_until_ready(best)
-        diagnostics["refine_s"] = time.perf_counter() - t0
-    diagnostics["coarse_to_fine"] = bool(use_coarse)
+        diagnostics.refine_s = time.perf_counter() - t0
+    diagnostics.coarse_to_fine = bool(use_coarse)
     compile_s = cache.COMPILE_STATS["seconds"] - compile_before
     check = assess(best, table, layout, options.step_tol, allow_max_steps=True,
                    model=model, fixed=fixed, options=options, diagnostics=diagnostics)
     converged, message = check.converged, check.message
-    diagnostics["at_bound"] = check.at_bound
+    diagnostics.at_bound = check.at_bound
     if converged and init is not None:
         local = _local_minimum_message(model, layout, fixed, grid, zs, objs, check.z, options)
         if local is not None:

@@ -312,7 +312,7 @@ def _resolve_fit(table, model, fit_result, loss, fix, seed):
         ):
             raise ValueError("fit_result is a fit of another table "
                              f"({n_fit} samples, sha256 {sha}); fit this one first")
-        fit_loss = fit_result.diagnostics.get("loss", "log")
+        fit_loss = fit_result.diagnostics.loss or "log"
         if loss is not None and loss != fit_loss:
             raise ValueError(f"loss={loss!r} but fit_result was fitted with loss={fit_loss!r}")
         loss = fit_loss

@@ -18,6 +18,7 @@ from ..model import Model
 from ..params import SPECS
 from ..solve import wrap_rotation
 from ._derived import add_derived, derived_names, derived_source
+from .diagnostics import FitDiagnostics, as_diagnostics
 
 __all__ = ["FitResult", "fit_to_dict", "fit_from_dict", "load_fit"]
 
@@ -41,9 +42,11 @@ class FitResult:
     covariance_names : tuple of str
         One label per free entry, e.g. ``"alpha"``, ``"f0[0]"``.
     fixed : tuple of str
-    diagnostics : dict
+    diagnostics : FitDiagnostics
         ``converged``, ``message``, ``steps``, ``residual_rms``, ``wall_time_s``,
-        ``compile_time_s``, ``starts`` (the multi-start runs) and more.
+        ``compile_time_s``, ``starts`` (the multi-start runs) and more, as attributes (also
+        a mapping, for code written against the dict it was; a dict given here is
+        converted).
     data : dict
         ``path``, ``sha256``, ``n_samples``, ``channels`` of the fitted table.
     """
@@ -54,9 +57,12 @@ class FitResult:
     covariance: np.ndarray
     covariance_names: tuple
     fixed: tuple = ()
-    diagnostics: dict = field(default_factory=dict)
+    diagnostics: FitDiagnostics = field(default_factory=FitDiagnostics)
     data: dict = field(default_factory=dict)
     posterior: dict | None = None
+
+    def __post_init__(self):
+        self.diagnostics = as_diagnostics(self.diagnostics)
 
     @property
     def correlation(self):
@@ -67,7 +73,7 @@ class FitResult:
 
     @property
     def converged(self) -> bool:
-        return bool(self.diagnostics.get("converged", False))
+        return bool(self.diagnostics.converged)
 
     def model_params(self):
         """The parameter pytree for :meth:`Model.eval` (float64 arrays)."""
@@ -208,7 +214,7 @@ def fit_to_dict(result):
             "matrix": result.covariance,
             "correlation": result.correlation,
         },
-        "fit": dict(result.diagnostics),
+        "fit": result.diagnostics.to_dict(),
         "data": dict(result.data),
         "software": _software(),
     }
@@ -237,7 +243,7 @@ def fit_from_dict(doc):
         covariance=matrix,
         covariance_names=tuple(cov["names"]),
         fixed=tuple(k for k, e in entries.items() if e["fixed"] and not e["derived"]),
-        diagnostics=doc["fit"],
+        diagnostics=FitDiagnostics.from_dict(doc["fit"]),
         data=doc["data"],
         posterior=posterior or None,
     )
