@@ -12,7 +12,7 @@ posterior (``method="posterior"``: the fit, then ``POSTERIOR_STEPS`` emcee steps
 walkers; its parameters are the posterior medians, its errors in units of the posterior
 standard deviation, its wall time includes the fit; timed once per seed). Each
 configuration is fitted once to
-compile (its ``diagnostics["compile_time_s"]`` is the compile time), then on ``seeds``
+compile (its ``diagnostics.compile_time_s`` is the compile time), then on ``seeds``
 fresh synthetic tables (the model itself in float64 on uniform random direction pairs,
 log-normal noise of ``NOISE_SIGMA``); the row records the median wall time, the parameter
 error against the truth (max over the free entries of ``|p - t| / |t|``, and of

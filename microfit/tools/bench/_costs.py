@@ -92,8 +92,8 @@ def skip_table(n_eval=100_000, n_fit=2_000, repeats=7, fit_seeds=3, fit=True,
                     t0 = time.perf_counter()
                     fit_table(t, model, fix=fix)
                     ts.append(time.perf_counter() - t0)
-            fit_times[label] = (statistics.median(ts), warm.diagnostics["compile_time_s"],
-                                compiles, warm.diagnostics["n_free"])
+            fit_times[label] = (statistics.median(ts), warm.diagnostics.compile_time_s,
+                                compiles, warm.diagnostics.n_free)
             log(f"skip table fit {label}: {fit_times[label][0] * 1e3:.1f} ms")
         base_fit = fit_times[cases[0][0]][0]
         for row in rows:

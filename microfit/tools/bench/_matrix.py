@@ -137,6 +137,8 @@ class PosteriorRow:
     """A posterior seen through the attributes the bench reads from a FitResult."""
 
     def __init__(self, lsq_result, post):
+        from microfit.fitting.diagnostics import FitDiagnostics
+
         self.covariance_names = lsq_result.covariance_names
         self.params = dict(lsq_result.params)
         sd = []
@@ -150,8 +152,8 @@ class PosteriorRow:
             if np.size(self.params[name]) == 1 and np.ndim(lsq_result.params[name]) == 0:
                 self.params[name] = float(np.atleast_1d(self.params[name])[0])
         self.covariance = np.diag(np.square(sd))
-        self.diagnostics = dict(lsq_result.diagnostics, converged=bool(post.converged),
-                                steps=POSTERIOR_STEPS)
+        self.diagnostics = FitDiagnostics.from_dict(dict(
+            lsq_result.diagnostics, converged=bool(post.converged), steps=POSTERIOR_STEPS))
 
 
 def fit_config(table, model, c):
@@ -195,11 +197,11 @@ def bench_config(c, seeds, log=lambda m: None, repeats=3):
         rel, in_se = param_errors(res, model, truth)
         rels.append(rel)
         ses.append(in_se)
-        rms.append(res.diagnostics["residual_rms"])
-        steps.append(res.diagnostics["steps"])
-        conv += bool(res.diagnostics["converged"])
+        rms.append(res.diagnostics.residual_rms)
+        steps.append(res.diagnostics.steps)
+        conv += bool(res.diagnostics.converged)
     row = dict(c, label=config_label(c), seeds=len(seeds),
-               compile_s=float(warm.diagnostics["compile_time_s"]), cold_s=cold,
+               compile_s=float(warm.diagnostics.compile_time_s), cold_s=cold,
                wall_s=statistics.median(walls), wall_min_s=min(walls),
                rel_err=statistics.median(rels), rel_err_max=max(rels),
                err_se=statistics.median(ses), err_se_max=max(ses),

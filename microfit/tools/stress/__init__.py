@@ -24,7 +24,7 @@ float32) are excluded from the relative error and counted separately.
 
 "Claims convergence but is wrong"
 ---------------------------------
-A fit with ``diagnostics["converged"] == True`` is *falsely converged* when any of:
+A fit with ``diagnostics.converged == True`` is *falsely converged* when any of:
 
 1. a free parameter entry is further from the truth than ``FALSE_SE`` (5) standard errors
    and further than ``ABS_FLOOR`` (absolute, to tolerate a standard error of ~0), with

@@ -80,7 +80,7 @@ def judge_fit(result, model, truth, sigma=NOISE_SIGMA):
     d = result.diagnostics
     reasons = []
     worst_se = 0.0
-    bound = set(d.get("at_bound", []))
+    bound = set(d.at_bound or [])
     se_all = np.sqrt(np.clip(np.diag(result.covariance), 0, None))
     for i, label in enumerate(result.covariance_names):
         entry = parse_label(label)
@@ -218,13 +218,13 @@ def _stress_one_fit(k, case, counter, fit_rows, seed):
             return
     wrong, reasons, worst_se, chi2dof = judge_fit(res, model, truth3)
     d = res.diagnostics
-    row.update(converged=bool(d["converged"]), message=d["message"], wrong=wrong,
+    row.update(converged=bool(d.converged), message=d.message, wrong=wrong,
                reasons=reasons, worst_err_se=worst_se, chi2_dof=chi2dof,
-               steps=d.get("steps"), wall_s=time.perf_counter() - t0,
+               steps=d.steps, wall_s=time.perf_counter() - t0,
                params={k: np.asarray(v).tolist() for k, v in res.params.items()},
                non_finite=not all(np.all(np.isfinite(np.asarray(v, np.float64)))
                                   for v in res.params.values()))
     counter.add("fit: non-finite parameters", np.array([row["non_finite"]]), lambda _i: row)
     counter.add("fit: converged=True but wrong",
-                np.array([bool(d["converged"]) and wrong]), lambda _i: row)
+                np.array([bool(d.converged) and wrong]), lambda _i: row)
     fit_rows.append(row)
