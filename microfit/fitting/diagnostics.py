@@ -41,7 +41,8 @@ class FitDiagnostics(MutableMapping):
     """How one fit went, one field per key of the document's ``fit`` block (in its order).
 
     Construct with keyword arguments (every field optional) or :meth:`from_dict`; read
-    with attributes; write the document's block with :meth:`to_dict`.
+    with attributes; write the document's block with :meth:`to_dict` (not
+    ``dataclasses.asdict``/``replace``, which read an absent field as a present ``None``).
     """
 
     # -- the fit's configuration (lsq.fit, fit_batch)
