@@ -1,8 +1,12 @@
-"""`microfit stress --quick`: zero NaN/Inf and zero false "converged" on the quick grid.
+"""`microfit stress`: zero NaN/Inf and zero false "converged", every section of the grid run.
 
-The quick grid runs once per section (cached for the module); each test asserts one count.
-The Beckmann VNDF sampler's derivatives, once NaN (benchmarks/results/stress.md, Findings 2),
-are fixed and checked here like everything else.
+The suite runs every section of the quick grid on its smallest cases, once for the module:
+eval on the multiscatter configuration (the one tests/core/test_stability.py's covering set
+lacks), sampling on the Beckmann VNDF sampler (whose derivatives, once NaN, see
+benchmarks/results/stress.md, Findings 2, are fixed and checked here like everything else),
+the albedo table and all nine fits; each test asserts one count. The whole quick grid (the
+second eval configuration and the GGX anisotropic VNDF sampler too) is asserted, count by
+count, by ``python -m benchmarks.check_stress`` ([house] issue 23).
 """
 
 import json
@@ -15,9 +19,23 @@ from microfit.tools import stress
 KNOWN_BECKMANN_VNDF = "sample beckmann"
 
 
+#: The smallest case of each section of the quick grid (benchmarks/check_stress.py runs all).
+EVAL_MODEL = dict(ndf="ggx", multiscatter=True)
+SAMPLER = (dict(ndf="beckmann"), "vndf")
+
+
 @pytest.fixture(scope="module")
 def report():
-    return stress.run_stress(quick=True)
+    import microfit
+
+    quick_eval = [m for m in stress.eval_configs(True) if m == microfit.Model(**EVAL_MODEL)]
+    quick_sampler = [(m, s) for m, s in stress.sampler_cases(True)
+                     if (m, s) == (microfit.Model(**SAMPLER[0]), SAMPLER[1])]
+    assert len(quick_eval) == len(quick_sampler) == 1  # still cases of the quick grid
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(stress, "eval_configs", lambda quick: quick_eval)
+        patch.setattr(stress, "sampler_cases", lambda quick: quick_sampler)
+        return stress.run_stress(quick=True)
 
 
 def _nan_inf(report, keep):
