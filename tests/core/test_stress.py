@@ -2,11 +2,11 @@
 
 The suite runs every section of the quick grid on its smallest cases, once for the module:
 eval on the multiscatter configuration (the one tests/core/test_stability.py's covering set
-lacks), sampling on the Beckmann VNDF sampler (whose derivatives, once NaN, see
-benchmarks/results/stress.md, Findings 2, are fixed and checked here like everything else),
-the albedo table and all nine fits; each test asserts one count. The whole quick grid (the
-second eval configuration and the GGX anisotropic VNDF sampler too) is asserted, count by
-count, by ``python -m benchmarks.check_stress`` ([house] issue 23).
+lacks), sampling on the anisotropic GGX VNDF sampler, the albedo table and all nine fits;
+each test asserts one count. The whole quick grid (the second eval configuration and the
+Beckmann VNDF sampler too, whose derivatives, once NaN, see benchmarks/results/stress.md,
+Findings 2, are fixed: tests/core/test_sampling.py::test_beckmann_vndf_sample_derivatives)
+is asserted, count by count, by ``python -m benchmarks.check_stress`` ([house] issue 23).
 """
 
 import json
@@ -16,12 +16,9 @@ import pytest
 
 from microfit.tools import stress
 
-KNOWN_BECKMANN_VNDF = "sample beckmann"
-
-
 #: The smallest case of each section of the quick grid (benchmarks/check_stress.py runs all).
 EVAL_MODEL = dict(ndf="ggx", multiscatter=True)
-SAMPLER = (dict(ndf="beckmann"), "vndf")
+SAMPLER = (dict(ndf="ggx", anisotropic=True), "vndf")
 
 
 @pytest.fixture(scope="module")
@@ -38,8 +35,8 @@ def report():
         return stress.run_stress(quick=True)
 
 
-def _nan_inf(report, keep):
-    keys = [k for k, v in report["failed"].items() if v and keep(k)
+def _nan_inf(report):
+    keys = [k for k, v in report["failed"].items() if v
             and not any(t in k for t in ("wrong", "below horizon", "< 0", "!=", "outside",
                                          "raised"))]
     return {k: report["failed"][k] for k in keys}
@@ -60,12 +57,8 @@ def test_quick_grid_covers_every_section(report):
 
 
 def test_no_nan_or_inf(report):
-    bad = _nan_inf(report, lambda k: not k.startswith(KNOWN_BECKMANN_VNDF))
+    bad = _nan_inf(report)
     assert not bad, json.dumps({k: report["examples"].get(k) for k in bad}, indent=1)
-
-
-def test_no_nan_or_inf_in_beckmann_vndf(report):
-    assert not _nan_inf(report, lambda k: k.startswith(KNOWN_BECKMANN_VNDF))
 
 
 def test_no_false_convergence(report):
