@@ -106,9 +106,12 @@ def test_channel_structure_of_the_jacobian():
         shared = jnp.asarray([math.log(0.2), math.log(0.1), 0.3][:len(shared_names)])
         colour = {"f0": jnp.asarray([0.2, 0.5, 0.8]),
                   "diffuse_albedo": jnp.asarray([0.3, 0.1, 0.6])}
-        _, jac = solver.linearise(model, shared, colour, geometry(wi, wo))
-        full = jax.jacfwd(lambda sh, col: model.eval(solver.to_params(model, sh, col),
-                                                     wi, wo), argnums=(0, 1))(shared, colour)
+        geo = geometry(wi, wo)
+        # (each side one jitted program: eager, their primitives dispatch one by one)
+        _, jac = jax.jit(lambda sh, col: solver.linearise(model, sh, col, geo))(shared, colour)
+        full = jax.jit(jax.jacfwd(lambda sh, col: model.eval(solver.to_params(model, sh, col),
+                                                             wi, wo), argnums=(0, 1)))(shared,
+                                                                                       colour)
         for i in range(len(shared_names)):
             np.testing.assert_allclose(jac[i], full[0][:, :, i], rtol=1e-12, atol=1e-14)
         for m, name in enumerate(colour_names):
@@ -131,14 +134,16 @@ def test_affine_colour_basis(anisotropic):
         colour = {"f0": jnp.asarray([0.2, 0.5, 0.8]),
                   "diffuse_albedo": jnp.asarray([0.3, 0.1, 0.6])}
         geo = geometry(wi, wo)
-        b = solver.basis(model, shared, geo)
-        f = model.eval(solver.to_params(model, shared, colour), wi, wo)
+        # (each function one jitted program: eager, their primitives dispatch one by one)
+        basis = jax.jit(lambda sh: solver.basis(model, sh, geo))
+        value = jax.jit(lambda sh: model.eval(solver.to_params(model, sh, colour), wi, wo))
+        b = basis(shared)
+        f = value(shared)
         combo = (b[0][:, None] + colour["f0"] * b[1][:, None]
                  + colour["diffuse_albedo"] * b[2][:, None])
         np.testing.assert_allclose(combo, f, rtol=1e-12, atol=1e-14)
-        db = jax.jacfwd(lambda sh: solver.basis(model, sh, geo))(shared)
-        full = jax.jacfwd(lambda sh: model.eval(solver.to_params(model, sh, colour), wi,
-                                                wo))(shared)
+        db = jax.jit(jax.jacfwd(basis))(shared)
+        full = jax.jit(jax.jacfwd(value))(shared)
         combo_d = (db[0][:, None] + colour["f0"][:, None] * db[1][:, None]
                    + colour["diffuse_albedo"][:, None] * db[2][:, None])
         np.testing.assert_allclose(combo_d, full, rtol=1e-10, atol=1e-12)
