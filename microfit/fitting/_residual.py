@@ -11,6 +11,7 @@ from functools import partial
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from ..params import SPECS
 from .losses import residual_from_term
@@ -60,13 +61,15 @@ def objective_jit(z, problem, *, model, layout, loss):
 def columns(model, layout, loss, z, problem):
     """Per channel, the residual and its nonzero Jacobian columns ``[(entry, dr_c/dz_entry)]``.
 
-    One JVP per free entry, with every other parameter a constant, so each tangent flows only
-    through the terms that depend on it. A shared entry (the roughness) is differentiated once
-    for every channel; the entry ``k`` of a per-channel colour (``f0[k]``, ...) touches
-    channel ``k`` only, so it is never differentiated, stored or summed for the other channels
-    (the sparsity is structural). This is several times faster on XLA:CPU than ``jax.jacfwd``
+    One JVP per free parameter, with every other parameter a constant, so each tangent flows
+    only through the terms that depend on it. A shared entry (the roughness) is differentiated
+    once for every channel; the entry ``k`` of a per-channel colour (``f0[k]``, ...) touches
+    channel ``k`` only (the sparsity is structural), so one JVP with a tangent of ones on
+    every entry of the colour gives each channel its own column, and no column of another
+    channel is stored or summed. This is several times faster on XLA:CPU than ``jax.jacfwd``
     of the whole residual, whose vmapped ``(P, N)`` tangents defeat fusion, and one JVP per
-    entry (not per entry and channel) keeps the program, and its compile time, small. The
+    parameter (not per entry) keeps the program, and its compile time, small (a colour costs
+    one trace of the model, not one per channel). The
     chain rule through the bound transforms is the diagonal ``dp/dz``.
     """
     params = layout.unpack(z, problem.fixed)
@@ -75,20 +78,21 @@ def columns(model, layout, loss, z, problem):
     cols = [[] for _ in range(n_ch)]
     k = 0
     for name, size in zip(layout.names, layout.sizes):
-        colour = SPECS[name].colour
-        for j in range(size):
-            chans = (j,) if colour and size > 1 else tuple(range(n_ch))
-            value = params[name][j] if colour else params[name]
+        value = params[name]
 
-            def single(t, name=name, j=j, colour=colour, chans=chans):
-                q = dict(params)
-                q[name] = params[name].at[j].set(t) if colour else t
-                return _channels(model, loss, q, problem, chans)
+        def single(t, name=name):
+            return _channels(model, loss, dict(params, **{name: t}), problem, range(n_ch))
 
-            _, tangents = jax.jvp(single, (value,), (jnp.ones_like(value),))
-            for c, col in zip(chans, tangents):
-                cols[c].append((k, col * dpdz[k]))
-            k += 1
+        _, tangents = jax.jvp(single, (value,), (jnp.ones_like(value),))
+        if SPECS[name].colour and size > 1:
+            # Channel c depends on entry c of a colour only, so the one JVP with a tangent of
+            # ones on every entry gives each channel its own column.
+            for c in range(n_ch):
+                cols[c].append((k + c, tangents[c] * dpdz[k + c]))
+        else:
+            for c in range(n_ch):
+                cols[c].append((k, tangents[c] * dpdz[k]))
+        k += size
     values = _channels(model, loss, params, problem, range(n_ch))
     return [(values[c], cols[c]) for c in range(n_ch)]
 
@@ -128,27 +132,31 @@ def residual_with_jacobian(model, layout, loss, problem):
 
 
 def normal_terms(model, layout, loss, z, problem):
-    """``(J^T J, J^T r, r^T r)`` of the scaled residual, from :func:`columns`.
-
-    Built from 1-D sums of products of the nonzero columns, channel by channel, which XLA
-    fuses with the computation of the columns (a stacked ``(N, P)`` matrix product was
-    slower here, and the dense form sums products of columns known to be zero).
-    """
+    """``(J^T J, J^T r, r^T r)`` of the scaled residual, from :func:`columns`."""
     return normal_equations(columns(model, layout, loss, z, problem), layout.size, z.dtype)
 
 
 def normal_equations(cols, p, dtype):
-    """``(J^T J, J^T r, r^T r)`` from :func:`columns`' output ``cols`` (``p`` entries)."""
-    jtj = [[jnp.zeros((), dtype)] * p for _ in range(p)]
-    g = [jnp.zeros((), dtype)] * p
+    """``(J^T J, J^T r, r^T r)`` from :func:`columns`' output ``cols`` (``p`` entries).
+
+    Per channel, its nonzero columns stacked as ``A`` (``(N, E)``, ``E`` of the ``p`` entries)
+    and ``A^T A``, ``A^T r`` as matrix products, added into the entries' rows and columns. On
+    XLA:CPU with rows in chunks (:data:`~._problem.CHUNK_ROWS`) this is both faster and much
+    smaller than one reduction per pair of columns, which XLA compiled as a fusion each
+    (GGX anisotropic with diffuse, RGB: 76 fusions against 293, about a third less compile
+    time and half the run time of a chunk; benchmarks/results/compile.md). Each block is
+    symmetrised, so ``J^T J`` is exactly symmetric whatever the order of the product's sums.
+    """
+    jtj = jnp.zeros((p, p), dtype)
+    g = jnp.zeros((p,), dtype)
     rss = jnp.zeros((), dtype)
     for r, entries in cols:
-        for a, (ia, ca) in enumerate(entries):
-            g[ia] = g[ia] + jnp.sum(ca * r)
-            for ib, cb in entries[a:]:
-                v = jnp.sum(ca * cb)
-                jtj[ia][ib] = jtj[ia][ib] + v
-                if ib != ia:
-                    jtj[ib][ia] = jtj[ib][ia] + v
         rss = rss + jnp.sum(r * r)
-    return jnp.stack([jnp.stack(row) for row in jtj]), jnp.stack(g), rss
+        if not entries:
+            continue
+        idx = np.array([i for i, _ in entries], dtype=np.int32)
+        a = jnp.stack([c for _, c in entries], axis=-1)
+        block = a.T @ a
+        jtj = jtj.at[np.ix_(idx, idx)].add(0.5 * (block + block.T))  # exactly symmetric
+        g = g.at[idx].add(a.T @ r)
+    return jtj, g, rss
