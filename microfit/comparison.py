@@ -202,7 +202,7 @@ def compare(table, models=None, *, loss="log", fix=None, progress=False, **fit_o
     >>> cmp = compare(table, ["ggx", "beckmann", "ggx-aniso"])  # doctest: +SKIP
     >>> print(cmp.table())  # doctest: +SKIP
     """
-    from .fitting import ConvergenceWarning, fit
+    from .fitting import ConvergenceWarning, fit, shared_programs
     from .fitting.report import fit_statistics
 
     items = _as_variants(models)
@@ -218,7 +218,8 @@ def compare(table, models=None, *, loss="log", fix=None, progress=False, **fit_o
                 bar.set_postfix_str(name)
             names = set(model.param_names) | set(model.optional_param_names)
             own_fix = {k: v for k, v in (fix or {}).items() if k in names} or None
-            with warnings.catch_warnings():
+            # A variant without a diffuse lobe runs the programs of the one with it.
+            with warnings.catch_warnings(), shared_programs():
                 # Non-convergence is reported in the ranking (and the verdict), not warned
                 # once per variant.
                 warnings.simplefilter("ignore", ConvergenceWarning)

@@ -84,22 +84,29 @@ def roughness_candidates(model, fixed):
     return out
 
 
-def stack_candidates(model, fixed, dtype):
+def stack_candidates(model, fixed, dtype, diffuse_on=True):
     """:func:`roughness_candidates` as ``{name: (K,) numpy array of dtype}`` (cached: a
-    fit's fixed cost)."""
+    fit's fixed cost).
+
+    A model with a free diffuse albedo also gets ``"diffuse_on"`` (1, or 0 with
+    ``diffuse_on=False``: the albedo held at 0, so that the grid of the model without the
+    lobe runs this model's program; :mod:`._family`).
+    """
     key = (model, tuple((k, np.asarray(v).tobytes()) for k, v in sorted(fixed.items())),
-           np.dtype(dtype).name)
+           np.dtype(dtype).name, bool(diffuse_on))
     stacked = _CANDIDATES.get(key)
     if stacked is None:
         cands = roughness_candidates(model, fixed)
         stacked = {k: np.asarray([c[k] for c in cands], np.dtype(dtype)) for k in cands[0]}
+        if model.diffuse and "diffuse_albedo" not in fixed:
+            stacked["diffuse_on"] = np.full(len(cands), float(diffuse_on), np.dtype(dtype))
         for v in stacked.values():
             v.setflags(write=False)
         _CANDIDATES[key] = stacked
     return stacked
 
 
-#: :func:`stack_candidates` per (model, fixed values, dtype).
+#: :func:`stack_candidates` per (model, fixed values, dtype, diffuse_on).
 _CANDIDATES = {}
 
 
@@ -134,6 +141,8 @@ def colour_init(model, rough, fixed, geo, y, rows=1.0):
     F0 = 0 and 1, so no formula is repeated here. Residuals are weighted by ``1/y`` (close
     to the log loss), and by ``rows`` (0 on padding rows). Conductor and dielectric starts
     are mapped from that F0. Pure JAX: vmapped over candidates (and tables, in batch fits).
+    A free albedo whose candidate has ``diffuse_on`` 0 (:func:`stack_candidates`) is held
+    at 0 and F0 solved alone, as for the model without the lobe.
     """
     c_count = len(y)
     schlick = Model(ndf=model.ndf, anisotropic=model.anisotropic, masking=model.masking,
@@ -147,6 +156,7 @@ def colour_init(model, rough, fixed, geo, y, rows=1.0):
     b1 = model_values(schlick, dict(base, f0=jnp.ones(c_count, dtype)), geo)
     fit_f0 = not (model.fresnel == "schlick" and "f0" in fixed)
     fit_rho = model.diffuse and "diffuse_albedo" not in fixed
+    on = rough["diffuse_on"] > 0 if fit_rho else None  # (0: the albedo held at 0)
     f0s, rhos = [], []
     for c in range(c_count):
         a1 = b1[c] - b0[c]
@@ -164,7 +174,7 @@ def colour_init(model, rough, fixed, geo, y, rows=1.0):
             m11, m12, m22 = wa @ wa, wa @ wd, wd @ wd
             r1, r2 = wa @ wt, wd @ wt
             det = m11 * m22 - m12 * m12
-            f0 = (m22 * r1 - m12 * r2) / det
+            f0 = jnp.where(on, (m22 * r1 - m12 * r2) / det, r1 / m11)
             rho = (m11 * r2 - m12 * r1) / det
         elif fit_f0:
             f0 = (wa @ wt) / (wa @ wa)
@@ -174,6 +184,8 @@ def colour_init(model, rough, fixed, geo, y, rows=1.0):
         rhos.append(rho)
     f0 = jnp.clip(jnp.nan_to_num(jnp.stack(f0s), nan=0.5), 0.02, 0.98)
     rho = jnp.clip(jnp.nan_to_num(jnp.stack(rhos), nan=0.1), 0.01, 0.95)
+    if fit_rho:
+        rho = jnp.where(on, rho, 0.0)
     out = dict(base)
     out.pop("f90", None)
     if model.fresnel == "schlick":

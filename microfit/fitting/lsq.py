@@ -34,6 +34,7 @@ from ..model import Model
 from .. import cache
 from ..solve import delta_covariance
 from ._assess import assess
+from ._family import family_of
 from .diagnostics import FitDiagnostics
 from ._init import (GRID_ALPHAS, GRID_ROWS, grid_minima, grid_starts_jit, grid_table,
                     stack_candidates)
@@ -219,11 +220,12 @@ def _public(params, model):
 class _Solver:
     """The solver calls of one fit: static configuration, tolerances, the check."""
 
-    def __init__(self, model, layout, options, absolute):
+    def __init__(self, model, layout, options, absolute, family=None):
         self.layout = layout
         self.options = options
         self.static = dict(model=model, layout=layout, loss=options.loss,
                            step_tol=options.step_tol, absolute=absolute)
+        self.family = family  # (the shared chunk program of compare's variants, or None)
         self.tol = (np.asarray(options.rtol, options.dtype),
                     np.asarray(options.atol, options.dtype))
 
@@ -243,7 +245,7 @@ class _Solver:
             # Measured (a cold brushed-aluminium fit, 2,320 rows, aniso): the loop on the host
             # compiles only the chunk's normal equations, 15 s of compiling where the loop
             # inside a program (for one chunk) took 23 s; warm fits within ~20 ms of it.
-            return solve_chunks(limits, z0, problem, **self.static)
+            return solve_chunks(limits, z0, problem, family=self.family, **self.static)
         static = dict(self.static, solver=solver, max_steps=None if solver == "lm" else max_steps)
         out = cache.call(solve, static, limits, z0, problem)
         return jax.device_get(out)  # one host transfer; everything after it reads numpy
@@ -285,15 +287,22 @@ def _problem(table, fixed, options):
     return prepare_chunks(*args) if options.solver == "lm" else prepare(*args, pad=True)
 
 
-def _starts(stage_table, model, fixed, layout, init, options, diagnostics):
+def _starts(stage_table, model, fixed, layout, init, options, diagnostics, family=None):
     """The grid's problem, starts and objectives, and the candidates to solve from (the grid
-    always :data:`~._init.GRID_ROWS` rows, padded: one program for every table)."""
+    always :data:`~._init.GRID_ROWS` rows, padded: one program for every table; with a
+    :class:`~._family.Family`, the family's program with its extra entries held)."""
     grid = prepare(grid_table(stage_table, options.seed), options.loss, fixed,
                    options.log_floor, options.cauchy_c, options.dtype, pad=GRID_ROWS)
-    rough = stack_candidates(model, fixed, options.dtype)
-    zs, objs = cache.call(grid_starts_jit, dict(model=model, layout=layout,
-                                                   loss=options.loss), rough, grid)
+    if family is None:
+        rough = stack_candidates(model, fixed, options.dtype)
+        static = dict(model=model, layout=layout, loss=options.loss)
+    else:
+        rough = stack_candidates(family.model, fixed, options.dtype, diffuse_on=model.diffuse)
+        static = dict(model=family.model, layout=family.layout, loss=options.loss)
+    zs, objs = cache.call(grid_starts_jit, static, rough, grid)
     zs, objs = jax.device_get((zs, objs))
+    if family is not None:  # the variant's candidates and entries
+        zs, objs = zs[family.candidates][:, family.own], objs[family.candidates]
     objs = np.nan_to_num(objs, nan=np.inf)
     if init is not None:
         init = dict(init)
@@ -386,11 +395,13 @@ def _fit_impl(table, model, fixed, layout, init, options):
     stage_table = subsample(table, options.coarse, options.seed) if use_coarse else table
 
     problem = _problem(stage_table, fixed, options)
+    family = (family_of(model, layout, fixed, table.n_channels) if options.solver == "lm"
+              else None)
     grid, zs, objs, candidates = _starts(stage_table, model, fixed, layout, init, options,
-                                         diagnostics)
+                                         diagnostics, family)
     start = layout.unpack(jnp.asarray(candidates[0]), fixed)  # the report's "init" column
     diagnostics.init = {k: np.asarray(start[k], np.float64).tolist() for k in layout.names}
-    solver = _Solver(model, layout, options, absolute=table.sigma is not None)
+    solver = _Solver(model, layout, options, absolute=table.sigma is not None, family=family)
     runs = _multi_start(solver, candidates, problem, stage_table, options)
     best = runs[0][1]
     diagnostics.starts = [

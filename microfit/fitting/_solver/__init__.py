@@ -145,22 +145,33 @@ def chunk_terms_impl(z, problem, *, model, layout, loss):
 chunk_terms = jax.jit(chunk_terms_impl, static_argnames=("model", "layout", "loss"))
 
 
-def solve_chunks(limits, z0, chunks, *, model, layout, loss, step_tol, absolute):
+def solve_chunks(limits, z0, chunks, *, model, layout, loss, step_tol, absolute, family=None):
     """``"lm"`` on one table's row chunks: :func:`.lm.solve_host` with the normal equations
     summed over the chunks (every chunk dispatched before the one transfer back); returns a
-    :class:`SolveOutput` of numpy arrays."""
+    :class:`SolveOutput` of numpy arrays.
+
+    With a :class:`~.._family.Family` the chunk program is the family's, its normal
+    equations projected on the variant's entries (:meth:`~.._family.Family.project`).
+    """
     from .lm import solve_host
 
+    if family is None:
+        full, own = (lambda z: z), dict(model=model, layout=layout)
+    else:
+        full, own = family.full, dict(model=family.model, layout=family.layout)
     # Every chunk has the same shapes: one executable, looked up once.
-    program = cache.compiled(chunk_terms, dict(model=model, layout=layout, loss=loss), z0,
-                             chunks.parts[0])
+    program = cache.compiled(chunk_terms, dict(own, loss=loss), full(z0), chunks.parts[0])
 
     def terms(z):  # per step only the normal equations come back to the host
-        outs = jax.device_get([program(z, part)[:3] for part in chunks.parts])
-        return tuple(sum(o[k] for o in outs) for k in range(3))
+        outs = jax.device_get([program(full(z), part)[:3] for part in chunks.parts])
+        jtj, g, rss = (sum(o[k] for o in outs) for k in range(3))
+        return (jtj, g, rss) if family is None else (*family.project(jtj, g), rss)
 
     out = solve_host(limits, z0, terms, n_res=chunks.n_res, bounded=layout.bounded,
                      absolute=absolute, step_tol=step_tol)
-    last = jax.device_get([program(out.z, part) for part in chunks.parts])
+    last = jax.device_get([program(full(out.z), part) for part in chunks.parts])
     rows = np.concatenate([part.residuals for part in last])[: chunks.n_rows]
-    return out._replace(values=last[0].values, dpdz=last[0].dpdz, residuals=rows)
+    if family is None:
+        return out._replace(values=last[0].values, dpdz=last[0].dpdz, residuals=rows)
+    values, dpdz = jax.device_get((layout.unpack(out.z, {}), layout.jacobian_diag(out.z)))
+    return out._replace(values=values, dpdz=dpdz, residuals=rows)
