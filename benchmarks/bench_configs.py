@@ -14,9 +14,10 @@ Two measurements ([engine] issue 22), written to ``benchmarks/results/calibratio
   known sigma (given to the fit, so the covariance is absolute), each fitted by
   :func:`microfit.fit` with ``loss="sigma"`` (the maximum-likelihood loss of that noise; the
   default log loss weights the residuals by the noisy data and is biased by ~1.5 SE in F0
-  at 5 % noise on these tables); per free entry the z-score ``(estimate - truth) / stderr``. The
-  fraction with ``|z| < 1`` must lie within 2 binomial standard errors of 0.6827, a band
-  that fails both ways (error bars too small *and* too large).
+  at 5 % noise on these tables); per free entry the z-score ``(estimate - truth) / stderr``.
+  The fraction with ``|z| < 1``, pooled over a problem's entries, must lie within 2
+  binomial standard errors of 0.6827 (each entry's within 3.29), a band that fails both
+  ways (error bars too small *and* too large).
 
 Exit status 1 if a configuration misses its tolerance or a coverage leaves its band.
 
@@ -128,31 +129,46 @@ def _calibration_tables(model, truth, m, rows, noise, seed):
 
 
 def calibration(m=200, rows=400, noise=0.05):
-    """The calibration table (markdown lines) and the number of coverages out of band."""
-    half = 2 * math.sqrt(COVERAGE_1SD * (1 - COVERAGE_1SD))
+    """The calibration table (markdown lines) and the number of coverages out of band.
+
+    Per problem, the coverage pooled over its free entries must lie within 2 binomial
+    standard errors of 0.6827 (``n`` = tables x entries); per entry, within 3.29 (the
+    two-sided 0.1 % band: with ~40 entries a 2-SE band per entry would fail by chance in
+    most runs)."""
+    p = COVERAGE_1SD
     lines = [f"{m} tables of {rows} RGB rows per problem, Gaussian noise {noise:g} relative, "
-             "sigma given, `loss=\"sigma\"` (the maximum-likelihood loss of Gaussian noise); coverage = fraction of |z| < 1 over the "
-             f"tables (expected {COVERAGE_1SD:.4f}; band: 2 binomial SE of the entry's n).",
+             "sigma given, `loss=\"sigma\"` (the maximum-likelihood loss of Gaussian noise); "
+             f"coverage = fraction of |z| < 1 (expected {p:.4f}). Band: 2 binomial SE of the "
+             "problem's pooled coverage, 3.29 SE of each entry's.",
              "", "| problem | entry | converged | coverage | band | mean z | rms z |",
              "|---|---|---|---|---|---|---|"]
     failed = 0
-    for name, (model, truth, fixed, dtype) in PROBLEMS.items():
-        tables = _calibration_tables(model, truth, m, rows, noise, seed=len(name))
+    for index, (name, (model, truth, fixed, dtype)) in enumerate(PROBLEMS.items()):
+        tables = _calibration_tables(model, truth, m, rows, noise, seed=index)
         fits = [fit_quiet(t, model, fix=fixed, dtype=dtype, loss="sigma")[0] for t in tables]
         conv = np.array([bool(f.converged) for f in fits])
+        pooled = []
         for label in fits[0].covariance_names:
             z = np.array([_z(f, parse_label(label), truth) for f in fits])[conv]
-            n = len(z)
-            cover = float(np.mean(np.abs(z) < 1))
-            band = half / math.sqrt(max(n, 1))
-            ok = abs(cover - COVERAGE_1SD) <= band
-            failed += not ok
-            lines.append(f"| {name} | {label} | {conv.sum()}/{m} | {cover:.3f}"
-                         f"{'' if ok else ' **OUT**'} | +-{band:.3f} | {np.mean(z):+.3f} | "
-                         f"{np.sqrt(np.mean(z * z)):.3f} |")
-            print(lines[-1], flush=True)
+            pooled.append(np.abs(z) < 1)
+            failed += _row(lines, name, label, f"{conv.sum()}/{m}", pooled[-1], 3.29, z)
+        failed += _row(lines, name, "**pooled**", "", np.concatenate(pooled), 2.0)
     lines.append(f"\n{failed} coverage(s) out of band")
     return lines, failed
+
+
+def _row(lines, problem, entry, converged, covered, k, z=None):
+    """One table row (``covered``: ``|z| < 1`` per fit); returns 1 if the coverage is
+    outside ``k`` binomial SE."""
+    n = len(covered)
+    cover = float(np.mean(covered)) if n else float("nan")
+    band = k * math.sqrt(COVERAGE_1SD * (1 - COVERAGE_1SD) / max(n, 1))
+    ok = abs(cover - COVERAGE_1SD) <= band
+    stats = ("", "") if z is None else (f"{np.mean(z):+.3f}", f"{np.sqrt(np.mean(z * z)):.3f}")
+    lines.append(f"| {problem} | {entry} | {converged} | {cover:.3f}{'' if ok else ' **OUT**'} "
+                 f"| +-{band:.3f} | {stats[0]} | {stats[1]} |")
+    print(lines[-1], flush=True)
+    return int(not ok)
 
 
 def _z(result, label, truth):

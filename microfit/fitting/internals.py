@@ -18,8 +18,12 @@ from ._ensemble import RunSettings as RunSettings
 from ._ensemble import initial_positions as initial_positions
 from ._ensemble import reduce_run as reduce_run
 from ._ensemble import run_ensemble as run_ensemble
+from ._init import GRID_ROWS as GRID_ROWS
 from ._init import best_start as best_start  # the grid start
 from ._init import best_starts_stacked as best_starts_stacked
+from ._init import grid_starts as grid_starts
+from ._init import grid_table as grid_table
+from ._init import stack_candidates as stack_candidates
 from ._layout import Layout as Layout  # the free parameters as one vector
 from ._layout import layout_for as layout_for
 from ._logprob import BatchedLogProb as BatchedLogProb  # the posterior's log density
@@ -44,6 +48,7 @@ from ._residual import residual as residual
 from ._solver import SUCCESS as SUCCESS  # the solvers
 from ._solver import Limits as Limits
 from ._solver import SolveOutput as SolveOutput
+from ._solver import chunk_terms_impl as chunk_terms_impl
 from ._solver import solve as solve
 from ._solver import solve_chunks as solve_chunks
 from ._solver.lm import DAMPING as DAMPING  # the LM solver's initial damping
@@ -55,7 +60,8 @@ from ._texel_batch import stack_tables as stack_tables
 from ._texel_batch import unsupported as unsupported
 
 __all__ = [
-    "BATCH_AXES", "CHUNK_ROWS", "COARSE_SIZE", "Chunks", "DAMPING", "ILL_CONDITION", "MIN_BUCKET",
+    "BATCH_AXES", "CHUNK_ROWS", "COARSE_SIZE", "Chunks", "DAMPING", "GRID_ROWS", "ILL_CONDITION",
+    "MIN_BUCKET", "chunk_terms_impl", "grid_starts", "grid_table", "stack_candidates",
     "SUCCESS", "BatchedLogProb", "Laplace", "Layout", "Limits", "RunSettings", "SolveOutput",
     "assess", "assess_one", "assess_stacked", "batched", "best_start", "best_starts_stacked",
     "bucket_size", "build_target", "columns", "compile_log_prob", "derived_names",
