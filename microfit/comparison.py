@@ -24,8 +24,12 @@ D. J. C. MacKay, *Information Theory, Inference, and Learning Algorithms*, CUP 2
 from __future__ import annotations
 
 import math
+import os
 import warnings
-from dataclasses import asdict, dataclass, field
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import asdict, dataclass, field, replace
+
+import jax
 
 from .fresnel import FRESNELS
 from .model import Model
@@ -173,6 +177,17 @@ def _as_variants(models):
     return items
 
 
+#: Threads over the variants' families (each family compiles its own programs; XLA compiles
+#: outside Python's lock): 2, or 1 on a one-core machine.
+_COMPILE_THREADS = min(2, os.cpu_count() or 1)
+
+
+def _family_key(model):
+    """The variants that share compiled programs (:func:`microfit.fitting.shared_programs`):
+    those equal but for anisotropy and the diffuse lobe."""
+    return replace(model, anisotropic=True, diffuse=True)
+
+
 def compare(table, models=None, *, loss="log", fix=None, progress=False, **fit_options):
     """Fit each model variant to ``table`` and rank the variants by BIC.
 
@@ -206,35 +221,58 @@ def compare(table, models=None, *, loss="log", fix=None, progress=False, **fit_o
     from .fitting.report import fit_statistics
 
     items = _as_variants(models)
-    fitted, failed = [], []
     bar = None
     if progress:
         from tqdm.auto import tqdm
 
         bar = tqdm(total=len(items), desc="compare", unit="fit")
-    try:
-        for name, model in items:
-            if bar is not None:
-                bar.set_postfix_str(name)
-            names = set(model.param_names) | set(model.optional_param_names)
-            own_fix = {k: v for k, v in (fix or {}).items() if k in names} or None
-            # A variant without a diffuse lobe runs the programs of the one with it.
-            with warnings.catch_warnings(), shared_programs():
-                # Non-convergence is reported in the ranking (and the verdict), not warned
-                # once per variant.
-                warnings.simplefilter("ignore", ConvergenceWarning)
-                try:
-                    result = fit(table, model, loss=loss, fix=own_fix, **fit_options)
-                except (ValueError, RuntimeError) as err:
-                    failed.append((name, str(err)))
-                    result = None
-            if result is not None:
-                fitted.append(RankedFit(name, model, result, fit_statistics(result)))
+
+    def fit_one(name, model):
+        names = set(model.param_names) | set(model.optional_param_names)
+        own_fix = {k: v for k, v in (fix or {}).items() if k in names} or None
+        try:
+            return fit(table, model, loss=loss, fix=own_fix, **fit_options), None
+        except (ValueError, RuntimeError) as err:
+            return None, str(err)
+        finally:
             if bar is not None:
                 bar.update(1)
+
+    x64 = bool(jax.config.jax_enable_x64)  # (a thread starts with JAX's defaults)
+
+    def fit_family(members):
+        # The variants of one family run its programs (microfit.fitting.shared_programs).
+        with jax.enable_x64(x64), shared_programs():
+            return [(i, fit_one(name, model)) for i, (name, model) in members]
+
+    families = {}
+    for i, item in enumerate(items):
+        families.setdefault(_family_key(item[1]), []).append((i, item))
+    outcomes = {}
+    try:
+        with warnings.catch_warnings():
+            # Non-convergence is reported in the ranking (and the verdict), not warned once
+            # per variant.
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            groups = list(families.values())
+            workers = min(len(groups), _COMPILE_THREADS)
+            if workers > 1:  # families compile (and fit) side by side
+                with ThreadPoolExecutor(workers) as pool:
+                    done = list(pool.map(fit_family, groups))
+            else:
+                done = [fit_family(group) for group in groups]
+        for group in done:
+            outcomes.update(group)
     finally:
         if bar is not None:
             bar.close()
+    fitted, failed = [], []
+    for i, (name, model) in enumerate(items):  # in the order asked for
+        result, error = outcomes[i]
+        if result is None:
+            failed.append((name, error))
+        else:
+            fitted.append(RankedFit(name, model, result, fit_statistics(result)))
     return rank(fitted, failed, table)
 
 

@@ -19,6 +19,7 @@ import collections
 import hashlib
 import os
 import platform
+import threading
 import time
 from pathlib import Path
 
@@ -72,6 +73,11 @@ _TABLES = [_COMPILED]
 #: Compilations (``count``, ``seconds``) and executables loaded from the persistent cache
 #: (``loaded``, ``load_seconds``); tests count them, fits report them.
 COMPILE_STATS = {"count": 0, "seconds": 0.0, "loaded": 0, "load_seconds": 0.0}
+
+#: Guards the tables and counters, and gives each key one compile when threads ask for the
+#: same program (``microfit compare`` fits its families in threads).
+_LOCK = threading.Lock()
+_KEY_LOCKS = {}
 
 #: The persistent store in use (None: in memory only).
 _STORE = {"store": None}
@@ -187,10 +193,20 @@ def compiled(jitted, static, *dynamic, cache=None, stats=None):
         treedef,
         tuple((_aval_key(x), x64) for x in leaves),
     )
-    executable = cache.get(key)
-    if executable is None:
-        executable = _persistent(jitted, static, dynamic, leaves, treedef, stats)
-        cache[key] = executable
+    with _LOCK:
+        executable = cache.get(key)
+        if executable is not None:
+            return executable
+        key_lock = _KEY_LOCKS.setdefault(key, threading.Lock())
+    with key_lock:  # another thread compiling this key: wait for it, then use its program
+        with _LOCK:
+            executable = cache.get(key)
+        if executable is None:
+            executable = _persistent(jitted, static, dynamic, leaves, treedef, stats)
+            with _LOCK:
+                cache[key] = executable
+    with _LOCK:
+        _KEY_LOCKS.pop(key, None)
     return executable
 
 
@@ -218,16 +234,19 @@ def _persistent(jitted, static, dynamic, leaves, treedef, stats):
             t0 = time.perf_counter()
             executable = _load(store, entry_key, dynamic, avals)
             if executable is not None:
-                stats["loaded"] = stats.get("loaded", 0) + 1
-                stats["load_seconds"] = stats.get("load_seconds", 0.0) + time.perf_counter() - t0
+                with _LOCK:
+                    stats["loaded"] = stats.get("loaded", 0) + 1
+                    stats["load_seconds"] = (stats.get("load_seconds", 0.0)
+                                             + time.perf_counter() - t0)
                 return executable
     hook = _NOTICE["hook"]
     if hook is not None:
         hook(getattr(jitted, "__name__", "a program"))
     t0 = time.perf_counter()
     executable = jitted.lower(*dynamic, **static).compile()
-    stats["count"] += 1
-    stats["seconds"] += time.perf_counter() - t0
+    with _LOCK:
+        stats["count"] += 1
+        stats["seconds"] += time.perf_counter() - t0
     if entry_key is not None:
         description = _jax_compat.describe(executable)
         if description is not None:
