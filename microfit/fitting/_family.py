@@ -18,10 +18,10 @@ The solver's normal equations are the family's projected on the host, ``E^T J^T 
 isotropic ones of an anisotropic grid). ``microfit compare``'s 8 default variants then
 compile the programs of 2 configurations instead of 8, answers equal to rounding.
 
-Only where several variants are fitted: a single fit keeps its own, smaller program (an
-isotropic fit through the anisotropic program would pay about twice the compile and the
-run time). The NDF as run-time data did not pay: one program with a switch over both NDFs
-compiled as long as the two programs (``benchmarks/results/compile.md``).
+Only where several variants are fitted: a single fit keeps its own, smaller programs (an
+isotropic GGX fit through its family's would pay 1.5x the compile and 1.4x the run time of
+a chunk). The NDF as run-time data did not pay: one program with a switch over both NDFs
+compiled as long as the two programs (``benchmarks/results/compile_notes.md``).
 
 References: B. Walter et al., EGSR 2007; E. Heitz, "Understanding the Masking-Shadowing
 Function in Microfacet-Based BRDFs", JCGT 3(2), 2014.

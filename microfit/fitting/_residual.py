@@ -143,8 +143,8 @@ def normal_equations(cols, p, dtype):
     and ``A^T A``, ``A^T r`` as matrix products, added into the entries' rows and columns. On
     XLA:CPU with rows in chunks (:data:`~._problem.CHUNK_ROWS`) this is both faster and much
     smaller than one reduction per pair of columns, which XLA compiled as a fusion each
-    (GGX anisotropic with diffuse, RGB: 76 fusions against 293, about a third less compile
-    time and half the run time of a chunk; benchmarks/results/compile.md). Each block is
+    (GGX anisotropic with diffuse, RGB: 76 fusions against 293, about a quarter less compile
+    time and half the run time of a chunk; benchmarks/results/compile_notes.md). Each block is
     symmetrised, so ``J^T J`` is exactly symmetric whatever the order of the product's sums.
     """
     jtj = jnp.zeros((p, p), dtype)

@@ -153,8 +153,9 @@ FULL_TIME = "about 2.5 min"
 def add_arguments(parser):
     """Add the ``microfit stress`` options to an argparse parser."""
     parser.add_argument("--quick", action="store_true",
-                        help=f"a small grid, as the tests run it ({QUICK_TIME}; the full "
-                             f"grid takes {FULL_TIME} on the idle machine)")
+                        help=f"a small grid, as benchmarks/check_stress.py asserts it "
+                             f"({QUICK_TIME}; the full grid takes {FULL_TIME} on the idle "
+                             "machine)")
     parser.add_argument("-o", "--output", metavar="REPORT.md",
                         help="write the Markdown report here (default: print it)")
     parser.add_argument("--json", metavar="REPORT.json", help="also write the report as JSON")
