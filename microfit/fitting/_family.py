@@ -36,9 +36,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from ..params import SPECS, to_unconstrained
+from ..params import to_unconstrained
 from ._init import grid_shapes
-from ._layout import Layout
+from ._layout import Layout, layout_for
 
 __all__ = ["Family", "family_of", "shared_programs"]
 
@@ -47,8 +47,9 @@ _SHARED = contextvars.ContextVar("microfit_shared_programs", default=False)
 
 @contextmanager
 def shared_programs():
-    """Within the block, fits of models without a diffuse lobe run the compiled programs of
-    the same models with one (answers equal to rounding; :mod:`microfit.fitting._family`)."""
+    """Within the block, a fit runs the compiled programs of its model's family, the
+    anisotropic model with a diffuse lobe (answers equal to rounding;
+    :mod:`microfit.fitting._family`). ``microfit compare`` fits its variants inside it."""
     token = _SHARED.set(True)
     try:
         yield
@@ -94,10 +95,8 @@ def family_of(model, layout, fixed, n_channels):
     allowed = set(big.param_names) | set(big.optional_param_names)
     if any(name not in allowed for name in fixed):
         return None  # (an isotropic alpha held fixed has no place in the family)
-    names = [n for n in big.param_names if n not in fixed]
-    sizes = [n_channels if SPECS[n].colour else 1 for n in names]
-    family = Layout(tuple(names), tuple(sizes))
-    start = dict(zip(names, np.cumsum([0] + sizes[:-1]).tolist()))
+    family = layout_for(big, fixed, n_channels)
+    start = dict(zip(family.names, np.cumsum((0,) + family.sizes[:-1]).tolist()))
     embed = np.zeros((family.size, layout.size))
     offset = np.zeros(family.size)
     own = np.zeros(layout.size, dtype=int)
