@@ -388,9 +388,12 @@ def test_a_stale_socket_or_a_public_folder_falls_back(tmp_path, twins):
 
 def test_interrupted_client_leaves_only_whole_files(server, tmp_path):
     """Ctrl-C in the client mid-run: status 130, the in-process message, every JSON written
-    is whole, no temporary file; the server serves the next request."""
-    for i in range(40):
-        _table(tmp_path / f"t{i:02d}.csv", seed=100 + i)
+    is whole, no temporary file; the server serves the next request. (200 tables: the run
+    must outlast the signal's way from the first JSON to the client; with 40 the warm fits,
+    ~20 ms each, had all finished before it arrived.)"""
+    n = 200
+    for i in range(n):
+        _table(tmp_path / f"t{i:03d}.csv", seed=100 + i)
     client = subprocess.Popen(CMD + ["fit", ".", "--out-dir", "out", "-q"], cwd=tmp_path,
                               env=server, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     out = tmp_path / "out"
@@ -402,12 +405,12 @@ def test_interrupted_client_leaves_only_whole_files(server, tmp_path):
     assert client.wait(timeout=120) == 130
     assert client.stderr.read().decode().strip().endswith("microfit: interrupted")
     written = sorted(out.iterdir())
-    assert 0 < len(written) < 40
+    assert 0 < len(written) < n
     for path in written:
         assert path.suffix == ".json", path
         json.loads(path.read_text())
     assert _served_count(server) is not None
-    again = _run(["fit", "t00.csv", "-o", "again.json", "-q"], server, tmp_path)
+    again = _run(["fit", "t000.csv", "-o", "again.json", "-q"], server, tmp_path)
     assert again.returncode == 0, again.stderr
 
 
