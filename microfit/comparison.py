@@ -212,6 +212,13 @@ def compare(table, models=None, *, loss="log", fix=None, progress=False, **fit_o
         ``ranking`` best first (lowest BIC); a variant whose fit raised is listed in
         ``failed`` with its message, never silently dropped.
 
+    Notes
+    -----
+    The variants of one NDF (and Fresnel, masking) run the compiled programs of their
+    family, the anisotropic model with a diffuse lobe (:func:`microfit.fitting.shared_programs`;
+    answers equal to rounding), and the families are fitted side by side in two threads, so a
+    first compare of the 8 default variants compiles 6 programs, not 18.
+
     Examples
     --------
     >>> cmp = compare(table, ["ggx", "beckmann", "ggx-aniso"])  # doctest: +SKIP
