@@ -386,16 +386,24 @@ def test_a_stale_socket_or_a_public_folder_falls_back(tmp_path, twins):
         assert "stopped" in _run(["serve", "--stop"], env, "/").stdout
 
 
+#: Python started as a shell starts a command: SIGINT at its default disposition. A test
+#: process may run with SIGINT ignored (measured: the suite's xdist worker, after files run
+#: before this one; cause not found), and an ignored signal is inherited across exec, so a
+#: client started from it cannot be interrupted. This sets the default, then execs the command.
+INTERRUPTIBLE = [sys.executable, "-c",
+                 "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+                 "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])"]
+
+
 def test_interrupted_client_leaves_only_whole_files(server, tmp_path):
     """Ctrl-C in the client mid-run: status 130, the in-process message, every JSON written
-    is whole, no temporary file; the server serves the next request. (200 tables: the run
-    must outlast the signal's way from the first JSON to the client; with 40 the warm fits,
-    ~20 ms each, had all finished before it arrived.)"""
-    n = 200
+    is whole, no temporary file; the server serves the next request."""
+    n = 40
     for i in range(n):
-        _table(tmp_path / f"t{i:03d}.csv", seed=100 + i)
-    client = subprocess.Popen(CMD + ["fit", ".", "--out-dir", "out", "-q"], cwd=tmp_path,
-                              env=server, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        _table(tmp_path / f"t{i:02d}.csv", seed=100 + i)
+    client = subprocess.Popen(INTERRUPTIBLE + CMD[1:] + ["fit", ".", "--out-dir", "out", "-q"],
+                              cwd=tmp_path, env=server, stdout=subprocess.PIPE,
+                              stderr=subprocess.PIPE)
     out = tmp_path / "out"
     deadline = time.monotonic() + 300
     while time.monotonic() < deadline and not (
@@ -410,7 +418,7 @@ def test_interrupted_client_leaves_only_whole_files(server, tmp_path):
         assert path.suffix == ".json", path
         json.loads(path.read_text())
     assert _served_count(server) is not None
-    again = _run(["fit", "t000.csv", "-o", "again.json", "-q"], server, tmp_path)
+    again = _run(["fit", "t00.csv", "-o", "again.json", "-q"], server, tmp_path)
     assert again.returncode == 0, again.stderr
 
 
