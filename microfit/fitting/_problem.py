@@ -20,7 +20,6 @@ from ..data import MeasurementTable
 from ..model import geometry
 from ..solve.constants import LOG_FLOOR, floor_eps
 from .. import cache
-from .losses import data_term
 
 __all__ = ["LOG_FLOOR", "COARSE_SIZE", "BATCH_AXES", "CHUNK_ROWS", "Problem", "Chunks",
            "prepare", "prepare_chunks", "prepare_stacked", "host_terms", "subsample",
@@ -36,7 +35,7 @@ COARSE_SIZE = 2000
 class Problem(NamedTuple):
     """The data of one fit (or, from :func:`prepare_stacked`, of a stack of fits).
 
-    ``y``, ``term`` and ``scale`` are tuples of per-channel 1-D arrays (``scale``, ``cos_i``
+    ``y`` and ``scale`` are tuples of per-channel 1-D arrays (``scale``, ``cos_i``
     and ``rows`` are scalars when the table has no sigma and no weight, resp. the loss is not
     the cosine loss, resp. the table is not padded). Stacked problems carry a leading batch
     axis on every field whose :data:`BATCH_AXES` entry is 0.
@@ -48,8 +47,6 @@ class Problem(NamedTuple):
     """:func:`microfit.model.geometry` of the table's directions."""
     y: tuple
     """The measured values, per channel."""
-    term: tuple
-    """The parameter-independent part of the residual (:func:`~.losses.data_term`)."""
     eps: object
     """The log floor, per channel."""
     cos_i: object
@@ -86,7 +83,7 @@ class Chunks(NamedTuple):
 CHUNK_ROWS = 2048
 
 #: vmap axes of the fields of a stacked :class:`Problem`.
-BATCH_AXES = Problem(None, 0, 0, 0, 0, 0, 0, None, None, 0, None)
+BATCH_AXES = Problem(None, 0, 0, 0, 0, 0, None, None, 0, None)
 
 #: The smallest row bucket of a padded problem.
 MIN_BUCKET = 64
@@ -231,7 +228,6 @@ def _device_terms_impl(matrix, eps, shared, *, loss, spec):
         fixed=fixed,
         geo=geometry(wi, wo),
         y=y_cols,
-        term=tuple(data_term(loss, yc, eps[k]) for k, yc in enumerate(y_cols)),
         eps=eps,
         cos_i=wi[:, 2] if loss == "cosine" else one,
         scale=tuple(one for _ in range(c)) if scale is None else

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..params import SPECS
-from .losses import residual_from_term
+from .losses import residual as loss_residual
 
 __all__ = ["model_values", "residual", "columns", "jacobian", "residual_with_jacobian",
            "normal_terms", "normal_equations", "objective", "objective_jit"]
@@ -34,8 +34,8 @@ def _channels(model, loss, params, problem, chans):
     evaluation for all of them)."""
     f = model_values(model, params, problem.geo)
     return tuple(
-        residual_from_term(loss, f[c], problem.term[c], problem.eps[c], problem.cos_i,
-                           problem.scale[c], problem.cauchy_c) * problem.norm * problem.rows
+        loss_residual(loss, f[c], problem.y[c], problem.eps[c], problem.cos_i,
+                      problem.scale[c], problem.cauchy_c) * problem.norm * problem.rows
         for c in chans
     )
 

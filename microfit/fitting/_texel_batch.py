@@ -36,12 +36,12 @@ import math
 from typing import NamedTuple
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 
 from ..params import SPECS, at_bound, to_unconstrained
 from ..solve import SolverConfig, delta_covariance, floor_eps, judge, run_lanes
 from ..solve.constants import LANE_ALPHA_MIN, MAX_STEPS_CODES, SUCCESS
+from ..solve.logloss import log_residual
 from ..solve.verdict import floor_weights, take
 from .. import cache
 from ._assess import assess
@@ -143,11 +143,9 @@ def _normal_impl(z, values, wi, wo, eps, *, model, layout, shared):
     norm = 1.0 / math.sqrt(n * c)
 
     def lane(z, y, wi, wo, eps):
-        term = jnp.log(y + eps)
-
         def resid(z):
             f = model.eval(layout.unpack(z, {}), wi, wo)
-            return ((jnp.log(f + eps) - term) * norm).reshape(-1)
+            return (log_residual(f, y, eps) * norm).reshape(-1)
 
         r = resid(z)
         jac = jax.jacfwd(resid)(z)

@@ -61,7 +61,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from ..choices import LOSSES as LOSSES  # the valid names (one home, import-free)
-from ..solve.logloss import log_residual, log_term
+from ..solve.logloss import log_residual
 
 __all__ = ["LOSSES", "residual", "RobustStart", "robust_start", "downweighted"]
 
@@ -96,7 +96,7 @@ def normalised_log_residuals(table, model, params, log_floor=None):
 
     eps, scale = host_terms(table, "robust", log_floor)
     f = np.asarray(model.eval(model.params(**params), table.wi, table.wo))
-    t = log_residual(f, log_term(table.values, eps, xp=np), eps, xp=np)
+    t = log_residual(f, table.values, eps, xp=np)
     return t if scale is None else t * scale
 
 
@@ -151,29 +151,23 @@ def downweighted(table, model, params, scale, log_floor=None):
     return int(np.count_nonzero(np.any(np.abs(t) > limit, axis=1)))
 
 
-def data_term(loss, data, eps):
-    """The parameter-independent part of the residual of ``loss`` for one channel.
+def residual(loss, model_values, data, eps, cos_i, scale, cauchy_c=None):
+    """Per-sample residual of ``loss`` for one channel (all arguments 1-D or broadcastable).
 
-    ``log(data + eps)`` for the log and robust losses, ``data`` otherwise: computed once
-    per table, not at every solver step.
+    ``data`` is the measured ``y``, ``eps`` the log floor, ``scale`` the per-sample
+    factor (``1/sigma``-type or ``sqrt(weight)``, 1 if none), ``cauchy_c`` the scale of the
+    robust loss.
     """
-    if loss in ("log", "robust"):
-        return log_term(data, eps)
-    return data
-
-
-def residual_from_term(loss, model_values, term, eps, cos_i, scale, cauchy_c=None):
-    """:func:`residual` with the data given as its :func:`data_term`."""
     if loss == "log":
-        r = log_residual(model_values, term, eps)
+        r = log_residual(model_values, data, eps)
     elif loss == "relative":
-        r = (model_values - term) / (term + eps)
+        r = (model_values - data) / (data + eps)
     elif loss == "cosine":
-        r = (model_values - term) * cos_i
+        r = (model_values - data) * cos_i
     elif loss == "sigma":
-        r = model_values - term
+        r = model_values - data
     elif loss == "robust":  # damped after the normalisation: c is in its units
-        r = log_residual(model_values, term, eps) * scale
+        r = log_residual(model_values, data, eps) * scale
         u = (r / cauchy_c) ** 2
         small = u < 1e-8
         u_safe = jnp.where(small, 1.0, u)
@@ -182,12 +176,3 @@ def residual_from_term(loss, model_values, term, eps, cos_i, scale, cauchy_c=Non
         raise ValueError(f"unknown loss {loss!r}; valid: {', '.join(map(repr, LOSSES))}")
     return r * scale
 
-
-def residual(loss, model_values, data, eps, cos_i, scale, cauchy_c=None):
-    """Per-sample residual of ``loss`` for one channel (all arguments 1-D or broadcastable).
-
-    ``eps`` is the log floor, ``scale`` the per-sample factor (``1/sigma``-type or
-    ``sqrt(weight)``, 1 if none), ``cauchy_c`` the scale of the robust loss.
-    """
-    term = data_term(loss, data, eps)
-    return residual_from_term(loss, model_values, term, eps, cos_i, scale, cauchy_c)

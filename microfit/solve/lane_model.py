@@ -120,7 +120,7 @@ def normal_terms(model, shared, colour, lane):
     bs, ds, gs, gcs = [], [], [0.0] * s, []
     for c, (fc, jac) in enumerate(_channel_columns(model, shared, colour, lane.geo)):
         inv = lane.weight[c] / (fc + lane.eps[c])  # d log(f + eps) / df, times the weight
-        r = log_residual(fc, lane.term[c], lane.eps[c]) * lane.weight[c]
+        r = log_residual(fc, lane.y[c], lane.eps[c]) * lane.weight[c]
         cols = [d * inv for d in jac]
         rss = rss + jnp.sum(r * r)
         for i in range(s):

@@ -100,11 +100,11 @@ class TexelFit(NamedTuple):
 
 
 class LaneData(NamedTuple):
-    """Data of one texel: ``geo = (wi, wo)``, the log data ``term`` (C, M), the per-sample
+    """Data of one texel: ``geo = (wi, wo)``, the data ``y`` (C, M; 1 where dropped), the per-sample
     ``weight`` (C, M; 0 for dropped samples), the log floor ``eps`` (C,)."""
 
     geo: tuple
-    term: jax.Array
+    y: jax.Array
     weight: jax.Array
     eps: jax.Array
 

@@ -14,7 +14,6 @@ from .arrow import Normal
 from .constants import LANE_ALPHAS, floor_eps
 from .lane_model import basis
 from .lane_records import LaneData, LaneState, free_names
-from .logloss import log_term
 
 __all__ = ["ISOTROPIC_START", "grid_candidates", "start_lane"]
 
@@ -96,13 +95,13 @@ def _normal_terms_shape(shared, n_ch, n_col, dtype):
 
 
 def _lane(y, weight, geo):
-    """The log data and floor of one texel (``y``, ``weight``: (C, M))."""
+    """The data and log floor of one texel (``y``, ``weight``: (C, M))."""
     peak = jnp.max(jnp.where(weight > 0, y, 0.0), axis=1)
     # (at least the smallest normal number: a texel whose samples all underflow must not
     # get a floor that XLA:CPU flushes to zero, and 0 / 0 in its degrees of freedom)
     eps = floor_eps(peak, jnp)
     ypos = jnp.where(weight > 0, jnp.maximum(y, 0.0), 1.0)
-    return LaneData(geo, log_term(ypos, eps[:, None]), weight, eps), ypos
+    return LaneData(geo, ypos, weight, eps), ypos
 
 
 def _dof(model, lane, ypos):
@@ -115,14 +114,14 @@ def _dof(model, lane, ypos):
     estimate the noise from): :func:`~.lane_verdict.lane_result` then marks the texel
     unidentifiable.
     """
-    n_free = len(free_names(model)[0]) + len(free_names(model)[1]) * lane.term.shape[0]
+    n_free = len(free_names(model)[0]) + len(free_names(model)[1]) * lane.y.shape[0]
     w = jnp.where(lane.weight > 0, ypos / (ypos + lane.eps[:, None]), 0.0)
     return jnp.sum(w * w) - n_free
 
 
 def start_lane(y, weight, geo, cands, *, config):
     """The start of one texel: its :class:`LaneState` at the refined grid point, its log data
-    ``(term, weight, eps)`` and its raw effective degrees of freedom."""
+    ``(y, weight, eps)`` and its raw effective degrees of freedom."""
     model = config.model
     dtype = y.dtype
     names = free_names(model)[1]
@@ -138,4 +137,4 @@ def start_lane(y, weight, geo, cands, *, config):
                                    _normal_terms_shape(shared0, n_ch, len(names), dtype))
     state = LaneState(shared0, colour0, jnp.asarray(jnp.inf, dtype), zeros, shared0, colour0,
                    jnp.asarray(1e-3, dtype), jnp.asarray(False), jnp.asarray(0, jnp.int32))
-    return state, (lane.term, lane.weight, lane.eps), _dof(model, lane, ypos)
+    return state, (lane.y, lane.weight, lane.eps), _dof(model, lane, ypos)

@@ -2,23 +2,36 @@
 
 ``r = log(f + eps) - log(y + eps)``: the maximum-likelihood residual of multiplicative
 log-normal noise ``y = f exp(e)`` (:mod:`microfit.fitting.losses` tabulates it with the other
-losses); ``eps`` is the log floor (:data:`.constants.LOG_FLOOR` times the channel's peak). The
-data's half, :func:`log_term`, is computed once per table (texel); :func:`log_residual` at every
-evaluation of the model. ``xp`` is the array module (``jax.numpy`` or ``numpy``).
+losses); ``eps`` is the log floor (:data:`.constants.LOG_FLOOR` times the channel's peak).
+
+It is evaluated as ``log1p((f - y) / (y + eps))`` (Goldberg 1991, section 1.4: ``log1p`` keeps
+the relative accuracy of a small argument), not as the difference of two logs, which is exact
+to about ``1e-16 |log(y + eps)|`` only: for a row far below the floor (``y << eps``) both logs
+are ``log(eps)`` and their difference keeps none of ``f - y``. Without sigma that loss is
+invisible (such a row carries no weight); with a known sigma the residual is scaled by
+``(y + eps) / sigma``, about ``eps / sigma``, which magnifies the rounding to the size of the
+residual itself (a Beckmann table whose tail falls to 1e-140, fitted with sigma, stopped
+about 700 standard errors from the truth). Here ``f - y`` is formed first: the residual is
+accurate to a few ulps of itself, and to a few ulps of ``(y + eps) / (f + eps)`` where the
+model is far below the data (``1 + x`` small; at worst ``4e-10`` on a residual of
+``log(1e-6)``, a model a million times below its data, far from any optimum). One
+``log1p``, like the one ``log`` of the difference form (a second branch for ``1 + x``
+small cost 3-4x the residual's time). ``xp`` is the array module (``jax.numpy`` or ``numpy``).
+
+References
+----------
+D. Goldberg, "What every computer scientist should know about floating-point arithmetic",
+ACM Computing Surveys 23(1), 1991.
 """
 
 from __future__ import annotations
 
 import jax.numpy as jnp
 
-__all__ = ["log_term", "log_residual"]
+__all__ = ["log_residual"]
 
 
-def log_term(y, eps, xp=jnp):
-    """``log(y + eps)``: the data's half of the log residual."""
-    return xp.log(y + eps)
-
-
-def log_residual(f, term, eps, xp=jnp):
-    """``log(f + eps) - term`` for the model values ``f`` and the :func:`log_term` ``term``."""
-    return xp.log(f + eps) - term
+def log_residual(f, y, eps, xp=jnp):
+    """``log(f + eps) - log(y + eps)`` for model values ``f`` and data ``y``, accurate to a
+    few ulps (see the module); broadcasts like the arithmetic."""
+    return xp.log1p((f - y) / (y + eps))
