@@ -51,6 +51,6 @@ def clamp_alpha(alpha):
     return jnp.maximum(alpha, ALPHA_MIN)
 
 
-def clamp_cos(cos):
+def clamp_cos(cos, xp=jnp):
     """A cosine clamped to ``[COS_MIN, 1]`` (use only where the direction is known valid)."""
-    return jnp.clip(cos, COS_MIN, 1.0)
+    return xp.clip(cos, COS_MIN, 1.0)

@@ -33,15 +33,16 @@ __all__ = [
 ]
 
 
-def components(w):
+def components(w, *, xp=jnp):
     """``(x, y, z)`` of a direction given as an ``(..., 3)`` array or as a tuple of arrays.
 
     The models work on the three components as separate arrays (structure of arrays):
-    XLA:CPU vectorises 1-D arrays far better than a minor axis of size 3.
+    XLA:CPU vectorises 1-D arrays far better than a minor axis of size 3. ``xp``: the array
+    namespace of an array given whole (``numpy`` keeps it on the host).
     """
     if isinstance(w, tuple):
         return w
-    w = jnp.asarray(w)
+    w = xp.asarray(w)
     return w[..., 0], w[..., 1], w[..., 2]
 
 

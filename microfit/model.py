@@ -419,18 +419,20 @@ class Geometry(NamedTuple):
     """``1 / (4 cos_i cos_o)``."""
 
 
-def geometry(wi, wo, dtype=None) -> Geometry:
-    """The parameter-independent part of the BRDF of direction pairs: a :class:`Geometry`."""
+def geometry(wi, wo, dtype=None, xp=jnp) -> Geometry:
+    """The parameter-independent part of the BRDF of direction pairs: a :class:`Geometry`.
+
+    ``xp=numpy`` computes it on the host (a fit's data: no program to compile for it)."""
     if dtype is None:
-        dtype = jnp.result_type(*jax.tree_util.tree_leaves((wi, wo)), float)
-    ix, iy, iz = (jnp.asarray(c, dtype) for c in components(wi))
-    ox, oy, oz = (jnp.asarray(c, dtype) for c in components(wo))
+        dtype = xp.result_type(*jax.tree_util.tree_leaves((wi, wo)), float)
+    ix, iy, iz = (xp.asarray(c, dtype) for c in components(wi, xp=xp))
+    ox, oy, oz = (xp.asarray(c, dtype) for c in components(wo, xp=xp))
     valid = (iz > 0) & (oz > 0)
-    ix, iy, ox, oy = (jnp.where(valid, v, 0.0) for v in (ix, iy, ox, oy))
-    iz, oz = (jnp.where(valid, v, 1.0) for v in (iz, oz))
-    cos_i, cos_o = clamp_cos(iz), clamp_cos(oz)
+    ix, iy, ox, oy = (xp.where(valid, v, xp.zeros((), dtype)) for v in (ix, iy, ox, oy))
+    iz, oz = (xp.where(valid, v, xp.ones((), dtype)) for v in (iz, oz))
+    cos_i, cos_o = clamp_cos(iz, xp), clamp_cos(oz, xp)
     hx, hy, hz = ix + ox, iy + oy, iz + oz  # hz > 0 for valid pairs
-    inv_len = 1.0 / jnp.sqrt(hx * hx + hy * hy + hz * hz)
+    inv_len = 1.0 / xp.sqrt(hx * hx + hy * hy + hz * hz)
     hx, hy, hz = hx * inv_len, hy * inv_len, hz * inv_len
     return Geometry(valid=valid, wi=(ix, iy, iz), wo=(ox, oy, oz), h=(hx, hy, hz),
                     cos_i=cos_i, cos_o=cos_o, cos_d=ix * hx + iy * hy + iz * hz,

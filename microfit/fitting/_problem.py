@@ -10,7 +10,7 @@ whatever the table size.
 from __future__ import annotations
 
 import math
-from functools import lru_cache, partial
+from functools import lru_cache
 from typing import NamedTuple
 
 import jax
@@ -19,7 +19,6 @@ import numpy as np
 from ..data import MeasurementTable
 from ..model import geometry
 from ..solve.constants import LOG_FLOOR, floor_eps
-from .. import cache
 
 __all__ = ["LOG_FLOOR", "COARSE_SIZE", "BATCH_AXES", "CHUNK_ROWS", "Problem", "Chunks",
            "prepare", "prepare_chunks", "prepare_stacked", "host_terms", "subsample",
@@ -135,22 +134,20 @@ def prepare(table, loss, fixed, log_floor, cauchy_c, dtype, *, pad=False):
 
 
 def prepare_chunks(table, loss, fixed, log_floor, cauchy_c, dtype):
-    """:func:`prepare` of ``table`` as :class:`Chunks` of :data:`CHUNK_ROWS` rows (one
-    compiled preparation for every chunk of every table)."""
+    """:func:`prepare` of ``table`` as :class:`Chunks` of :data:`CHUNK_ROWS` rows."""
     n, c = table.values.shape
     size = -(-n // CHUNK_ROWS) * CHUNK_ROWS
     matrix, eps, shared, spec = _host_data([table], loss, fixed, log_floor, cauchy_c, dtype,
                                            stacked=False, size=size, mask=True)
-    eps, shared = jax.device_put((eps, shared))
-    blocks = jax.device_put([matrix[i:i + CHUNK_ROWS] for i in range(0, size, CHUNK_ROWS)])
-    program = cache.compiled(_device_terms, dict(loss=loss, spec=spec), blocks[0], eps, shared)
-    parts = tuple(program(block, eps, shared) for block in blocks)
+    parts = jax.device_put(tuple(
+        _host_problem(matrix[i:i + CHUNK_ROWS], eps, shared, loss=loss, spec=spec)
+        for i in range(0, size, CHUNK_ROWS)))
     return Chunks(parts=parts, n_rows=n, n_res=float(n * c))
 
 
 def prepare_stacked(tables, loss, fixed, log_floor, cauchy_c, dtype, *, pad=False):
     """:func:`prepare` of equally sized tables with a leading batch axis (one device transfer
-    and one compiled preparation for all of them)."""
+    for all of them)."""
     return _prepare(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked=True, pad=pad)
 
 
@@ -168,15 +165,14 @@ def _prepare(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, pad):
         raise ValueError(f"pad={pad} is less than the table's {n} rows")
     # A fixed size (an int) always carries the row mask, so that its programs are the same
     # whether or not this table needed padding.
-    *dynamic, spec = _host_data(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, size,
-                                mask=size > n or not isinstance(pad, bool))
-    dynamic = jax.device_put(tuple(dynamic))
-    program = _device_terms_stacked if stacked else _device_terms
-    return cache.call(program, dict(loss=loss, spec=spec), *dynamic)
+    matrix, eps, shared, spec = _host_data(tables, loss, fixed, log_floor, cauchy_c, dtype,
+                                           stacked, size,
+                                           mask=size > n or not isinstance(pad, bool))
+    return jax.device_put(_host_problem(matrix, eps, shared, loss=loss, spec=spec))
 
 
 def _host_data(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, size, mask):
-    """The host arrays of :func:`_device_terms` (per-row matrix padded to ``size`` rows, with
+    """The host arrays of :func:`_host_problem` (per-row matrix padded to ``size`` rows, with
     the row mask if ``mask``; the log floor; the shared vector) and their static layout."""
     n, c = tables[0].values.shape
     host = [host_terms(t, loss, log_floor) for t in tables]
@@ -207,16 +203,22 @@ def _host_data(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, size, m
     return np.concatenate(columns, axis=-1), eps, shared, spec
 
 
-def _device_terms_impl(matrix, eps, shared, *, loss, spec):
-    """The :class:`Problem` of one table from its host data: ``matrix`` holds the per-row
-    fields (``spec[0]``: name, first column, width), ``shared`` the fixed values
-    (``spec[1]``: name, shape), the Cauchy scale, the norm and the residual count."""
+def _host_problem(matrix, eps, shared, *, loss, spec):
+    """The :class:`Problem` of one table, or of a stack of tables (a leading axis on
+    ``matrix`` and ``eps``), from its host data, in numpy: ``matrix`` holds the per-row fields
+    (``spec[0]``: name, first column, width), ``shared`` the fixed values (``spec[1]``: name,
+    shape), the Cauchy scale, the norm and the residual count.
+
+    On the host, not in a compiled program: this is a few elementwise operations per row, and
+    a program for it cost a compile per (loss, columns, fixed set, dtype, row count) -- 1-3 s
+    each, more than the fit's own solver program on small tables. One transfer of the whole
+    :class:`Problem` follows (:func:`jax.device_put` of the pytree).
+    """
     cols, fixed_spec = spec
-    field = {name: matrix[:, start:start + width] for name, start, width in cols}
+    field = {name: matrix[..., start:start + width] for name, start, width in cols}
     wi, wo, y = field["wi"], field["wo"], field["values"]
     c = y.shape[-1]
-    y_cols = tuple(y[:, k] for k in range(c))
-    one = jax.numpy.ones((), y.dtype)
+    one = np.ones(matrix.shape[:-2], matrix.dtype)  # per table of a stack (its batch axis)
     fixed, start = {}, 0
     for name, shape in fixed_spec:
         size = int(np.prod(shape))
@@ -224,29 +226,19 @@ def _device_terms_impl(matrix, eps, shared, *, loss, spec):
         start += size
     cauchy_c, norm, n_res = shared[start], shared[start + 1], shared[start + 2]
     scale = field.get("scale")
+    split = lambda a: tuple(a[..., k] for k in range(a.shape[-1]))  # noqa: E731
     return Problem(
         fixed=fixed,
-        geo=geometry(wi, wo),
-        y=y_cols,
+        geo=geometry(split(wi), split(wo), dtype=matrix.dtype, xp=np),
+        y=split(y),
         eps=eps,
-        cos_i=wi[:, 2] if loss == "cosine" else one,
-        scale=tuple(one for _ in range(c)) if scale is None else
-        tuple(scale[:, k] for k in range(c)),
+        cos_i=wi[..., 2] if loss == "cosine" else one,
+        scale=tuple(one for _ in range(c)) if scale is None else split(scale),
         cauchy_c=cauchy_c,
         norm=norm,
-        rows=field["rows"][:, 0] if "rows" in field else one,
+        rows=field["rows"][..., 0] if "rows" in field else one,
         n_res=n_res,
     )
-
-
-_device_terms = jax.jit(_device_terms_impl, static_argnames=("loss", "spec"))
-
-
-@partial(jax.jit, static_argnames=("loss", "spec"))
-def _device_terms_stacked(matrix, eps, shared, *, loss, spec):
-    """:func:`_device_terms_impl` of a stack of tables."""
-    return jax.vmap(partial(_device_terms_impl, shared=shared, loss=loss, spec=spec),
-                    out_axes=BATCH_AXES)(matrix, eps)
 
 
 def to_device(x, dtype):
