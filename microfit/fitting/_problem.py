@@ -10,7 +10,7 @@ whatever the table size.
 from __future__ import annotations
 
 import math
-from functools import lru_cache
+from functools import lru_cache, partial
 from typing import NamedTuple
 
 import jax
@@ -19,6 +19,7 @@ import numpy as np
 from ..data import MeasurementTable
 from ..model import geometry
 from ..solve.constants import LOG_FLOOR, floor_eps
+from .. import cache
 
 __all__ = ["LOG_FLOOR", "COARSE_SIZE", "BATCH_AXES", "CHUNK_ROWS", "Problem", "Chunks",
            "prepare", "prepare_chunks", "prepare_stacked", "host_terms", "subsample",
@@ -139,9 +140,12 @@ def prepare_chunks(table, loss, fixed, log_floor, cauchy_c, dtype):
     size = -(-n // CHUNK_ROWS) * CHUNK_ROWS
     matrix, eps, shared, spec = _host_data([table], loss, fixed, log_floor, cauchy_c, dtype,
                                            stacked=False, size=size, mask=True)
-    parts = jax.device_put(tuple(
-        _host_problem(matrix[i:i + CHUNK_ROWS], eps, shared, loss=loss, spec=spec)
-        for i in range(0, size, CHUNK_ROWS)))
+    # Per chunk one transfer and one run of the row program (shared by every configuration);
+    # the table's shared data transferred once.
+    part = jax.device_put(_table_part(eps, shared, np.ones((), matrix.dtype), spec=spec))
+    blocks = jax.device_put([matrix[i:i + CHUNK_ROWS] for i in range(0, size, CHUNK_ROWS)])
+    program = cache.compiled(_rows_jit, dict(cols=spec[0]), blocks[0])
+    parts = tuple(_assemble(program(block), part, loss=loss) for block in blocks)
     return Chunks(parts=parts, n_rows=n, n_res=float(n * c))
 
 
@@ -168,11 +172,13 @@ def _prepare(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, pad):
     matrix, eps, shared, spec = _host_data(tables, loss, fixed, log_floor, cauchy_c, dtype,
                                            stacked, size,
                                            mask=size > n or not isinstance(pad, bool))
-    return jax.device_put(_host_problem(matrix, eps, shared, loss=loss, spec=spec))
+    one = np.ones(matrix.shape[:-2], matrix.dtype)  # per table of a stack (its batch axis)
+    return jax.device_put(_assemble(_rows(matrix, cols=spec[0]),
+                                    _table_part(eps, shared, one, spec=spec), loss=loss))
 
 
 def _host_data(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, size, mask):
-    """The host arrays of :func:`_host_problem` (per-row matrix padded to ``size`` rows, with
+    """The host arrays of a :class:`Problem` (per-row matrix padded to ``size`` rows, with
     the row mask if ``mask``; the log floor; the shared vector) and their static layout."""
     n, c = tables[0].values.shape
     host = [host_terms(t, loss, log_floor) for t in tables]
@@ -203,41 +209,75 @@ def _host_data(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, size, m
     return np.concatenate(columns, axis=-1), eps, shared, spec
 
 
-def _host_problem(matrix, eps, shared, *, loss, spec):
-    """The :class:`Problem` of one table, or of a stack of tables (a leading axis on
-    ``matrix`` and ``eps``), from its host data, in numpy: ``matrix`` holds the per-row fields
-    (``spec[0]``: name, first column, width), ``shared`` the fixed values (``spec[1]``: name,
-    shape), the Cauchy scale, the norm and the residual count.
+class _Rows(NamedTuple):
+    """The per-row part of a :class:`Problem` (:func:`_rows`): what depends on the rows only."""
 
-    On the host, not in a compiled program: this is a few elementwise operations per row, and
-    a program for it cost a compile per (loss, columns, fixed set, dtype, row count) -- 1-3 s
-    each, more than the fit's own solver program on small tables. One transfer of the whole
-    :class:`Problem` follows (:func:`jax.device_put` of the pytree).
-    """
-    cols, fixed_spec = spec
+    geo: object
+    y: tuple
+    scale: object
+    """Per channel (a tuple), or ``None`` (no column)."""
+    rows: object
+    """The row mask, or ``None`` (no column)."""
+    cos_theta_i: object
+    """``wi[..., 2]`` (the cosine loss's factor)."""
+
+
+def _rows(matrix, *, cols, xp=np):
+    """The per-row fields of ``matrix`` (``cols``: name, first column, width), a table or a
+    stack of them (leading axes): the geometry, the values, the scale and the row mask."""
     field = {name: matrix[..., start:start + width] for name, start, width in cols}
-    wi, wo, y = field["wi"], field["wo"], field["values"]
-    c = y.shape[-1]
-    one = np.ones(matrix.shape[:-2], matrix.dtype)  # per table of a stack (its batch axis)
+    split = lambda a: tuple(a[..., k] for k in range(a.shape[-1]))  # noqa: E731
+    wi = field["wi"]
+    return _Rows(
+        geo=geometry(split(wi), split(field["wo"]), dtype=matrix.dtype, xp=xp),
+        y=split(field["values"]),
+        scale=split(field["scale"]) if "scale" in field else None,
+        rows=field["rows"][..., 0] if "rows" in field else None,
+        cos_theta_i=wi[..., 2],
+    )
+
+
+#: :func:`_rows` as one compiled program per (column layout, dtype, chunk): shared by every
+#: loss, fixed set and model configuration.
+_rows_jit = jax.jit(partial(_rows, xp=jax.numpy), static_argnames=("cols",))
+
+
+class _Table(NamedTuple):
+    """The part of a :class:`Problem` shared by all of a table's rows (:func:`_table_part`)."""
+
+    fixed: dict
+    eps: object
+    cauchy_c: object
+    norm: object
+    n_res: object
+    one: object
+    """1 per table, for the per-row fields a table does not carry."""
+
+
+def _table_part(eps, shared, one, *, spec):
+    """The shared part from the host data (``shared``: the fixed values, ``spec[1]`` their
+    names and shapes, then the Cauchy scale, the norm and the residual count)."""
     fixed, start = {}, 0
-    for name, shape in fixed_spec:
+    for name, shape in spec[1]:
         size = int(np.prod(shape))
         fixed[name] = shared[start:start + size].reshape(shape)
         start += size
-    cauchy_c, norm, n_res = shared[start], shared[start + 1], shared[start + 2]
-    scale = field.get("scale")
-    split = lambda a: tuple(a[..., k] for k in range(a.shape[-1]))  # noqa: E731
+    return _Table(fixed, eps, shared[start], shared[start + 1], shared[start + 2], one)
+
+
+def _assemble(rows, table, *, loss):
+    """The :class:`Problem` of a table's per-row and shared parts (no arithmetic)."""
     return Problem(
-        fixed=fixed,
-        geo=geometry(split(wi), split(wo), dtype=matrix.dtype, xp=np),
-        y=split(y),
-        eps=eps,
-        cos_i=wi[..., 2] if loss == "cosine" else one,
-        scale=tuple(one for _ in range(c)) if scale is None else split(scale),
-        cauchy_c=cauchy_c,
-        norm=norm,
-        rows=field["rows"][..., 0] if "rows" in field else one,
-        n_res=n_res,
+        fixed=table.fixed,
+        geo=rows.geo,
+        y=rows.y,
+        eps=table.eps,
+        cos_i=rows.cos_theta_i if loss == "cosine" else table.one,
+        scale=tuple(table.one for _ in rows.y) if rows.scale is None else rows.scale,
+        cauchy_c=table.cauchy_c,
+        norm=table.norm,
+        rows=table.one if rows.rows is None else rows.rows,
+        n_res=table.n_res,
     )
 
 

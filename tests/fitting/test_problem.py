@@ -1,5 +1,5 @@
-"""A fit's data (:class:`~microfit.fitting.internals.prepare` and its chunked and stacked
-forms) is prepared on the host: no compiled program, and the same geometry as the model's.
+"""A fit's data (:func:`~microfit.fitting.internals.prepare` and its chunked and stacked
+forms): prepared without a program per configuration, with the same geometry as the model's.
 """
 
 from __future__ import annotations
@@ -19,9 +19,12 @@ pytestmark = pytest.mark.precision("float64")
 
 
 @pytest.mark.parametrize("dtype", [jnp.float64, jnp.float32])
-def test_preparing_a_fit_compiles_nothing(dtype):
-    """Every loss, sigma or not, a fixed set, one table, chunks and a stack: 0 programs."""
+def test_preparing_a_fit_compiles_nothing_per_configuration(dtype):
+    """Every loss, a fixed set or none, one table, chunks and a stack: no program, but the
+    chunks' one row program per column layout and dtype, shared by every loss, fixed set
+    and model configuration (compiled, or loaded, at the first chunk)."""
     tables = [gold_like_table(CHUNK_ROWS + 11, seed, sigma=True) for seed in (1, 2)]
+    prepare_chunks(tables[0], "log", {}, None, 1.0, dtype)
     before = cache.COMPILE_STATS["count"]
     for loss in ("log", "relative", "cosine", "sigma", "robust"):
         for fixed in ({}, {"alpha": np.asarray(0.2)}):
