@@ -12,12 +12,16 @@ from __future__ import annotations
 
 import argparse
 import itertools
+import os
 import sys
 import time
+from concurrent.futures import ThreadPoolExecutor
 from typing import NamedTuple
 
 from ._common import CLIError, enable_compilation_cache, integer_option
 
+#: Fits warmed side by side (2, or 1 on a one-core machine), as ``microfit compare`` does.
+_THREADS = min(2, os.cpu_count() or 1)
 #: Typical values of every parameter a configuration may have (linear RGB, radians).
 _TYPICAL = {
     "alpha": 0.1,
@@ -140,14 +144,23 @@ def run(args):
     work = list(itertools.product(zip(configs, models), rows))
     t0 = time.perf_counter()
     before = COMPILE_STATS["count"]
-    bar = tqdm(work, unit="fit", file=sys.stderr, dynamic_ncols=True,
+    bar = tqdm(total=len(work), unit="fit", file=sys.stderr, dynamic_ncols=True,
                disable=args.quiet or not sys.stderr.isatty())
-    for (config, model), n in bar:
-        bar.set_description(f"{config.label()}, {n} rows")
-        table = synthetic_table(model, n)
-        with warnings.catch_warnings():
-            warnings.simplefilter("ignore")
-            fit(table, model, loss=args.loss, solver=args.solver, dtype=args.dtype)
+
+    def warm(item):
+        (config, model), n = item
+        with jax.enable_x64(True):  # (a thread starts with JAX's defaults)
+            fit(synthetic_table(model, n), model, loss=args.loss, solver=args.solver,
+                dtype=args.dtype)
+        return f"{config.label()}, {n} rows"
+
+    # Configurations compile side by side (XLA compiles outside Python's lock); the filters
+    # are set once, outside the threads (warnings.catch_warnings is not thread-safe).
+    with warnings.catch_warnings(), ThreadPoolExecutor(_THREADS) as pool:
+        warnings.simplefilter("ignore")
+        for label in pool.map(warm, work):
+            bar.set_description(label)
+            bar.update(1)
     bar.close()
     if not args.quiet:
         print(f"warmed {len(configs)} configuration{'s' * (len(configs) != 1)} x "
