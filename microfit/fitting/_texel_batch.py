@@ -9,7 +9,8 @@ engine gives the parameters; the assessment of every table is then the general e
 
 1. one program linearises the log residual of every table at its solution in the solver's
    unconstrained variables ``z`` (:mod:`microfit.params`): ``J^T J``, ``J^T r`` and
-   ``r^T r``, scaled by ``1/(N C)`` as the general engine's residuals are;
+   ``r^T r`` by the general engine's own residual and normal equations
+   (:func:`~._residual.normal_terms` on the stacked :class:`~._problem.Problem`);
 2. the verdict of every entry point (:func:`microfit.solve.judge`), batched over tables:
    entries on a bound, rank and condition, the Laplace covariance (``dof`` from the floor
    weights), the convergence rule, and the delta method to the constrained parameters;
@@ -32,20 +33,20 @@ Sci. Rep. 7, 2017 (many small fits in lanes). D. A. Belsley, E. Kuh, R. E. Welsc
 
 from __future__ import annotations
 
-import math
 from typing import NamedTuple
 
 import jax
 import numpy as np
 
 from ..params import SPECS, at_bound, to_unconstrained
-from ..solve import SolverConfig, delta_covariance, floor_eps, judge, run_lanes
+from ..solve import SolverConfig, delta_covariance, judge, run_lanes
 from ..solve.constants import LANE_ALPHA_MIN, MAX_STEPS_CODES, SUCCESS
-from ..solve.logloss import log_residual
 from ..solve.verdict import floor_weights, take
 from .. import cache
 from ._assess import assess
 from ._layout import layout_for
+from ._problem import BATCH_AXES, prepare_stacked
+from ._residual import normal_terms
 
 __all__ = ["ENGINES", "COMPILE_SECONDS", "TEXEL_ALPHA_MIN", "unsupported", "StackedTables",
            "stack_tables", "TexelBatch", "fit_texel_batch", "linearise_stacked", "take_rows",
@@ -115,12 +116,13 @@ def unsupported(tables, model, loss, fix, solver, log_floor):
 
 class StackedTables(NamedTuple):
     """Equally sized tables as arrays: ``values (T, M, C)``, directions ``(M, 3)`` when every
-    table has the same (``shared``), else ``(T, M, 3)``."""
+    table has the same (``shared``), else ``(T, M, 3)``; and the tables themselves."""
 
     values: np.ndarray
     wi: np.ndarray
     wo: np.ndarray
     shared: bool
+    tables: tuple = ()
 
 
 def stack_tables(tables):
@@ -132,30 +134,24 @@ def stack_tables(tables):
                   and np.array_equal(wo, np.broadcast_to(wo[:1], wo.shape)))
     if shared:
         wi, wo = wi[0], wo[0]
-    return StackedTables(values, wi, wo, shared)
+    return StackedTables(values, wi, wo, shared, tuple(tables))
 
 
 # ---------------------------------------------------------------------- linearisation
-def _normal_impl(z, values, wi, wo, eps, *, model, layout, shared):
+def _normal_impl(z, problem, *, model, layout):
     """``J^T J``, ``J^T r``, ``r^T r`` (residuals scaled by ``1/sqrt(N C)``) and ``dp/dz``
-    of the log loss of every table at its solution ``z`` (T, P)."""
-    n, c = values.shape[1:]
-    norm = 1.0 / math.sqrt(n * c)
+    of the log loss of every table of the stacked ``problem`` at its solution ``z`` (T, P):
+    the general engine's own residual and normal equations
+    (:func:`~._residual.normal_terms`), vmapped over the tables."""
 
-    def lane(z, y, wi, wo, eps):
-        def resid(z):
-            f = model.eval(layout.unpack(z, {}), wi, wo)
-            return (log_residual(f, y, eps) * norm).reshape(-1)
+    def lane(z, problem):
+        jtj, g, rss = normal_terms(model, layout, "log", z, problem)
+        return jtj, g, rss, layout.jacobian_diag(z)
 
-        r = resid(z)
-        jac = jax.jacfwd(resid)(z)
-        return jac.T @ jac, jac.T @ r, r @ r, layout.jacobian_diag(z)
-
-    geo = None if shared else 0
-    return jax.vmap(lane, in_axes=(0, 0, geo, geo, 0))(z, values, wi, wo, eps)
+    return jax.vmap(lane, in_axes=(0, BATCH_AXES))(z, problem)
 
 
-_normal = jax.jit(_normal_impl, static_argnames=("model", "layout", "shared"))
+_normal = jax.jit(_normal_impl, static_argnames=("model", "layout"))
 
 
 class TexelBatch(NamedTuple):
@@ -205,14 +201,11 @@ def linearise_stacked(stacked, model, params, dtype, *, codes, steps):
         values[name] = v
         cols.append(to_unconstrained(name, v, xp=np).reshape(len(v), -1))
     z = np.concatenate(cols, axis=1).astype(dtype)
-    peak = stacked.values.max(axis=1)
-    eps = floor_eps(peak)
     with jax.enable_x64(dtype == np.float64):
-        args = (z, stacked.values.astype(dtype), stacked.wi.astype(dtype),
-                stacked.wo.astype(dtype), eps.astype(dtype))
-        out = cache.call(_normal, dict(model=model, layout=layout, shared=stacked.shared),
-                            *args)
-        jtj, g, rss, dpdz = (np.asarray(x, np.float64) for x in jax.device_get(out))
+        problem = prepare_stacked(list(stacked.tables), "log", {}, None, None, dtype)
+        out = cache.call(_normal, dict(model=model, layout=layout), z, problem)
+        jtj, g, rss, dpdz, eps = (np.asarray(x, np.float64)
+                                  for x in jax.device_get(out + (problem.eps,)))
     return TexelBatch(values=values, z=z, jtj=jtj, g=g, rss=rss, dpdz=dpdz,
                       codes=np.asarray(codes), steps=np.asarray(steps), eps=eps)
 
