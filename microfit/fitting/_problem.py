@@ -23,7 +23,7 @@ from .. import cache
 
 __all__ = ["LOG_FLOOR", "COARSE_SIZE", "BATCH_AXES", "CHUNK_ROWS", "Problem", "Chunks",
            "prepare", "prepare_chunks", "prepare_stacked", "host_terms", "subsample",
-           "subsample_rows", "to_device", "bucket_size", "MIN_BUCKET"]
+           "subsample_rows", "to_device", "bucket_size", "MIN_BUCKET", "MIN_TABLES"]
 
 #: (``LOG_FLOOR``, the default log floor relative to each channel's largest value, is
 #: :data:`microfit.solve.constants.LOG_FLOOR`, re-exported here.)
@@ -87,13 +87,17 @@ BATCH_AXES = Problem(None, 0, 0, 0, 0, 0, None, None, 0, None)
 
 #: The smallest row bucket of a padded problem.
 MIN_BUCKET = 64
+#: The fewest tables a batch's stacked programs are compiled for (``bucket_size(n,
+#: MIN_TABLES)`` tables: a batch of 2, 3 or 6 tables runs the programs of 8).
+MIN_TABLES = 8
 
 
-def bucket_size(n):
+def bucket_size(n, smallest=MIN_BUCKET):
     """The padded row count of a table of ``n`` rows: the smallest ``2^k`` or ``3 2^(k-1)``
-    that holds them (at least :data:`MIN_BUCKET`), so that a program compiled for one table
-    serves every table of a similar size, with at most a third of the rows padding."""
-    size = MIN_BUCKET
+    that holds them (at least ``smallest``), so that a program compiled for one table
+    serves every table of a similar size, with at most a third of the rows padding. (The
+    same rule pads a batch's table count: :data:`MIN_TABLES`.)"""
+    size = smallest
     while size < n:
         size = size * 3 // 2 if size & (size - 1) == 0 else size // 3 * 4
     return size

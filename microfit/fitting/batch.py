@@ -31,7 +31,7 @@ from ..solve.lackfit import FAIL, WARNING, lack_of_fit, lack_text
 from ._assess import assess, batch_row_terms, residuals_stacked, verdict_diagnostics
 from ._init import grid_problem_stacked, grid_starts_stacked, stack_candidates
 from ._layout import as_fixed, layout_for
-from ._problem import BATCH_AXES, prepare_stacked
+from ._problem import BATCH_AXES, MIN_TABLES, bucket_size, prepare_stacked
 from ._solver import MAX_STEPS_CODES, SOLVE_STATIC, SUCCESS, Limits, solve_impl
 from ._solver.lm import DAMPING
 from ._solver.check import gauss_newton_check
@@ -222,19 +222,22 @@ def _solve_general(tables, model, loss, fixed, layout, *, solver, dtype, rtol, a
     x64 = dtype == "float64"
     jdtype = jnp.float64 if x64 else jnp.float32
     n_tables = len(tables)
+    # The stack padded with copies of the last table to a bucket of table counts, so that
+    # batches of similar sizes run the same programs; the copies are never solved.
+    padded = list(tables) + [tables[-1]] * (bucket_size(n_tables, MIN_TABLES) - n_tables)
     with jax.enable_x64(x64):
-        problem = prepare_stacked(tables, loss, fixed, log_floor, None, jdtype, pad=True)
+        problem = prepare_stacked(padded, loss, fixed, log_floor, None, jdtype, pad=True)
         # The grid start of every table from the same subsample of rows (as in `fit`).
-        grid = grid_problem_stacked(tables, loss, fixed, log_floor, jdtype, problem=problem)
+        grid = grid_problem_stacked(padded, loss, fixed, log_floor, jdtype, problem=problem)
         rough = stack_candidates(model, fixed, jdtype)
         zs, objs = cache.call(grid_starts_stacked, dict(model=model, layout=layout,
                                                            loss=loss), rough, grid)
-        best = np.argmin(np.nan_to_num(np.asarray(objs), nan=np.inf), axis=1)
+        best = np.argmin(np.nan_to_num(np.asarray(objs), nan=np.inf), axis=1)[:n_tables]
         z = np.asarray(zs)[np.arange(n_tables), best]
 
         # A pool of `width` lanes: a lane that finishes is refilled with the next table, so
         # one slow fit never holds the others back and the program has one shape.
-        width = min(n_tables, pool)
+        width = min(len(padded), pool)
         static = dict(model=model, layout=layout, loss=loss, solver=solver,
                       max_steps=None if solver == "lm" else chunk_steps,
                       absolute=tables[0].sigma is not None, step_tol=float(step_tol),
@@ -245,8 +248,8 @@ def _solve_general(tables, model, loss, fixed, layout, *, solver, dtype, rtol, a
         steps = np.zeros(n_tables, dtype=int)
         slots = np.arange(width)
         queue = list(range(width, n_tables))
-        z_slots = z[slots].copy()
-        active = np.ones(width, dtype=bool)
+        active = slots < n_tables  # (a lane beyond the tables runs a copy of an active one)
+        z_slots = z[np.minimum(slots, n_tables - 1)].copy()
         chunks = 0
         while active.any():
             lanes = np.where(active, slots, slots[np.argmax(active)])
@@ -270,13 +273,14 @@ def _solve_general(tables, model, loss, fixed, layout, *, solver, dtype, rtol, a
                     z_slots[k] = z[slots[k]]
                 else:
                     active[k] = False
-        z_all = np.stack([np.asarray(f.z) for f in final]).astype(jdtype)
+        z_all = np.stack([np.asarray(final[min(k, n_tables - 1)].z)
+                          for k in range(len(padded))]).astype(jdtype)
         residuals = cache.call(residuals_stacked, dict(model=model, layout=layout, loss=loss),
                                z_all, problem)
         residuals, eps = jax.device_get((residuals, problem.eps))
     n = tables[0].n_samples
-    return GeneralSolve(final, steps, chunks, np.asarray(residuals)[:, :n],
-                        np.broadcast_to(np.asarray(eps), (n_tables, tables[0].n_channels)))
+    eps = np.broadcast_to(np.asarray(eps), (len(padded), tables[0].n_channels))[:n_tables]
+    return GeneralSolve(final, steps, chunks, np.asarray(residuals)[:n_tables, :n], eps)
 
 
 def _fit_texels(tables, model, *, dtype, step_tol, refit):
