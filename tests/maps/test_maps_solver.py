@@ -162,14 +162,29 @@ def test_masks_flag_texels_without_a_specular_lobe():
     wi, wo = _hemisphere(rng, 80 * m), _hemisphere(rng, 80 * m)
     h = wi + wo
     far = h[:, 2] / np.linalg.norm(h, axis=1) < math.cos(math.radians(50))
-    wis, wos = np.stack([wi[:m], wi[far][:m]]), np.stack([wo[:m], wo[far][:m]])
-    truth = {"alpha": np.array([0.02, 0.02]), "f0": np.full((2, 3), 0.5),
-             "diffuse_albedo": np.full((2, 3), 0.3)}
-    y = _texels(model, truth, wis, wos) * np.exp(0.02 * rng.standard_normal((2, m, 3)))
-    out = jax.device_get(fit_texels(y, wis, wos, config=SolverConfig(model, dtype="float64")))
-    assert out.identifiable[0] and out.converged[0]
-    assert abs(out.params["alpha"][0] - 0.02) < 3 * out.stderr["alpha"][0]
-    rel = out.stderr["alpha"] / out.params["alpha"]
+    noise = np.exp(0.02 * rng.standard_normal((2, m, 3)))
+    # Each texel's 48 pairs as the shared geometry of 6 lanes of 64 rows, the last 16 with
+    # weight 0 (dropped): the shape and configuration of tests/fitting/test_engine_matrix.py's
+    # "diffuse" problem, so in the suite one program serves both files. Lane 0 holds the
+    # texel's own noise; the other lanes other draws.
+    lanes, rows = 6, 64
+    weight = np.broadcast_to((np.arange(rows) < m).astype(float), (lanes, rows))
+    truth = {"alpha": np.full(lanes, 0.02), "f0": np.full((lanes, 3), 0.5),
+             "diffuse_albedo": np.full((lanes, 3), 0.3)}
+    config = SolverConfig(model, dtype="float64")
+    fits = []
+    for k, (a, b) in enumerate(((wi[:m], wo[:m]), (wi[far][:m], wo[far][:m]))):
+        a, b = np.concatenate([a, a[:rows - m]]), np.concatenate([b, b[:rows - m]])
+        draws = np.exp(0.02 * np.random.default_rng(50 + k).standard_normal((lanes, rows, 3)))
+        draws[0, :m] = noise[k]
+        y = _texels(model, truth, np.broadcast_to(a, (lanes, rows, 3)),
+                    np.broadcast_to(b, (lanes, rows, 3))) * draws
+        fits.append(jax.device_get(fit_texels(y, a, b, weight, config=config)))
+    near, tail = fits
+    assert near.identifiable[0] and near.converged[0]
+    assert abs(near.params["alpha"][0] - 0.02) < 3 * near.stderr["alpha"][0]
+    rel = np.array([near.stderr["alpha"][0] / near.params["alpha"][0],
+                    tail.stderr["alpha"][0] / tail.params["alpha"][0]])
     assert rel[1] > 0.5 and rel[1] > 5 * rel[0], rel
 
 
@@ -207,6 +222,9 @@ def test_one_compile_per_configuration_and_shape():
     again = jax.device_get(fit_texels(y, wi, wo, config=config, workers=2))
     assert COMPILE_STATS["count"] == before + 1
     np.testing.assert_array_equal(first.params["alpha"], again.params["alpha"])
-    one = jax.device_get(fit_texels(y, wi, wo, config=config, workers=1))
-    np.testing.assert_allclose(one.params["alpha"], first.params["alpha"], rtol=1e-12)
-    np.testing.assert_array_equal(one.converged, first.converged)
+    # One program on all lanes (workers=1) gives the split run's answers. On the first 256
+    # texels its shape is that of each split part (two chunks of 128): still one program.
+    one = jax.device_get(fit_texels(y[:256], wi, wo, config=config, workers=1))
+    assert COMPILE_STATS["count"] == before + 1
+    np.testing.assert_allclose(one.params["alpha"], first.params["alpha"][:256], rtol=1e-12)
+    np.testing.assert_array_equal(one.converged, first.converged[:256])
