@@ -108,7 +108,8 @@ def test_unidentifiable_is_flagged_by_every_entry_point():
     """One direction pair repeated: alpha and F0 are not separable; no entry point calls
     that converged."""
     model = microfit.Model()
-    tables, y, wi, wo = _tables(model, 2, seed=3, same_direction=True)
+    # (6 tables: the shapes of test_entry_points_agree["iso ggx"], whose programs serve here)
+    tables, y, wi, wo = _tables(model, 6, seed=3, same_direction=True)
     ref = microfit.fit_batch(tables, model, engine="general")
     lanes = microfit.fit_batch(tables, model, engine="texels")
     tx = jax.device_get(fit_texels(y, wi, wo, config=SolverConfig(model, dtype="float64")))
