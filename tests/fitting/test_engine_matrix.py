@@ -89,7 +89,9 @@ def test_single_fit_and_fixed_parameter_agree_with_the_batch():
     """microfit.fit on each table equals fit_batch's general engine, also with a fixed
     parameter (the lane engine does not serve fixed parameters: it says why)."""
     model = microfit.Model()
-    tables, *_ = _tables(model, 3, seed=7, f0=0.5)  # (F0 = 0.5: the fixed value is right)
+    # (F0 = 0.5: the fixed value is right; 6 tables: the shapes of the iso ggx problem, whose
+    # fit_batch programs serve the unfixed batch here)
+    tables, *_ = _tables(model, 6, seed=7, f0=0.5)
     for fix in (None, {"f0": [0.5, 0.5, 0.5]}):
         ref = microfit.fit_batch(tables, model, fix=fix, engine="general")
         fits = [microfit.fit(t, model, fix=fix) for t in tables]
