@@ -291,14 +291,12 @@ def test_fit_batch_matches_single_fits_and_does_not_recompile():
     model = microfit.Model()
     rng = np.random.default_rng(5)
     tables = []
-    rows = 64  # (the row bucket of tests/fitting/test_engine_matrix.py's single fits: in the
-    #           suite the six single fits load those programs instead of compiling their own)
     for i in range(6):
         truth = model.params(alpha=float(rng.uniform(0.08, 0.4)),
                              f0=rng.uniform(0.05, 0.95, 3).tolist(), dtype=jax.numpy.float64)
-        wi = _hemisphere(rng, rows)
-        wo = _hemisphere(rng, rows)
-        y = np.asarray(model.eval(truth, wi, wo)) * np.exp(0.01 * rng.standard_normal((rows, 3)))
+        wi = _hemisphere(rng, 400)
+        wo = _hemisphere(rng, 400)
+        y = np.asarray(model.eval(truth, wi, wo)) * np.exp(0.01 * rng.standard_normal((400, 3)))
         tables.append(microfit.MeasurementTable.from_arrays(wi, wo, y))
     batch = fit_batch(tables, model, pool=4, chunk_steps=4)
     assert batch.converged.all()
