@@ -23,12 +23,16 @@ distribution of chi-square", PNAS 17 (1931) 684-688.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 
 __all__ = ["LACK_OF_FIT_P", "LACK_OF_FIT_MIN_RMS", "LACK_OF_FIT_RATIO", "LACK_OF_FIT_P_FAIL",
-           "LACK_OF_FIT_MIN_RATIO", "FAIL", "WARNING", "chi2_sf", "flag", "lack_of_fit",
-           "lack_text", "geometric_pairs", "greedy_matching", "distinct_rows", "duplicate_rows"]
+           "LACK_OF_FIT_MIN_RATIO", "FAIL", "WARNING", "FLAGS", "NONE_CODE", "WARNING_CODE",
+           "FAIL_CODE", "NEIGHBOUR_TEST", "LackRows", "chi2_sf", "flag", "flag_codes",
+           "neighbour_test", "neighbour_dict", "lack_of_fit", "lack_text", "geometric_pairs",
+           "greedy_matching", "morton_keys", "grid_coordinates", "distinct_rows",
+           "duplicate_rows"]
 
 #: Lack-of-fit p-value below which the fit warns.
 LACK_OF_FIT_P = 1e-3
@@ -50,6 +54,19 @@ LACK_OF_FIT_MIN_RATIO = 1.25
 FAIL = "far outside the noise"
 WARNING = "warning"
 
+class LackRows(NamedTuple):
+    """The rows of one table :func:`lack_of_fit` tests without sigma: the fit's
+    ``residuals`` and floor ``weights`` (N, C) (a pair counts in a channel where both
+    weights exceed 0.5), the directions ``wi``, ``wo`` (N, 3), and the data ``values``
+    (N, C; exact duplicate rows are tested once) or ``None``."""
+
+    residuals: np.ndarray
+    weights: np.ndarray
+    wi: np.ndarray
+    wo: np.ndarray
+    values: np.ndarray | None = None
+
+
 def chi2_sf(x, k):
     """Upper tail of the chi-square distribution with ``k`` degrees of freedom
     (Wilson-Hilferty cube-root normal approximation)."""
@@ -59,23 +76,89 @@ def chi2_sf(x, k):
     return 0.5 * math.erfc(t / math.sqrt(2.0))
 
 
+#: The flags by code (:func:`flag_codes`): 0 none, 1 :data:`WARNING`, 2 :data:`FAIL`.
+FLAGS = ("none", WARNING, FAIL)
+#: The codes of :data:`FLAGS`.
+NONE_CODE, WARNING_CODE, FAIL_CODE = 0, 1, 2
+
+
+def flag_codes(ratio, p):
+    """The flag of each test by code (0 ``"none"``, 1 :data:`WARNING`, 2 :data:`FAIL`; NaN
+    ratios and p-values give 0), over arrays: the rule of :func:`flag`."""
+    ratio, p = np.asarray(ratio, np.float64), np.asarray(p, np.float64)
+    warn = (p < LACK_OF_FIT_P) & (ratio >= LACK_OF_FIT_MIN_RATIO)
+    fail = warn & (ratio > LACK_OF_FIT_RATIO) & (p < LACK_OF_FIT_P_FAIL)
+    return np.where(fail, FAIL_CODE, np.where(warn, WARNING_CODE, NONE_CODE)).astype(np.int8)
+
+
 def flag(ratio, p):
     """``"none"``, :data:`WARNING` (``p < LACK_OF_FIT_P`` and the residual RMS at least
-    ``LACK_OF_FIT_MIN_RATIO`` times the noise) or :data:`FAIL`."""
-    if not (p < LACK_OF_FIT_P) or not (ratio >= LACK_OF_FIT_MIN_RATIO):
-        return "none"
-    if ratio > LACK_OF_FIT_RATIO and p < LACK_OF_FIT_P_FAIL:
-        return FAIL
-    return WARNING
+    ``LACK_OF_FIT_MIN_RATIO`` times the noise) or :data:`FAIL` (ratio above
+    ``LACK_OF_FIT_RATIO`` with ``p < LACK_OF_FIT_P_FAIL``)."""
+    return FLAGS[int(flag_codes(ratio, p))]
 
 
-def _morton(q):
-    """Z-order key of integer coordinates ``q`` (N, 4), 10 bits each."""
-    key = np.zeros(len(q), np.int64)
-    for bit in range(10):
-        for d in range(q.shape[1]):
-            key |= ((q[:, d] >> bit) & 1) << (q.shape[1] * bit + d)
-    return key
+_ERFC = np.frompyfunc(math.erfc, 1, 1)
+
+
+def neighbour_test(d2, s2, m):
+    """The neighbour-difference test from its sums, over arrays (one entry per table).
+
+    ``d2 = sum (r_i - r_j)^2`` and ``s2 = sum (r_i + r_j)^2`` over the ``m`` paired residuals
+    that carry noise. Returns ``(tested, statistic, ratio, p_value, residual_rms,
+    noise_rms)``; an entry is not tested (NaN values) with fewer than 8 pairs, a zero sum,
+    or a residual RMS below :data:`LACK_OF_FIT_MIN_RMS` (the solver's or rounding's).
+    """
+    d2, s2 = np.asarray(d2, np.float64), np.asarray(s2, np.float64)
+    m = np.asarray(m, np.float64)
+    ss = 0.5 * (d2 + s2)  # the residuals' own sum of squares over the paired rows
+    ok = (m >= 8) & (ss > 0) & (d2 > 0)
+    safe_m, safe_ss = np.where(ok, m, 1.0), np.where(ok, ss, 1.0)
+    residual_rms = np.sqrt(safe_ss / (2 * safe_m))
+    ok &= residual_rms >= LACK_OF_FIT_MIN_RMS
+    # Under independent noise D = sum d^2 and S = sum s^2 are independent 2 sigma^2 chi^2_m:
+    # eta = 2 D / (D + S) = 2 Beta(m/2, m/2), mean 1, variance 1 / (m + 1). A misfit shared
+    # by the two rows of a pair adds to S only: eta falls.
+    eta = np.where(ok, d2, 1.0) / safe_ss
+    zscore = (1.0 - eta) * np.sqrt(safe_m + 1.0)
+    p = 0.5 * np.asarray(_ERFC(zscore / math.sqrt(2.0)), np.float64)
+    nan = np.nan
+    return (ok, np.where(ok, eta, nan), np.where(ok, np.sqrt(1.0 / eta), nan),
+            np.where(ok, p, nan), np.where(ok, residual_rms, nan),
+            np.where(ok, np.sqrt(np.where(ok, d2, 0.0) / (2 * safe_m)), nan))
+
+
+def neighbour_dict(m, statistic, ratio, p_value, residual_rms, noise_rms):
+    """The test's record (:func:`lack_of_fit`'s dict) from one table's values."""
+    return dict(test=NEIGHBOUR_TEST, statistic=float(statistic), ratio=float(ratio),
+                p_value=float(p_value), n_pairs=int(m), residual_rms=float(residual_rms),
+                noise_rms=float(noise_rms), flag=flag(ratio, p_value))
+
+
+#: The name of the test without sigma.
+NEIGHBOUR_TEST = "differences of geometric neighbours (nearest light/view pairs)"
+
+
+#: Bit spreading of 10-bit integers for Z-order keys of 4 coordinates: bit ``b`` of ``v``
+#: moved to bit ``4 b`` (a look-up instead of a loop over bits).
+_SPREAD4 = np.zeros(1024, np.int64)
+for _bit in range(10):
+    _SPREAD4 |= ((np.arange(1024, dtype=np.int64) >> _bit) & 1) << (4 * _bit)
+del _bit
+
+
+def morton_keys(q):
+    """Z-order (Morton) keys of integer coordinates ``q`` (..., 4), 10 bits each: bit ``b`` of
+    coordinate ``d`` at bit ``4 b + d`` of the key."""
+    return (_SPREAD4[q[..., 0]] | (_SPREAD4[q[..., 1]] << 1) | (_SPREAD4[q[..., 2]] << 2)
+            | (_SPREAD4[q[..., 3]] << 3))
+
+
+def grid_coordinates(x, shift, shifts):
+    """The integer cells (10 bits) of the concatenated in-plane directions ``x`` (..., 4) on
+    the ``shift``-th of ``shifts`` shifted grids."""
+    return np.clip(((x + 1.0) * 0.5 * 1000.0 + 1.0 + shift * 23.0 / shifts).astype(np.int64),
+                   0, 1023)
 
 
 def geometric_pairs(wi, wo, shifts=4, window=3):
@@ -113,9 +196,7 @@ def _pairs(wi, wo, shifts, window):
     n = len(x)
     firsts, seconds = [], []
     for k in range(shifts):
-        q = np.clip(((x + 1.0) * 0.5 * 1000.0 + 1.0 + k * 23.0 / shifts).astype(np.int64),
-                    0, 1023)
-        order = np.lexsort((np.arange(n), _morton(q)))
+        order = np.lexsort((np.arange(n), morton_keys(grid_coordinates(x, k, shifts))))
         for off in range(1, window + 1):
             firsts.append(order[:-off])
             seconds.append(order[off:])
@@ -219,27 +300,10 @@ def lack_of_fit(rss, n_res, dof, absolute, rows):
     # A pair counts in a channel when both rows carry noise there (above the log floor).
     use = (w[i] > 0.5) & (w[j] > 0.5)
     m = int(use.sum())
-    if m < 8:
-        return None
-    d2 = float(np.sum(np.where(use, (r[i] - r[j]) ** 2, 0.0)))
-    s2 = float(np.sum(np.where(use, (r[i] + r[j]) ** 2, 0.0)))
-    ss = 0.5 * (d2 + s2)  # the residuals' own sum of squares over the paired rows
-    if not (ss > 0 and d2 > 0):
-        return None
-    if math.sqrt(ss / (2 * m)) < LACK_OF_FIT_MIN_RMS:
-        return None  # a residual at rounding level: nothing to say about the model
-    # Under independent noise D = sum d^2 and S = sum s^2 are independent 2 sigma^2 chi^2_m:
-    # eta = 2 D / (D + S) = 2 Beta(m/2, m/2), mean 1, variance 1 / (m + 1). A misfit shared
-    # by the two rows of a pair adds to S only: eta falls.
-    eta = d2 / ss
-    zscore = (1.0 - eta) * math.sqrt(m + 1.0)
-    p = 0.5 * math.erfc(zscore / math.sqrt(2.0))
-    ratio = math.sqrt(1.0 / eta)
-    return dict(test="differences of geometric neighbours (nearest light/view pairs)",
-                statistic=eta, ratio=ratio, p_value=p, n_pairs=m,
-                residual_rms=math.sqrt(ss / (2 * m)),
-                noise_rms=math.sqrt(d2 / (2 * m)),
-                flag=flag(ratio, p))
+    d2 = np.sum(np.where(use, (r[i] - r[j]) ** 2, 0.0))
+    s2 = np.sum(np.where(use, (r[i] + r[j]) ** 2, 0.0))
+    tested, *values = neighbour_test(d2, s2, m)
+    return neighbour_dict(m, *values) if tested else None
 
 
 def lack_text(lack):

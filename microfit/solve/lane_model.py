@@ -19,7 +19,7 @@ from .arrow import Normal
 from .lane_records import free_names
 from .logloss import log_residual
 
-__all__ = ["polar", "to_params", "basis", "linearise", "normal_terms"]
+__all__ = ["polar", "to_params", "basis", "linearise", "normal_terms", "residuals"]
 
 
 def polar(u, v):
@@ -135,3 +135,11 @@ def normal_terms(model, shared, colour, lane):
         for j in range(i + 1, s):
             a[i][j] = a[j][i]
     return rss, Normal(a, bs, ds, gs, gcs)
+
+
+def residuals(model, shared, colour, lane):
+    """The weighted log residuals ``(C, M)`` of one lane (those :func:`normal_terms` sums),
+    for the lack-of-fit test (:mod:`microfit.solve.lackfit_batch`)."""
+    f = model.traced_eval_geometry(to_params(model, shared, colour), lane.geo)
+    return jnp.stack([log_residual(fc, lane.term[c], lane.eps[c]) * lane.weight[c]
+                      for c, fc in enumerate(f)])

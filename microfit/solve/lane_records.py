@@ -84,7 +84,8 @@ class TexelFit(NamedTuple):
     ``alpha_y``, ``rotation``; ``f0``; ``diffuse_albedo``) to ``(T,)`` or ``(T, C)`` arrays.
     ``objective`` is the sum of squared log residuals, ``dof`` the effective residual count
     (samples under the log floor count by ``y / (y + eps)``) minus the free-parameter count,
-    ``converged`` / ``identifiable`` the masks, ``max_vif`` the largest
+    ``converged`` / ``identifiable`` the masks (a texel whose lack-of-fit test fails, far
+    outside the noise, is not converged: the rule of ``fit``), ``max_vif`` the largest
     variance inflation factor of the equilibrated ``J^T J`` (1 = orthogonal parameters).
     """
 
@@ -97,6 +98,11 @@ class TexelFit(NamedTuple):
     max_vif: jax.Array
     steps: jax.Array
     """Levenberg-Marquardt steps the lane took (at most ``SolverConfig.steps``)."""
+    solver_converged: jax.Array | None = None
+    """The convergence rule alone (``converged`` is it and no lack-of-fit failure)."""
+    lack_of_fit: object = None
+    """The lack-of-fit test of every texel (:class:`~.lackfit_batch.LackOfFit`: ratio,
+    p-value, flag; the rules of :func:`~.lackfit.lack_of_fit`, as ``fit`` judges a table)."""
 
 
 class LaneData(NamedTuple):

@@ -14,8 +14,8 @@ import jax.numpy as jnp
 
 from .arrow import Normal, inverse_parts, solve_arrow
 from .constants import wrap_rotation
-from .lane_model import polar, to_params
-from .lane_records import TexelFit, free_names
+from .lane_model import polar, residuals, to_params
+from .lane_records import LaneData, TexelFit, free_names
 from .verdict import step_rule, step_tolerance
 
 __all__ = ["MAX_VIF", "MAX_LOG_ALPHA_SE", "MAX_COLOUR_SE", "MAX_ROTATION_SE", "held_on_bound",
@@ -78,10 +78,12 @@ def _gn_small(nrm, var, s2, tol):
     return ok
 
 
-def lane_result(state, dof_raw, *, config):
-    """The :class:`TexelFit` of one lane at its last accepted point."""
+def lane_result(state, dof_raw, data, geo, *, config):
+    """The :class:`TexelFit` of one lane at its last accepted point, and its weighted log
+    residuals ``(C, M)`` there (for the lack-of-fit test, judged on the host)."""
     out = _finish(config.model, state, jnp.maximum(dof_raw, 1.0), config.step_tol)
-    return out._replace(identifiable=out.identifiable & (dof_raw >= 1.0))
+    r = residuals(config.model, state.shared, state.colour, LaneData(geo, *data))
+    return out._replace(identifiable=out.identifiable & (dof_raw >= 1.0)), r
 
 
 def _finish(model, state, dof, step_tol):

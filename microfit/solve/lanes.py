@@ -199,6 +199,9 @@ def fit_lanes_impl(y, weight, wi, wo, *, config, shared_geometry):
     keeps its first-pass state and its verdict). On the CPU lanes run ``LANE_CHUNK`` at a
     time (``lax.map`` over chunks of vmapped lanes), so a step's per-sample intermediates
     stay in cache instead of streaming through memory.
+
+    Returns the :class:`TexelFit` of every lane (without its lack-of-fit test) and the
+    lanes' weighted log residuals ``(T, C, M)`` at their solutions.
     """
     dtype = y.dtype
     t = y.shape[0]
@@ -229,8 +232,11 @@ def fit_lanes_impl(y, weight, wi, wo, *, config, shared_geometry):
                           batch_size=sub_chunk)
     state = jax.tree_util.tree_map(lambda full, part: full.at[idx].set(part, mode="drop"),
                                    state, sub)
-    return jax.lax.map(lambda a: lane_result(a[0], a[1], config=config), (state, dof_raw),
-                       batch_size=chunk)
+    if shared_geometry:
+        return jax.lax.map(lambda a: lane_result(a[0], a[1], a[2], geo, config=config),
+                           (state, dof_raw, data), batch_size=chunk)
+    return jax.lax.map(lambda a: lane_result(a[0], a[1], a[2], a[3], config=config),
+                       (state, dof_raw, data, geo), batch_size=chunk)
 
 
 fit_lanes = jax.jit(fit_lanes_impl, static_argnames=("config", "shared_geometry"))

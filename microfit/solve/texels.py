@@ -19,6 +19,9 @@ from functools import lru_cache, partial
 import jax
 import numpy as np
 
+from .constants import floor_eps
+from .lackfit import FAIL_CODE
+from .lackfit_batch import lack_of_fit_batch
 from .lane_records import SolverConfig
 from .lanes import LANE_CHUNK, fit_lanes, fit_lanes_impl
 
@@ -35,6 +38,24 @@ def _fit_sharded(config, shared_geometry, sharding):
     return jax.jit(jax.shard_map(fn, mesh=sharding.lanes.mesh,
                                  in_specs=(P("texels"), P("texels"), geo, geo),
                                  out_specs=P("texels"), check_vma=False))
+
+
+def _judged(out, y, weight, wi, wo):
+    """The :class:`TexelFit` of the solver's ``out`` (its fit and the residuals ``(T, C,
+    M)``) with the lack-of-fit test of every texel (on the host, numpy: the rules of
+    :func:`~.lackfit.lack_of_fit`); a texel that fails it is not converged. ``y``,
+    ``weight``: (T, C, M) as the solver got them."""
+    fit, r = jax.device_get(out)
+    y, weight = np.asarray(y, np.float64), np.asarray(weight)
+    kept = weight > 0
+    eps = floor_eps(np.max(np.where(kept, y, 0.0), axis=2))[:, :, None]
+    ypos = np.where(kept, np.maximum(y, 0.0), 1.0)
+    w = np.where(kept, ypos / (ypos + eps), 0.0)  # the floor weights (0: a dropped sample)
+    lack = lack_of_fit_batch(np.swapaxes(r, 1, 2), np.swapaxes(w, 1, 2), wi, wo,
+                             np.swapaxes(y, 1, 2))
+    solved = np.asarray(fit.converged, bool)
+    return fit._replace(converged=solved & (lack.flag != FAIL_CODE), solver_converged=solved,
+                        lack_of_fit=lack)
 
 
 def cpu_workers():
@@ -82,12 +103,15 @@ def _run_parts(y, weight, wi, wo, *, config, shared, parts, compiled):
     else:
         exe = compiled(fit_lanes, static, *args(0))
     if parts == 1:
-        return jax.tree_util.tree_map(lambda a: a[:t], exe(*args(0)))
+        a = args(0)
+        out = jax.tree_util.tree_map(lambda x: x[:t], exe(*a))
+        return _judged(out, a[0][:t], a[1][:t], *((wi, wo) if shared else (wi[:t], wo[:t])))
     x64 = config.dtype == "float64"
 
     def run(k):  # enable_x64 is per thread
         with jax.enable_x64(x64):
-            return jax.device_get(exe(*args(k)))
+            a = args(k)
+            return _judged(exe(*a), *a)
 
     outs = list(_pool(parts).map(run, range(parts)))
     return jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:t], *outs)
@@ -118,8 +142,9 @@ def run_lanes(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None, w
     Returns
     -------
     TexelFit
-        Arrays of ``T`` texels: numpy arrays when the CPU batch was split over threads,
-        else arrays on the device (``jax.device_get`` them either way).
+        Numpy arrays of ``T`` texels, with the lack-of-fit test of each
+        (:mod:`microfit.solve.lackfit_batch`, on the host): a texel whose model does not
+        describe its data (far outside the noise) is not ``converged``.
     """
     dtype = np.dtype(config.dtype)
     y = np.asarray(y, dtype)
@@ -143,7 +168,8 @@ def run_lanes(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None, w
             y, weight = (jax.device_put(a, sharding.lanes) for a in (y, weight))
             geo = sharding.replicated if shared else sharding.lanes
             wi, wo = (jax.device_put(a, geo) for a in (wi, wo))
-            return _fit_sharded(config, shared, sharding)(y, weight, wi, wo)
+            out = _fit_sharded(config, shared, sharding)(y, weight, wi, wo)
+            return _judged(out, y, weight, wi, wo)
         parts = 1
         if jax.default_backend() == "cpu":
             parts = min(workers or cpu_workers(), -(-t // LANE_CHUNK))
