@@ -211,4 +211,8 @@ def run(args):
               f"EXR maps ({capture.width} x {capture.height} texels; converged "
               f"{s['converged']}, identifiable {s['identifiable']}"
               + (f", unfitted {s['unfitted']}" if s.get("unfitted") else "") + ")")
+        print(f"microfit fit-maps: lack of fit (the model against the local noise, as `fit` "
+              f"tests a table): {s['lack_of_fit_failures']} texels far outside the noise (not "
+              f"converged), {s['lack_of_fit_warnings']} warnings, of "
+              f"{s['lack_of_fit_tested']} tested (lack_of_fit.exr maps the ratio)")
     return 0

@@ -26,7 +26,8 @@ import numpy as np
 
 from ..params import SPECS
 from .. import cache
-from ..solve import delta_covariance, wrap_rotation
+from ..solve import SolverConfig, delta_covariance, run_lanes, wrap_rotation
+from ..solve.verdict import floor_weights
 from ..solve.lackfit import FAIL, WARNING, lack_of_fit, lack_text
 from ._assess import assess, batch_row_terms, residuals_stacked, verdict_diagnostics
 from ._init import grid_problem_stacked, grid_starts_stacked, stack_candidates
@@ -36,7 +37,7 @@ from ._solver import MAX_STEPS_CODES, SOLVE_STATIC, SUCCESS, Limits, solve_impl
 from ._solver.lm import DAMPING
 from ._solver.check import gauss_newton_check
 from ._texel_batch import (COMPILE_SECONDS, ENGINES, TEXEL_ALPHA_MIN, assess_one,
-                           assess_stacked, canonical_axes, fit_texel_batch, linearise_stacked,
+                           assess_stacked, canonical_axes, linearise_stacked,
                            stack_tables, take_rows, unsupported)
 from ._derived import add_derived
 from .diagnostics import FitDiagnostics
@@ -288,7 +289,13 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
     n_ch = tables[0].n_channels
     layout = layout_for(model, {}, n_ch)
     stacked = stack_tables(tables)
-    batch = fit_texel_batch(stacked, model, dtype=dtype, step_tol=step_tol)
+    # The lane engine (as fit_texel_batch runs it), keeping its lack-of-fit test.
+    config = SolverConfig(model, step_tol=float(step_tol), dtype=dtype)
+    fit = jax.device_get(run_lanes(stacked.values, stacked.wi, stacked.wo, config=config,
+                                   compiled=cache.compiled))
+    codes = np.where(np.asarray(fit.solver_converged, bool), SUCCESS, MAX_STEPS_CODES[0])
+    batch = linearise_stacked(stacked, model, fit.params, np.dtype(dtype), codes=codes,
+                              steps=np.asarray(fit.steps))
     alphas = np.stack([batch.values[n] for n in layout.names if n.startswith("alpha")], axis=1)
     on_bound = np.any(alphas <= TEXEL_ALPHA_MIN * (1.0 + 1e-6), axis=1)
     check = assess_stacked(batch, stacked.values, layout, step_tol, on_bound)
@@ -306,12 +313,6 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
     converged = check.converged.copy()
     messages = np.full(len(tables), "converged", dtype=object)
     covs = check.cov
-    # The lack-of-fit test of every table, as the general engine runs it (one verdict).
-    verdicts = _texel_verdicts(tables, model, layout, batch, check, dtype)
-    for k, v in enumerate(verdicts):
-        if converged[k] and v.lack_of_fit is not None and v.lack_of_fit["flag"] == FAIL:
-            converged[k] = False
-            messages[k] = "lack of fit: " + lack_text(v.lack_of_fit)
     # Tables that fail the rule: the general engine's own assessment, for its message.
     for k in np.flatnonzero(~converged):
         one, cov = assess_one(batch, k, tables[k], layout, step_tol)
@@ -321,6 +322,14 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
             messages[k] = (f"alpha on the texel engine's lower bound {TEXEL_ALPHA_MIN:g} "
                            "(engine='general' fits below it)")
         converged[k] = one.converged and not on_bound[k]
+    # The lack-of-fit test of every table, as the general engine runs it (one verdict): the
+    # lane engine's for its solutions, the scalar test for the general engine's refits.
+    verdicts = _texel_verdicts(tables, model, layout, batch, check, dtype, fit.lack_of_fit,
+                               fails if refit is not None else np.zeros(0, int))
+    for k, v in enumerate(verdicts):
+        if converged[k] and v.lack_of_fit is not None and v.lack_of_fit["flag"] == FAIL:
+            converged[k] = False
+            messages[k] = "lack of fit: " + lack_text(v.lack_of_fit)
     sd = np.sqrt(np.clip(np.diagonal(covs, axis1=1, axis2=2), 0, None))
     params, stderr = {}, {}
     start = 0
@@ -368,25 +377,37 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
     )
 
 
-def _texel_verdicts(tables, model, layout, batch, check, dtype):
+def _texel_verdicts(tables, model, layout, batch, check, dtype, lack, refitted):
     """Per table, the :class:`~._assess.Assessment` parts the texel engine's stacked verdict
-    lacks: the lack-of-fit test (residuals of every table in one vmapped program, the
-    geometric pairs computed once per distinct geometry), identifiability and warnings."""
-    x64 = dtype == "float64"
-    with jax.enable_x64(x64):
-        problem = prepare_stacked(tables, "log", {}, None, None,
-                                  jnp.float64 if x64 else jnp.float32, pad=True)
-        residuals = cache.call(residuals_stacked, dict(model=model, layout=layout, loss="log"),
-                               np.asarray(batch.z), problem)
-        residuals, eps = jax.device_get((residuals, problem.eps))
+    lacks: the lack-of-fit test, identifiability and warnings.
+
+    ``lack`` is the lane engine's test of its solutions
+    (:class:`~microfit.solve.lackfit_batch.LackOfFit`: the rules of
+    :func:`~microfit.solve.lackfit.lack_of_fit`, batched); the tables ``refitted`` by the
+    general engine are tested on their residuals at its solutions (one vmapped program,
+    padded as the refit is)."""
+    records = [lack.record(k) for k in range(len(tables))]
+    if refitted.size:
+        size = max(MIN_REFIT, 1 << int(refitted.size - 1).bit_length())
+        picks = np.concatenate([refitted, np.full(size - refitted.size, refitted[0])])
+        x64 = dtype == "float64"
+        with jax.enable_x64(x64):
+            problem = prepare_stacked([tables[k] for k in picks], "log", {}, None, None,
+                                      jnp.float64 if x64 else jnp.float32, pad=True)
+            residuals = cache.call(residuals_stacked,
+                                   dict(model=model, layout=layout, loss="log"),
+                                   np.asarray(batch.z[picks]), problem)
+            residuals, eps = jax.device_get((residuals, problem.eps))
+        for n, k in enumerate(refitted):
+            rows = batch_row_terms(residuals[n], tables[k], "log", eps[n])
+            records[k] = lack_of_fit(float(batch.rss[k]), tables[k].n_samples
+                                     * tables[k].n_channels, float(check.dof[k]), False, rows)
     out = []
     for k, table in enumerate(tables):
-        rows = batch_row_terms(residuals[k], table, "log", eps[k])
-        lack = lack_of_fit(float(batch.rss[k]), table.n_samples * table.n_channels,
-                           float(check.dof[k]), False, rows)
-        out.append(TexelVerdict(lack, int(check.rank[k]), float(check.condition[k]),
+        w = floor_weights(np.asarray(table.values, np.float64), batch.eps[k])
+        out.append(TexelVerdict(records[k], int(check.rank[k]), float(check.condition[k]),
                                 float(check.dof[k]), table.n_samples * table.n_channels,
-                                float(np.sum(rows.weights ** 2)), layout.size))
+                                float(np.sum(w * w)), layout.size))
     return out
 
 

@@ -37,7 +37,7 @@ from .rig import RigCapture
 from .sharding import texel_sharding
 from ..params import SPECS
 from .tiles import CHECKPOINT_DIR, Checkpoint, TileLayout, plan_tiles, run_identity
-from .writer import MANIFEST_NAME, read_manifest_files, write_maps
+from .writer import LACK_ARRAYS, MANIFEST_NAME, read_manifest_files, write_maps
 
 __all__ = ["fit_maps", "MapsResult", "DEFAULT_TILE_TEXELS", "OutDirError", "check_out_dir",
            "input_digests"]
@@ -142,7 +142,8 @@ def _layout(model, channels):
     for name in model.param_names:
         trailing = (len(channels),) if SPECS[name].colour else ()
         arrays[name] = arrays[name + ".stderr"] = trailing
-    for name in ("objective", "dof", "converged", "identifiable", "max_vif", "unfitted"):
+    for name in ("objective", "dof", "converged", "identifiable", "max_vif", "unfitted",
+                 *LACK_ARRAYS):
         arrays[name] = ()
     return TileLayout(arrays)
 
@@ -284,8 +285,10 @@ def fit_maps(capture, out_dir, model=Model(), *, dtype="float32", steps=None,
 
 def _fit_tile(cap, tile, lanes, config, sharding):
     """The checkpoint arrays of one tile. A texel without a usable sample (or with no
-    residual degree of freedom left) is not a fit: its standard errors are NaN, its
-    ``converged`` and ``identifiable`` 0 and ``unfitted`` 1, whatever the solver returned."""
+    residual degree of freedom left) is not a fit: its standard errors and lack-of-fit test
+    are NaN, its ``converged`` and ``identifiable`` 0 and ``unfitted`` 1, whatever the
+    solver returned. A texel that fails the lack-of-fit test is not converged
+    (:class:`~microfit.solve.TexelFit`)."""
     band = cap.read_rows(tile.first, tile.last)
     n = tile.n_texels(cap.width)
     y, weight = _pad(band.y, lanes), _pad(band.weight, lanes)
@@ -302,6 +305,10 @@ def _fit_tile(cap, tile, lanes, config, sharding):
         err[unfitted] = np.nan
         arrays[name] = np.asarray(v)[:n]
         arrays[name + ".stderr"] = err
+    lack = res.lack_of_fit
+    arrays["lack_of_fit"] = np.where(unfitted, np.nan, lack.ratio[:n]).astype(np.float32)
+    arrays["lack_of_fit.p_value"] = np.where(unfitted, np.nan, lack.p_value[:n])
+    arrays["lack_of_fit.flag"] = np.where(unfitted, 0, lack.flag[:n]).astype(np.float32)
     arrays.update(objective=res.objective[:n], dof=dof,
                   converged=np.where(unfitted, 0, res.converged[:n]).astype(np.float32),
                   identifiable=np.where(unfitted, 0, res.identifiable[:n]).astype(np.float32),

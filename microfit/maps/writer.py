@@ -11,7 +11,14 @@ Files in the output folder (``H x W`` pixels, float32, one texel per pixel):
   where the model fits), ``rss`` and ``dof``;
 * ``masks.exr``: ``converged``, ``identifiable`` (1 or 0) and ``max_vif``; a texel without a
   usable sample has NaN standard errors and 0 in both masks, and is counted in the summary
-  (``unfitted``);
+  (``unfitted``); a texel whose lack-of-fit test fails is not converged;
+* ``lack_of_fit.exr``: the lack-of-fit test of every texel, as ``microfit fit`` tests a
+  table without sigma (:mod:`microfit.solve.lackfit`): ``Y`` the ratio of the residual RMS
+  to the local noise estimated from geometric neighbours (about 1 where the model describes
+  the data; NaN where the test could not be made), ``p_value``, and ``flag`` (0 none,
+  1 warning, 2 far outside the noise: not converged). The summary counts the texels flagged
+  (``lack_of_fit_warnings``, ``lack_of_fit_failures``) and those tested
+  (``lack_of_fit_tested``);
 * ``maps.json`` (``"format": "microfit.maps/1"``), written last: the model, conventions, the
   files and their channels, summary counts, the solver settings and the source capture. A
   folder without ``maps.json`` is not a finished fit, whatever EXR files it holds.
@@ -29,11 +36,20 @@ import numpy as np
 from ..io.atomic import atomic_write
 from ..params import SPECS
 from ..io.exr import write_exr_bands
+from ..solve.lackfit import FAIL_CODE, WARNING_CODE
 
-__all__ = ["MAPS_FORMAT", "write_maps", "MANIFEST_NAME", "read_manifest_files"]
+__all__ = ["MAPS_FORMAT", "write_maps", "MANIFEST_NAME", "LACK_ARRAYS", "read_manifest_files"]
 
 MAPS_FORMAT = "microfit.maps/1"
 MANIFEST_NAME = "maps.json"
+#: The lack-of-fit arrays of a checkpoint tile: the ratio, its p-value, the flag code.
+LACK_ARRAYS = ("lack_of_fit", "lack_of_fit.p_value", "lack_of_fit.flag")
+
+
+#: What ``lack_of_fit.exr`` holds (its ``microfit:doc`` attribute).
+LACK_DOC = ("lack-of-fit test per texel (microfit.solve.lackfit): Y = residual RMS / local "
+            "noise from geometric neighbours (NaN: not tested), p_value, flag (0 none, "
+            "1 warning, 2 far outside the noise: not converged)")
 
 
 def _param_channels(name, channels):
@@ -97,6 +113,23 @@ def write_maps(out_dir, model, height, width, channels, tiles, checkpoint, info,
     write("masks", mask_band)
     files["masks"] = {"file": "masks.exr", "channels": ["converged", "identifiable",
                                                         "max_vif"]}
+    lack = {"tested": 0, "warnings": 0, "failures": 0}
+
+    def lack_band(tile):
+        try:
+            got = band(tile, LACK_ARRAYS)
+        except KeyError:  # results without the test (not a tile of fit_maps): not tested
+            got = band(tile, ("objective",))["objective"]
+            got = {"lack_of_fit": np.full(got.shape, np.nan), "lack_of_fit.flag":
+                   np.zeros(got.shape), "lack_of_fit.p_value": np.full(got.shape, np.nan)}
+        ratio, flags = got["lack_of_fit"][:, :, 0], got["lack_of_fit.flag"][:, :, 0]
+        lack["tested"] += int(np.isfinite(ratio).sum())
+        lack["warnings"] += int((flags == WARNING_CODE).sum())
+        lack["failures"] += int((flags == FAIL_CODE).sum())
+        return {"Y": ratio, "p_value": got["lack_of_fit.p_value"][:, :, 0], "flag": flags}
+
+    write("lack_of_fit", lack_band, {"microfit:doc": LACK_DOC})
+    files["lack_of_fit"] = {"file": "lack_of_fit.exr", "channels": ["Y", "flag", "p_value"]}
     doc = {
         "format": MAPS_FORMAT,
         "complete": True,
@@ -115,7 +148,10 @@ def write_maps(out_dir, model, height, width, channels, tiles, checkpoint, info,
                                   "log loss"},
         "files": files,
         "summary": {"texels": int(height * width), "converged": counts["converged"],
-                    "identifiable": counts["identifiable"], "unfitted": counts["unfitted"]},
+                    "identifiable": counts["identifiable"], "unfitted": counts["unfitted"],
+                    "lack_of_fit_tested": lack["tested"],
+                    "lack_of_fit_warnings": lack["warnings"],
+                    "lack_of_fit_failures": lack["failures"]},
     }
     doc.update(info)
     atomic_write(out / MANIFEST_NAME, json.dumps(doc, indent=2) + "\n", force=force)
