@@ -4,14 +4,15 @@ One home for the rules every entry point shares: the numbers (:mod:`.constants`:
 floor, the start grids, the alpha floor of the lane engine, the rotation wrap, the result
 codes), the verdict on a solution (:mod:`.verdict`: converged, identified, rank, condition,
 effective degrees of freedom, covariance, the delta method; batched over a leading axis) and
-the lack-of-fit test (:mod:`.lackfit`); the lane engine for many small tables
-(:mod:`.lanes`: its step loop; :mod:`.lane_records`, :mod:`.lane_model`, :mod:`.lane_start`,
-:mod:`.lane_verdict`; its algebra :mod:`.arrow`, its runner :func:`run_lanes`). ``fitting`` and
-``maps`` import this package; it imports neither.
+the lack-of-fit test (:mod:`.lackfit`; batched over tables or texels, :mod:`.lackfit_batch`);
+the lane engine for many small tables (:mod:`.lanes`: its step loop; :mod:`.lane_records`,
+:mod:`.lane_model`, :mod:`.lane_start`, :mod:`.lane_verdict`; its algebra :mod:`.arrow`, its
+runner :func:`run_lanes`). ``fitting`` and ``maps`` import this package; it imports neither.
 """
 
 from . import constants as constants
 from . import lackfit as lackfit
+from . import lackfit_batch as lackfit_batch
 from . import verdict as verdict
 from .constants import LOG_FLOOR as LOG_FLOOR
 from .constants import floor_eps as floor_eps
@@ -23,5 +24,6 @@ from .verdict import Verdict as Verdict
 from .verdict import delta_covariance as delta_covariance
 from .verdict import judge as judge
 
-__all__ = ["constants", "lackfit", "verdict", "LOG_FLOOR", "floor_eps", "wrap_rotation",
-           "Verdict", "delta_covariance", "judge", "SolverConfig", "TexelFit", "run_lanes"]
+__all__ = ["constants", "lackfit", "lackfit_batch", "verdict", "LOG_FLOOR", "floor_eps",
+           "wrap_rotation", "Verdict", "delta_covariance", "judge", "SolverConfig", "TexelFit",
+           "run_lanes"]

@@ -31,7 +31,7 @@ __all__ = ["LACK_OF_FIT_P", "LACK_OF_FIT_MIN_RMS", "LACK_OF_FIT_RATIO", "LACK_OF
            "LACK_OF_FIT_MIN_RATIO", "FAIL", "WARNING", "FLAGS", "NONE_CODE", "WARNING_CODE",
            "FAIL_CODE", "NEIGHBOUR_TEST", "LackRows", "chi2_sf", "flag", "flag_codes",
            "neighbour_test", "neighbour_dict", "lack_of_fit", "lack_text", "geometric_pairs",
-           "greedy_matching", "morton_keys", "grid_coordinates", "distinct_rows",
+           "greedy_matching", "morton_keys", "grid_coordinates", "grid_base", "distinct_rows",
            "duplicate_rows"]
 
 #: Lack-of-fit p-value below which the fit warns.
@@ -154,11 +154,17 @@ def morton_keys(q):
             | (_SPREAD4[q[..., 3]] << 3))
 
 
-def grid_coordinates(x, shift, shifts):
+def grid_coordinates(x, shift, shifts, base=None):
     """The integer cells (10 bits) of the concatenated in-plane directions ``x`` (..., 4) on
-    the ``shift``-th of ``shifts`` shifted grids."""
-    return np.clip(((x + 1.0) * 0.5 * 1000.0 + 1.0 + shift * 23.0 / shifts).astype(np.int64),
-                   0, 1023)
+    the ``shift``-th of ``shifts`` shifted grids (``base``: :func:`grid_base` of ``x``, when
+    already computed)."""
+    base = grid_base(x) if base is None else base
+    return np.clip((base + shift * 23.0 / shifts).astype(np.int64), 0, 1023)
+
+
+def grid_base(x):
+    """The unshifted cell coordinates of ``x`` before rounding (:func:`grid_coordinates`)."""
+    return (x + 1.0) * 0.5 * 1000.0 + 1.0
 
 
 def geometric_pairs(wi, wo, shifts=4, window=3):

@@ -25,8 +25,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .lackfit import (FLAGS, LackRows, flag_codes, geometric_pairs, grid_coordinates,
-                      lack_of_fit, morton_keys, neighbour_dict, neighbour_test)
+from .lackfit import (FLAGS, LackRows, flag_codes, geometric_pairs, grid_base,
+                      grid_coordinates, lack_of_fit, morton_keys, neighbour_dict,
+                      neighbour_test)
 
 __all__ = ["LackOfFit", "lack_of_fit_batch", "texel_pairs"]
 
@@ -70,16 +71,18 @@ def _untested(t):
 
 def _row_hashes(wi, wo, values):
     """(T, M) 64-bit FNV-1a hashes of the rows ``(wi, wo, values)``, as
-    :func:`~.lackfit.distinct_rows` computes them."""
+    :func:`~.lackfit.distinct_rows` computes them (a shared geometry's words hashed once)."""
     t, m = values.shape[:2]
     geo = np.concatenate([np.asarray(wi, np.float64), np.asarray(wo, np.float64)], axis=-1)
-    geo = np.ascontiguousarray(np.broadcast_to(geo + 0.0, (t, m, 6)))
+    geo = np.ascontiguousarray(geo + 0.0)
     vals = np.ascontiguousarray(np.asarray(values, np.float64) + 0.0)
-    h = np.full((t, m), 0xCBF29CE484222325, np.uint64)
+    h = np.full(geo.shape[:-1], 0xCBF29CE484222325, np.uint64)
+    prime = np.uint64(0x100000001B3)
     with np.errstate(over="ignore"):
         for words in (geo.view(np.uint64), vals.view(np.uint64)):
+            h = np.broadcast_to(h, words.shape[:-1])
             for k in range(words.shape[-1]):
-                h = (h ^ words[..., k]) * np.uint64(0x100000001B3)
+                h = (h ^ words[..., k]) * prime
     return h
 
 
@@ -140,9 +143,9 @@ def _greedy(a, b, m):
     return keep.T
 
 
-#: Texels paired together by :func:`texel_pairs` (its table of seen pairs has ``M^2`` bytes
-#: per texel): at most this many bytes.
-_SEEN_BYTES = 1 << 25
+#: Texels paired together by :func:`texel_pairs` (its intermediates are ~100 bytes per
+#: candidate, ~12 M candidates per texel).
+_CHUNK_TEXELS = 4096
 
 
 def texel_pairs(wi, wo, shifts=4, window=3):
@@ -152,34 +155,42 @@ def texel_pairs(wi, wo, shifts=4, window=3):
     ``t``'s pairs are ``first[t, valid[t]]``, ``second[t, valid[t]]``, in the order
     ``geometric_pairs(wi[t], wo[t])`` gives them.
 
-    The candidates of every table (Z-order neighbours on shifted grids) are entered into a
-    table of seen row pairs, which drops the copies (a pair found on several grids) and
-    lists them in row order; per table they are ranked by distance (exact ties in row order,
-    as the scalar's) and matched greedily.
+    The candidates of every table (Z-order neighbours on shifted grids) are sorted by their
+    rows, which drops the copies (a pair found on several grids); per table they are ranked
+    by distance (exact ties in row order, as the scalar's) and matched greedily.
     """
     wi, wo = np.asarray(wi, np.float64), np.asarray(wo, np.float64)
     t, m = wi.shape[:2]
-    step = max(1, _SEEN_BYTES // (m * m))
+    step = max(1, _CHUNK_TEXELS)
     if t > step:
         parts = [texel_pairs(wi[k:k + step], wo[k:k + step], shifts, window)
                  for k in range(0, t, step)]
         return tuple(np.concatenate(p) for p in zip(*parts))
     x = np.concatenate([wi[..., :2], wo[..., :2]], axis=-1)
+    base = grid_base(x)
     rows = np.arange(m, dtype=np.int64)
-    seen = np.zeros((t, m * m), bool)
-    table = np.arange(t)[:, None]
+    codes = []
     for k in range(shifts):
         # (a Z-order sort with the row index as the tie-break, as np.lexsort of the scalar)
-        order = np.sort(morton_keys(grid_coordinates(x, k, shifts)) * m + rows, axis=1) % m
+        key = morton_keys(grid_coordinates(x, k, shifts, base))
+        order = np.sort(key * m + rows, axis=1) % m
         for off in range(1, window + 1):
             a, b = order[:, :-off], order[:, off:]
-            seen[table, np.minimum(a, b) * m + np.maximum(a, b)] = True
-    tt, code = np.nonzero(seen)  # by table, then by rows (i, j)
-    del seen
+            codes.append(np.minimum(a, b) * m + np.maximum(a, b))
+    # The distinct candidates of each table, in row order (i, j): a pair found on several
+    # grids once.
+    codes = np.concatenate(codes, axis=1).astype(np.int32 if m * m < 2**31 else np.int64)
+    codes.sort(axis=1)
+    distinct = np.ones(codes.shape, bool)
+    distinct[:, 1:] = codes[:, 1:] != codes[:, :-1]
+    tt, kk = np.nonzero(distinct)
+    code = codes[tt, kk].astype(np.int64)
     i, j = code // m, code % m
     fi, fj = tt * m + i, tt * m + j
-    gw, ow = wi.reshape(t * m, 3), wo.reshape(t * m, 3)
-    dist = np.sum((gw[fi] - gw[fj]) ** 2 + (ow[fi] - ow[fj]) ** 2, axis=1)
+    dist = 0.0  # per component, in the scalar's order of summation
+    for c in range(3):
+        gc, oc = wi[..., c].ravel(), wo[..., c].ravel()
+        dist = dist + ((gc[fi] - gc[fj]) ** 2 + (oc[fi] - oc[fj]) ** 2)
     counts = np.bincount(tt, minlength=t)
     width = int(counts.max()) if tt.size else 0
     slot = np.arange(tt.size) - np.repeat(np.cumsum(counts) - counts, counts)
