@@ -143,9 +143,9 @@ def _greedy(a, b, m):
     return keep.T
 
 
-#: Texels paired together by :func:`texel_pairs` (its intermediates are ~100 bytes per
-#: candidate, ~12 M candidates per texel).
-_CHUNK_TEXELS = 4096
+#: Candidates :func:`texel_pairs` handles at once (its intermediates are ~100 bytes per
+#: candidate; ``shifts * (window * M - window (window + 1) / 2)`` candidates per texel).
+_CHUNK_CANDIDATES = 1 << 22
 
 
 def texel_pairs(wi, wo, shifts=4, window=3):
@@ -161,7 +161,7 @@ def texel_pairs(wi, wo, shifts=4, window=3):
     """
     wi, wo = np.asarray(wi, np.float64), np.asarray(wo, np.float64)
     t, m = wi.shape[:2]
-    step = max(1, _CHUNK_TEXELS)
+    step = max(1, _CHUNK_CANDIDATES // max(1, shifts * window * m))
     if t > step:
         parts = [texel_pairs(wi[k:k + step], wo[k:k + step], shifts, window)
                  for k in range(0, t, step)]
