@@ -181,25 +181,24 @@ def texel_pairs(wi, wo, shifts=4, window=3):
     # grids once.
     codes = np.concatenate(codes, axis=1).astype(np.int32 if m * m < 2**31 else np.int64)
     codes.sort(axis=1)
-    distinct = np.ones(codes.shape, bool)
-    distinct[:, 1:] = codes[:, 1:] != codes[:, :-1]
-    tt, kk = np.nonzero(distinct)
-    code = codes[tt, kk].astype(np.int64)
-    i, j = code // m, code % m
-    fi, fj = tt * m + i, tt * m + j
+    copies = np.zeros(codes.shape, bool)
+    copies[:, 1:] = codes[:, 1:] == codes[:, :-1]
+    codes[copies] = m * m  # after every pair of rows
+    codes.sort(axis=1)
+    width = int(np.max(np.sum(~copies, axis=1))) if codes.size else 0
+    codes = codes[:, :width]
+    valid = codes < m * m
+    first = (np.arange(t, dtype=np.int64) * m)[:, None]
+    a = np.where(valid, codes // m, m)  # padding: row m, never free
+    b = np.where(valid, codes % m, m)
+    fi, fj = np.where(valid, a + first, 0), np.where(valid, b + first, 0)
     dist = 0.0  # per component, in the scalar's order of summation
     for c in range(3):
         gc, oc = wi[..., c].ravel(), wo[..., c].ravel()
         dist = dist + ((gc[fi] - gc[fj]) ** 2 + (oc[fi] - oc[fj]) ** 2)
-    counts = np.bincount(tt, minlength=t)
-    width = int(counts.max()) if tt.size else 0
-    slot = np.arange(tt.size) - np.repeat(np.cumsum(counts) - counts, counts)
-    d = np.full((t, width), np.inf)
-    a = np.full((t, width), m, np.int64)
-    b = np.full((t, width), m, np.int64)
-    d[tt, slot], a[tt, slot], b[tt, slot] = dist, i, j
+    d = np.where(valid, dist, np.inf)
     rank = _rank(d, max(1, (width - 1).bit_length()))
-    a, b = _rows(a, rank), _rows(b, rank)
+    a, b = _rows(a.astype(np.int64), rank), _rows(b.astype(np.int64), rank)
     keep = _greedy(a, b, m)
     half = m // 2
     kt, kk = np.nonzero(keep)
