@@ -49,8 +49,8 @@ from ._problem import BATCH_AXES, prepare_stacked
 from ._residual import normal_terms
 
 __all__ = ["ENGINES", "COMPILE_SECONDS", "TEXEL_ALPHA_MIN", "unsupported", "StackedTables",
-           "stack_tables", "TexelBatch", "fit_texel_batch", "linearise_stacked", "take_rows",
-           "canonical_axes", "StackedAssessment", "assess_stacked", "assess_one"]
+           "stack_tables", "TexelBatch", "LaneSolution", "fit_texel_batch", "linearise_stacked",
+           "take_rows", "canonical_axes", "StackedAssessment", "assess_stacked", "assess_one"]
 
 #: The engines :func:`microfit.fit_batch` can run: ``auto`` picks ``texels`` when the batch
 #: allows it (:func:`unsupported`), else ``general``.
@@ -175,16 +175,28 @@ class TexelBatch(NamedTuple):
     """The log floor (T, C)."""
 
 
+class LaneSolution(NamedTuple):
+    """What :func:`fit_texel_batch` returns."""
+
+    batch: TexelBatch
+    """The solutions, linearised."""
+    lack_of_fit: object
+    """The lane engine's lack-of-fit test of every table
+    (:class:`microfit.solve.lackfit_batch.LackOfFit`)."""
+
+
 def fit_texel_batch(stacked, model, *, dtype, step_tol):
     """Fit every table of ``stacked`` with the solver core's lane engine
     (:func:`microfit.solve.run_lanes`) and linearise the log loss at the solutions
-    (:class:`TexelBatch`)."""
+    (:class:`LaneSolution`). A table's solver code is the convergence rule's alone (a
+    lack-of-fit failure is the verdict's business, not the solver's)."""
     config = SolverConfig(model, step_tol=float(step_tol), dtype=dtype)
     fit = jax.device_get(run_lanes(stacked.values, stacked.wi, stacked.wo, config=config,
                                    compiled=cache.compiled))
-    codes = np.where(np.asarray(fit.converged, bool), SUCCESS, MAX_STEPS_CODES[0])
-    return linearise_stacked(stacked, model, fit.params, np.dtype(dtype), codes=codes,
-                             steps=np.asarray(fit.steps))
+    codes = np.where(np.asarray(fit.solver_converged, bool), SUCCESS, MAX_STEPS_CODES[0])
+    batch = linearise_stacked(stacked, model, fit.params, np.dtype(dtype), codes=codes,
+                              steps=np.asarray(fit.steps))
+    return LaneSolution(batch, fit.lack_of_fit)
 
 
 def linearise_stacked(stacked, model, params, dtype, *, codes, steps):

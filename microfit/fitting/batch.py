@@ -26,7 +26,7 @@ import numpy as np
 
 from ..params import SPECS
 from .. import cache
-from ..solve import SolverConfig, delta_covariance, run_lanes, wrap_rotation
+from ..solve import delta_covariance, wrap_rotation
 from ..solve.verdict import floor_weights
 from ..solve.lackfit import FAIL, WARNING, lack_of_fit, lack_text
 from ._assess import assess, batch_row_terms, residuals_stacked, verdict_diagnostics
@@ -37,8 +37,8 @@ from ._solver import MAX_STEPS_CODES, SOLVE_STATIC, SUCCESS, Limits, solve_impl
 from ._solver.lm import DAMPING
 from ._solver.check import gauss_newton_check
 from ._texel_batch import (COMPILE_SECONDS, ENGINES, TEXEL_ALPHA_MIN, assess_one,
-                           assess_stacked, canonical_axes, linearise_stacked,
-                           stack_tables, take_rows, unsupported)
+                           assess_stacked, canonical_axes, fit_texel_batch,
+                           linearise_stacked, stack_tables, take_rows, unsupported)
 from ._derived import add_derived
 from .diagnostics import FitDiagnostics
 from .losses import LOSSES
@@ -293,13 +293,7 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
     n_ch = tables[0].n_channels
     layout = layout_for(model, {}, n_ch)
     stacked = stack_tables(tables)
-    # The lane engine (as fit_texel_batch runs it), keeping its lack-of-fit test.
-    config = SolverConfig(model, step_tol=float(step_tol), dtype=dtype)
-    fit = jax.device_get(run_lanes(stacked.values, stacked.wi, stacked.wo, config=config,
-                                   compiled=cache.compiled))
-    codes = np.where(np.asarray(fit.solver_converged, bool), SUCCESS, MAX_STEPS_CODES[0])
-    batch = linearise_stacked(stacked, model, fit.params, np.dtype(dtype), codes=codes,
-                              steps=np.asarray(fit.steps))
+    batch, lane_lack = fit_texel_batch(stacked, model, dtype=dtype, step_tol=step_tol)
     alphas = np.stack([batch.values[n] for n in layout.names if n.startswith("alpha")], axis=1)
     on_bound = np.any(alphas <= TEXEL_ALPHA_MIN * (1.0 + 1e-6), axis=1)
     check = assess_stacked(batch, stacked.values, layout, step_tol, on_bound)
@@ -328,7 +322,7 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
         converged[k] = one.converged and not on_bound[k]
     # The lack-of-fit test of every table, as the general engine runs it (one verdict): the
     # lane engine's for its solutions, the scalar test for the general engine's refits.
-    verdicts = _texel_verdicts(tables, model, layout, batch, check, dtype, fit.lack_of_fit,
+    verdicts = _texel_verdicts(tables, model, layout, batch, check, dtype, lane_lack,
                                fails if refit is not None else np.zeros(0, int))
     for k, v in enumerate(verdicts):
         if converged[k] and v.lack_of_fit is not None and v.lack_of_fit["flag"] == FAIL:

@@ -56,7 +56,7 @@ def basis(model, shared, geo):
     model at zero colour and ``b_k`` its change when colour ``k`` is 1 (exact for an
     affine map; both from :meth:`microfit.Model.traced_eval_geometry`).
     """
-    names = free_names(model)[1]
+    names = free_names(model).colour
     rows = _colour_settings(names, shared.dtype)
 
     def one(values):
@@ -75,7 +75,7 @@ def linearise(model, shared, colour, geo):
     ``df_c / dcolour_c`` of every channel at once). ``geo`` is :func:`microfit.model.geometry`.
     """
     s = shared.shape[0]
-    names = free_names(model)[1]
+    names = free_names(model).colour
 
     def f(sh, col):
         return jnp.stack(model.traced_eval_geometry(to_params(model, sh, col), geo), axis=-1)
@@ -93,7 +93,7 @@ def linearise(model, shared, colour, geo):
 def _channel_columns(model, shared, colour, geo):
     """Per channel: the values ``f_c`` (M,) and the derivative columns ``[df_c/dshared_i,
     df_c/dcolour_k]`` (lists of (M,) arrays)."""
-    names = free_names(model)[1]
+    names = free_names(model).colour
     n_ch = colour[names[0]].shape[0]
     s = shared.shape[0]
     if model.multiscatter:  # not affine in the colours: the general linearisation
@@ -141,5 +141,5 @@ def residuals(model, shared, colour, lane):
     """The weighted log residuals ``(C, M)`` of one lane (those :func:`normal_terms` sums),
     for the lack-of-fit test (:mod:`microfit.solve.lackfit_batch`)."""
     f = model.traced_eval_geometry(to_params(model, shared, colour), lane.geo)
-    return jnp.stack([log_residual(fc, lane.term[c], lane.eps[c]) * lane.weight[c]
+    return jnp.stack([log_residual(fc, lane.y[c], lane.eps[c]) * lane.weight[c]
                       for c, fc in enumerate(f)])

@@ -16,7 +16,8 @@ import jax
 from ..model import Model
 from .arrow import Normal
 
-__all__ = ["DEFAULT_STEPS", "SolverConfig", "free_names", "TexelFit", "LaneData", "LaneState"]
+__all__ = ["DEFAULT_STEPS", "SolverConfig", "free_names", "FreeNames", "TexelFit", "LaneData",
+           "LaneState"]
 
 #: Default step cap by ``(ndf, anisotropic)``: each lane runs until it converges or reaches
 #: it (a fixed count of 7 left 2 of 256 issue-22 tables unconverged, 12 steps were needed;
@@ -62,7 +63,7 @@ class SolverConfig:
 
 
 def free_names(model):
-    """``(shared, colour)`` names of the fitted variables of ``model``.
+    """The names of the fitted variables of ``model``: :class:`FreeNames` ``(shared, colour)``.
 
     ``shared`` act on every channel: ``log_alpha`` (isotropic), or for anisotropic models
     ``log_alpha = (ln alpha_x + ln alpha_y) / 2`` and the anisotropy vector
@@ -74,7 +75,16 @@ def free_names(model):
     """
     shared = ("log_alpha", "aniso_u", "aniso_v") if model.anisotropic else ("log_alpha",)
     colour = ("f0", "diffuse_albedo") if model.diffuse else ("f0",)
-    return shared, colour
+    return FreeNames(shared, colour)
+
+
+class FreeNames(NamedTuple):
+    """The fitted variables of a model on the lane engine (:func:`free_names`)."""
+
+    shared: tuple
+    """Acting on every channel (the roughness variables)."""
+    colour: tuple
+    """One value per channel each."""
 
 
 class TexelFit(NamedTuple):

@@ -56,7 +56,7 @@ def _colour_start(model, shared, lane, y, n_ch):
     (close to the log loss, and linear in the colours: the model is affine in them, see
     :func:`basis`), clipped to [0, 1]; the objective approximates the log loss there.
     """
-    names = free_names(model)[1]
+    names = free_names(model).colour
     dtype = shared.dtype
     tiny = jnp.finfo(dtype).tiny
     b = basis(model, shared, lane.geo)
@@ -114,7 +114,7 @@ def _dof(model, lane, ypos):
     estimate the noise from): :func:`~.lane_verdict.lane_result` then marks the texel
     unidentifiable.
     """
-    n_free = len(free_names(model)[0]) + len(free_names(model)[1]) * lane.y.shape[0]
+    n_free = len(free_names(model).shared) + len(free_names(model).colour) * lane.y.shape[0]
     w = jnp.where(lane.weight > 0, ypos / (ypos + lane.eps[:, None]), 0.0)
     return jnp.sum(w * w) - n_free
 
@@ -124,7 +124,7 @@ def start_lane(y, weight, geo, cands, *, config):
     ``(y, weight, eps)`` and its raw effective degrees of freedom."""
     model = config.model
     dtype = y.dtype
-    names = free_names(model)[1]
+    names = free_names(model).colour
     n_ch = y.shape[0]
     lane, ypos = _lane(y, weight, geo)
     # The shared grid: closed-form colours per candidate, the best candidate per lane,

@@ -88,7 +88,7 @@ def lane_result(state, dof_raw, data, geo, *, config):
 
 def _finish(model, state, dof, step_tol):
     """Parameters, standard errors and masks of a lane at its last accepted point."""
-    names = free_names(model)[1]
+    names = free_names(model).colour
     held = held_on_bound(state.colour, state.nrm, names)
     nrm, rss = hold(state.nrm, held), state.rss
     n_ch = len(nrm.D)

@@ -154,7 +154,7 @@ def _iterate(state, data, geo, dof_raw, cap, *, config):
     step_tol standard errors is done (a heavily damped step is short away from the optimum).
     Vmapped, a finished lane is frozen while the others go on."""
     model = config.model
-    names = free_names(model)[1]
+    names = free_names(model).colour
     lane = LaneData(geo, *data)
     dof = jnp.maximum(dof_raw, 1.0)
 

@@ -95,7 +95,7 @@ def test_batched_assessment_is_assess_table_by_table(fits):
     tables = fits[0]
     layout = layout_for(MODEL, {}, 3)
     stacked = stack_tables(tables)
-    batch = fit_texel_batch(stacked, MODEL, dtype="float64", step_tol=0.01)
+    batch = fit_texel_batch(stacked, MODEL, dtype="float64", step_tol=0.01).batch
     values = dict(batch.values)
     values["alpha"] = values["alpha"] * np.where(np.arange(len(tables)) % 2 == 0, 1.15, 1.0)
     moved = linearise_stacked(stacked, MODEL, values, np.dtype("float64"), codes=batch.codes,
