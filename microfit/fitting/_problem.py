@@ -177,8 +177,14 @@ def _prepare(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, pad):
                                            stacked, size,
                                            mask=size > n or not isinstance(pad, bool))
     one = np.ones(matrix.shape[:-2], matrix.dtype)  # per table of a stack (its batch axis)
-    return jax.device_put(_assemble(_rows(matrix, cols=spec[0]),
-                                    _table_part(eps, shared, one, spec=spec), loss=loss))
+    if isinstance(pad, bool) or stacked:  # (sizes that vary: on the host, no program)
+        return jax.device_put(_assemble(_rows(matrix, cols=spec[0]),
+                                        _table_part(eps, shared, one, spec=spec), loss=loss))
+    # A fixed size (the grid's rows: one per fit) through the row program, as the chunks:
+    # its ~25 fields transferred one by one cost ~8 ms a fit (measured), the program ~1.
+    part = jax.device_put(_table_part(eps, shared, one, spec=spec))
+    block = jax.device_put(matrix)
+    return _assemble(cache.call(_rows_jit, dict(cols=spec[0]), block), part, loss=loss)
 
 
 def _host_data(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, size, mask):

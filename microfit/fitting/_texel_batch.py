@@ -192,7 +192,7 @@ def fit_texel_batch(stacked, model, *, dtype, step_tol):
     lack-of-fit failure is the verdict's business, not the solver's)."""
     config = SolverConfig(model, step_tol=float(step_tol), dtype=dtype)
     fit = jax.device_get(run_lanes(stacked.values, stacked.wi, stacked.wo, config=config,
-                                   compiled=cache.compiled))
+                                   compiled=cache.compiled, lack_of_fit=True))
     codes = np.where(np.asarray(fit.solver_converged, bool), SUCCESS, MAX_STEPS_CODES[0])
     batch = linearise_stacked(stacked, model, fit.params, np.dtype(dtype), codes=codes,
                               steps=np.asarray(fit.steps))

@@ -29,7 +29,7 @@ from .lackfit import (FLAGS, LackRows, flag_codes, geometric_pairs, grid_base,
                       grid_coordinates, lack_of_fit, morton_keys, neighbour_dict,
                       neighbour_test)
 
-__all__ = ["LackOfFit", "lack_of_fit_batch", "texel_pairs"]
+__all__ = ["LackOfFit", "lack_of_fit_batch", "texel_pairs", "untested"]
 
 
 class LackOfFit(NamedTuple):
@@ -63,7 +63,8 @@ class LackOfFit(NamedTuple):
         return int(np.sum(self.flag == FLAGS.index(name)))
 
 
-def _untested(t):
+def untested(t):
+    """A :class:`LackOfFit` of ``t`` tables none of which was tested."""
     nan = np.full(t, np.nan)
     return LackOfFit(np.zeros(t, bool), np.zeros(t, np.int8), nan, nan.copy(), nan.copy(),
                      np.zeros(t, np.int64), nan.copy(), nan.copy())
@@ -224,7 +225,7 @@ def lack_of_fit_batch(residuals, weights, wi, wo, values=None):
     t, m, _ = r.shape
     wi, wo = np.asarray(wi), np.asarray(wo)
     shared = wi.ndim == 2
-    out = _untested(t)
+    out = untested(t)
     if m < 16 or t == 0:
         return out
     if shared:

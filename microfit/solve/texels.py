@@ -21,7 +21,7 @@ import numpy as np
 
 from .constants import floor_eps
 from .lackfit import FAIL_CODE
-from .lackfit_batch import lack_of_fit_batch
+from .lackfit_batch import lack_of_fit_batch, untested
 from .lane_records import SolverConfig
 from .lanes import LANE_CHUNK, fit_lanes, fit_lanes_impl
 
@@ -40,12 +40,15 @@ def _fit_sharded(config, shared_geometry, sharding):
                                  out_specs=P("texels"), check_vma=False))
 
 
-def _judged(out, y, weight, wi, wo):
+def _judged(out, y, weight, wi, wo, lack_of_fit=None):
     """The :class:`TexelFit` of the solver's ``out`` (its fit and the residuals ``(T, C,
     M)``) with the lack-of-fit test of every texel (on the host, numpy: the rules of
     :func:`~.lackfit.lack_of_fit`); a texel that fails it is not converged. ``y``,
-    ``weight``: (T, C, M) as the solver got them."""
+    ``weight``: (T, C, M) as the solver got them; ``lack_of_fit``: as :func:`run_lanes`'."""
     fit, r = jax.device_get(out)
+    if lack_of_fit is False or (lack_of_fit is None and np.ndim(wi) == 3):
+        solved = np.asarray(fit.converged, bool)
+        return fit._replace(solver_converged=solved, lack_of_fit=untested(len(solved)))
     y, weight = np.asarray(y, np.float64), np.asarray(weight)
     kept = weight > 0
     eps = floor_eps(np.max(np.where(kept, y, 0.0), axis=2))[:, :, None]
@@ -71,7 +74,7 @@ def _pool(n):
     return ThreadPoolExecutor(max_workers=n, thread_name_prefix="microfit-texels")
 
 
-def _run_parts(y, weight, wi, wo, *, config, shared, parts, compiled):
+def _run_parts(y, weight, wi, wo, *, config, shared, parts, compiled, lack_of_fit):
     """Run :func:`fit_lanes` on ``parts`` equal slices of the lanes, one host thread each.
 
     One XLA:CPU execution keeps about one core busy with lanes this small; slices on
@@ -105,20 +108,21 @@ def _run_parts(y, weight, wi, wo, *, config, shared, parts, compiled):
     if parts == 1:
         a = args(0)
         out = jax.tree_util.tree_map(lambda x: x[:t], exe(*a))
-        return _judged(out, a[0][:t], a[1][:t], *((wi, wo) if shared else (wi[:t], wo[:t])))
+        return _judged(out, a[0][:t], a[1][:t], *((wi, wo) if shared else (wi[:t], wo[:t])),
+                       lack_of_fit)
     x64 = config.dtype == "float64"
 
     def run(k):  # enable_x64 is per thread
         with jax.enable_x64(x64):
             a = args(k)
-            return _judged(exe(*a), *a)
+            return _judged(exe(*a), *a, lack_of_fit)
 
     outs = list(_pool(parts).map(run, range(parts)))
     return jax.tree_util.tree_map(lambda *a: np.concatenate(a)[:t], *outs)
 
 
 def run_lanes(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None, workers=None,
-              compiled=None):
+              compiled=None, lack_of_fit=None):
     """Fit ``config.model`` to every texel's samples at once.
 
     Parameters
@@ -138,6 +142,12 @@ def run_lanes(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None, w
     compiled : callable, optional
         ``compiled(jitted, static, *args)`` returns the executable (microfit's executable
         cache, :func:`microfit.fitting._compile.compiled`); default: compile in memory.
+    lack_of_fit : bool, optional
+        Test every texel for lack of fit (True), none (False), or, by default, when the
+        texels share one geometry: their pairs of geometric neighbours are then found once
+        (about 10 us a texel on the 2-core machine), where a geometry per texel is paired
+        texel by texel on the host (120-250 us a texel, 2-5x the solve itself:
+        ``benchmarks/results/maps.md``); an untested texel's test reads "not tested".
 
     Returns
     -------
@@ -169,9 +179,9 @@ def run_lanes(y, wi, wo, weight=None, *, config=SolverConfig(), sharding=None, w
             geo = sharding.replicated if shared else sharding.lanes
             wi, wo = (jax.device_put(a, geo) for a in (wi, wo))
             out = _fit_sharded(config, shared, sharding)(y, weight, wi, wo)
-            return _judged(out, y, weight, wi, wo)
+            return _judged(out, y, weight, wi, wo, lack_of_fit)
         parts = 1
         if jax.default_backend() == "cpu":
             parts = min(workers or cpu_workers(), -(-t // LANE_CHUNK))
         return _run_parts(y, weight, wi, wo, config=config, shared=shared, parts=parts,
-                          compiled=compiled)
+                          compiled=compiled, lack_of_fit=lack_of_fit)

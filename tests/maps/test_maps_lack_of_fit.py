@@ -183,3 +183,21 @@ def test_fit_maps_writes_the_lack_of_fit_map(capture, texels, tmp_path, capsys):
         "lack of fit")
     assert math.isfinite(results[0].diagnostics["lack_of_fit"]["p_value"])
     assert results[int(np.flatnonzero(flat)[0])].diagnostics["lack_of_fit"]["flag"] == FAIL
+
+
+def test_a_geometry_per_texel_is_tested_when_asked(texels):
+    """The same texels given one geometry each (copies of the shared one): by default not
+    tested (their pairing costs 2-5x the solve, run_lanes' docstring), and with
+    ``lack_of_fit=True`` the same test as with the shared geometry; the solutions the same."""
+    band, shared, _ = texels
+    n = band.y.shape[0]
+    wi = np.ascontiguousarray(np.broadcast_to(band.wi, (n,) + band.wi.shape))
+    wo = np.ascontiguousarray(np.broadcast_to(band.wo, (n,) + band.wo.shape))
+    skipped = jax.device_get(fit_texels(band.y, wi, wo, band.weight, config=CONFIG))
+    assert not skipped.lack_of_fit.tested.any()
+    np.testing.assert_array_equal(skipped.converged, shared.solver_converged)
+    asked = jax.device_get(fit_texels(band.y, wi, wo, band.weight, config=CONFIG,
+                                      lack_of_fit=True))
+    np.testing.assert_array_equal(asked.lack_of_fit.flag, shared.lack_of_fit.flag)
+    np.testing.assert_allclose(asked.lack_of_fit.ratio, shared.lack_of_fit.ratio, rtol=1e-12)
+    np.testing.assert_array_equal(asked.converged, shared.converged)
