@@ -122,7 +122,7 @@ class StackedTables(NamedTuple):
     wi: np.ndarray
     wo: np.ndarray
     shared: bool
-    tables: tuple = ()
+    tables: tuple
 
 
 def stack_tables(tables):

@@ -54,6 +54,7 @@ LACK_OF_FIT_MIN_RATIO = 1.25
 FAIL = "far outside the noise"
 WARNING = "warning"
 
+
 class LackRows(NamedTuple):
     """The rows of one table :func:`lack_of_fit` tests without sigma: the fit's
     ``residuals`` and floor ``weights`` (N, C) (a pair counts in a channel where both

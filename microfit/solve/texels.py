@@ -23,6 +23,7 @@ from .constants import floor_eps
 from .lackfit import FAIL_CODE
 from .lackfit_batch import lack_of_fit_batch, untested
 from .lane_records import SolverConfig
+from .verdict import floor_weights
 from .lanes import LANE_CHUNK, fit_lanes, fit_lanes_impl
 
 __all__ = ["run_lanes", "cpu_workers"]
@@ -52,8 +53,7 @@ def _judged(out, y, weight, wi, wo, lack_of_fit=None):
     y, weight = np.asarray(y, np.float64), np.asarray(weight)
     kept = weight > 0
     eps = floor_eps(np.max(np.where(kept, y, 0.0), axis=2))[:, :, None]
-    ypos = np.where(kept, np.maximum(y, 0.0), 1.0)
-    w = np.where(kept, ypos / (ypos + eps), 0.0)  # the floor weights (0: a dropped sample)
+    w = np.where(kept, floor_weights(y, eps), 0.0)  # (0: a dropped sample)
     lack = lack_of_fit_batch(np.swapaxes(r, 1, 2), np.swapaxes(w, 1, 2), wi, wo,
                              np.swapaxes(y, 1, 2))
     solved = np.asarray(fit.converged, bool)
