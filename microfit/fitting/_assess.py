@@ -13,7 +13,6 @@ messages and warnings (:class:`FitQualityWarning`) of :class:`Assessment`.
 from __future__ import annotations
 
 import math
-from functools import partial
 import warnings
 from dataclasses import dataclass, field
 
@@ -30,7 +29,7 @@ from ..solve.verdict import (COMPONENT_MIN, FLOAT32_STEP_TOL, ILL_CONDITION, RAN
                              RANK_RTOL_F32, delta_covariance, floor_weights, judge, keep_eig,
                              take)
 from .. import cache
-from ._problem import BATCH_AXES, host_terms, prepare_chunks
+from ._problem import host_terms, prepare_chunks
 from ._residual import residual
 from ._solver import message as solver_message
 from .diagnostics import FitDiagnostics
@@ -283,17 +282,9 @@ def _residuals_impl(z, problem, *, model, layout, loss):
 _residuals_jit = jax.jit(_residuals_impl, static_argnames=("model", "layout", "loss"))
 
 
-@partial(jax.jit, static_argnames=("model", "layout", "loss"))
-def residuals_stacked(z, problem, *, model, layout, loss):
-    """The residuals ``(T, N, C)`` (loss units, padding rows 0) of a stack of solutions ``z``
-    ``(T, P)`` on a stacked problem (:func:`~._problem.prepare_stacked`)."""
-    one = partial(_residuals_impl, model=model, layout=layout, loss=loss)
-    return jax.vmap(one, in_axes=(0, BATCH_AXES))(z, problem)
-
-
 def batch_row_terms(residuals, table, loss, eps):
     """The :class:`RowTerms` of one table of a batch from its residuals ``(N, C)`` and its log
-    floor ``eps`` (:func:`residuals_stacked`): the batch's own lack-of-fit test."""
+    floor ``eps`` (:func:`~._solver.stacked_terms_at`): the batch's own lack-of-fit test."""
     w = (_floor_weights(table, np.asarray(eps, np.float64))
          if loss in ("log", "relative", "robust") else np.ones(table.values.shape))
     return RowTerms(np.asarray(residuals, np.float64)[: table.n_samples], w,

@@ -7,10 +7,10 @@ tables are stacked into arrays in one go and fitted by :func:`microfit.solve.run
 engine gives the parameters; the assessment of every table is then the general engine's
 (:func:`._assess.assess`), computed for the whole stack at once:
 
-1. one program linearises the log residual of every table at its solution in the solver's
-   unconstrained variables ``z`` (:mod:`microfit.params`): ``J^T J``, ``J^T r`` and
-   ``r^T r`` by the general engine's own residual and normal equations
-   (:func:`~._residual.normal_terms` on the stacked :class:`~._problem.Problem`);
+1. the general engine's pool program linearises the log residual of every table at its
+   solution in the solver's unconstrained variables ``z`` (:mod:`microfit.params`):
+   ``J^T J``, ``J^T r`` and ``r^T r`` by its own residual and normal equations
+   (:func:`~._solver.stacked_terms_at` on the stacked, padded :class:`~._problem.Problem`);
 2. the verdict of every entry point (:func:`microfit.solve.judge`), batched over tables:
    entries on a bound, rank and condition, the Laplace covariance (``dof`` from the floor
    weights), the convergence rule, and the delta method to the constrained parameters;
@@ -45,8 +45,8 @@ from ..solve.verdict import floor_weights, take
 from .. import cache
 from ._assess import assess
 from ._layout import layout_for
-from ._problem import BATCH_AXES, prepare_stacked
-from ._residual import normal_terms
+from ._problem import MIN_TABLES, bucket_size, prepare_stacked
+from ._solver import POOL, stacked_terms_at
 
 __all__ = ["ENGINES", "COMPILE_SECONDS", "TEXEL_ALPHA_MIN", "unsupported", "StackedTables",
            "stack_tables", "TexelBatch", "LaneSolution", "fit_texel_batch", "linearise_stacked",
@@ -138,20 +138,6 @@ def stack_tables(tables):
 
 
 # ---------------------------------------------------------------------- linearisation
-def _normal_impl(z, problem, *, model, layout):
-    """``J^T J``, ``J^T r``, ``r^T r`` (residuals scaled by ``1/sqrt(N C)``) and ``dp/dz``
-    of the log loss of every table of the stacked ``problem`` at its solution ``z`` (T, P):
-    the general engine's own residual and normal equations
-    (:func:`~._residual.normal_terms`), vmapped over the tables."""
-
-    def lane(z, problem):
-        jtj, g, rss = normal_terms(model, layout, "log", z, problem)
-        return jtj, g, rss, layout.jacobian_diag(z)
-
-    return jax.vmap(lane, in_axes=(0, BATCH_AXES))(z, problem)
-
-
-_normal = jax.jit(_normal_impl, static_argnames=("model", "layout"))
 
 
 class TexelBatch(NamedTuple):
@@ -213,11 +199,16 @@ def linearise_stacked(stacked, model, params, dtype, *, codes, steps):
         values[name] = v
         cols.append(to_unconstrained(name, v, xp=np).reshape(len(v), -1))
     z = np.concatenate(cols, axis=1).astype(dtype)
+    # Padded as the general engine pads a batch (rows and table count): the normal equations
+    # come from its pool's program (:func:`~._solver.stacked_terms_at`), no program of its own.
+    tables = list(stacked.tables)
+    padded = tables + [tables[-1]] * (bucket_size(len(tables), MIN_TABLES) - len(tables))
     with jax.enable_x64(dtype == np.float64):
-        problem = prepare_stacked(list(stacked.tables), "log", {}, None, None, dtype)
-        out = cache.call(_normal, dict(model=model, layout=layout), z, problem)
-        jtj, g, rss, dpdz, eps = (np.asarray(x, np.float64)
-                                  for x in jax.device_get(out + (problem.eps,)))
+        problem = prepare_stacked(padded, "log", {}, None, None, dtype, pad=True)
+        out = stacked_terms_at(z, problem, model=model, layout=layout, loss="log",
+                               width=min(len(padded), POOL))
+        eps = np.asarray(jax.device_get(problem.eps), np.float64)[: len(tables)]
+    jtj, g, rss, dpdz = (np.asarray(x, np.float64) for x in (out.jtj, out.g, out.rss, out.dpdz))
     return TexelBatch(values=values, z=z, jtj=jtj, g=g, rss=rss, dpdz=dpdz,
                       codes=np.asarray(codes), steps=np.asarray(steps), eps=eps)
 

@@ -1,10 +1,13 @@
 """Many fits at once: a stack of equally sized tables (materials, texels) fitted together.
 
-A plain ``jax.vmap`` of an optimistix solve runs every lane for as many steps as the slowest
-lane needs. Here the vmapped solve runs in chunks of a few steps; after each chunk, lanes that
-have converged (by the solver's criterion or the statistical check of :mod:`._assess`) leave the
-batch, and the remaining lanes are compacted into a smaller batch (padded to a power of two,
-so the number of compiled shapes stays logarithmic).
+A plain ``jax.vmap`` of a solve runs every lane for as many steps as the slowest lane needs.
+Here the tables run in a pool of lanes, and a lane whose table stopped takes the next one:
+``"lm"`` is :func:`microfit.fit`'s own loop and rule on the host
+(:func:`~._solver.lm.solve_pool`), one program giving the normal equations of every lane per
+pass (:data:`~._solver.stacked_terms`); an optimistix solver runs ``chunk_steps`` steps a call
+of its vmapped solve, a lane leaving once it converged (by the solver's criterion or the
+statistical check of :mod:`._assess`). Table counts are padded to buckets
+(:data:`~._problem.MIN_TABLES`), so batches of similar sizes share their programs.
 
 That is the general engine (``engine="general"``). Batches the per-texel engine of
 :mod:`microfit.maps` serves (the log loss, Schlick Fresnel, no fixed parameters, sigma or
@@ -29,11 +32,13 @@ from .. import cache
 from ..solve import delta_covariance, wrap_rotation
 from ..solve.verdict import floor_weights
 from ..solve.lackfit import FAIL, WARNING, lack_of_fit, lack_text
-from ._assess import assess, batch_row_terms, residuals_stacked, verdict_diagnostics
+from ._assess import assess, batch_row_terms, verdict_diagnostics
 from ._init import grid_problem_stacked, grid_starts_stacked, stack_candidates
 from ._layout import as_fixed, layout_for
 from ._problem import BATCH_AXES, MIN_TABLES, bucket_size, prepare_stacked
-from ._solver import MAX_STEPS_CODES, SOLVE_STATIC, SUCCESS, Limits, solve_impl
+from ._solver import (MAX_STEPS_CODES, SOLVE_STATIC, SUCCESS, Limits, SolveOutput, solve_impl,
+                      POOL, stacked_terms, stacked_terms_at)
+from ._solver.lm import solve_pool
 from ._solver.lm import DAMPING
 from ._solver.check import gauss_newton_check
 from ._texel_batch import (COMPILE_SECONDS, ENGINES, TEXEL_ALPHA_MIN, assess_one,
@@ -108,7 +113,7 @@ class BatchFitResult:
 
 
 def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float64", rtol=1e-8,
-              atol=1e-10, max_steps=256, chunk_steps=8, pool=128, step_tol=0.01,
+              atol=1e-10, max_steps=256, chunk_steps=8, pool=POOL, step_tol=0.01,
               log_floor=None, engine="auto"):
     """Fit ``model`` to each of ``tables`` (equal sizes and channels), all at once.
 
@@ -122,9 +127,9 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
     with the default floor, Schlick Fresnel, no fixed parameters, no sigma or weights,
     no multiple-scattering lobe and ``solver="lm"``; ``rtol``, ``atol``, ``max_steps``,
     ``chunk_steps`` and ``pool`` do not apply to it. ``engine="general"`` runs microfit's
-    solvers on a pool of ``pool`` lanes, ``chunk_steps`` solver steps at a time (a finished
-    lane takes the next table). ``engine="auto"`` (the default) takes the texel engine when
-    it serves the batch, else the general one, and says why in
+    solvers on a pool of ``pool`` lanes (a finished lane takes the next table; an
+    optimistix solver ``chunk_steps`` steps at a time). ``engine="auto"`` (the default)
+    takes the texel engine when it serves the batch, else the general one, and says why in
     ``diagnostics["engine_reason"]``; on the texel engine, the tables it leaves unconverged
     are fitted again by the general engine (``diagnostics["refitted"]`` counts them; each
     result's ``diagnostics.engine`` names its engine). Returns a :class:`BatchFitResult`.
@@ -162,7 +167,7 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
 
 class GeneralSolve(NamedTuple):
     """The general engine's solver outputs: one :class:`~._solver.SolveOutput` per table
-    (numpy), the steps each took, the pool chunks run, and every table's residuals at its
+    (numpy), the steps each took, the pool's program calls, and every table's residuals at its
     solution with its log floor (for the lack-of-fit test)."""
 
     final: list
@@ -239,49 +244,86 @@ def _solve_general(tables, model, loss, fixed, layout, *, solver, dtype, rtol, a
         # A pool of `width` lanes: a lane that finishes is refilled with the next table, so
         # one slow fit never holds the others back and the program has one shape.
         width = min(len(padded), pool)
-        static = dict(model=model, layout=layout, loss=loss, solver=solver,
-                      max_steps=None if solver == "lm" else chunk_steps,
-                      absolute=tables[0].sigma is not None, step_tol=float(step_tol),
-                      bounded=layout.bounded)
         limits = Limits(np.asarray(rtol, jdtype), np.asarray(atol, jdtype),
-                        np.asarray(chunk_steps, np.int32), np.asarray(DAMPING, jdtype))
-        final = [None] * n_tables
-        steps = np.zeros(n_tables, dtype=int)
-        slots = np.arange(width)
-        queue = list(range(width, n_tables))
-        active = slots < n_tables  # (a lane beyond the tables runs a copy of an active one)
-        z_slots = z[np.minimum(slots, n_tables - 1)].copy()
-        chunks = 0
-        while active.any():
-            lanes = np.where(active, slots, slots[np.argmax(active)])
-            out, conv = cache.call(pool_step, static, limits, np.asarray(z_slots, jdtype),
-                                      lanes, problem)
-            out = jax.tree_util.tree_map(np.asarray, out)
-            conv = np.asarray(conv)
-            chunks += 1
-            for k in np.flatnonzero(active):
-                lane = slots[k]
-                steps[lane] += int(out.steps[k])
-                code = int(out.code[k])
-                done = (conv[k] or code == SUCCESS or steps[lane] >= max_steps
-                        or code not in MAX_STEPS_CODES)
-                if not done:
-                    z_slots[k] = out.z[k]
-                    continue
-                final[lane] = jax.tree_util.tree_map(lambda o, k=k: o[k], out)
-                if queue:
-                    slots[k] = queue.pop(0)
-                    z_slots[k] = z[slots[k]]
-                else:
-                    active[k] = False
+                        np.asarray(max_steps if solver == "lm" else chunk_steps, np.int32),
+                        np.asarray(DAMPING, jdtype))
+        terms = dict(model=model, layout=layout, loss=loss)
+        if solver == "lm":
+            final, steps, chunks = _pool_lm(limits, z, problem, terms, width, n_tables,
+                                            absolute=tables[0].sigma is not None,
+                                            step_tol=float(step_tol))
+        else:
+            static = dict(terms, solver=solver, max_steps=chunk_steps,
+                          absolute=tables[0].sigma is not None, step_tol=float(step_tol),
+                          bounded=layout.bounded)
+            final, steps, chunks = _pool_optx(limits, z, problem, static, width, n_tables,
+                                              max_steps)
+        # The residuals at the solutions (the lack-of-fit test), in the pool's own shapes.
         z_all = np.stack([np.asarray(final[min(k, n_tables - 1)].z)
                           for k in range(len(padded))]).astype(jdtype)
-        residuals = cache.call(residuals_stacked, dict(model=model, layout=layout, loss=loss),
-                               z_all, problem)
-        residuals, eps = jax.device_get((residuals, problem.eps))
+        at = stacked_terms_at(z_all, problem, width=width, **terms)
+        residuals = at.residuals
+        for k in range(n_tables):
+            if final[k].values is None:
+                final[k] = final[k]._replace(
+                    values=jax.tree_util.tree_map(lambda v, k=k: v[k], at.values),
+                    dpdz=at.dpdz[k])
+        eps = jax.device_get(problem.eps)
     n = tables[0].n_samples
     eps = np.broadcast_to(np.asarray(eps), (len(padded), tables[0].n_channels))[:n_tables]
     return GeneralSolve(final, steps, chunks, np.asarray(residuals)[:n_tables, :n], eps)
+
+
+def _pool_lm(limits, z, problem, terms, width, n_tables, *, absolute, step_tol):
+    """``"lm"`` on the pool: :func:`~._solver.lm.solve_pool`, the normal equations of the
+    pool's lanes from one program (:data:`~._solver.stacked_terms`) per pass."""
+    passes = [0]
+
+    def normal(zs, lanes):
+        passes[0] += 1
+        out = cache.call(stacked_terms, terms, np.asarray(zs, z.dtype), lanes, problem)
+        return jax.device_get(out[:3])
+
+    out = solve_pool(limits, z, normal, width=width, n_res=problem.n_res,
+                     bounded=terms["layout"].bounded, absolute=absolute, step_tol=step_tol)
+    final = [SolveOutput(*(None if x is None else x[k] for x in out)) for k in range(n_tables)]
+    return final, np.asarray(out.steps, int), passes[0]
+
+
+def _pool_optx(limits, z, problem, static, width, n_tables, max_steps):
+    """An optimistix solver on the pool: ``limits.max_steps`` steps per call of one program
+    (:data:`pool_step`), a lane leaving when it converged, failed or reached ``max_steps``."""
+    jdtype = z.dtype
+    final = [None] * n_tables
+    steps = np.zeros(n_tables, dtype=int)
+    slots = np.arange(width)
+    queue = list(range(width, n_tables))
+    active = slots < n_tables  # (a lane beyond the tables runs a copy of an active one)
+    z_slots = z[np.minimum(slots, n_tables - 1)].copy()
+    chunks = 0
+    while active.any():
+        lanes = np.where(active, slots, slots[np.argmax(active)])
+        out, conv = cache.call(pool_step, static, limits, np.asarray(z_slots, jdtype),
+                               lanes, problem)
+        out = jax.tree_util.tree_map(np.asarray, out)
+        conv = np.asarray(conv)
+        chunks += 1
+        for k in np.flatnonzero(active):
+            lane = slots[k]
+            steps[lane] += int(out.steps[k])
+            code = int(out.code[k])
+            done = (conv[k] or code == SUCCESS or steps[lane] >= max_steps
+                    or code not in MAX_STEPS_CODES)
+            if not done:
+                z_slots[k] = out.z[k]
+                continue
+            final[lane] = jax.tree_util.tree_map(lambda o, k=k: o[k], out)
+            if queue:
+                slots[k] = queue.pop(0)
+                z_slots[k] = z[slots[k]]
+            else:
+                active[k] = False
+    return final, steps, chunks
 
 
 def _fit_texels(tables, model, *, dtype, step_tol, refit):
@@ -392,10 +434,10 @@ def _texel_verdicts(tables, model, layout, batch, check, dtype, lack, refitted):
         with jax.enable_x64(x64):
             problem = prepare_stacked([tables[k] for k in picks], "log", {}, None, None,
                                       jnp.float64 if x64 else jnp.float32, pad=True)
-            residuals = cache.call(residuals_stacked,
-                                   dict(model=model, layout=layout, loss="log"),
-                                   np.asarray(batch.z[picks]), problem)
-            residuals, eps = jax.device_get((residuals, problem.eps))
+            residuals = stacked_terms_at(np.asarray(batch.z[picks]), problem, model=model,
+                                         layout=layout, loss="log",
+                                         width=min(size, POOL)).residuals
+            eps = jax.device_get(problem.eps)
         for n, k in enumerate(refitted):
             rows = batch_row_terms(residuals[n], tables[k], "log", eps[n])
             records[k] = lack_of_fit(float(batch.rss[k]), tables[k].n_samples

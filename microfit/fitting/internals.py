@@ -51,6 +51,9 @@ from ._solver import SolveOutput as SolveOutput
 from ._solver import chunk_terms_impl as chunk_terms_impl
 from ._solver import solve as solve
 from ._solver import solve_chunks as solve_chunks
+from ._solver import stacked_terms_at as stacked_terms_at
+from ._solver.lm import solve_host as solve_host
+from ._solver.lm import solve_pool as solve_pool
 from ._solver.lm import DAMPING as DAMPING  # the LM solver's initial damping
 from ._texel_batch import assess_one as assess_one  # the texel batch engine
 from ._texel_batch import assess_stacked as assess_stacked
@@ -68,5 +71,5 @@ __all__ = [
     "derived_source", "derived_values", "fit_texel_batch", "host_terms", "initial_positions",
     "jacobian", "layout_for", "linearise_stacked", "normal_terms", "prepare", "prepare_chunks",
     "prepare_stacked", "reduce_run", "residual", "run_ensemble", "solve", "solve_chunks",
-    "stack_tables", "subsample", "unsupported",
+    "solve_host", "solve_pool", "stack_tables", "stacked_terms_at", "subsample", "unsupported",
 ]

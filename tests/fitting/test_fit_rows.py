@@ -14,7 +14,8 @@ import microfit
 from microfit import cache
 from microfit.cli.warmup import default_rows, synthetic_table
 from microfit.fitting.internals import (CHUNK_ROWS, Limits, layout_for, normal_terms, prepare,
-                                        prepare_chunks, solve, solve_chunks)
+                                        prepare_chunks, prepare_stacked, solve, solve_chunks,
+                                        solve_host, solve_pool, stacked_terms_at)
 from microfit.solve.lackfit import distinct_rows, geometric_pairs, greedy_matching
 from fit_cases import fit_quiet, gold_like_table
 
@@ -60,6 +61,39 @@ def test_the_host_loop_over_chunks_is_the_device_loops_solve():
     for field in ("z", "jtj", "rss", "dpdz"):
         np.testing.assert_allclose(np.asarray(getattr(two, field)),
                                    np.asarray(getattr(one, field)), rtol=1e-10, atol=1e-300)
+
+
+def test_a_pool_of_lanes_is_independent_solves_with_one_rule():
+    """``solve_pool`` (fit_batch's loop) over 7 tables in 3 lanes, lanes refilled as their
+    tables stop, is ``solve_host`` (fit's loop) on each table alone: the same steps, result
+    code, and solution (1e-12); the starts differ, so the tables stop at different passes."""
+    tables = [_table(300, seed) for seed in range(7)]
+    layout = layout_for(MODEL, {}, 3)
+    limits = Limits(np.float64(1e-8), np.float64(1e-10), np.int32(256), np.float64(1e-3))
+    stacked = prepare_stacked(tables, "log", {}, None, None, jnp.float64, pad=True)
+    z0 = np.stack([np.asarray(layout.pack({"alpha": a, "f0": jnp.asarray([0.5, 0.5, 0.5])}))
+                   for a in (0.05, 0.1, 0.2, 0.3, 0.4, 0.6, 0.8)])
+    static = dict(model=MODEL, layout=layout, loss="log")
+
+    seen = []
+
+    def at(z, k):  # table k's normal equations at z
+        out = stacked_terms_at(np.repeat(z[None], 7, axis=0), stacked, width=7, **static)
+        return out.jtj[k], out.g[k], out.rss[k]
+
+    def pool_terms(z, lanes):
+        seen.append(lanes.copy())
+        return tuple(np.stack(x) for x in zip(*(at(zi, k) for zi, k in zip(z, lanes))))
+
+    rule = dict(n_res=stacked.n_res, bounded=layout.bounded, absolute=False, step_tol=0.01)
+    pool = solve_pool(limits, z0, pool_terms, width=3, **rule)
+    assert len({int(s) for s in pool.steps}) > 1 and len(seen) < int(np.sum(pool.steps + 1))
+    for k in range(7):
+        alone = solve_host(limits, z0[k], lambda z, k=k: at(z, k),
+                           **dict(rule, n_res=float(stacked.n_res)))
+        assert int(pool.steps[k]) == int(alone.steps) and int(pool.code[k]) == int(alone.code) == 0
+        np.testing.assert_allclose(pool.z[k], alone.z, rtol=1e-12, atol=1e-300)
+        np.testing.assert_allclose(pool.rss[k], alone.rss, rtol=1e-12)
 
 
 def test_after_the_warmups_table_no_row_count_compiles_anything():

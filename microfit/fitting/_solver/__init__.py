@@ -5,14 +5,17 @@ are optimistix's (:mod:`.optx`, imported only when one of them is chosen, so tha
 ``import microfit`` never imports optimistix or lineax). One table, prepared in row chunks
 (:class:`~.._problem.Chunks`), is solved by :func:`solve_chunks`: the Levenberg-Marquardt rule
 looping on the host over one compiled chunk program (:data:`chunk_terms`), so no row count,
-step cap or damping compiles anything new; :data:`solve` runs the same rule inside one
-program (vmapped over the lanes of :func:`microfit.fit_batch`). Every solver returns a
+step cap or damping compiles anything new; the lanes of :func:`microfit.fit_batch` by the
+same loop over one program of the pool's normal equations (:data:`stacked_terms`, which also
+linearises the texel engine's solutions); :data:`solve` runs the optimistix solvers (and the
+same LM rule, as its reference) inside one program. Every solver returns a
 :class:`SolveOutput`; result codes are optimistix's numbering (:data:`SUCCESS`,
 :data:`MAX_STEPS_CODES`, :data:`NONFINITE`).
 """
 
 from __future__ import annotations
 
+from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -20,12 +23,13 @@ import numpy as np
 
 from ... import cache
 from ...solve.constants import MAX_STEPS_CODES, NONFINITE, SUCCESS
+from .._problem import BATCH_AXES
 from .._residual import columns, normal_equations, normal_terms
 from ...choices import SOLVERS as SOLVERS  # the valid names (one home, import-free)
 
 __all__ = ["SOLVERS", "Limits", "SolveOutput", "SOLVE_STATIC", "solve", "solve_impl", "SUCCESS",
            "MAX_STEPS_CODES", "NONFINITE", "message", "ChunkTerms", "chunk_terms",
-           "solve_chunks"]
+           "solve_chunks", "stacked_terms", "stacked_terms_at", "POOL"]
 
 
 # The result codes SUCCESS, MAX_STEPS_CODES, NONFINITE: :mod:`microfit.solve.constants`.
@@ -143,6 +147,41 @@ def chunk_terms_impl(z, problem, *, model, layout, loss):
 
 #: :func:`chunk_terms_impl`, jitted (one program per configuration and dtype, any row count).
 chunk_terms = jax.jit(chunk_terms_impl, static_argnames=("model", "layout", "loss"))
+
+
+def stacked_terms_impl(z, lanes, problem, *, model, layout, loss):
+    """:func:`chunk_terms_impl` of the tables ``lanes`` of a stacked problem
+    (:func:`~.._problem.prepare_stacked`) at ``z`` (``(len(lanes), P)``), the tables gathered
+    inside the program: the normal equations of a pool of :func:`microfit.fit_batch` lanes."""
+    sub = type(problem)(*(
+        a if axis is None else jax.tree_util.tree_map(lambda x: x[lanes], a)
+        for a, axis in zip(problem, BATCH_AXES)
+    ))
+    one = partial(chunk_terms_impl, model=model, layout=layout, loss=loss)
+    return jax.vmap(one, in_axes=(0, BATCH_AXES))(z, sub)
+
+
+#: :func:`stacked_terms_impl`, jitted (one program per configuration, dtype, lane count and
+#: row bucket).
+stacked_terms = jax.jit(stacked_terms_impl, static_argnames=("model", "layout", "loss"))
+
+
+#: The lanes of :func:`microfit.fit_batch`'s pool (its ``pool`` argument's default).
+POOL = 128
+
+
+def stacked_terms_at(z, problem, *, model, layout, loss, width):
+    """:class:`ChunkTerms` (numpy, leading axis: tables) of the first ``len(z)`` tables of a
+    stacked problem at their ``z`` (``(T, P)``), ``width`` tables a call of
+    :data:`stacked_terms` (the shape of the pool that solved them: no other program)."""
+    z = np.asarray(z)
+    n = z.shape[0]
+    static = dict(model=model, layout=layout, loss=loss)
+    parts = []
+    for first in range(0, n, width):
+        lanes = np.minimum(np.arange(first, first + width), n - 1)
+        parts.append(jax.device_get(cache.call(stacked_terms, static, z[lanes], lanes, problem)))
+    return jax.tree_util.tree_map(lambda *xs: np.concatenate(xs)[:n], *parts)
 
 
 def solve_chunks(limits, z0, chunks, *, model, layout, loss, step_tol, absolute, family=None):

@@ -1,11 +1,14 @@
 """microfit's Levenberg-Marquardt on the normal equations: one pass over the data per step.
 
-One step rule, two loops: :func:`solve` runs it inside one program (a ``while_loop`` over a
-problem of one row chunk, and vmapped over a batch of tables); :func:`solve_host` runs the
-same rule in numpy on the host, with the normal equations summed over as many row chunks as a
-table has (one compiled chunk program serves every row count). :class:`LMState`,
-:func:`trial_step` and :func:`advance` are the rule, written once for both (``xp`` is
-``jax.numpy`` or ``numpy``).
+One step rule (:class:`LMState`, :func:`trial_step`, :func:`advance`, written once over any
+leading lane axis, ``xp`` ``numpy`` or ``jax.numpy``), one loop: :func:`solve_pool` runs it on
+the host for a pool of independent problems, each pass one call of the caller's program for
+every lane's normal equations, a lane refilled with the next problem when its own stops.
+:func:`microfit.fit` is one lane (:func:`solve_host`, the normal equations summed over a
+table's row chunks: one compiled chunk program serves every row count),
+:func:`microfit.fit_batch` a pool of tables (one program for the pool's lanes). :func:`solve`
+runs the same rule inside one program (a ``while_loop``): kept as the rule's reference in
+``jax.numpy`` (the tests hold the two loops to the same steps), no entry point uses it.
 
 References
 ----------
@@ -26,7 +29,7 @@ from .._residual import normal_terms
 from . import MAX_STEPS_CODES, NONFINITE, SolveOutput
 from .check import equilibrated_inv, gauss_newton_check
 
-__all__ = ["solve", "solve_host", "LMState", "trial_step", "advance", "DAMPING",
+__all__ = ["solve", "solve_host", "solve_pool", "LMState", "trial_step", "advance", "DAMPING",
            "DAMPING_FLOOR"]
 
 #: Initial damping ``mu`` of a solve from a start that is not known to be close.
@@ -59,49 +62,60 @@ class LMState(NamedTuple):
     """Whether a stopping rule holds."""
 
 
+def _lanes(mask, like):
+    """``mask`` (one value per lane) broadcast against ``like`` (lanes, then entries)."""
+    return mask.reshape(mask.shape + (1,) * (like.ndim - mask.ndim))
+
+
 def start(z0, damping, xp=jnp):
-    """The state before the first pass (which evaluates the normal equations at ``z0``)."""
+    """The state before the first pass (which evaluates the normal equations at ``z0``);
+    ``z0`` is ``(P,)`` or ``(lanes, P)``, one independent solve per lane."""
     dtype = z0.dtype
-    p = z0.shape[0]
-    return LMState(z=z0, jtj=xp.eye(p, dtype=dtype), g=xp.zeros(p, dtype),
-                   rss=xp.asarray(xp.inf, dtype), mu=xp.asarray(damping, dtype),
-                   nu=xp.asarray(2.0, dtype), k=xp.asarray(0), done=xp.asarray(False))
+    lanes, p = z0.shape[:-1], z0.shape[-1]
+    return LMState(z=z0, jtj=xp.broadcast_to(xp.eye(p, dtype=dtype), lanes + (p, p)),
+                   g=xp.zeros_like(z0), rss=xp.full(lanes, xp.inf, dtype),
+                   mu=xp.full(lanes, damping, dtype), nu=xp.full(lanes, 2.0, dtype),
+                   k=xp.zeros(lanes, int), done=xp.zeros(lanes, bool))
 
 
 def trial_step(s, xp=jnp):
     """The damped step ``h`` solving ``(J^T J + mu diag(J^T J)) h = -J^T r`` (Marquardt's
     scaling, floored at :data:`DAMPING_FLOOR`); zero on the first pass."""
-    tiny = xp.asarray(xp.finfo(s.z.dtype).tiny, s.z.dtype)
-    diag = xp.diagonal(s.jtj)
-    scale = xp.maximum(diag, DAMPING_FLOOR * xp.max(diag, initial=0.0) + tiny)
-    h = -equilibrated_inv(s.jtj + s.mu * xp.diag(scale), xp) @ s.g
-    return xp.where(s.k == 0, xp.zeros_like(h), h).astype(s.z.dtype)
+    dtype = s.z.dtype
+    tiny = xp.asarray(xp.finfo(dtype).tiny, dtype)
+    diag = xp.diagonal(s.jtj, axis1=-2, axis2=-1)
+    scale = xp.maximum(diag, DAMPING_FLOOR * xp.max(diag, axis=-1, initial=0.0)[..., None]
+                       + tiny)
+    damped = s.jtj + xp.eye(s.z.shape[-1], dtype=dtype) * (s.mu[..., None] * scale)[..., None, :]
+    h = -xp.einsum("...ij,...j->...i", equilibrated_inv(damped, xp), s.g)
+    return xp.where(_lanes(s.k == 0, h), xp.zeros_like(h), h).astype(dtype)
 
 
 def advance(s, h, trial, limits, check, xp=jnp):
     """The state after evaluating the normal equations ``trial = (J^T J, J^T r, r^T r)`` at
     ``z + h``: the step accepted or not by its gain ratio, ``mu`` by Nielsen's update, and the
-    stopping rules (``check``: the statistical rule, :func:`~.check.gauss_newton_check`)."""
+    stopping rules (``check``: the statistical rule, :func:`~.check.gauss_newton_check`).
+    Every lane (leading axis) on its own."""
     dtype = s.z.dtype
     tiny = xp.asarray(xp.finfo(dtype).tiny, dtype)
-    p = s.z.shape[0]
+    p = s.z.shape[-1]
     jtj_n, g_n, rss_n = trial
     first = s.k == 0
     z_new = s.z + h
-    predicted = -(2.0 * (h @ s.g) + h @ (s.jtj @ h))
+    predicted = -(2.0 * xp.sum(h * s.g, axis=-1) + xp.einsum("...i,...ij,...j->...", h, s.jtj, h))
     actual = s.rss - rss_n
     gain = actual / xp.maximum(predicted, tiny)
     accept = first | (xp.isfinite(rss_n) & (gain > 0))
     mu_acc = xp.where(first, s.mu, s.mu * xp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3))
-    pick = lambda new, old: xp.where(accept, new, old)  # noqa: E731
+    pick = lambda new, old: xp.where(_lanes(accept, new), new, old)  # noqa: E731
     z, jtj, g, rss = pick(z_new, s.z), pick(jtj_n, s.jtj), pick(g_n, s.g), pick(rss_n, s.rss)
     ok, _ = check(z, jtj, g, rss)
-    step = xp.max(xp.abs(h), initial=0.0)
-    size = 1.0 + xp.max(xp.abs(z), initial=0.0)
+    step = xp.max(xp.abs(h), axis=-1, initial=0.0)
+    size = 1.0 + xp.max(xp.abs(z), axis=-1, initial=0.0)
     small = (xp.abs(actual) <= limits.rtol * rss) & (predicted <= limits.rtol * rss) & (
         step <= limits.rtol * size)
     stalled = step <= 1e-15 * size
-    gradient_small = xp.max(xp.abs(g), initial=0.0) <= limits.atol
+    gradient_small = xp.max(xp.abs(g), axis=-1, initial=0.0) <= limits.atol
     done = xp.where(first, ok | gradient_small | (p == 0),
                     (accept & (ok | small)) | gradient_small | stalled)
     return LMState(z=z.astype(dtype), jtj=jtj.astype(dtype), g=g.astype(dtype),
@@ -149,18 +163,54 @@ def solve(limits, z0, problem, *, model, layout, loss, step_tol, absolute):
 
 
 def solve_host(limits, z0, terms, *, n_res, bounded, absolute, step_tol):
-    """:func:`solve`'s rule with the loop on the host: ``terms(z)`` returns the normal
-    equations ``(J^T J, J^T r, r^T r)`` as numpy arrays (summed over a table's row chunks by
-    the caller); returns a :class:`~microfit.fitting._solver.SolveOutput` of numpy arrays
-    (without ``values`` and ``dpdz``)."""
-    check = partial(gauss_newton_check, n_res=n_res, absolute=absolute, step_tol=step_tol,
-                    bounded=bounded, xp=np)
+    """:func:`solve`'s rule with the loop on the host, for one problem: ``terms(z)`` returns
+    the normal equations ``(J^T J, J^T r, r^T r)`` as numpy arrays (summed over a table's row
+    chunks by the caller); returns a :class:`~microfit.fitting._solver.SolveOutput` of numpy
+    arrays (without ``values`` and ``dpdz``). :func:`solve_pool` with one lane."""
+    def one(z, lanes):
+        return tuple(np.asarray(t)[None] for t in terms(z[0]))
+
+    out = solve_pool(limits, np.asarray(z0)[None], one, width=1,
+                     n_res=np.asarray([n_res]), bounded=bounded, absolute=absolute,
+                     step_tol=step_tol)
+    return SolveOutput(*(None if x is None else x[0] for x in out))
+
+
+def solve_pool(limits, z0, terms, *, width, n_res, bounded, absolute, step_tol):
+    """:func:`solve`'s rule on the host for ``B`` independent problems (``z0``: ``(B, P)``)
+    in a pool of ``width`` lanes: each pass evaluates ``terms(z, lanes)`` -- the normal
+    equations of the problems ``lanes`` (``(width,)`` indices) at ``z`` (``(width, P)``), as
+    numpy arrays with a leading lane axis -- and advances every lane; a lane whose problem
+    stopped (the rule, or ``limits.max_steps``) takes the next problem, so one slow fit
+    never holds the others back, and ``terms`` sees one shape (``width`` may exceed ``B``). A
+    lane without a problem left evaluates a copy of a live one (ignored). Returns a
+    :class:`~microfit.fitting._solver.SolveOutput` of ``(B, ...)`` numpy arrays."""
     z0 = np.asarray(z0)
-    dtype = z0.dtype
-    s = start(z0, np.asarray(limits.damping, dtype), np)
+    n, dtype = z0.shape[0], z0.dtype
+    n_res = np.broadcast_to(np.asarray(n_res, np.float64), (n,))
+    damping = np.asarray(limits.damping, dtype)
+    max_steps = int(limits.max_steps)
+    slots = np.minimum(np.arange(width), n - 1)
+    queue = width
+    live = np.arange(width) < n
+    s = LMState(*(np.array(x) for x in start(z0[slots], damping, np)))
+    results = [None] * n
     with np.errstate(all="ignore"):  # non-finite trials are rejected by the rule
-        while int(s.k) <= int(limits.max_steps) and not bool(s.done):
+        while live.any():
+            lanes = np.where(live, slots, slots[np.argmax(live)])
             h = trial_step(s, np)
-            trial = tuple(np.asarray(t, dtype) for t in terms(s.z + h))
-            s = advance(s, h, trial, limits, check, np)
-    return _output(s, np)
+            trial = tuple(np.asarray(t, dtype) for t in terms(s.z + h, lanes))
+            check = partial(gauss_newton_check, n_res=n_res[slots], absolute=absolute,
+                            step_tol=step_tol, bounded=bounded, xp=np)
+            new = advance(s, h, trial, limits, check, np)
+            s = LMState(*(np.where(_lanes(live, a), a, b) for a, b in zip(new, s)))
+            for k in np.flatnonzero(live & (s.done | (s.k > max_steps))):
+                results[slots[k]] = LMState(*(x[k].copy() for x in s))
+                if queue < n:
+                    slots[k], queue = queue, queue + 1
+                    fresh = start(z0[slots[k]], damping, np)
+                    for field, value in zip(s, fresh):
+                        field[k] = value
+                else:
+                    live[k] = False
+    return _output(LMState(*(np.stack(x) for x in zip(*results))), np)
