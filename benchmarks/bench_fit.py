@@ -591,7 +591,11 @@ def profile_batch(tables, repeats):
 
 
 def batch_step_costs(tables, repeats):
-    """One pool chunk of ``fit_batch`` against the same work done lane by lane, unbatched.
+    """The device loop's pool chunk against the same work done lane by lane, unbatched.
+
+    (Since session 10 ``fit_batch``'s ``"lm"`` runs ``fit``'s host loop over the pool,
+    ``solve_pool``; ``pool_step`` with ``"lm"`` is the rule's reference inside one program,
+    and the optimistix solvers' pool.)
 
     ``lanes`` tables of 10^3 samples: one ``_pool_step`` chunk (8 lm steps, the final normal
     terms and the in-JAX convergence check, vmapped), the unbatched ``solve`` of 8
