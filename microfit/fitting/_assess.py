@@ -125,7 +125,7 @@ def verdict_diagnostics(n_residuals, n_effective, n_free, dof, rank, condition, 
 
 
 def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, fixed=None,
-           options=None, diagnostics=None, rows=None):
+           options=None, diagnostics=None, rows=None, verdict=None):
     """The :class:`Assessment` of solver output ``out`` on ``table``.
 
     ``step_tol`` is the largest remaining Gauss-Newton step (in standard errors) of a
@@ -138,7 +138,9 @@ def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, f
     (:func:`batch_row_terms`: a batch's). ``diagnostics`` (a
     :class:`~.diagnostics.FitDiagnostics`), if given, gets the fields of
     :attr:`Assessment.diagnostics`. The rules are :func:`microfit.solve.judge`'s
-    (the verdict of every entry point); this adds the messages.
+    (the verdict of every entry point); this adds the messages. ``verdict``: this table's
+    row of a :func:`~microfit.solve.judge` of many (a batch's, :func:`stacked_verdict`),
+    instead of judging it alone.
     """
     z = np.asarray(out.z)
     n_res = table.n_samples * table.n_channels
@@ -149,11 +151,12 @@ def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, f
         rows = _row_terms(out, table, layout, model, fixed or {}, options)
     weights = None if absolute else (rows.weights if rows is not None else _floor_weights(table))
     n_eff = float(n_res) if absolute else float(np.sum(weights * weights))
-    v = judge(z[None], np.asarray(out.jtj)[None], np.asarray(out.g)[None],
-              np.asarray(out.rss)[None], np.asarray(out.code)[None], bound[None], n_res=n_res,
-              n_effective=np.array([n_eff]), absolute=absolute, step_tol=step_tol,
-              allow_max_steps=allow_max_steps)
-    v = take(v, 0)
+    if verdict is None:
+        verdict = take(judge(z[None], np.asarray(out.jtj)[None], np.asarray(out.g)[None],
+                             np.asarray(out.rss)[None], np.asarray(out.code)[None], bound[None],
+                             n_res=n_res, n_effective=np.array([n_eff]), absolute=absolute,
+                             step_tol=step_tol, allow_max_steps=allow_max_steps), 0)
+    v = verdict
     code, n_steps = int(out.code), int(out.steps)
     keep = ~bound
     n_keep = int(v.n_keep)
@@ -221,6 +224,25 @@ def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, f
     if diagnostics is not None:
         diagnostics.update(assessment.diagnostics)
     return assessment
+
+
+def stacked_verdict(outs, tables, layout, step_tol, rows, allow_max_steps=True):
+    """:func:`microfit.solve.judge` of many solutions at once (``outs``, one solver output a
+    table, with their :class:`RowTerms` ``rows``), for :func:`assess`'s ``verdict``: the
+    batch's tables judged in one call, each then given its messages by :func:`assess`."""
+    z = np.stack([np.asarray(o.z, np.float64) for o in outs])
+    bound = np.array([[bool(at_bound(name, zi)) for name, zi in zip(layout.entry_names, zk)]
+                      for zk in z]).reshape(z.shape)
+    table = tables[0]
+    n_res = table.n_samples * table.n_channels
+    absolute = table.sigma is not None
+    n_eff = np.array([float(n_res) if absolute else float(np.sum(r.weights * r.weights))
+                      for r in rows])
+    return judge(z, np.stack([np.asarray(o.jtj) for o in outs]),
+                 np.stack([np.asarray(o.g) for o in outs]),
+                 np.array([np.asarray(o.rss) for o in outs]),
+                 np.array([int(o.code) for o in outs]), bound, n_res=n_res, n_effective=n_eff,
+                 absolute=absolute, step_tol=step_tol, allow_max_steps=allow_max_steps)
 
 
 def _names(v, keep, labels):

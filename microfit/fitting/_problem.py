@@ -35,9 +35,9 @@ COARSE_SIZE = 2000
 class Problem(NamedTuple):
     """The data of one fit (or, from :func:`prepare_stacked`, of a stack of fits).
 
-    ``y`` and ``scale`` are tuples of per-channel 1-D arrays (``scale``, ``cos_i``
-    and ``rows`` are scalars when the table has no sigma and no weight, resp. the loss is not
-    the cosine loss, resp. the table is not padded). Stacked problems carry a leading batch
+    ``y`` and ``scale`` are tuples of per-channel 1-D arrays (``scale`` ones when the table
+    has no sigma and no weight: one program for both); ``cos_i`` and ``rows`` are scalars
+    when the loss is not the cosine loss, resp. the table is not padded. Stacked problems carry a leading batch
     axis on every field whose :data:`BATCH_AXES` entry is 0.
     """
 
@@ -198,12 +198,12 @@ def _host_data(tables, loss, fixed, log_floor, cauchy_c, dtype, stacked, size, m
     # vector: three host-to-device transfers, however many fields (each costs ~50 us).
     columns = [stack([_padded(np.asarray(getattr(t, k), npdt), size) for t in tables])
                for k in ("wi", "wo", "values")]
-    names = ["wi", "wo", "values"]
-    if any(s is not None for _, s in host):
-        columns.append(stack([_padded(np.ones((n, c), npdt) if s is None else
-                                      np.broadcast_to(s, (n, c)).astype(npdt), size)
-                              for _, s in host]))
-        names.append("scale")
+    # The scale always a column (ones without sigma or weights): a table with sigma and one
+    # without run the same programs (they compiled twice; the multiply costs nothing).
+    columns.append(stack([_padded(np.ones((n, c), npdt) if s is None else
+                                  np.broadcast_to(s, (n, c)).astype(npdt), size)
+                          for _, s in host]))
+    names = ["wi", "wo", "values", "scale"]
     if mask:
         rows = np.zeros((size, 1), npdt)
         rows[:n] = 1.0
@@ -224,8 +224,8 @@ class _Rows(NamedTuple):
 
     geo: object
     y: tuple
-    scale: object
-    """Per channel (a tuple), or ``None`` (no column)."""
+    scale: tuple
+    """Per channel (ones without sigma or weights)."""
     rows: object
     """The row mask, or ``None`` (no column)."""
     cos_theta_i: object
@@ -241,7 +241,7 @@ def _rows(matrix, *, cols, xp=np):
     return _Rows(
         geo=geometry(split(wi), split(field["wo"]), dtype=matrix.dtype, xp=xp),
         y=split(field["values"]),
-        scale=split(field["scale"]) if "scale" in field else None,
+        scale=split(field["scale"]),
         rows=field["rows"][..., 0] if "rows" in field else None,
         cos_theta_i=wi[..., 2],
     )
@@ -283,7 +283,7 @@ def _assemble(rows, table, *, loss):
         y=rows.y,
         eps=table.eps,
         cos_i=rows.cos_theta_i if loss == "cosine" else table.one,
-        scale=tuple(table.one for _ in rows.y) if rows.scale is None else rows.scale,
+        scale=rows.scale,
         cauchy_c=table.cauchy_c,
         norm=table.norm,
         rows=table.one if rows.rows is None else rows.rows,

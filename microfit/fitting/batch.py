@@ -32,7 +32,7 @@ from .. import cache
 from ..solve import delta_covariance, wrap_rotation
 from ..solve.verdict import floor_weights
 from ..solve.lackfit import FAIL, WARNING, lack_of_fit, lack_text
-from ._assess import assess, batch_row_terms, verdict_diagnostics
+from ._assess import assess, batch_row_terms, stacked_verdict, verdict_diagnostics
 from ._init import grid_problem_stacked, grid_starts_stacked, stack_candidates
 from ._layout import as_fixed, layout_for
 from ._problem import BATCH_AXES, MIN_TABLES, bucket_size, prepare_stacked
@@ -194,9 +194,12 @@ def _fit_general(tables, model, loss, fix, *, solver, dtype, rtol, atol, max_ste
     compile_s = cache.COMPILE_STATS["seconds"] - compile_before
 
     items = []
+    rows = [batch_row_terms(solved.residuals[lane], table, loss, solved.eps[lane])
+            for lane, table in enumerate(tables)]
+    verdicts = stacked_verdict(final, tables, layout, step_tol, rows)  # one call for all
     for lane, table in enumerate(tables):
-        rows = batch_row_terms(solved.residuals[lane], table, loss, solved.eps[lane])
-        check = assess(final[lane], table, layout, step_tol, allow_max_steps=True, rows=rows)
+        check = assess(final[lane], table, layout, step_tol, allow_max_steps=True,
+                       rows=rows[lane], verdict=take_rows(verdicts, lane))
         cov = delta_covariance(check.cov_z, final[lane].dpdz)
         diag = FitDiagnostics(solver=solver, loss=loss, dtype=dtype, n_free=layout.size,
                               converged=check.converged, message=check.message,
