@@ -118,8 +118,8 @@ class _CompileNotice:
             return
         self.last = now
         what = "compiling" if self.count == 1 else f"compiling program {self.count}"
-        print(f"microfit: {what} ({printable(name)}): first run of this configuration "
-              "only, cached for later runs", file=sys.stderr, flush=True)
+        print(f"microfit: {what} ({printable(name)}): compiled once, cached for later runs",
+              file=sys.stderr, flush=True)
 
 
 def _servable(args):
