@@ -241,6 +241,8 @@ class StackedAssessment(NamedTuple):
     rank: np.ndarray
     condition: np.ndarray
     dof: np.ndarray
+    identified: np.ndarray
+    """(T,) the verdict's identifiability (:attr:`microfit.solve.verdict.Verdict.identified`)."""
 
 
 def assess_stacked(batch, values, layout, step_tol, texel_bound):
@@ -264,7 +266,7 @@ def assess_stacked(batch, values, layout, step_tol, texel_bound):
               allow_max_steps=True)
     return StackedAssessment(converged=v.converged & ~texel_bound, bound=bound,
                              cov=delta_covariance(v.cov_z, batch.dpdz), rank=v.rank,
-                             condition=v.condition, dof=v.dof)
+                             condition=v.condition, dof=v.dof, identified=v.identified)
 
 
 class _Output(NamedTuple):

@@ -88,7 +88,9 @@ class BatchFitResult:
     """Results of :func:`fit_batch`, as arrays with a leading batch axis.
 
     ``params``/``stderr`` map parameter names to arrays of shape ``(B,)`` or ``(B, C)``;
-    ``converged`` and ``steps`` are ``(B,)``; ``results()`` gives one :class:`FitResult` each
+    ``converged``, ``steps``, ``objective`` (``r^T r`` at the solution), ``dof`` (effective
+    residual degrees of freedom) and ``identifiable`` are ``(B,)`` (the names of the maps'
+    per-texel results); ``results()`` gives one :class:`FitResult` each
     (built on first call when the texel engine ran). ``diagnostics["engine"]`` names the
     engine that ran (``"texels"`` or ``"general"``), ``diagnostics["engine_reason"]`` why
     ``engine="auto"`` did not pick the texel engine (``None`` when it did or was not asked).
@@ -99,6 +101,9 @@ class BatchFitResult:
     stderr: dict
     converged: np.ndarray
     steps: np.ndarray
+    objective: np.ndarray = None
+    dof: np.ndarray = None
+    identifiable: np.ndarray = None
     diagnostics: dict = field(default_factory=dict)
     _items: list = field(default_factory=list, repr=False)
     _build: object = field(default=None, repr=False)
@@ -219,6 +224,9 @@ def _fit_general(tables, model, loss, fix, *, solver, dtype, rtol, atol, max_ste
         stderr=stderr,
         converged=np.array([r.converged for r in items]),
         steps=steps,
+        objective=np.array([float(f.rss) for f in final]),
+        dof=np.asarray(verdicts.dof, np.float64),
+        identifiable=np.asarray(verdicts.identified, bool),
         diagnostics=dict(wall_time_s=time.perf_counter() - t_start, compile_time_s=compile_s,
                          chunks=chunks, n_tables=n_tables),
         _items=items,
@@ -412,6 +420,9 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
         stderr=stderr,
         converged=converged,
         steps=batch.steps.copy(),
+        objective=np.asarray(batch.rss, np.float64).copy(),
+        dof=np.asarray(check.dof, np.float64),
+        identifiable=np.asarray(check.identified, bool),
         diagnostics=dict(wall_time_s=time.perf_counter() - t_start,
                          compile_time_s=COMPILE_SECONDS.total() - compile_before,
                          n_tables=len(tables), engine="texels", engine_reason=None,

@@ -70,6 +70,8 @@ def test_entry_points_agree(problem):
     lanes = microfit.fit_batch(tables, model, engine="texels", **opts)
     assert ref.converged.all(), problem
     np.testing.assert_array_equal(lanes.converged, ref.converged)
+    np.testing.assert_array_equal(lanes.identifiable, ref.identifiable)
+    np.testing.assert_allclose(lanes.dof, ref.dof, rtol=1e-12, err_msg=problem)
     _same(ref, lanes, ref.converged, problem + " fit_batch texels")
     tx = jax.device_get(fit_texels(y, wi, wo, config=SolverConfig(model, dtype=dtype)))
     assert np.all(tx.converged) and np.all(tx.identifiable), problem
@@ -97,6 +99,10 @@ def test_single_fit_and_fixed_parameter_agree_with_the_batch():
         fits = [microfit.fit(t, model, fix=fix) for t in tables]
         conv = np.array([f.converged for f in fits])
         np.testing.assert_array_equal(conv, ref.converged)
+        np.testing.assert_allclose(ref.dof, [f.diagnostics["identifiability"]["dof"]
+                                             for f in fits], rtol=1e-12)
+        np.testing.assert_allclose(ref.objective, [f.diagnostics["objective"] for f in fits],
+                                   rtol=1e-6)
         for p in ref.params:
             got = np.stack([np.asarray(f.params[p]) for f in fits])
             se = np.asarray(ref.stderr[p])
@@ -116,4 +122,5 @@ def test_unidentifiable_is_flagged_by_every_entry_point():
     lanes = microfit.fit_batch(tables, model, engine="texels")
     tx = jax.device_get(fit_texels(y, wi, wo, config=SolverConfig(model, dtype="float64")))
     assert not ref.converged.any() and not lanes.converged.any()
+    assert not ref.identifiable.any() and not lanes.identifiable.any()
     assert not np.any(np.asarray(tx.converged) & np.asarray(tx.identifiable))

@@ -299,12 +299,16 @@ def test_fit_batch_matches_single_fits_and_does_not_recompile():
         y = np.asarray(model.eval(truth, wi, wo)) * np.exp(0.01 * rng.standard_normal((400, 3)))
         tables.append(microfit.MeasurementTable.from_arrays(wi, wo, y))
     batch = fit_batch(tables, model, pool=4, chunk_steps=4)
-    assert batch.converged.all()
-    for table, item in zip(tables, batch.results()):
+    assert batch.converged.all() and batch.identifiable.all()
+    for k, (table, item) in enumerate(zip(tables, batch.results())):
         single = microfit.fit(table, model)
         for name in ("alpha", "f0"):
             diff = np.abs(np.asarray(item.params[name]) - np.asarray(single.params[name]))
             assert np.all(diff < 0.05 * np.asarray(single.stderr[name])), name
+        # The stacked record's verdict fields are the single fit's (the same optimum).
+        assert batch.dof[k] == pytest.approx(single.diagnostics["identifiability"]["dof"],
+                                             rel=1e-12)
+        assert batch.objective[k] == pytest.approx(single.diagnostics["objective"], rel=1e-6)
     before = _compile.COMPILE_STATS["count"]
     fit_batch(tables[::-1], model, pool=4, chunk_steps=4)
     assert _compile.COMPILE_STATS["count"] == before
