@@ -2,6 +2,7 @@
 white furnace."""
 
 import math
+from functools import lru_cache
 
 import jax
 import jax.numpy as jnp
@@ -12,7 +13,6 @@ import microfit
 from helpers import (
     CONFIG_IDS,
     CONFIGS,
-    config_id,
     count_primitives,
     directional_albedo,
     make_model_and_params,
@@ -213,7 +213,10 @@ FD_OFFSETS = (1.0, -1.0, 2.0, -2.0)
 # them would take minutes on 2 cores, while eager primitives are compiled once per shape and
 # shared by all configurations. The arithmetic is the same IEEE arithmetic as the jitted
 # path (XLA:CPU does not reassociate); the jitted path is checked on a covering subset below
-# and in test_properties.py / test_stability.py.
+# and in test_properties.py / test_stability.py. Each configuration takes ONE eager pass
+# (:func:`_eager_pass`, cached): jax.jvp over a batch of parameter sets gives the AD
+# derivatives, the finite-difference values and f at the base parameters (the reciprocity
+# test's values) together; eager cost is per operation, not per batch row.
 
 
 def _entries(params):
@@ -229,8 +232,14 @@ def _stack(dicts):
 
 
 def _ad_and_fd(model, params, wi, wo):
-    """Forward-mode AD (jax.jvp, one unit tangent per scalar parameter) and 4th-order
-    central differences (truncation O(h^4): the 1e-6 budget is all AD's)."""
+    """Forward-mode AD (jax.jvp, one unit tangent per scalar parameter), 4th-order central
+    differences (truncation O(h^4): the 1e-6 budget is all AD's) and ``f(params, wi, wo)``.
+
+    One batch of ``N_ENTRIES`` rows at ``params`` with a unit tangent each (their primal is
+    ``f(params)``) and ``len(FD_OFFSETS) * N_ENTRIES`` shifted rows with a zero tangent (their
+    primal is a finite-difference value), through one ``jax.vmap(jax.jvp)``. Returns
+    ``(entries, ad, fd, value)``.
+    """
     entries, steps = _entries(params), _steps(params)
     assert len(entries) <= N_ENTRIES
     zero = {k: np.zeros_like(v) for k, v in params.items()}
@@ -246,37 +255,45 @@ def _ad_and_fd(model, params, wi, wo):
     tangents += [zero] * (N_ENTRIES - len(entries))
     shifted += [params] * (len(FD_OFFSETS) * (N_ENTRIES - len(entries)))
     f = lambda q: model.eval(q, wi, wo)  # noqa: E731
+    primals = _stack([params] * N_ENTRIES + shifted)
+    directions = _stack(tangents + [zero] * len(shifted))
     with jax.disable_jit():
-        ad = jax.vmap(lambda t: jax.jvp(f, (params,), (t,))[1])(_stack(tangents))
-        values = jax.vmap(f)(_stack(shifted))
-    ad = np.asarray(ad)[: len(entries)]
-    v = np.asarray(values).reshape(N_ENTRIES, len(FD_OFFSETS), *values.shape[1:])
+        values, derivatives = jax.vmap(lambda q, t: jax.jvp(f, (q,), (t,)))(primals, directions)
+    values = np.asarray(values)
+    ad = np.asarray(derivatives)[: len(entries)]
+    v = values[N_ENTRIES:].reshape(N_ENTRIES, len(FD_OFFSETS), *values.shape[1:])
     h = np.asarray(steps).reshape(-1, *([1] * (v.ndim - 2)))
     fd = (8.0 * (v[: len(entries), 0] - v[: len(entries), 1])
           - (v[: len(entries), 2] - v[: len(entries), 3])) / (12.0 * h)
-    return entries, ad, fd
+    return entries, ad, fd, values[0]
 
 
 def _numpy_params(params):
     return {k: np.array(v) for k, v in params.items()}
 
 
-@pytest.mark.parametrize("config", CONFIGS, ids=CONFIG_IDS)
-def test_reciprocity(config):
+@lru_cache(maxsize=None)
+def _eager_pass(index):
+    """``(model, params, entries, ad, fd, value)`` of ``CONFIGS[index]`` at ``(WI, WO)``."""
+    model, p = make_model_and_params(CONFIGS[index])
+    p = _numpy_params(p)
+    return (model, p, *_ad_and_fd(model, p, WI, WO))
+
+
+@pytest.mark.parametrize("index", range(len(CONFIGS)), ids=CONFIG_IDS)
+def test_reciprocity(index):
     """f(wi, wo) = f(wo, wi) to 1e-12 relative, float64 (Helmholtz reciprocity)."""
-    model, p = make_model_and_params(config)
-    with jax.disable_jit():
-        both_ways = np.asarray(model.eval(p, WI, WO))
+    both_ways = _eager_pass(index)[-1]
     forward, backward = both_ways[:32], both_ways[32:]
     assert np.all(forward > 0)
     np.testing.assert_allclose(backward, forward, rtol=1e-12, atol=0)
 
 
-@pytest.mark.parametrize("config", CONFIGS, ids=CONFIG_IDS)
-def test_gradients_match_finite_differences(config):
+@pytest.mark.parametrize("index", range(len(CONFIGS)), ids=CONFIG_IDS)
+def test_gradients_match_finite_differences(index):
     """d f / d(every parameter) by forward-mode AD = central finite differences (rel 1e-6)."""
-    model, p = make_model_and_params(config)
-    entries, ad, fd = _ad_and_fd(model, _numpy_params(p), WI, WO)
+    config = CONFIGS[index]
+    model, p, entries, ad, fd, _ = _eager_pass(index)
     for (name, idx), a, d in zip(entries, ad, fd):
         scale = np.max(np.abs(a))
         assert scale > 0, f"{name}{idx}: the BRDF does not depend on it"
@@ -286,15 +303,13 @@ def test_gradients_match_finite_differences(config):
     )
 
 
-REVERSE_CONFIGS = [CONFIGS[i] for i in (13, 75)]
+REVERSE_CONFIGS = (13, 75)
 
 
-@pytest.mark.parametrize("config", REVERSE_CONFIGS, ids=[config_id(c) for c in REVERSE_CONFIGS])
-def test_jitted_reverse_mode_matches_finite_differences(config):
+@pytest.mark.parametrize("index", REVERSE_CONFIGS, ids=[CONFIG_IDS[i] for i in REVERSE_CONFIGS])
+def test_jitted_reverse_mode_matches_finite_differences(index):
     """The jitted reverse path: jax.jit(jax.grad) of a weighted sum = w . (finite differences)."""
-    model, p = make_model_and_params(config)
-    p = _numpy_params(p)
-    entries, _, fd = _ad_and_fd(model, p, WI, WO)
+    model, p, entries, _, fd, _ = _eager_pass(index)
     weights = np.random.default_rng(0).uniform(0.5, 1.5, size=fd.shape[1:])
     grad = jax.jit(jax.grad(lambda q: jnp.sum(weights * model.eval(q, WI, WO))))(p)
     for (name, idx), d in zip(entries, fd):
