@@ -62,6 +62,12 @@ RUN_TOL = 0.01 / N_SAMPLES
 CELL_TOL = 1e-9
 
 
+def uniforms(seed, n):
+    """``n`` uniform pairs in [0, 1) from numpy (a jax.random draw compiles once per shape):
+    for the tests whose property holds for any ``u``; the chi-square tests keep their keys."""
+    return jnp.asarray(np.random.default_rng(seed).uniform(size=(n, 2)))
+
+
 def case_id(case):
     (ndf, smp), aniso, alpha, theta = case
     return f"{ndf}-{smp}-{'aniso' if aniso else 'iso'}-a{alpha}-th{theta:g}"
@@ -243,7 +249,7 @@ def test_samplers_finite_at_grazing_and_extreme_roughness(ndf, smp, dtype):
 
 @pytest.mark.parametrize("ndf, smp", SAMPLERS, ids=[f"{n}-{s}" for n, s in SAMPLERS])
 def test_wo_below_horizon_gives_weight_zero(ndf, smp):
-    u = jax.random.uniform(jax.random.key(1), (64, 2))
+    u = uniforms(1, 64)
     wo = jnp.stack([jnp.asarray([0.0, 0.0, -1.0]), jnp.asarray([1.0, 0.0, 0.0]), view_direction(120.0)])
 
     @jax.jit
@@ -280,42 +286,53 @@ def test_beckmann_vndf_sample_derivatives():
     def f(alpha, wo, u):
         return sampling.sample(wo, u, alpha, 0.5 * alpha, ndf="beckmann")
 
-    rev = jax.jit(jax.vmap(jax.grad(lambda a, wo, u: jnp.sum(f(a, wo, u)[0]) + f(a, wo, u)[1]),
-                           in_axes=(None, None, 0)))
-    fwd = jax.jit(jax.vmap(jax.jacfwd(f), in_axes=(None, None, 0)))
+    def loss(alpha, wo, u):
+        wi, pdf = f(alpha, wo, u)  # one trace of the sampler (two cost a 2x larger program)
+        return jnp.sum(wi) + pdf
+
+    def value_and_derivative(alpha, wo, u):
+        # jax.jacfwd of a scalar input is this one jvp with tangent 1; its primal output
+        # serves the finite differences below, so one program holds both.
+        return jax.jvp(lambda a: f(a, wo, u), (alpha,), (jnp.ones_like(alpha),))
+
+    rev = jax.jit(jax.vmap(jax.grad(loss), in_axes=(None, None, 0)))
+    fwd = jax.jit(jax.vmap(value_and_derivative, in_axes=(None, None, 0)))
     one = float(np.nextafter(1.0, 0.0))
     vals = np.asarray([0.0, 1e-7, 0.25, 0.5, 0.95, 0.999, one])
     u = jnp.asarray(np.stack(np.meshgrid(vals, vals, indexing="ij"), axis=-1).reshape(-1, 2))
     for theta, alpha in itertools.product((0.0, 30.0, 80.0, 89.999, 90.0 - 1e-6), (1e-4, 0.3, 1.0)):
         wo = view_direction(theta)
         assert bool(jnp.all(jnp.isfinite(rev(alpha, wo, u)))), (theta, alpha)
-        d_wi, d_pdf = fwd(alpha, wo, u)
+        _, (d_wi, d_pdf) = fwd(alpha, wo, u)
         assert bool(jnp.all(jnp.isfinite(d_wi)) and jnp.all(jnp.isfinite(d_pdf))), (theta, alpha)
     grid = np.linspace(0.05, 0.95, vals.size)  # same shape as u: no recompilation
     inner = jnp.asarray(np.stack(np.meshgrid(grid, grid, indexing="ij"), axis=-1).reshape(-1, 2))
     wo = view_direction(60.0)
-    d_wi, _ = fwd(0.4, wo, inner)
+    _, (d_wi, _) = fwd(0.4, wo, inner)
     h = 1e-6
-    f_jit = jax.jit(f)
-    fd = (f_jit(0.4 + h, wo, inner)[0] - f_jit(0.4 - h, wo, inner)[0]) / (2 * h)
+    fd = (fwd(0.4 + h, wo, inner)[0][0] - fwd(0.4 - h, wo, inner)[0][0]) / (2 * h)
     np.testing.assert_allclose(d_wi, fd, rtol=1e-5, atol=1e-7)
 
 
 def test_beckmann_slope_inversion_reaches_float64_resolution():
     """The fixed Newton count of the Beckmann VNDF inverts the visible-slope CDF exactly."""
-    theta = jnp.deg2rad(jnp.asarray([0.0, 1e-3, 1.0, 10.0, 30.0, 47.0, 60.0, 80.0, 89.0, 89.999]))
-    u = jnp.concatenate([jnp.linspace(0.0, 1.0, 501, endpoint=False),
-                         jnp.asarray([1e-9, 1e-6, 1 - 1e-6, 1 - 1e-9])])
-    c, s = jnp.cos(theta)[:, None], jnp.sin(theta)[:, None]
-    invert = jax.jit(sampling._beckmann_visible_slope_x, static_argnums=3)
-    x = invert(c, s, u[None, :], sampling.BECKMANN_VNDF_ITERATIONS)
-    x_hi = jnp.minimum(jnp.where(s > 0, c / jnp.where(s > 0, s, 1.0), 26.0), 26.0)
+    theta = np.deg2rad([0.0, 1e-3, 1.0, 10.0, 30.0, 47.0, 60.0, 80.0, 89.0, 89.999])
+    u = np.concatenate([np.linspace(0.0, 1.0, 501, endpoint=False),
+                        [1e-9, 1e-6, 1 - 1e-6, 1 - 1e-9]])
 
-    def cdf(t):
-        return c * 0.5 * math.sqrt(math.pi) * erfc(-t) + 0.5 * s * jnp.exp(-t * t)
+    @jax.jit  # the inversion and its check in one program (eagerly: one per operation)
+    def residual(theta, u):
+        c, s = jnp.cos(theta)[:, None], jnp.sin(theta)[:, None]
+        x = sampling._beckmann_visible_slope_x(c, s, u[None, :],
+                                               sampling.BECKMANN_VNDF_ITERATIONS)
+        x_hi = jnp.minimum(jnp.where(s > 0, c / jnp.where(s > 0, s, 1.0), 26.0), 26.0)
 
-    residual = jnp.abs(cdf(x) / cdf(x_hi) - u[None, :])
-    assert float(residual.max()) < 1e-13
+        def cdf(t):
+            return c * 0.5 * math.sqrt(math.pi) * erfc(-t) + 0.5 * s * jnp.exp(-t * t)
+
+        return jnp.abs(cdf(x) / cdf(x_hi) - u[None, :])
+
+    assert float(residual(theta, u).max()) < 1e-13
 
 
 # ----------------------------------------------------------------------------- Model API
@@ -329,7 +346,7 @@ def test_model_sample_accepts_uniforms_and_keys():
     assert wi.shape == (4, 11, 3) and pdf.shape == (4, 11)
     wi_b, pdf_b = model.sample(params, jnp.broadcast_to(wo, (11, 3)), jax.random.PRNGKey(1))
     assert wi_b.shape == (11, 3) and pdf_b.shape == (11,)
-    u = jax.random.uniform(jax.random.key(2), (11, 2))
+    u = uniforms(2, 11)
     wi_u, pdf_u = model.sample(params, wo, u)
     assert wi_u.shape == (11, 3)
     np.testing.assert_allclose(pdf_u, model.pdf(params, wi_u, wo), rtol=1e-12)
@@ -353,7 +370,7 @@ def test_model_rotation_matches_rotated_frame():
     p_rot = model.params(alpha_x=0.4, alpha_y=0.1, rotation=rot, f0=1.0)
     p0 = model.params(alpha_x=0.4, alpha_y=0.1, rotation=0.0, f0=1.0)
     wo = view_direction(50.0, 75.0)
-    u = jax.random.uniform(jax.random.key(4), (100, 2))
+    u = uniforms(4, 100)
     wi_rot, pdf_rot = model.sample(p_rot, wo, u)
     wi0, pdf0 = model.sample(p0, microfit.frames.rotate_z(wo, -rot), u)
     np.testing.assert_allclose(wi_rot, microfit.frames.rotate_z(wi0, rot), atol=1e-12)
@@ -366,12 +383,18 @@ def test_vndf_weight_is_g2_over_g1(ndf):
     model = microfit.Model(ndf=ndf)
     params = model.params(alpha=0.6, f0=1.0)
     wo = view_direction(75.0)
-    wi, pdf = model.sample(params, wo, jax.random.key(5), shape=(2000,))
+    wi, pdf = model.sample(params, wo, uniforms(5, 2000))
     f = model.eval(params, wi, jnp.broadcast_to(wo, wi.shape))[..., 0]
-    ok = pdf > 0
-    weight = jnp.where(ok, f * wi[..., 2] / jnp.where(ok, pdf, 1.0), 0.0)
-    expected = microfit.masking.G_smith_correlated(wi, wo, 0.6, ndf=ndf) / _ndf.G1(
-        wo, 0.6, ndf=ndf
-    )
+
+    @jax.jit  # one program, not one eager dispatch (and compilation) per operation
+    def weights(f, wi, pdf):
+        ok = pdf > 0
+        weight = jnp.where(ok, f * wi[..., 2] / jnp.where(ok, pdf, 1.0), 0.0)
+        expected = microfit.masking.G_smith_correlated(wi, wo, 0.6, ndf=ndf) / _ndf.G1(
+            wo, 0.6, ndf=ndf
+        )
+        return ok, weight, expected
+
+    ok, weight, expected = weights(f, wi, pdf)
     np.testing.assert_allclose(weight[ok], expected[ok], rtol=1e-9)
     assert float(weight.max()) <= 1.0 + 1e-12
