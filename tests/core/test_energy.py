@@ -62,7 +62,7 @@ def test_table_reproduces_from_its_quadrature(ndf):
     that quadrature agrees with twice its resolution within the documented error."""
     lut = energy.load_lut()
     order = int(lut.meta["order"])
-    cells = [(1, 0), (5, 3), (12, 20), (31, 31), (20, 7), (31, 1)]
+    cells = [(1, 0), (5, 3), (12, 20), (31, 31), (20, 7), (31, 1)]  # len QUAD_BATCH
     j, i = np.array(cells).T
     values = energy.albedo_quadrature(lut.mu[i], lut.r[j] ** 2, ndf=ndf, n=order)
     np.testing.assert_allclose(values, lut.E[ndf][j, i], rtol=0, atol=1e-12)
@@ -95,10 +95,18 @@ def test_interpolated_table_against_an_independent_quadrature(ndf):
     assert worst <= 0.0, f"{ndf}: interpolation error exceeds its bound by {worst:.2e}"
 
 
+#: Cells per albedo_quadrature call at the table's order: the brute-force check pads its
+#: three to the table test's six, so both run one compiled program.
+QUAD_BATCH = 6
+
+
 def test_albedo_agrees_with_brute_force_hemisphere_integral():
     """E from the visible-normal quadrature equals an adaptive integral of Model.eval."""
     model = microfit.Model(ndf="ggx")
-    for mu, alpha in [(0.5, 1.0), (1.0, 1.0), (0.5, 0.25)]:
+    cases = [(0.5, 1.0), (1.0, 1.0), (0.5, 0.25)]
+    mus, alphas = (np.resize(v, QUAD_BATCH) for v in zip(*cases))
+    quads = np.asarray(energy.albedo_quadrature(mus, alphas, ndf="ggx", n=256))
+    for (mu, alpha), quad in zip(cases, quads):
         params = model.params(alpha=alpha, f0=1.0)
         wo = _wo(mu)
 
@@ -107,7 +115,6 @@ def test_albedo_agrees_with_brute_force_hemisphere_integral():
             return f * jnp.maximum(wi[..., 2], 0.0)
 
         brute = chi2.cell_probabilities(integrand, n_theta=20, n_phi=40, tol=1e-9).sum()
-        quad = float(energy.albedo_quadrature(mu, alpha, ndf="ggx", n=256))
         assert abs(brute - quad) < 2e-5, (mu, alpha, brute, quad)
 
 
@@ -168,7 +175,7 @@ FURNACE_ALPHAS = (0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0)
 FURNACE_MUS = (0.1, 0.2, 0.35, 0.5, 0.75, 1.0)
 
 
-def _furnace(mus, alphas, f0, *, ndf, order=64):
+def _furnace(mus, alphas, f0, *, ndf, order):
     """``(total, single scattering)`` directional reflectance with compensation on a grid."""
     model = microfit.Model(ndf=ndf, multiscatter=True)
 
@@ -216,7 +223,8 @@ def test_tabulated_furnace_is_one_to_four_decimals(ndf):
     the claim's 1e-4 (measured worst: 7.5e-5 GGX, 9.2e-5 Beckmann)."""
     cases = [(a, m) for n, a, m in TABULATED_FURNACE if n == ndf]
     alphas, mus = (np.asarray(v) for v in zip(*cases))
-    total, _ = _furnace(mus, alphas, jnp.ones(1), ndf=ndf, order=96)
+    # Three white channels: the coloured furnace below runs the same program (GGX).
+    total, _ = _furnace(mus, alphas, jnp.ones(3), ndf=ndf, order=96)
     assert np.max(np.abs(total[:, 0] - 1.0)) <= 1e-4, np.round(total[:, 0], 5)
 
 
@@ -237,9 +245,12 @@ def test_directional_reflectance_matches_brute_force():
 
 
 def test_coloured_furnace_stays_below_one_and_above_single_scattering():
+    """At the tabulated test's order and shapes (its 7 points; the 3 cases repeated), so that
+    both run one compiled program."""
     f0 = jnp.asarray([0.95, 0.6, 0.1])
     mus, alphas = [0.3, 0.7, 1.0], [1.0, 0.5, 0.2]
-    total, single = _furnace(mus, alphas, f0, ndf="ggx")
+    n = sum(c[0] == "ggx" for c in TABULATED_FURNACE)
+    total, single = _furnace(np.resize(mus, n), np.resize(alphas, n), f0, ndf="ggx", order=96)
     assert np.all(total <= 1.0) and np.all(total > single), (total, single)
 
 
@@ -290,12 +301,12 @@ def test_conductor_and_dielectric_F_avg_against_a_reference(fresnel, kw, n_compl
 
 
 def _random_pairs(n, key=0):
-    k1, k2 = jax.random.split(jax.random.key(key))
-    wi = jax.random.normal(k1, (n, 3))
-    wo = jax.random.normal(k2, (n, 3))
-    wi = wi / jnp.linalg.norm(wi, axis=-1, keepdims=True) * jnp.sign(wi[:, 2:])
-    wo = wo / jnp.linalg.norm(wo, axis=-1, keepdims=True) * jnp.sign(wo[:, 2:])
-    return wi, wo
+    """``n`` pairs of directions uniform on the upper hemisphere (numpy: a jax.random draw
+    compiles once per shape)."""
+    wi, wo = np.random.default_rng(key).normal(size=(2, n, 3))
+    wi = wi / np.linalg.norm(wi, axis=-1, keepdims=True) * np.sign(wi[:, 2:])
+    wo = wo / np.linalg.norm(wo, axis=-1, keepdims=True) * np.sign(wo[:, 2:])
+    return jnp.asarray(wi), jnp.asarray(wo)
 
 
 MS_CONFIGS = [
@@ -358,16 +369,19 @@ def test_multiscatter_gradient_matches_finite_differences():
     def loss(alpha, f0):
         return jnp.sum(model.eval({"alpha": alpha, "f0": f0}, wi, wo))
 
-    loss = jax.jit(loss)
-    g_alpha, g_f0 = jax.jit(jax.grad(loss, argnums=(0, 1)))(base["alpha"], base["f0"])
     h = 1e-6
-    fd_alpha = (loss(base["alpha"] + h, base["f0"]) - loss(base["alpha"] - h, base["f0"])) / (2 * h)
-    np.testing.assert_allclose(g_alpha, fd_alpha, rtol=1e-6)
-    e0 = jnp.asarray([1.0, 0.0, 0.0])
-    fd_f0 = (loss(base["alpha"], base["f0"] + h * e0) - loss(base["alpha"], base["f0"] - h * e0)) / (
-        2 * h
-    )
-    np.testing.assert_allclose(g_f0[0], fd_f0, rtol=1e-6)
+    e0 = np.asarray([1.0, 0.0, 0.0])
+    alpha, f0 = float(base["alpha"]), np.asarray(base["f0"])
+    # Rows: the base point, then alpha +- h, then f0[0] +- h: one program gives the gradient
+    # (row 0) and the values of the finite differences.
+    alphas = np.asarray([alpha, alpha + h, alpha - h, alpha, alpha])
+    f0s = np.stack([f0, f0, f0, f0 + h * e0, f0 - h * e0])
+    values, (g_alpha, g_f0) = jax.jit(jax.vmap(jax.value_and_grad(loss, argnums=(0, 1))))(
+        alphas, f0s)
+    fd_alpha = (values[1] - values[2]) / (2 * h)
+    np.testing.assert_allclose(g_alpha[0], fd_alpha, rtol=1e-6)
+    fd_f0 = (values[3] - values[4]) / (2 * h)
+    np.testing.assert_allclose(g_f0[0, 0], fd_f0, rtol=1e-6)
 
 
 def test_multiscatter_needs_correlated_masking():
