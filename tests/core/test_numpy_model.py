@@ -103,18 +103,22 @@ def test_derivatives_match_jax(config):
             i += size
         return out
 
-    jacobian = jax.jit(jax.jacfwd(lambda v: model.traced_eval(unvec(v), wi, wo)))  # one compile
+    def value_twice(v):
+        value = model.traced_eval(unvec(v), wi, wo)
+        return value, value
+
+    # One compile: the Jacobian and, as its auxiliary output, microfit's value.
+    jacobian = jax.jit(jax.jacfwd(value_twice, has_aux=True))
     for alpha in (0.01, 0.3, 0.8):
         params = _params(model, alpha)
         vec = jnp.concatenate([jnp.atleast_1d(params[n]) for n in names])
-        jac = np.asarray(jacobian(vec))  # (N, C, P)
+        jac, value = (np.asarray(a) for a in jacobian(vec))  # (N, C, P), (N, C)
         for c, (f, jac_c) in enumerate(brdf.jacobian_channels(_numpy_params(params), geom)):
             ref = jac[:, c, :]
             scale = np.max(np.abs(ref), axis=0)
             assert np.all(np.abs(jac_c - ref) <= 1e-8 * np.abs(ref) + 1e-10 * scale + TINY), (
                 alpha, c)
-            np.testing.assert_allclose(f, np.asarray(model.eval(params, wi, wo))[:, c],
-                                       rtol=1e-10, atol=TINY)
+            np.testing.assert_allclose(f, value[:, c], rtol=1e-10, atol=TINY)
 
 
 def test_below_horizon_is_zero():
