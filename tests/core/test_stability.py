@@ -7,6 +7,8 @@ respect to every parameter are taken per point, forward (jax.jacfwd) and reverse
 each point's value, vmapped), so one overflowing point cannot hide in a sum.
 """
 
+from functools import lru_cache
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -17,18 +19,43 @@ from helpers import STRESS_CONFIGS, checker, config_id, stacked_params, stress_d
 
 pytestmark = pytest.mark.precision("float64")
 
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64], ids=["float32", "float64"])
-@pytest.mark.parametrize("config", STRESS_CONFIGS, ids=[config_id(c) for c in STRESS_CONFIGS])
-def test_no_nan_or_inf_on_the_stress_grid(config, dtype):
-    model = microfit.Model(**config)
-    stacked = stacked_params(model, config, dtype)
+
+def _grid_inputs(index, dtype):
+    model = microfit.Model(**STRESS_CONFIGS[index])
+    stacked = stacked_params(model, STRESS_CONFIGS[index], dtype)
     wi, wo = (jnp.asarray(w, dtype) for w in stress_direction_pairs())
+    return model, stacked, wi, wo
+
+
+@lru_cache(maxsize=None)
+def _grid_checks(dtype):
+    """``[(finite, below_max, n_below)]`` of every configuration, by ONE compiled program per
+    dtype holding every configuration's checker (one program per configuration compiles
+    about 2x slower in all: measured, the per-program cost of XLA:CPU)."""
+    runs, args = [], []
+    for index in range(len(STRESS_CONFIGS)):
+        model, stacked, wi, wo = _grid_inputs(index, dtype)
+        runs.append(checker(model)[1])
+        args.append(stacked)
+
+    @jax.jit
+    def every_config(stacked_sets, wi, wo):
+        return [run(stacked, wi, wo) for run, stacked in zip(runs, stacked_sets)]
+
+    return jax.device_get(every_config(args, wi, wo))
+
+
+@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64], ids=["float32", "float64"])
+@pytest.mark.parametrize("index", range(len(STRESS_CONFIGS)),
+                         ids=[config_id(c) for c in STRESS_CONFIGS])
+def test_no_nan_or_inf_on_the_stress_grid(index, dtype):
+    model, stacked, wi, wo = _grid_inputs(index, dtype)
     n_points = wi.shape[0] * jax.tree.leaves(stacked)[0].shape[0]
     assert n_points >= 100_000
-    outputs, run = checker(model)
+    outputs, _ = checker(model)
     shapes = jax.eval_shape(outputs, stacked, wi, wo)
     assert all(s.dtype == dtype for s in jax.tree.leaves(shapes)), "float32 must stay float32"
-    finite, below_max, n_below = run(stacked, wi, wo)
+    finite, below_max, n_below = _grid_checks(jnp.dtype(dtype))[index]
     bad = sorted(k for k, ok in finite.items() if not bool(ok))
     assert not bad, f"non-finite {bad}"
     assert int(n_below) > 0 and float(below_max) == 0.0, "below the horizon must give exactly 0"
