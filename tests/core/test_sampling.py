@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from functools import partial
+from functools import lru_cache, partial
 
 import jax
 import jax.numpy as jnp
@@ -82,14 +82,30 @@ def _alphas(alpha, aniso):
     return (alpha, ANISO_RATIO * alpha) if aniso else (alpha, None)
 
 
-@partial(jax.jit, static_argnames=("ndf", "smp", "aniso"))
-def _sample_full(u, wo, ax, ay, *, ndf, smp, aniso):
+#: The ``(ndf, sampling, anisotropic)`` variants of the cases: branches of ONE program for
+#: sampling and one for the pdf, the variant passed as data (``lax.switch`` on an unbatched
+#: index runs one branch), so the cases compile two programs, not two per variant.
+VARIANTS = [(ndf, smp, aniso) for ndf, smp in SAMPLERS for aniso in (False, True)]
+
+
+def _sample_one(u, wo, ax, ay, *, ndf, smp, aniso):
     return sampling.sample_full(wo, u, ax, ay if aniso else None, ndf=ndf, sampling=smp)[0]
 
 
-@partial(jax.jit, static_argnames=("ndf", "smp", "aniso"))
-def _pdf_full(w, wo, ax, ay, *, ndf, smp, aniso):
+def _pdf_one(w, wo, ax, ay, *, ndf, smp, aniso):
     return sampling.pdf_full(w, wo, ax, ay if aniso else None, ndf=ndf, sampling=smp)
+
+
+@jax.jit
+def _sample_full(variant, u, wo, ax, ay):
+    branches = [partial(_sample_one, ndf=n, smp=s, aniso=a) for n, s, a in VARIANTS]
+    return jax.lax.switch(variant, branches, u, wo, ax, ay)
+
+
+@jax.jit
+def _pdf_full(variant, w, wo, ax, ay):
+    branches = [partial(_pdf_one, ndf=n, smp=s, aniso=a) for n, s, a in VARIANTS]
+    return jax.lax.switch(variant, branches, w, wo, ax, ay)
 
 
 def run_chi2(case, pdf=None, key=0, sampler=None, level=LEVEL):
@@ -98,13 +114,13 @@ def run_chi2(case, pdf=None, key=0, sampler=None, level=LEVEL):
     ax, ay = _alphas(alpha, aniso)
     ay = ax if ay is None else ay
     wo = view_direction(theta)
-    kw = dict(ndf=ndf, smp=smp, aniso=aniso)
+    variant = VARIANTS.index((ndf, smp, aniso))
     if sampler is None:
         def sampler(u):
-            return _sample_full(u, wo, ax, ay, **kw)
+            return _sample_full(variant, u, wo, ax, ay)
     if pdf is None:
         def pdf(w):
-            return _pdf_full(w, wo, ax, ay, **kw)
+            return _pdf_full(variant, w, wo, ax, ay)
     k = jax.random.fold_in(jax.random.key(20240),
                            ALL_CASES.index(case) if case in ALL_CASES else key)
     return chi2.run(sampler, pdf, N_SAMPLES, k, level)
@@ -225,9 +241,7 @@ STRESS_CASES = [(n, s, "float64") for n, s in SAMPLERS] + [
 ]
 
 
-@pytest.mark.parametrize("ndf, smp, dtype", STRESS_CASES, ids=["-".join(c) for c in STRESS_CASES])
-def test_samplers_finite_at_grazing_and_extreme_roughness(ndf, smp, dtype):
-    dtype = jnp.dtype(dtype)
+def _stress_inputs(dtype):
     grid = np.linspace(0.0, 1.0, 33)[:-1]
     edges = np.asarray([0.0, 1e-7, 0.5, 1.0 - 1e-7])
     u1, u2 = np.meshgrid(np.concatenate([grid, edges]), np.concatenate([grid, edges]))
@@ -236,10 +250,29 @@ def test_samplers_finite_at_grazing_and_extreme_roughness(ndf, smp, dtype):
     combos = list(itertools.product(STRESS_ALPHAS, STRESS_THETAS))
     wo = jnp.stack([view_direction(theta, 37.0) for _, theta in combos]).astype(dtype)
     ax = jnp.asarray([alpha for alpha, _ in combos], dtype)
+    return combos, wo, u, ax
+
+
+@lru_cache(maxsize=None)
+def _stress_results(dtype_name):
+    """``{(ndf, smp, aniso): flags}`` of every stress case of a dtype, from ONE compiled
+    program (ten programs of one sampler each compiled 2.3x slower in all, measured)."""
+    dtype = jnp.dtype(dtype_name)
+    keys = [(n, s, aniso) for n, s, d in STRESS_CASES if d == dtype_name for aniso in (False, True)]
+    _, wo, u, ax = _stress_inputs(dtype)
+
+    @jax.jit
+    def every_case(wo, u, ax, ay):
+        return [_stress(wo, u, ax, ay, ndf=n, smp=s, aniso=a) for n, s, a in keys]
+
+    return dict(zip(keys, jax.device_get(every_case(wo, u, ax, ANISO_RATIO * ax))))
+
+
+@pytest.mark.parametrize("ndf, smp, dtype", STRESS_CASES, ids=["-".join(c) for c in STRESS_CASES])
+def test_samplers_finite_at_grazing_and_extreme_roughness(ndf, smp, dtype):
+    combos = _stress_inputs(jnp.dtype(dtype))[0]
     for aniso in (False, True):
-        finite_wi, finite_pdf, norm_err, below_ok = _stress(
-            wo, u, ax, ANISO_RATIO * ax, ndf=ndf, smp=smp, aniso=aniso
-        )
+        finite_wi, finite_pdf, norm_err, below_ok = _stress_results(dtype)[(ndf, smp, aniso)]
         for k, combo in enumerate(combos):
             where = (combo, "aniso" if aniso else "iso")
             assert bool(finite_wi[k]) and bool(finite_pdf[k]), where
@@ -247,19 +280,30 @@ def test_samplers_finite_at_grazing_and_extreme_roughness(ndf, smp, dtype):
             assert bool(below_ok[k]), where
 
 
-@pytest.mark.parametrize("ndf, smp", SAMPLERS, ids=[f"{n}-{s}" for n, s in SAMPLERS])
-def test_wo_below_horizon_gives_weight_zero(ndf, smp):
+@lru_cache(maxsize=None)
+def _below_horizon_results():
+    """``{(ndf, smp): (wi, pdf, pdf again)}`` for wo at and below the horizon, every sampler in
+    one compiled program."""
     u = uniforms(1, 64)
-    wo = jnp.stack([jnp.asarray([0.0, 0.0, -1.0]), jnp.asarray([1.0, 0.0, 0.0]), view_direction(120.0)])
+    wo = jnp.stack([jnp.asarray([0.0, 0.0, -1.0]), jnp.asarray([1.0, 0.0, 0.0]),
+                    view_direction(120.0)])
 
     @jax.jit
     def run(wo, u):
-        wi, pdf = sampling.sample(wo[:, None], u[None], 0.3, ndf=ndf, sampling=smp)
-        return wi, pdf, sampling.pdf(wi, wo[:, None], 0.3, ndf=ndf, sampling=smp)
+        out = []
+        for ndf, smp in SAMPLERS:
+            wi, pdf = sampling.sample(wo[:, None], u[None], 0.3, ndf=ndf, sampling=smp)
+            out.append((wi, pdf, sampling.pdf(wi, wo[:, None], 0.3, ndf=ndf, sampling=smp)))
+        return out
 
-    wi, pdf, pdf_again = run(wo, u)
-    assert bool(jnp.all(jnp.isfinite(wi))) and bool(jnp.all(pdf == 0))
-    assert bool(jnp.all(pdf_again == 0))
+    return dict(zip(SAMPLERS, jax.device_get(run(wo, u))))
+
+
+@pytest.mark.parametrize("ndf, smp", SAMPLERS, ids=[f"{n}-{s}" for n, s in SAMPLERS])
+def test_wo_below_horizon_gives_weight_zero(ndf, smp):
+    wi, pdf, pdf_again = _below_horizon_results()[(ndf, smp)]
+    assert bool(np.all(np.isfinite(wi))) and bool(np.all(pdf == 0))
+    assert bool(np.all(pdf_again == 0))
 
 
 def test_pdf_gradients_are_finite():
