@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from functools import lru_cache
 
 import jax
 import jax.numpy as jnp
@@ -143,11 +144,13 @@ def test_interpolation_is_exact_at_the_nodes(ndf):
 @pytest.mark.parametrize("ndf", NDFS)
 def test_interpolation_gradients_match_finite_differences(ndf):
     points = [(0.05, 0.02), (0.3, 0.1), (0.5, 0.25), (0.77, 0.6), (0.93, 0.97), (0.2, 1e-3)]
-    grad = jax.jit(jax.grad(lambda m, a: energy.albedo(m, a, ndf=ndf), argnums=(0, 1)))
-    grad_avg = jax.jit(jax.grad(lambda a: energy.albedo_avg(a, ndf=ndf)))
+    # Both gradients in one program (two programs cost more: XLA:CPU's per-program cost).
+    grads = jax.jit(lambda m, a: (
+        jax.grad(lambda m, a: energy.albedo(m, a, ndf=ndf), argnums=(0, 1))(m, a),
+        jax.grad(lambda a: energy.albedo_avg(a, ndf=ndf))(a)))
     h = 1e-6
     for mu, alpha in points:
-        g_mu, g_alpha = grad(mu, alpha)
+        (g_mu, g_alpha), g_avg = grads(mu, alpha)
         fd_mu = (energy.albedo(mu + h, alpha, ndf=ndf) - energy.albedo(mu - h, alpha, ndf=ndf)) / (2 * h)
         ha = h * alpha
         fd_alpha = (
@@ -158,7 +161,7 @@ def test_interpolation_gradients_match_finite_differences(ndf):
         )
         np.testing.assert_allclose(g_mu, fd_mu, rtol=1e-5, atol=1e-7)
         np.testing.assert_allclose(g_alpha, fd_alpha, rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(grad_avg(alpha), fd_avg, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(g_avg, fd_avg, rtol=1e-5, atol=1e-6)
 
 
 def test_interpolation_gradient_is_continuous_across_a_node():
@@ -175,33 +178,55 @@ FURNACE_ALPHAS = (0.05, 0.1, 0.2, 0.35, 0.5, 0.75, 1.0)
 FURNACE_MUS = (0.1, 0.2, 0.35, 0.5, 0.75, 1.0)
 
 
-def _furnace(mus, alphas, f0, *, ndf, order):
-    """``(total, single scattering)`` directional reflectance with compensation on a grid."""
-    model = microfit.Model(ndf=ndf, multiscatter=True)
-
-    def one(mu, alpha):
-        return energy.directional_reflectance(
-            model, {"alpha": alpha, "f0": f0}, mu, order=order, split=True
-        )
-
-    mus, alphas = np.broadcast_arrays(np.asarray(mus, float), np.asarray(alphas, float))
-    spec, rest = jax.vmap(one)(jnp.asarray(mus.reshape(-1)), jnp.asarray(alphas.reshape(-1)))
-    shape = mus.shape + (-1,)
-    return np.asarray(spec + rest).reshape(shape), np.asarray(spec).reshape(shape)
-
-
 #: Order of the furnace quadrature on the grid: at 64 points its own error reached 3.5e-4
 #: (single scattering at 64 vs 128 points), at 128 the furnace is within 1.8e-4 (GGX) and
 #: 4e-5 (Beckmann) of 1 on this grid (measured).
 FURNACE_ORDER = 128
 
 
+def _furnace_runs(ndf):
+    """The furnace tests' runs of one NDF: ``{name: (f0, order, mus, alphas)}``."""
+    mus, alphas = np.meshgrid(FURNACE_MUS, FURNACE_ALPHAS)
+    tabulated = np.asarray([(m, a) for n, a, m in TABULATED_FURNACE if n == ndf]).T
+    runs = {"grid": (np.ones(1), FURNACE_ORDER, mus.ravel(), alphas.ravel()),
+            "tabulated": (np.ones(1), 96, *tabulated)}  # 96: directional_reflectance's default
+    if ndf == "ggx":
+        runs["coloured"] = (np.asarray([0.95, 0.6, 0.1]), 64, np.asarray([0.3, 0.7, 1.0]),
+                            np.asarray([1.0, 0.5, 0.2]))
+    return runs
+
+
+@lru_cache(maxsize=None)
+def _furnaces(ndf):
+    """``{name: (total, single scattering)}`` of :func:`_furnace_runs`: directional reflectance
+    with compensation, every run of the NDF in ONE compiled program (one program per run
+    compiles slower in all: XLA:CPU's per-program cost)."""
+    model = microfit.Model(ndf=ndf, multiscatter=True)
+    runs = _furnace_runs(ndf)
+
+    @jax.jit
+    def every_run(args):
+        out = {}
+        for name, (f0, mus, alphas) in args.items():
+            def one(mu, alpha, f0=f0, order=runs[name][1]):
+                return energy.directional_reflectance(
+                    model, {"alpha": alpha, "f0": f0}, mu, order=order, split=True
+                )
+
+            spec, rest = jax.vmap(one)(mus, alphas)
+            out[name] = (spec + rest, spec)
+        return out
+
+    args = {name: tuple(jnp.asarray(v, float) for v in (f0, mus, alphas))
+            for name, (f0, _, mus, alphas) in runs.items()}
+    return jax.device_get(every_run(args))
+
+
 @pytest.mark.parametrize("ndf", NDFS)
 def test_white_furnace_with_compensation(ndf):
     """F0 = 1: integral of (f_spec + f_ms) cos(theta_i) is 1 within 2e-4 on a 7 x 6 grid."""
     mus, alphas = np.meshgrid(FURNACE_MUS, FURNACE_ALPHAS)
-    total, single = (v[..., 0] for v in _furnace(mus, alphas, jnp.ones(1), ndf=ndf,
-                                                 order=FURNACE_ORDER))
+    total, single = (v[:, 0].reshape(mus.shape) for v in _furnaces(ndf)["grid"])
     assert np.max(np.abs(total - 1.0)) < 2e-4, np.round(total, 5)
     # ... and the compensation matters: without it, rough surfaces lose far more than 1 %.
     assert single.min() < 0.5
@@ -221,10 +246,7 @@ def test_tabulated_furnace_is_one_to_four_decimals(ndf):
     """BENCHMARKS.md: "with Kulla-Conty compensation the furnace is 1.0000 +- 1e-4 on the
     tabulated cases" (energy.md, directional_reflectance at its default order), asserted at
     the claim's 1e-4 (measured worst: 7.5e-5 GGX, 9.2e-5 Beckmann)."""
-    cases = [(a, m) for n, a, m in TABULATED_FURNACE if n == ndf]
-    alphas, mus = (np.asarray(v) for v in zip(*cases))
-    # Three white channels: the coloured furnace below runs the same program (GGX).
-    total, _ = _furnace(mus, alphas, jnp.ones(3), ndf=ndf, order=96)
+    total, _ = _furnaces(ndf)["tabulated"]
     assert np.max(np.abs(total[:, 0] - 1.0)) <= 1e-4, np.round(total[:, 0], 5)
 
 
@@ -245,12 +267,8 @@ def test_directional_reflectance_matches_brute_force():
 
 
 def test_coloured_furnace_stays_below_one_and_above_single_scattering():
-    """At the tabulated test's order and shapes (its 7 points; the 3 cases repeated), so that
-    both run one compiled program."""
-    f0 = jnp.asarray([0.95, 0.6, 0.1])
-    mus, alphas = [0.3, 0.7, 1.0], [1.0, 0.5, 0.2]
-    n = sum(c[0] == "ggx" for c in TABULATED_FURNACE)
-    total, single = _furnace(np.resize(mus, n), np.resize(alphas, n), f0, ndf="ggx", order=96)
+    """f0 = (0.95, 0.6, 0.1) at (mu, alpha) = (0.3, 1), (0.7, 0.5), (1, 0.2), order 64."""
+    total, single = _furnaces("ggx")["coloured"]
     assert np.all(total <= 1.0) and np.all(total > single), (total, single)
 
 
@@ -336,29 +354,47 @@ NAN_CASES = [(c, "float64") for c in MS_CONFIGS] + [(MS_CONFIGS[0], "float32"),
                                                      (MS_CONFIGS[3], "float32")]
 
 
-@pytest.mark.parametrize(
-    "config, dtype", NAN_CASES, ids=["-".join(map(str, c.values())) + "-" + d for c, d in NAN_CASES]
-)
-def test_multiscatter_values_and_gradients_are_nan_free(config, dtype):
-    """A stress grid: alpha from 1e-4 to 1, cosines down to 1e-7, pairs below the horizon."""
-    model = microfit.Model(multiscatter=True, **config)
+NAN_ALPHAS = (1e-4, 1e-3, 0.05, 0.5, 1.0)
+
+
+@lru_cache(maxsize=None)
+def _nan_free_results(dtype):
+    """``{MS_CONFIGS index: [(total, grads) per alpha of NAN_ALPHAS]}`` of the cases of a dtype,
+    from ONE compiled program holding every configuration's value_and_grad (one program per
+    configuration compiles slower in all: XLA:CPU's per-program cost)."""
+    indices = [MS_CONFIGS.index(c) for c, d in NAN_CASES if d == dtype]
+    models = [microfit.Model(multiscatter=True, **MS_CONFIGS[i]) for i in indices]
     thetas = np.array([0.0, 0.5, 1.2, 1.5, np.pi / 2 - 1e-7, np.pi / 2, 1.7])
     t_i, t_o, p = np.meshgrid(thetas, thetas, [0.0, 2.0], indexing="ij")
     wi = spherical_to_vector(jnp.asarray(t_i.reshape(-1)), jnp.asarray(p.reshape(-1)))
     wo = spherical_to_vector(jnp.asarray(t_o.reshape(-1)), 0.3)
     wi, wo = wi.astype(dtype), wo.astype(dtype)
-    value_and_grad = jax.jit(jax.value_and_grad(lambda prm: jnp.sum(model.eval(prm, wi, wo))))
-    for alpha in (1e-4, 1e-3, 0.05, 0.5, 1.0):
-        params = jax.tree_util.tree_map(
+    value_and_grads = [jax.value_and_grad(lambda prm, m=m: jnp.sum(m.eval(prm, wi, wo)))
+                       for m in models]
+    every_config = jax.jit(lambda sets: [f(prm) for f, prm in zip(value_and_grads, sets)])
+    results = {i: [] for i in indices}
+    for alpha in NAN_ALPHAS:
+        sets = [jax.tree_util.tree_map(
             lambda v: jnp.asarray(v, dtype),
             _ms_params(model) | (
                 {"alpha_x": alpha, "alpha_y": alpha / 2} if model.anisotropic else {"alpha": alpha}
             ),
-        )
-        total, grads = value_and_grad(params)
-        assert bool(jnp.isfinite(total)), alpha  # a sum: finite iff every value is
+        ) for model in models]
+        for i, out in zip(indices, jax.device_get(every_config(sets))):
+            results[i].append(out)
+    return results
+
+
+@pytest.mark.parametrize(
+    "config, dtype", NAN_CASES, ids=["-".join(map(str, c.values())) + "-" + d for c, d in NAN_CASES]
+)
+def test_multiscatter_values_and_gradients_are_nan_free(config, dtype):
+    """A stress grid: alpha from 1e-4 to 1, cosines down to 1e-7, pairs below the horizon."""
+    results = _nan_free_results(dtype)[MS_CONFIGS.index(config)]
+    for alpha, (total, grads) in zip(NAN_ALPHAS, results, strict=True):
+        assert bool(np.isfinite(total)), alpha  # a sum: finite iff every value is
         for name, g in grads.items():
-            assert bool(jnp.all(jnp.isfinite(g))), (alpha, name)
+            assert bool(np.all(np.isfinite(g))), (alpha, name)
 
 
 def test_multiscatter_gradient_matches_finite_differences():
