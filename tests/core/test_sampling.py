@@ -331,16 +331,25 @@ def test_beckmann_vndf_sample_derivatives():
         return sampling.sample(wo, u, alpha, 0.5 * alpha, ndf="beckmann")
 
     def loss(alpha, wo, u):
-        wi, pdf = f(alpha, wo, u)  # one trace of the sampler (two cost a 2x larger program)
+        wi, pdf = f(alpha, wo, u)  # one trace of the sampler
         return jnp.sum(wi) + pdf
 
     def value_and_derivative(alpha, wo, u):
         # jax.jacfwd of a scalar input is this one jvp with tangent 1; its primal output
-        # serves the finite differences below, so one program holds both.
+        # serves the finite differences below.
         return jax.jvp(lambda a: f(a, wo, u), (alpha,), (jnp.ones_like(alpha),))
 
-    rev = jax.jit(jax.vmap(jax.grad(loss), in_axes=(None, None, 0)))
-    fwd = jax.jit(jax.vmap(value_and_derivative, in_axes=(None, None, 0)))
+    @jax.jit  # both modes in one program (two compile slower in all: per-program cost)
+    def both_modes(alpha, wo, u):
+        return (jax.vmap(jax.grad(loss), in_axes=(None, None, 0))(alpha, wo, u),
+                jax.vmap(value_and_derivative, in_axes=(None, None, 0))(alpha, wo, u))
+
+    def rev(alpha, wo, u):
+        return both_modes(alpha, wo, u)[0]
+
+    def fwd(alpha, wo, u):
+        return both_modes(alpha, wo, u)[1]
+
     one = float(np.nextafter(1.0, 0.0))
     vals = np.asarray([0.0, 1e-7, 0.25, 0.5, 0.95, 0.999, one])
     u = jnp.asarray(np.stack(np.meshgrid(vals, vals, indexing="ij"), axis=-1).reshape(-1, 2))
