@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
-from functools import lru_cache
+from functools import lru_cache, partial
 
 import jax
 import jax.numpy as jnp
@@ -306,13 +306,28 @@ def test_conductor_and_dielectric_F_avg_against_a_reference(fresnel, kw, n_compl
     alpha = 0.5
     on = microfit.Model(fresnel=fresnel, multiscatter=True)
     off = microfit.Model(fresnel=fresnel)
+    lobe, expected = _compensation_lobe(fresnel)(on.params(alpha=alpha, **kw),
+                                                 off.params(alpha=alpha, **kw), alpha, f_avg)
+    np.testing.assert_allclose(lobe[:, 0], expected, rtol=1e-10)
+
+
+@lru_cache(maxsize=None)
+def _compensation_lobe(fresnel):
+    """``(on, off, alpha, F_avg) -> (lobe, f_ms F_ms)`` at 16 random pairs, one compiled
+    program per Fresnel (the eager form ran one per operation and model)."""
+    on = microfit.Model(fresnel=fresnel, multiscatter=True)
+    off = microfit.Model(fresnel=fresnel)
     wi, wo = _random_pairs(16, key=5)
-    lobe = np.asarray(on.eval(on.params(alpha=alpha, **kw), wi, wo)
-                      - off.eval(off.params(alpha=alpha, **kw), wi, wo))[:, 0]
-    e_avg = energy.albedo_avg(alpha, ndf="ggx")
-    expected = np.asarray(energy.f_ms(wi[:, 2], wo[:, 2], alpha, ndf="ggx")
-                          * energy.fresnel_ms(f_avg, e_avg))
-    np.testing.assert_allclose(lobe, expected, rtol=1e-10)
+
+    @jax.jit
+    def lobe_and_expected(p_on, p_off, alpha, f_avg, wi, wo):
+        lobe = on.eval(p_on, wi, wo) - off.eval(p_off, wi, wo)
+        e_avg = energy.albedo_avg(alpha, ndf="ggx")
+        expected = (energy.f_ms(wi[:, 2], wo[:, 2], alpha, ndf="ggx")
+                    * energy.fresnel_ms(f_avg, e_avg))
+        return lobe, expected
+
+    return partial(lobe_and_expected, wi=wi, wo=wo)
 
 
 # ----------------------------------------------------------------------------- model properties
@@ -342,12 +357,24 @@ def _ms_params(model):
     return model.params(alpha=0.4, **colours)
 
 
+@lru_cache(maxsize=None)
+def _both_ways():
+    """``[(f(wi, wo), f(wo, wi))]`` of every MS_CONFIGS model (Model.eval) at 500 random pairs,
+    ONE compiled program for all of them (XLA:CPU's per-program cost)."""
+    models = [microfit.Model(multiscatter=True, **c) for c in MS_CONFIGS]
+    wi, wo = _random_pairs(500)
+
+    @jax.jit
+    def every_model(sets, wi, wo):
+        return [(m.eval(p, wi, wo), m.eval(p, wo, wi)) for m, p in zip(models, sets)]
+
+    return jax.device_get(every_model([_ms_params(m) for m in models], wi, wo))
+
+
 @pytest.mark.parametrize("config", MS_CONFIGS, ids=lambda c: "-".join(map(str, c.values())))
 def test_multiscatter_is_reciprocal(config):
-    model = microfit.Model(multiscatter=True, **config)
-    params = _ms_params(model)
-    wi, wo = _random_pairs(500)
-    np.testing.assert_allclose(model.eval(params, wi, wo), model.eval(params, wo, wi), rtol=1e-11)
+    forward, backward = _both_ways()[MS_CONFIGS.index(config)]
+    np.testing.assert_allclose(forward, backward, rtol=1e-11)
 
 
 NAN_CASES = [(c, "float64") for c in MS_CONFIGS] + [(MS_CONFIGS[0], "float32"),
