@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from functools import partial
+from functools import lru_cache, partial
 
 import jax
 import jax.numpy as jnp
@@ -62,6 +62,12 @@ RUN_TOL = 0.01 / N_SAMPLES
 CELL_TOL = 1e-9
 
 
+def uniforms(seed, n):
+    """``n`` uniform pairs in [0, 1) from numpy (a jax.random draw compiles once per shape):
+    for the tests whose property holds for any ``u``; the chi-square tests keep their keys."""
+    return jnp.asarray(np.random.default_rng(seed).uniform(size=(n, 2)))
+
+
 def case_id(case):
     (ndf, smp), aniso, alpha, theta = case
     return f"{ndf}-{smp}-{'aniso' if aniso else 'iso'}-a{alpha}-th{theta:g}"
@@ -76,14 +82,30 @@ def _alphas(alpha, aniso):
     return (alpha, ANISO_RATIO * alpha) if aniso else (alpha, None)
 
 
-@partial(jax.jit, static_argnames=("ndf", "smp", "aniso"))
-def _sample_full(u, wo, ax, ay, *, ndf, smp, aniso):
+#: The ``(ndf, sampling, anisotropic)`` variants of the cases: branches of ONE program for
+#: sampling and one for the pdf, the variant passed as data (``lax.switch`` on an unbatched
+#: index runs one branch), so the cases compile two programs, not two per variant.
+VARIANTS = [(ndf, smp, aniso) for ndf, smp in SAMPLERS for aniso in (False, True)]
+
+
+def _sample_one(u, wo, ax, ay, *, ndf, smp, aniso):
     return sampling.sample_full(wo, u, ax, ay if aniso else None, ndf=ndf, sampling=smp)[0]
 
 
-@partial(jax.jit, static_argnames=("ndf", "smp", "aniso"))
-def _pdf_full(w, wo, ax, ay, *, ndf, smp, aniso):
+def _pdf_one(w, wo, ax, ay, *, ndf, smp, aniso):
     return sampling.pdf_full(w, wo, ax, ay if aniso else None, ndf=ndf, sampling=smp)
+
+
+@jax.jit
+def _sample_full(variant, u, wo, ax, ay):
+    branches = [partial(_sample_one, ndf=n, smp=s, aniso=a) for n, s, a in VARIANTS]
+    return jax.lax.switch(variant, branches, u, wo, ax, ay)
+
+
+@jax.jit
+def _pdf_full(variant, w, wo, ax, ay):
+    branches = [partial(_pdf_one, ndf=n, smp=s, aniso=a) for n, s, a in VARIANTS]
+    return jax.lax.switch(variant, branches, w, wo, ax, ay)
 
 
 def run_chi2(case, pdf=None, key=0, sampler=None, level=LEVEL):
@@ -92,13 +114,13 @@ def run_chi2(case, pdf=None, key=0, sampler=None, level=LEVEL):
     ax, ay = _alphas(alpha, aniso)
     ay = ax if ay is None else ay
     wo = view_direction(theta)
-    kw = dict(ndf=ndf, smp=smp, aniso=aniso)
+    variant = VARIANTS.index((ndf, smp, aniso))
     if sampler is None:
         def sampler(u):
-            return _sample_full(u, wo, ax, ay, **kw)
+            return _sample_full(variant, u, wo, ax, ay)
     if pdf is None:
         def pdf(w):
-            return _pdf_full(w, wo, ax, ay, **kw)
+            return _pdf_full(variant, w, wo, ax, ay)
     k = jax.random.fold_in(jax.random.key(20240),
                            ALL_CASES.index(case) if case in ALL_CASES else key)
     return chi2.run(sampler, pdf, N_SAMPLES, k, level)
@@ -219,9 +241,7 @@ STRESS_CASES = [(n, s, "float64") for n, s in SAMPLERS] + [
 ]
 
 
-@pytest.mark.parametrize("ndf, smp, dtype", STRESS_CASES, ids=["-".join(c) for c in STRESS_CASES])
-def test_samplers_finite_at_grazing_and_extreme_roughness(ndf, smp, dtype):
-    dtype = jnp.dtype(dtype)
+def _stress_inputs(dtype):
     grid = np.linspace(0.0, 1.0, 33)[:-1]
     edges = np.asarray([0.0, 1e-7, 0.5, 1.0 - 1e-7])
     u1, u2 = np.meshgrid(np.concatenate([grid, edges]), np.concatenate([grid, edges]))
@@ -230,10 +250,29 @@ def test_samplers_finite_at_grazing_and_extreme_roughness(ndf, smp, dtype):
     combos = list(itertools.product(STRESS_ALPHAS, STRESS_THETAS))
     wo = jnp.stack([view_direction(theta, 37.0) for _, theta in combos]).astype(dtype)
     ax = jnp.asarray([alpha for alpha, _ in combos], dtype)
+    return combos, wo, u, ax
+
+
+@lru_cache(maxsize=None)
+def _stress_results(dtype_name):
+    """``{(ndf, smp, aniso): flags}`` of every stress case of a dtype, from ONE compiled
+    program (ten programs of one sampler each compiled 2.3x slower in all, measured)."""
+    dtype = jnp.dtype(dtype_name)
+    keys = [(n, s, aniso) for n, s, d in STRESS_CASES if d == dtype_name for aniso in (False, True)]
+    _, wo, u, ax = _stress_inputs(dtype)
+
+    @jax.jit
+    def every_case(wo, u, ax, ay):
+        return [_stress(wo, u, ax, ay, ndf=n, smp=s, aniso=a) for n, s, a in keys]
+
+    return dict(zip(keys, jax.device_get(every_case(wo, u, ax, ANISO_RATIO * ax))))
+
+
+@pytest.mark.parametrize("ndf, smp, dtype", STRESS_CASES, ids=["-".join(c) for c in STRESS_CASES])
+def test_samplers_finite_at_grazing_and_extreme_roughness(ndf, smp, dtype):
+    combos = _stress_inputs(jnp.dtype(dtype))[0]
     for aniso in (False, True):
-        finite_wi, finite_pdf, norm_err, below_ok = _stress(
-            wo, u, ax, ANISO_RATIO * ax, ndf=ndf, smp=smp, aniso=aniso
-        )
+        finite_wi, finite_pdf, norm_err, below_ok = _stress_results(dtype)[(ndf, smp, aniso)]
         for k, combo in enumerate(combos):
             where = (combo, "aniso" if aniso else "iso")
             assert bool(finite_wi[k]) and bool(finite_pdf[k]), where
@@ -241,19 +280,30 @@ def test_samplers_finite_at_grazing_and_extreme_roughness(ndf, smp, dtype):
             assert bool(below_ok[k]), where
 
 
-@pytest.mark.parametrize("ndf, smp", SAMPLERS, ids=[f"{n}-{s}" for n, s in SAMPLERS])
-def test_wo_below_horizon_gives_weight_zero(ndf, smp):
-    u = jax.random.uniform(jax.random.key(1), (64, 2))
-    wo = jnp.stack([jnp.asarray([0.0, 0.0, -1.0]), jnp.asarray([1.0, 0.0, 0.0]), view_direction(120.0)])
+@lru_cache(maxsize=None)
+def _below_horizon_results():
+    """``{(ndf, smp): (wi, pdf, pdf again)}`` for wo at and below the horizon, every sampler in
+    one compiled program."""
+    u = uniforms(1, 64)
+    wo = jnp.stack([jnp.asarray([0.0, 0.0, -1.0]), jnp.asarray([1.0, 0.0, 0.0]),
+                    view_direction(120.0)])
 
     @jax.jit
     def run(wo, u):
-        wi, pdf = sampling.sample(wo[:, None], u[None], 0.3, ndf=ndf, sampling=smp)
-        return wi, pdf, sampling.pdf(wi, wo[:, None], 0.3, ndf=ndf, sampling=smp)
+        out = []
+        for ndf, smp in SAMPLERS:
+            wi, pdf = sampling.sample(wo[:, None], u[None], 0.3, ndf=ndf, sampling=smp)
+            out.append((wi, pdf, sampling.pdf(wi, wo[:, None], 0.3, ndf=ndf, sampling=smp)))
+        return out
 
-    wi, pdf, pdf_again = run(wo, u)
-    assert bool(jnp.all(jnp.isfinite(wi))) and bool(jnp.all(pdf == 0))
-    assert bool(jnp.all(pdf_again == 0))
+    return dict(zip(SAMPLERS, jax.device_get(run(wo, u))))
+
+
+@pytest.mark.parametrize("ndf, smp", SAMPLERS, ids=[f"{n}-{s}" for n, s in SAMPLERS])
+def test_wo_below_horizon_gives_weight_zero(ndf, smp):
+    wi, pdf, pdf_again = _below_horizon_results()[(ndf, smp)]
+    assert bool(np.all(np.isfinite(wi))) and bool(np.all(pdf == 0))
+    assert bool(np.all(pdf_again == 0))
 
 
 def test_pdf_gradients_are_finite():
@@ -280,42 +330,62 @@ def test_beckmann_vndf_sample_derivatives():
     def f(alpha, wo, u):
         return sampling.sample(wo, u, alpha, 0.5 * alpha, ndf="beckmann")
 
-    rev = jax.jit(jax.vmap(jax.grad(lambda a, wo, u: jnp.sum(f(a, wo, u)[0]) + f(a, wo, u)[1]),
-                           in_axes=(None, None, 0)))
-    fwd = jax.jit(jax.vmap(jax.jacfwd(f), in_axes=(None, None, 0)))
+    def loss(alpha, wo, u):
+        wi, pdf = f(alpha, wo, u)  # one trace of the sampler
+        return jnp.sum(wi) + pdf
+
+    def value_and_derivative(alpha, wo, u):
+        # jax.jacfwd of a scalar input is this one jvp with tangent 1; its primal output
+        # serves the finite differences below.
+        return jax.jvp(lambda a: f(a, wo, u), (alpha,), (jnp.ones_like(alpha),))
+
+    @jax.jit  # both modes in one program (two compile slower in all: per-program cost)
+    def both_modes(alpha, wo, u):
+        return (jax.vmap(jax.grad(loss), in_axes=(None, None, 0))(alpha, wo, u),
+                jax.vmap(value_and_derivative, in_axes=(None, None, 0))(alpha, wo, u))
+
+    def rev(alpha, wo, u):
+        return both_modes(alpha, wo, u)[0]
+
+    def fwd(alpha, wo, u):
+        return both_modes(alpha, wo, u)[1]
+
     one = float(np.nextafter(1.0, 0.0))
     vals = np.asarray([0.0, 1e-7, 0.25, 0.5, 0.95, 0.999, one])
     u = jnp.asarray(np.stack(np.meshgrid(vals, vals, indexing="ij"), axis=-1).reshape(-1, 2))
     for theta, alpha in itertools.product((0.0, 30.0, 80.0, 89.999, 90.0 - 1e-6), (1e-4, 0.3, 1.0)):
         wo = view_direction(theta)
         assert bool(jnp.all(jnp.isfinite(rev(alpha, wo, u)))), (theta, alpha)
-        d_wi, d_pdf = fwd(alpha, wo, u)
+        _, (d_wi, d_pdf) = fwd(alpha, wo, u)
         assert bool(jnp.all(jnp.isfinite(d_wi)) and jnp.all(jnp.isfinite(d_pdf))), (theta, alpha)
     grid = np.linspace(0.05, 0.95, vals.size)  # same shape as u: no recompilation
     inner = jnp.asarray(np.stack(np.meshgrid(grid, grid, indexing="ij"), axis=-1).reshape(-1, 2))
     wo = view_direction(60.0)
-    d_wi, _ = fwd(0.4, wo, inner)
+    _, (d_wi, _) = fwd(0.4, wo, inner)
     h = 1e-6
-    f_jit = jax.jit(f)
-    fd = (f_jit(0.4 + h, wo, inner)[0] - f_jit(0.4 - h, wo, inner)[0]) / (2 * h)
+    fd = (fwd(0.4 + h, wo, inner)[0][0] - fwd(0.4 - h, wo, inner)[0][0]) / (2 * h)
     np.testing.assert_allclose(d_wi, fd, rtol=1e-5, atol=1e-7)
 
 
 def test_beckmann_slope_inversion_reaches_float64_resolution():
     """The fixed Newton count of the Beckmann VNDF inverts the visible-slope CDF exactly."""
-    theta = jnp.deg2rad(jnp.asarray([0.0, 1e-3, 1.0, 10.0, 30.0, 47.0, 60.0, 80.0, 89.0, 89.999]))
-    u = jnp.concatenate([jnp.linspace(0.0, 1.0, 501, endpoint=False),
-                         jnp.asarray([1e-9, 1e-6, 1 - 1e-6, 1 - 1e-9])])
-    c, s = jnp.cos(theta)[:, None], jnp.sin(theta)[:, None]
-    invert = jax.jit(sampling._beckmann_visible_slope_x, static_argnums=3)
-    x = invert(c, s, u[None, :], sampling.BECKMANN_VNDF_ITERATIONS)
-    x_hi = jnp.minimum(jnp.where(s > 0, c / jnp.where(s > 0, s, 1.0), 26.0), 26.0)
+    theta = np.deg2rad([0.0, 1e-3, 1.0, 10.0, 30.0, 47.0, 60.0, 80.0, 89.0, 89.999])
+    u = np.concatenate([np.linspace(0.0, 1.0, 501, endpoint=False),
+                        [1e-9, 1e-6, 1 - 1e-6, 1 - 1e-9]])
 
-    def cdf(t):
-        return c * 0.5 * math.sqrt(math.pi) * erfc(-t) + 0.5 * s * jnp.exp(-t * t)
+    @jax.jit  # the inversion and its check in one program (eagerly: one per operation)
+    def residual(theta, u):
+        c, s = jnp.cos(theta)[:, None], jnp.sin(theta)[:, None]
+        x = sampling._beckmann_visible_slope_x(c, s, u[None, :],
+                                               sampling.BECKMANN_VNDF_ITERATIONS)
+        x_hi = jnp.minimum(jnp.where(s > 0, c / jnp.where(s > 0, s, 1.0), 26.0), 26.0)
 
-    residual = jnp.abs(cdf(x) / cdf(x_hi) - u[None, :])
-    assert float(residual.max()) < 1e-13
+        def cdf(t):
+            return c * 0.5 * math.sqrt(math.pi) * erfc(-t) + 0.5 * s * jnp.exp(-t * t)
+
+        return jnp.abs(cdf(x) / cdf(x_hi) - u[None, :])
+
+    assert float(residual(theta, u).max()) < 1e-13
 
 
 # ----------------------------------------------------------------------------- Model API
@@ -329,7 +399,7 @@ def test_model_sample_accepts_uniforms_and_keys():
     assert wi.shape == (4, 11, 3) and pdf.shape == (4, 11)
     wi_b, pdf_b = model.sample(params, jnp.broadcast_to(wo, (11, 3)), jax.random.PRNGKey(1))
     assert wi_b.shape == (11, 3) and pdf_b.shape == (11,)
-    u = jax.random.uniform(jax.random.key(2), (11, 2))
+    u = uniforms(2, 11)
     wi_u, pdf_u = model.sample(params, wo, u)
     assert wi_u.shape == (11, 3)
     np.testing.assert_allclose(pdf_u, model.pdf(params, wi_u, wo), rtol=1e-12)
@@ -353,7 +423,7 @@ def test_model_rotation_matches_rotated_frame():
     p_rot = model.params(alpha_x=0.4, alpha_y=0.1, rotation=rot, f0=1.0)
     p0 = model.params(alpha_x=0.4, alpha_y=0.1, rotation=0.0, f0=1.0)
     wo = view_direction(50.0, 75.0)
-    u = jax.random.uniform(jax.random.key(4), (100, 2))
+    u = uniforms(4, 100)
     wi_rot, pdf_rot = model.sample(p_rot, wo, u)
     wi0, pdf0 = model.sample(p0, microfit.frames.rotate_z(wo, -rot), u)
     np.testing.assert_allclose(wi_rot, microfit.frames.rotate_z(wi0, rot), atol=1e-12)
@@ -366,12 +436,18 @@ def test_vndf_weight_is_g2_over_g1(ndf):
     model = microfit.Model(ndf=ndf)
     params = model.params(alpha=0.6, f0=1.0)
     wo = view_direction(75.0)
-    wi, pdf = model.sample(params, wo, jax.random.key(5), shape=(2000,))
+    wi, pdf = model.sample(params, wo, uniforms(5, 2000))
     f = model.eval(params, wi, jnp.broadcast_to(wo, wi.shape))[..., 0]
-    ok = pdf > 0
-    weight = jnp.where(ok, f * wi[..., 2] / jnp.where(ok, pdf, 1.0), 0.0)
-    expected = microfit.masking.G_smith_correlated(wi, wo, 0.6, ndf=ndf) / _ndf.G1(
-        wo, 0.6, ndf=ndf
-    )
+
+    @jax.jit  # one program, not one eager dispatch (and compilation) per operation
+    def weights(f, wi, pdf):
+        ok = pdf > 0
+        weight = jnp.where(ok, f * wi[..., 2] / jnp.where(ok, pdf, 1.0), 0.0)
+        expected = microfit.masking.G_smith_correlated(wi, wo, 0.6, ndf=ndf) / _ndf.G1(
+            wo, 0.6, ndf=ndf
+        )
+        return ok, weight, expected
+
+    ok, weight, expected = weights(f, wi, pdf)
     np.testing.assert_allclose(weight[ok], expected[ok], rtol=1e-9)
     assert float(weight.max()) <= 1.0 + 1e-12
