@@ -180,25 +180,66 @@ def _iterate(state, data, geo, dof_raw, cap, *, config):
     return jax.lax.while_loop(lambda st: ~st.done & (st.steps <= cap), step, state)
 
 
-def _first_pass(y, weight, geo, cands, *, config):
-    """Start and first-pass steps of one texel (vmapped over lanes by :func:`fit_lanes`)."""
-    state, data, dof_raw = start_lane(y, weight, geo, cands, config=config)
-    cap = min(FIRST_PASS_STEPS[config.model.ndf, bool(config.model.anisotropic)],
-              int(config.steps))
-    return _iterate(state, data, geo, dof_raw, cap, config=config), data, dof_raw
+def _chunk_ids(t, chunk):
+    """Lanes ``0 .. t-1`` padded with ``t`` (no lane) to a whole number of chunks."""
+    n = -(-t // chunk) * chunk
+    return jnp.where(jnp.arange(n) < t, jnp.arange(n), t)
+
+
+def _passes(state, data, geo, dof_raw, *, config, chunk, shared_geometry):
+    """Both passes of :func:`fit_lanes_impl` through one step loop (traced and compiled once:
+    the loop is most of the program's compile time).
+
+    A pass runs chunks of ``chunk`` lanes, each chunk's lanes gathered by index, stepped by
+    :func:`_iterate` to the pass's cap and scattered back: the first pass takes every lane
+    to ``FIRST_PASS_STEPS``, the second the first ``ceil(T * STRAGGLER_SHARE)`` lanes not
+    done to ``config.steps`` (only the chunks that hold one). A padding lane (index ``T``)
+    starts done and is dropped.
+    """
+    t = state.done.shape[0]
+    k = min(t, max(1, math.ceil(t * STRAGGLER_SHARE)))
+    ids = _chunk_ids(t, chunk)
+    n_first = ids.shape[0] // chunk
+    first_cap = min(FIRST_PASS_STEPS[config.model.ndf, bool(config.model.anisotropic)],
+                    int(config.steps))
+    caps = jnp.asarray([first_cap, int(config.steps)], jnp.int32)
+    geo_axis = None if shared_geometry else 0
+    run = jax.vmap(partial(_iterate, config=config), in_axes=(0, 0, geo_axis, 0, None))
+
+    def one_pass(p, state):
+        late = jnp.nonzero(~state.done, size=ids.shape[0], fill_value=t)[0]
+        late = jnp.where(jnp.arange(ids.shape[0]) < k, late, t)
+        lanes = jnp.where(p == 0, ids, late)
+        n = jnp.where(p == 0, n_first, -(-jnp.minimum(jnp.sum(~state.done), k) // chunk))
+
+        def one_chunk(i, state):
+            at = jax.lax.dynamic_slice_in_dim(lanes, i * chunk, chunk)
+            safe = jnp.minimum(at, t - 1)
+            take = lambda tree: jax.tree_util.tree_map(lambda x: x[safe], tree)  # noqa: E731
+            start = take(state)
+            start = start._replace(done=start.done | (at >= t))
+            part = run(start, take(data), geo if shared_geometry else take(geo),
+                       dof_raw[safe], caps[p])
+            return jax.tree_util.tree_map(lambda full, x: full.at[at].set(x, mode="drop"),
+                                          state, part)
+
+        return jax.lax.fori_loop(0, n, one_chunk, state)
+
+    return jax.lax.fori_loop(0, 2, one_pass, state)
 
 
 def fit_lanes_impl(y, weight, wi, wo, *, config, shared_geometry):
     """``y``, ``weight``: (T, C, M); ``wi``, ``wo``: (M, 3) shared or (T, M, 3) per texel.
 
     Two passes. Every lane runs until it is done or has taken ``FIRST_PASS_STEPS`` (the
-    step count that finishes ~99 % of lanes); then the lanes not done, gathered into
-    ``ceil(T * STRAGGLER_SHARE)`` lanes, go on to the cap ``config.steps``. The lanes of a
-    chunk run as long as the slowest of them, so a few slow lanes spread over every chunk
-    would hold all of them; gathered, they hold only each other (a lane beyond that share
-    keeps its first-pass state and its verdict). On the CPU lanes run ``LANE_CHUNK`` at a
-    time (``lax.map`` over chunks of vmapped lanes), so a step's per-sample intermediates
-    stay in cache instead of streaming through memory.
+    step count that finishes ~99 % of lanes); then the lanes not done, up to
+    ``ceil(T * STRAGGLER_SHARE)`` of them, gathered into chunks, go on to the cap
+    ``config.steps``. The lanes of a chunk run as long as the slowest of them, so a few slow
+    lanes spread over every chunk would hold all of them; gathered, they hold only each
+    other (a lane beyond that share keeps its first-pass state and its verdict). On the CPU
+    lanes run ``LANE_CHUNK`` at a time (chunks of vmapped lanes), so a step's per-sample
+    intermediates stay in cache instead of streaming through memory. The two passes share
+    one step loop (:func:`_passes`).
 
     Returns the :class:`TexelFit` of every lane (without its lack-of-fit test) and the
     lanes' weighted log residuals ``(T, C, M)`` at their solutions.
@@ -210,28 +251,17 @@ def fit_lanes_impl(y, weight, wi, wo, *, config, shared_geometry):
     # (an accelerator runs every lane at once: chunks would only serialise its work)
     cpu = jax.default_backend() == "cpu"
     chunk = min(LANE_CHUNK, t) if cpu else t
-    first = partial(_first_pass, config=config)
+    start = partial(start_lane, cands=cands, config=config)
     if shared_geometry:
-        state, data, dof_raw = jax.lax.map(lambda a: first(a[0], a[1], geo, cands), (y, weight),
+        state, data, dof_raw = jax.lax.map(lambda a: start(a[0], a[1], geo), (y, weight),
                                            batch_size=chunk)
     else:
-        state, data, dof_raw = jax.lax.map(lambda a: first(a[0], a[1], a[2], cands),
+        state, data, dof_raw = jax.lax.map(lambda a: start(a[0], a[1], a[2]),
                                            (y, weight, geo), batch_size=chunk)
-    k = min(t, max(1, math.ceil(t * STRAGGLER_SHARE)))
-    idx = jnp.nonzero(~state.done, size=k, fill_value=t)[0]  # t: no lane (dropped below)
-    safe = jnp.minimum(idx, t - 1)
-    take = lambda tree: jax.tree_util.tree_map(lambda x: x[safe], tree)  # noqa: E731
-    more = partial(_iterate, cap=int(config.steps), config=config)
-    sub_chunk = min(LANE_CHUNK, k) if cpu else k
-    if shared_geometry:
-        sub = jax.lax.map(lambda a: more(a[0], a[1], geo, a[2]),
-                          (take(state), take(data), take(dof_raw)), batch_size=sub_chunk)
-    else:
-        sub = jax.lax.map(lambda a: more(a[0], a[1], a[2], a[3]),
-                          (take(state), take(data), take(geo), take(dof_raw)),
-                          batch_size=sub_chunk)
-    state = jax.tree_util.tree_map(lambda full, part: full.at[idx].set(part, mode="drop"),
-                                   state, sub)
+    # (the step loop's chunk: at most the second pass's lanes, which run in whole chunks)
+    width = min(chunk, math.ceil(t * STRAGGLER_SHARE))
+    state = _passes(state, data, geo, dof_raw, config=config, chunk=width,
+                    shared_geometry=shared_geometry)
     if shared_geometry:
         return jax.lax.map(lambda a: lane_result(a[0], a[1], a[2], geo, config=config),
                            (state, dof_raw, data), batch_size=chunk)
