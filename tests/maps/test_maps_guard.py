@@ -8,8 +8,9 @@ the run's content identity (a checkpoint folder without run.json, an image chang
 mtime restored, a truncated or misshapen tile: refused, and --force recovers); manifest, NPZ
 and EXR readers refuse wrong types, deep nesting, empty arrays, truncated and corrupt files;
 a tangent map without a normal map turns the frames; texels without a usable sample are not
-reported converged. One tiny capture (8 x 8 texels, isotropic GGX, two tiles of 32 texels)
-fitted once; its program goes through the suite's executable cache.
+reported converged. One small capture (16 x 16 texels, isotropic GGX, two tiles of 128 texels,
+float64) fitted once; its program, that of test_maps_lack_of_fit.py's texels (the same
+configuration and shape), goes through the suite's executable cache.
 """
 
 import json
@@ -26,9 +27,9 @@ from microfit.io.exr import ExrError, read_exr_rows, write_exr
 from microfit.maps.run import OutDirError
 
 MODEL = microfit.Model()
-SIZE = 8
-OPTIONS = dict(dtype="float32", tile_texels=32)
-CLI = ["--tile-texels", "32", "-q"]
+SIZE = 16
+OPTIONS = dict(dtype="float64", tile_texels=128)
+CLI = ["--tile-texels", "128", "--dtype", "float64", "-q"]
 MAP_FILES = ("alpha.exr", "f0.exr", "objective.exr", "masks.exr", "maps.json")
 
 
@@ -319,6 +320,6 @@ def test_wrote_line_escapes_the_out_dir(fitted, tmp_path, capsys):
     _, manifest = fitted
     out = tmp_path / "m\x1b[2Jx"
     capsys.readouterr()
-    assert main(["fit-maps", str(manifest), "--out-dir", str(out), "--tile-texels", "32"]) == 0
+    assert main(["fit-maps", str(manifest), "--out-dir", str(out), *CLI[:-1]]) == 0
     printed = capsys.readouterr().out
     assert "\x1b" not in printed and "\\x1b[2Jx/maps.json" in printed

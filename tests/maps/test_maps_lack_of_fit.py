@@ -51,7 +51,15 @@ def capture():
 def texels(capture):
     pixels, lights, views, region = capture
     band = Capture.from_arrays(pixels, lights, views).read_rows(0, SIZE - 1)
-    fit = jax.device_get(fit_texels(band.y, band.wi, band.wo, band.weight, config=CONFIG))
+    from microfit.cache import disable_persistent_cache, enable_persistent_cache
+
+    # The suite's folder (a module fixture runs before the per-test cache fixture): this
+    # program is test_maps_guard.py's too (its capture: the same configuration and shape).
+    enable_persistent_cache()
+    try:
+        fit = jax.device_get(fit_texels(band.y, band.wi, band.wo, band.weight, config=CONFIG))
+    finally:
+        disable_persistent_cache()
     return band, fit, region.ravel()
 
 
