@@ -91,49 +91,48 @@ def linearise(model, shared, colour, geo):
 
 
 def _channel_columns(model, shared, colour, geo):
-    """Per channel: the values ``f_c`` (M,) and the derivative columns ``[df_c/dshared_i,
-    df_c/dcolour_k]`` (lists of (M,) arrays)."""
+    """The values ``f`` (C, M) and the derivative columns ``[df/dshared_i, df/dcolour_k]``
+    (a list of (C, M) arrays: channel ``c``'s row of a colour column is ``df_c/dcolour_kc``),
+    every channel in one array."""
     names = free_names(model).colour
-    n_ch = colour[names[0]].shape[0]
     s = shared.shape[0]
     if model.multiscatter:  # not affine in the colours: the general linearisation
         f, jac = linearise(model, shared, colour, geo)
-        return [(f[:, c], [jac[i, :, c] for i in range(s + len(names))]) for c in range(n_ch)]
+        return f.T, [jac[i].T for i in range(s + len(names))]
     fn = partial(basis, model, geo=geo)
     tangents = jnp.eye(s, dtype=shared.dtype)
     b, db = jax.vmap(lambda t: jax.jvp(fn, (shared,), (t,)), out_axes=(None, 0))(tangents)
-    out = []
-    for c in range(n_ch):
-        cv = [colour[n][c] for n in names]
-        fc = b[0] + sum(v * b[k + 1] for k, v in enumerate(cv))
-        cols = [db[i, 0] + sum(v * db[i, k + 1] for k, v in enumerate(cv)) for i in range(s)]
-        out.append((fc, cols + [b[k + 1] for k in range(len(names))]))
-    return out
+    cv = [colour[n][:, None] for n in names]  # (C, 1) each
+    f = b[0] + sum(v * b[k + 1] for k, v in enumerate(cv))
+    cols = [db[i, 0] + sum(v * db[i, k + 1] for k, v in enumerate(cv)) for i in range(s)]
+    n_ch = colour[names[0]].shape[0]
+    return f, cols + [jnp.broadcast_to(b[k + 1], (n_ch,) + b.shape[1:])
+                      for k in range(len(names))]
 
 
 def normal_terms(model, shared, colour, lane):
-    """Residuals and arrow-structured normal equations of the log loss for one lane."""
+    """Residuals and arrow-structured normal equations of the log loss for one lane (the
+    per-channel sums over the samples of (C, M) arrays, one reduction per entry)."""
     s = shared.shape[0]
     n_col = len(colour)
-    rss = 0.0
-    a = [[0.0] * s for _ in range(s)]
-    bs, ds, gs, gcs = [], [], [0.0] * s, []
-    for c, (fc, jac) in enumerate(_channel_columns(model, shared, colour, lane.geo)):
-        inv = lane.weight[c] / (fc + lane.eps[c])  # d log(f + eps) / df, times the weight
-        r = log_residual(fc, lane.y[c], lane.eps[c]) * lane.weight[c]
-        cols = [d * inv for d in jac]
-        rss = rss + jnp.sum(r * r)
-        for i in range(s):
-            gs[i] = gs[i] + jnp.sum(cols[i] * r)
-            for j in range(i + 1):
-                a[i][j] = a[i][j] + jnp.sum(cols[i] * cols[j])
-        bs.append([[jnp.sum(cols[i] * cols[s + m]) for m in range(n_col)] for i in range(s)])
-        ds.append([[jnp.sum(cols[s + i] * cols[s + j]) for j in range(n_col)]
-                   for i in range(n_col)])
-        gcs.append([jnp.sum(cols[s + m] * r) for m in range(n_col)])
+    f, jac = _channel_columns(model, shared, colour, lane.geo)
+    inv = lane.weight / (f + lane.eps[:, None])  # d log(f + eps) / df, times the weight
+    r = log_residual(f, lane.y, lane.eps[:, None]) * lane.weight
+    cols = [d * inv for d in jac]
+    dot = lambda u, v: jnp.sum(u * v, axis=-1)  # noqa: E731  (C,)
+    n_ch = f.shape[0]
+    rss = jnp.sum(dot(r, r))
+    gs = [jnp.sum(dot(cols[i], r)) for i in range(s)]
+    a = [[None] * s for _ in range(s)]
     for i in range(s):
-        for j in range(i + 1, s):
-            a[i][j] = a[j][i]
+        for j in range(i + 1):
+            a[i][j] = a[j][i] = jnp.sum(dot(cols[i], cols[j]))
+    bm = [[dot(cols[i], cols[s + m]) for m in range(n_col)] for i in range(s)]
+    dm = [[dot(cols[s + i], cols[s + j]) for j in range(n_col)] for i in range(n_col)]
+    gm = [dot(cols[s + m], r) for m in range(n_col)]
+    bs = [[[bm[i][m][c] for m in range(n_col)] for i in range(s)] for c in range(n_ch)]
+    ds = [[[dm[i][j][c] for j in range(n_col)] for i in range(n_col)] for c in range(n_ch)]
+    gcs = [[gm[m][c] for m in range(n_col)] for c in range(n_ch)]
     return rss, Normal(a, bs, ds, gs, gcs)
 
 
