@@ -260,8 +260,10 @@ def fit_lanes_impl(y, weight, wi, wo, *, config, shared_geometry):
                                            (y, weight, geo), batch_size=chunk)
     # The step loop's chunk: at most the second pass's lanes (whole chunks of them), so one
     # loop of one width serves both passes. Below 8 * LANE_CHUNK lanes the first pass runs
-    # narrower chunks than the start (more steps of small arrays: at 256 lanes its run took
-    # ~1.3x); on an accelerator it runs in 1 / STRAGGLER_SHARE chunks (not measured).
+    # narrower chunks than the start (more steps of smaller arrays: at 256 lanes of 64
+    # samples, iso float64, 41 against 45 ms CPU, 31 against 27 ms wall, as one program of
+    # two separate loops); on an accelerator it runs in 1 / STRAGGLER_SHARE chunks (not
+    # measured).
     width = min(chunk, math.ceil(t * STRAGGLER_SHARE))
     state = _passes(state, data, geo, dof_raw, config=config, chunk=width,
                     shared_geometry=shared_geometry)
