@@ -616,7 +616,7 @@ def batch_step_costs(tables, repeats):
                       absolute=False, step_tol=0.0, bounded=layout.bounded)
         idx = jnp.arange(lanes)
         pool = lambda: jax.block_until_ready(  # noqa: E731
-            _compile.call(mf_batch.pool_step, static, limits, z, idx, args))
+            _compile.call(internals.pool_step, static, limits, z, idx, args))
         k_pool = int(np.max(np.asarray(pool()[0].steps)))
         w, c = _timed_both(pool, repeats)
         rows.append((f"`pool_step`: one chunk, {lanes} lanes x {k_pool} lm steps (vmapped)",

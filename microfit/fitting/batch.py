@@ -1,13 +1,9 @@
 """Many fits at once: a stack of equally sized tables (materials, texels) fitted together.
 
 A plain ``jax.vmap`` of a solve runs every lane for as many steps as the slowest lane needs.
-Here the tables run in a pool of lanes, and a lane whose table stopped takes the next one:
-``"lm"`` is :func:`microfit.fit`'s own loop and rule on the host
-(:func:`~._solver.lm.solve_pool`), one program giving the normal equations of every lane per
-pass (:data:`~._solver.stacked_terms`); an optimistix solver runs ``chunk_steps`` steps a call
-of its vmapped solve, a lane leaving once it converged (by the solver's criterion or the
-statistical check of :mod:`._assess`). Table counts are padded to buckets
-(:data:`~._problem.MIN_TABLES`), so batches of similar sizes share their programs.
+Here the tables run in a pool of lanes (:mod:`._pool`; for ``"lm"`` :func:`microfit.fit`'s own
+loop and rule), and a lane whose table stopped takes the next one. Table counts are padded to
+buckets (:data:`~._problem.MIN_TABLES`), so batches of similar sizes share their programs.
 
 That is the general engine (``engine="general"``). Batches the per-texel engine of
 :mod:`microfit.maps` serves (the log loss, Schlick Fresnel, no fixed parameters, sigma or
@@ -20,7 +16,6 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field
-from functools import partial
 from typing import NamedTuple
 
 import jax
@@ -35,12 +30,10 @@ from ..solve.lackfit import FAIL, WARNING, lack_of_fit, lack_text
 from ._assess import assess, batch_row_terms, stacked_verdict, verdict_diagnostics
 from ._init import grid_problem_stacked, grid_starts_stacked, stack_candidates
 from ._layout import as_fixed, layout_for
-from ._problem import BATCH_AXES, MIN_TABLES, bucket_size, prepare_stacked
-from ._solver import (MAX_STEPS_CODES, SOLVE_STATIC, SUCCESS, Limits, SolveOutput, solve_impl,
-                      POOL, stacked_terms, stacked_terms_at)
-from ._solver.lm import solve_pool
+from ._pool import pool_lm, pool_optx
+from ._problem import MIN_TABLES, bucket_size, prepare_stacked
+from ._solver import POOL, Limits, stacked_terms_at
 from ._solver.lm import DAMPING
-from ._solver.check import gauss_newton_check
 from ._texel_batch import (COMPILE_SECONDS, ENGINES, TEXEL_ALPHA_MIN, assess_one,
                            assess_stacked, canonical_axes, fit_texel_batch,
                            linearise_stacked, stack_tables, take_rows, unsupported)
@@ -54,34 +47,6 @@ __all__ = ["fit_batch", "BatchFitResult"]
 #: The smallest batch the general engine re-solves for the texel engine (fewer unconverged
 #: tables are padded to it: one compiled shape for every count up to it).
 MIN_REFIT = 8
-
-def _converged(out, n_res, absolute, step_tol, bounded):
-    """The statistical convergence check of :func:`._assess.assess`, in JAX, for one lane."""
-    ok, _ = gauss_newton_check(out.z, out.jtj, out.g, out.rss, n_res=n_res, absolute=absolute,
-                               step_tol=step_tol, bounded=bounded)
-    solver_ok = (out.code == SUCCESS) | jnp.isin(out.code, jnp.asarray(MAX_STEPS_CODES))
-    return ok & solver_ok
-
-
-def _pool_step_impl(limits, z, lanes, problem, *, absolute, step_tol, bounded, **static):
-    """One chunk of solver steps for the lanes of the pool (gathered inside the program)."""
-    sub = type(problem)(*(
-        a if axis is None else jax.tree_util.tree_map(lambda x: x[lanes], a)
-        for a, axis in zip(problem, BATCH_AXES)
-    ))
-    fn = partial(solve_impl, step_tol=step_tol, absolute=absolute, **static)
-    out = jax.vmap(fn, in_axes=(None, 0, BATCH_AXES))(limits, z, sub)
-    conv = jax.vmap(partial(_converged, n_res=problem.n_res, absolute=absolute, step_tol=step_tol,
-                            bounded=bounded))(out)
-    return out, conv
-
-
-#: :func:`_pool_step_impl`, jitted (call it through :func:`._compile.call`).
-pool_step = jax.jit(
-    _pool_step_impl,
-    static_argnames=SOLVE_STATIC + ("bounded",),
-)
-
 
 @dataclass
 class BatchFitResult:
@@ -260,15 +225,15 @@ def _solve_general(tables, model, loss, fixed, layout, *, solver, dtype, rtol, a
                         np.asarray(DAMPING, jdtype))
         terms = dict(model=model, layout=layout, loss=loss)
         if solver == "lm":
-            final, steps, chunks = _pool_lm(limits, z, problem, terms, width, n_tables,
-                                            absolute=tables[0].sigma is not None,
-                                            step_tol=float(step_tol))
+            final, steps, chunks = pool_lm(limits, z, problem, terms, width, n_tables,
+                                           absolute=tables[0].sigma is not None,
+                                           step_tol=float(step_tol))
         else:
             static = dict(terms, solver=solver, max_steps=chunk_steps,
                           absolute=tables[0].sigma is not None, step_tol=float(step_tol),
                           bounded=layout.bounded)
-            final, steps, chunks = _pool_optx(limits, z, problem, static, width, n_tables,
-                                              max_steps)
+            final, steps, chunks = pool_optx(limits, z, problem, static, width, n_tables,
+                                             max_steps)
         # The residuals at the solutions (the lack-of-fit test), in the pool's own shapes.
         z_all = np.stack([np.asarray(final[min(k, n_tables - 1)].z)
                           for k in range(len(padded))]).astype(jdtype)
@@ -283,58 +248,6 @@ def _solve_general(tables, model, loss, fixed, layout, *, solver, dtype, rtol, a
     n = tables[0].n_samples
     eps = np.broadcast_to(np.asarray(eps), (len(padded), tables[0].n_channels))[:n_tables]
     return GeneralSolve(final, steps, chunks, np.asarray(residuals)[:n_tables, :n], eps)
-
-
-def _pool_lm(limits, z, problem, terms, width, n_tables, *, absolute, step_tol):
-    """``"lm"`` on the pool: :func:`~._solver.lm.solve_pool`, the normal equations of the
-    pool's lanes from one program (:data:`~._solver.stacked_terms`) per pass."""
-    passes = [0]
-
-    def normal(zs, lanes):
-        passes[0] += 1
-        out = cache.call(stacked_terms, terms, np.asarray(zs, z.dtype), lanes, problem)
-        return jax.device_get(out[:3])
-
-    out = solve_pool(limits, z, normal, width=width, n_res=problem.n_res,
-                     bounded=terms["layout"].bounded, absolute=absolute, step_tol=step_tol)
-    final = [SolveOutput(*(None if x is None else x[k] for x in out)) for k in range(n_tables)]
-    return final, np.asarray(out.steps, int), passes[0]
-
-
-def _pool_optx(limits, z, problem, static, width, n_tables, max_steps):
-    """An optimistix solver on the pool: ``limits.max_steps`` steps per call of one program
-    (:data:`pool_step`), a lane leaving when it converged, failed or reached ``max_steps``."""
-    jdtype = z.dtype
-    final = [None] * n_tables
-    steps = np.zeros(n_tables, dtype=int)
-    slots = np.arange(width)
-    queue = list(range(width, n_tables))
-    active = slots < n_tables  # (a lane beyond the tables runs a copy of an active one)
-    z_slots = z[np.minimum(slots, n_tables - 1)].copy()
-    chunks = 0
-    while active.any():
-        lanes = np.where(active, slots, slots[np.argmax(active)])
-        out, conv = cache.call(pool_step, static, limits, np.asarray(z_slots, jdtype),
-                               lanes, problem)
-        out = jax.tree_util.tree_map(np.asarray, out)
-        conv = np.asarray(conv)
-        chunks += 1
-        for k in np.flatnonzero(active):
-            lane = slots[k]
-            steps[lane] += int(out.steps[k])
-            code = int(out.code[k])
-            done = (conv[k] or code == SUCCESS or steps[lane] >= max_steps
-                    or code not in MAX_STEPS_CODES)
-            if not done:
-                z_slots[k] = out.z[k]
-                continue
-            final[lane] = jax.tree_util.tree_map(lambda o, k=k: o[k], out)
-            if queue:
-                slots[k] = queue.pop(0)
-                z_slots[k] = z[slots[k]]
-            else:
-                active[k] = False
-    return final, steps, chunks
 
 
 def _fit_texels(tables, model, *, dtype, step_tol, refit):

@@ -45,6 +45,7 @@ from ._residual import columns as columns  # the residual, its Jacobian, the nor
 from ._residual import jacobian as jacobian
 from ._residual import normal_terms as normal_terms
 from ._residual import residual as residual
+from ._pool import pool_step as pool_step  # the general engine's device pool (optimistix)
 from ._solver import SUCCESS as SUCCESS  # the solvers
 from ._solver import Limits as Limits
 from ._solver import SolveOutput as SolveOutput
@@ -69,7 +70,8 @@ __all__ = [
     "assess", "assess_one", "assess_stacked", "batched", "best_start", "best_starts_stacked",
     "bucket_size", "build_target", "columns", "compile_log_prob", "derived_names",
     "derived_source", "derived_values", "fit_texel_batch", "host_terms", "initial_positions",
-    "jacobian", "layout_for", "linearise_stacked", "normal_terms", "prepare", "prepare_chunks",
+    "jacobian", "layout_for", "linearise_stacked", "normal_terms", "pool_step", "prepare",
+    "prepare_chunks",
     "prepare_stacked", "reduce_run", "residual", "run_ensemble", "solve", "solve_chunks",
     "solve_host", "solve_pool", "stack_tables", "stacked_terms_at", "subsample", "unsupported",
 ]
