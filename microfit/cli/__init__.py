@@ -17,6 +17,7 @@ import sys
 from .. import __version__
 from ._common import CLIError as CLIError
 from ._common import Parser as Parser  # the parser of every microfit command (bench/stress too)
+from ._common import parse_fix as parse_fix  # --fix NAME=VALUE as fit's fix dict
 from ._common import printable
 
 #: Subcommands with their own parser module: name -> module.

@@ -138,7 +138,7 @@ def test_fit_fixed_f0_and_dropped_rows(capsys, monkeypatch, tmp_path):
     # --fix roughness=R is perceptual (alpha = R^2 under the default convention, alpha = R
     # under the linear one); comma-separated values are per channel.
     from microfit import Model
-    from microfit.cli._common import parse_fix
+    from microfit.cli import parse_fix
 
     assert parse_fix(["roughness=0.6", "f0=0.9,0.6,0.5"], Model()) == {
         "alpha": pytest.approx(0.36, rel=1e-12), "f0": [0.9, 0.6, 0.5]}
