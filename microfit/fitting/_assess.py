@@ -34,7 +34,7 @@ from ._residual import residual
 from ._solver import message as solver_message
 from .diagnostics import FitDiagnostics
 
-__all__ = ["Assessment", "FitQualityWarning", "assess", "delta_covariance",
+__all__ = ["Assessment", "FitQualityWarning", "assess", "on_bound", "delta_covariance",
            "RANK_RTOL", "RANK_RTOL_F32", "ILL_CONDITION", "LACK_OF_FIT_P", "LACK_OF_FIT_MIN_RMS",
            "LACK_OF_FIT_P_FAIL", "LACK_OF_FIT_RATIO", "LACK_OF_FIT_MIN_RATIO", "FLOAT32_STEP_TOL"]
 
@@ -146,16 +146,14 @@ def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, f
     n_res = table.n_samples * table.n_channels
     absolute = table.sigma is not None
     labels = layout.labels
-    bound = np.array([bool(at_bound(name, zi)) for name, zi in zip(layout.entry_names, z)])
+    bound = on_bound(layout, z[None])[0]
     if rows is None and model is not None and options is not None:
         rows = _row_terms(out, table, layout, model, fixed or {}, options)
     weights = None if absolute else (rows.weights if rows is not None else _floor_weights(table))
-    n_eff = float(n_res) if absolute else float(np.sum(weights * weights))
+    n_eff = _n_effective(n_res, absolute, weights)
     if verdict is None:
-        verdict = take(judge(z[None], np.asarray(out.jtj)[None], np.asarray(out.g)[None],
-                             np.asarray(out.rss)[None], np.asarray(out.code)[None], bound[None],
-                             n_res=n_res, n_effective=np.array([n_eff]), absolute=absolute,
-                             step_tol=step_tol, allow_max_steps=allow_max_steps), 0)
+        verdict = take(_judge_outputs([out], layout, n_res, absolute, [n_eff], step_tol,
+                                      allow_max_steps), 0)
     v = verdict
     code, n_steps = int(out.code), int(out.steps)
     keep = ~bound
@@ -230,19 +228,39 @@ def stacked_verdict(outs, tables, layout, step_tol, rows, allow_max_steps=True):
     """:func:`microfit.solve.judge` of many solutions at once (``outs``, one solver output a
     table, with their :class:`RowTerms` ``rows``), for :func:`assess`'s ``verdict``: the
     batch's tables judged in one call, each then given its messages by :func:`assess`."""
-    z = np.stack([np.asarray(o.z, np.float64) for o in outs])
-    bound = np.array([[bool(at_bound(name, zi)) for name, zi in zip(layout.entry_names, zk)]
-                      for zk in z]).reshape(z.shape)
     table = tables[0]
     n_res = table.n_samples * table.n_channels
     absolute = table.sigma is not None
-    n_eff = np.array([float(n_res) if absolute else float(np.sum(r.weights * r.weights))
-                      for r in rows])
+    n_eff = [_n_effective(n_res, absolute, r.weights) for r in rows]
+    return _judge_outputs(outs, layout, n_res, absolute, n_eff, step_tol, allow_max_steps)
+
+
+def on_bound(layout, z):
+    """``(B, P)``: whether each entry of each solution ``z`` (``(B, P)``) is on its bound
+    (:func:`microfit.params.at_bound` of the entry's parameter)."""
+    z = np.asarray(z, np.float64)
+    bound = np.zeros(z.shape, bool)
+    for k, name in enumerate(layout.entry_names):
+        bound[:, k] = at_bound(name, z[:, k])
+    return bound
+
+
+def _n_effective(n_res, absolute, weights):
+    """Residuals that carry noise: all of them with sigma, else ``sum(w^2)`` of the floor
+    weights."""
+    return float(n_res) if absolute else float(np.sum(weights * weights))
+
+
+def _judge_outputs(outs, layout, n_res, absolute, n_eff, step_tol, allow_max_steps):
+    """:func:`microfit.solve.judge` of the solver outputs ``outs`` (tables of ``n_res``
+    residuals, ``n_eff`` of them carrying noise), one call for all."""
+    z = np.stack([np.asarray(o.z, np.float64) for o in outs])
     return judge(z, np.stack([np.asarray(o.jtj) for o in outs]),
                  np.stack([np.asarray(o.g) for o in outs]),
                  np.array([np.asarray(o.rss) for o in outs]),
-                 np.array([int(o.code) for o in outs]), bound, n_res=n_res, n_effective=n_eff,
-                 absolute=absolute, step_tol=step_tol, allow_max_steps=allow_max_steps)
+                 np.array([int(o.code) for o in outs]), on_bound(layout, z), n_res=n_res,
+                 n_effective=np.asarray(n_eff, np.float64), absolute=absolute,
+                 step_tol=step_tol, allow_max_steps=allow_max_steps)
 
 
 def _names(v, keep, labels):

@@ -18,7 +18,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from .. import cache
-from ._problem import BATCH_AXES
+from ._problem import BATCH_AXES, gather_lanes
 from ._solver import MAX_STEPS_CODES, SOLVE_STATIC, SUCCESS, SolveOutput, solve_impl, stacked_terms
 from ._solver.check import gauss_newton_check
 from ._solver.lm import solve_pool
@@ -36,10 +36,7 @@ def _converged(out, n_res, absolute, step_tol, bounded):
 
 def _pool_step_impl(limits, z, lanes, problem, *, absolute, step_tol, bounded, **static):
     """One chunk of solver steps for the lanes of the pool (gathered inside the program)."""
-    sub = type(problem)(*(
-        a if axis is None else jax.tree_util.tree_map(lambda x: x[lanes], a)
-        for a, axis in zip(problem, BATCH_AXES)
-    ))
+    sub = gather_lanes(problem, lanes)
     fn = partial(solve_impl, step_tol=step_tol, absolute=absolute, **static)
     out = jax.vmap(fn, in_axes=(None, 0, BATCH_AXES))(limits, z, sub)
     conv = jax.vmap(partial(_converged, n_res=problem.n_res, absolute=absolute, step_tol=step_tol,

@@ -21,7 +21,7 @@ from ..model import geometry
 from ..solve.constants import LOG_FLOOR, floor_eps
 from .. import cache
 
-__all__ = ["LOG_FLOOR", "COARSE_SIZE", "BATCH_AXES", "CHUNK_ROWS", "Problem", "Chunks",
+__all__ = ["LOG_FLOOR", "COARSE_SIZE", "BATCH_AXES", "gather_lanes", "CHUNK_ROWS", "Problem", "Chunks",
            "prepare", "prepare_chunks", "prepare_stacked", "host_terms", "subsample",
            "subsample_rows", "to_device", "bucket_size", "MIN_BUCKET", "MIN_TABLES"]
 
@@ -84,6 +84,15 @@ CHUNK_ROWS = 2048
 
 #: vmap axes of the fields of a stacked :class:`Problem`.
 BATCH_AXES = Problem(None, 0, 0, 0, 0, 0, None, None, 0, None)
+
+
+def gather_lanes(problem, lanes):
+    """The tables ``lanes`` (an index array) of a stacked :class:`Problem`: every batched
+    field (:data:`BATCH_AXES`) indexed by ``lanes``, the shared ones as they are."""
+    return type(problem)(*(
+        a if axis is None else jax.tree_util.tree_map(lambda x: x[lanes], a)
+        for a, axis in zip(problem, BATCH_AXES)
+    ))
 
 #: The smallest row bucket of a padded problem.
 MIN_BUCKET = 64

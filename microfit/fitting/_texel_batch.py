@@ -38,12 +38,12 @@ from typing import NamedTuple
 import jax
 import numpy as np
 
-from ..params import SPECS, at_bound, to_unconstrained
+from ..params import SPECS, to_unconstrained
 from ..solve import SolverConfig, delta_covariance, judge, run_lanes
 from ..solve.constants import LANE_ALPHA_MIN, MAX_STEPS_CODES, SUCCESS
-from ..solve.verdict import floor_weights, take
+from ..solve.verdict import floor_weights, max_vif, take
 from .. import cache
-from ._assess import assess
+from ._assess import assess, on_bound
 from ._layout import layout_for
 from ._problem import MIN_TABLES, bucket_size, prepare_stacked
 from ._solver import POOL, stacked_terms_at
@@ -243,6 +243,8 @@ class StackedAssessment(NamedTuple):
     dof: np.ndarray
     identified: np.ndarray
     """(T,) the verdict's identifiability (:attr:`microfit.solve.verdict.Verdict.identified`)."""
+    max_vif: np.ndarray
+    """(T,) the largest variance inflation factor (:func:`microfit.solve.verdict.max_vif`)."""
 
 
 def assess_stacked(batch, values, layout, step_tol, texel_bound):
@@ -254,19 +256,16 @@ def assess_stacked(batch, values, layout, step_tol, texel_bound):
     the residual variance) and the solver's step cap accepted, as in the general engine's
     batches.
     """
-    t, p = batch.z.shape
     n_res = values.shape[1] * values.shape[2]
-    z = batch.z.astype(np.float64)
-    bound = np.zeros((t, p), bool)
-    for k, name in enumerate(layout.entry_names):
-        bound[:, k] = at_bound(name, z[:, k])
+    bound = on_bound(layout, batch.z)
     w = floor_weights(values, batch.eps[:, None, :])
     v = judge(batch.z, batch.jtj, batch.g, batch.rss, batch.codes, bound, n_res=n_res,
               n_effective=np.sum(w * w, axis=(1, 2)), absolute=False, step_tol=step_tol,
               allow_max_steps=True)
     return StackedAssessment(converged=v.converged & ~texel_bound, bound=bound,
                              cov=delta_covariance(v.cov_z, batch.dpdz), rank=v.rank,
-                             condition=v.condition, dof=v.dof, identified=v.identified)
+                             condition=v.condition, dof=v.dof, identified=v.identified,
+                             max_vif=max_vif(v))
 
 
 class _Output(NamedTuple):

@@ -24,8 +24,9 @@ import numpy as np
 
 from ..params import SPECS
 from .. import cache
-from ..solve import delta_covariance, wrap_rotation
-from ..solve.verdict import floor_weights
+from ..solve import StackedFit, delta_covariance, wrap_rotation
+from ..solve.stacked import FIELDS as STACKED_FIELDS
+from ..solve.verdict import floor_weights, max_vif
 from ..solve.lackfit import FAIL, WARNING, lack_of_fit, lack_text
 from ._assess import assess, batch_row_terms, stacked_verdict, verdict_diagnostics
 from ._init import grid_problem_stacked, grid_starts_stacked, stack_candidates
@@ -52,26 +53,27 @@ MIN_REFIT = 8
 class BatchFitResult:
     """Results of :func:`fit_batch`, as arrays with a leading batch axis.
 
-    ``params``/``stderr`` map parameter names to arrays of shape ``(B,)`` or ``(B, C)``;
-    ``converged``, ``steps``, ``objective`` (``r^T r`` at the solution), ``dof`` (effective
-    residual degrees of freedom) and ``identifiable`` are ``(B,)`` (the names of the maps'
-    per-texel results); ``results()`` gives one :class:`FitResult` each
-    (built on first call when the texel engine ran). ``diagnostics["engine"]`` names the
-    engine that ran (``"texels"`` or ``"general"``), ``diagnostics["engine_reason"]`` why
-    ``engine="auto"`` did not pick the texel engine (``None`` when it did or was not asked).
+    ``fit`` is the one record of many fits (:class:`~microfit.solve.StackedFit`, what
+    :func:`microfit.fit_texels` returns), its fields also read as attributes: ``params`` /
+    ``stderr`` map parameter names to arrays of shape ``(B,)`` or ``(B, C)``; ``converged``,
+    ``steps``, ``objective`` (``r^T r`` at the solution), ``dof`` (effective residual degrees
+    of freedom), ``identifiable`` and ``max_vif`` are ``(B,)``. ``results()`` gives one
+    :class:`FitResult` each (built on first call when the texel engine ran).
+    ``diagnostics["engine"]`` names the engine that ran (``"texels"`` or ``"general"``),
+    ``diagnostics["engine_reason"]`` why ``engine="auto"`` did not pick the texel engine
+    (``None`` when it did or was not asked).
     """
 
     model: object
-    params: dict
-    stderr: dict
-    converged: np.ndarray
-    steps: np.ndarray
-    objective: np.ndarray = None
-    dof: np.ndarray = None
-    identifiable: np.ndarray = None
+    fit: StackedFit
     diagnostics: dict = field(default_factory=dict)
     _items: list = field(default_factory=list, repr=False)
     _build: object = field(default=None, repr=False)
+
+    def __getattr__(self, name):
+        if name in STACKED_FIELDS and "fit" in self.__dict__:
+            return getattr(self.__dict__["fit"], name)
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
 
     def results(self):
         if self._build is not None:
@@ -79,7 +81,7 @@ class BatchFitResult:
         return list(self._items)
 
     def __len__(self):
-        return len(self.converged)
+        return len(self.fit.converged)
 
 
 def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float64", rtol=1e-8,
@@ -185,13 +187,12 @@ def _fit_general(tables, model, loss, fix, *, solver, dtype, rtol, atol, max_ste
     stderr = {n: np.stack([np.asarray(r.stderr[n]) for r in items]) for n in names}
     return BatchFitResult(
         model=model,
-        params=params,
-        stderr=stderr,
-        converged=np.array([r.converged for r in items]),
-        steps=steps,
-        objective=np.array([float(f.rss) for f in final]),
-        dof=np.asarray(verdicts.dof, np.float64),
-        identifiable=np.asarray(verdicts.identified, bool),
+        fit=StackedFit(params=params, stderr=stderr,
+                       objective=np.array([float(f.rss) for f in final]),
+                       dof=np.asarray(verdicts.dof, np.float64),
+                       converged=np.array([r.converged for r in items]),
+                       identifiable=np.asarray(verdicts.identified, bool),
+                       max_vif=max_vif(verdicts), steps=steps),
         diagnostics=dict(wall_time_s=time.perf_counter() - t_start, compile_time_s=compile_s,
                          chunks=chunks, n_tables=n_tables),
         _items=items,
@@ -329,13 +330,11 @@ def _fit_texels(tables, model, *, dtype, step_tol, refit):
 
     return BatchFitResult(
         model=model,
-        params=params,
-        stderr=stderr,
-        converged=converged,
-        steps=batch.steps.copy(),
-        objective=np.asarray(batch.rss, np.float64).copy(),
-        dof=np.asarray(check.dof, np.float64),
-        identifiable=np.asarray(check.identified, bool),
+        fit=StackedFit(params=params, stderr=stderr,
+                       objective=np.asarray(batch.rss, np.float64).copy(),
+                       dof=np.asarray(check.dof, np.float64), converged=converged,
+                       identifiable=np.asarray(check.identified, bool),
+                       max_vif=np.asarray(check.max_vif, np.float64), steps=batch.steps.copy()),
         diagnostics=dict(wall_time_s=time.perf_counter() - t_start,
                          compile_time_s=COMPILE_SECONDS.total() - compile_before,
                          n_tables=len(tables), engine="texels", engine_reason=None,

@@ -1,7 +1,7 @@
 """The shapes and records of the lane engine (:mod:`microfit.solve.lanes`).
 
 Its settings (:class:`SolverConfig`, one compiled program each), the names of its solver
-variables (:func:`free_names`), its result (:class:`TexelFit`), and the two records a lane
+variables (:func:`free_names`), its result (:class:`TexelFit`, the stacked record :class:`~.stacked.StackedFit`), and the two records a lane
 carries through the step loop: its data (:class:`LaneData`) and its Levenberg-Marquardt state
 (:class:`LaneState`; Levenberg 1944, Marquardt 1963).
 """
@@ -15,6 +15,7 @@ import jax
 
 from ..model import Model
 from .arrow import Normal
+from .stacked import StackedFit
 
 __all__ = ["DEFAULT_STEPS", "SolverConfig", "free_names", "FreeNames", "TexelFit", "LaneData",
            "LaneState"]
@@ -87,32 +88,8 @@ class FreeNames(NamedTuple):
     """One value per channel each."""
 
 
-class TexelFit(NamedTuple):
-    """Per-texel results of :func:`fit_texels` (leading axis: texels).
-
-    ``params`` and ``stderr`` map the model's parameter names (``alpha`` or ``alpha_x``,
-    ``alpha_y``, ``rotation``; ``f0``; ``diffuse_albedo``) to ``(T,)`` or ``(T, C)`` arrays.
-    ``objective`` is the sum of squared log residuals, ``dof`` the effective residual count
-    (samples under the log floor count by ``y / (y + eps)``) minus the free-parameter count,
-    ``converged`` / ``identifiable`` the masks (a texel whose lack-of-fit test fails, far
-    outside the noise, is not converged: the rule of ``fit``), ``max_vif`` the largest
-    variance inflation factor of the equilibrated ``J^T J`` (1 = orthogonal parameters).
-    """
-
-    params: dict
-    stderr: dict
-    objective: jax.Array
-    dof: jax.Array
-    converged: jax.Array
-    identifiable: jax.Array
-    max_vif: jax.Array
-    steps: jax.Array
-    """Levenberg-Marquardt steps the lane took (at most ``SolverConfig.steps``)."""
-    solver_converged: jax.Array | None = None
-    """The convergence rule alone (``converged`` is it and no lack-of-fit failure)."""
-    lack_of_fit: object = None
-    """The lack-of-fit test of every texel (:class:`~.lackfit_batch.LackOfFit`: ratio,
-    p-value, flag; the rules of :func:`~.lackfit.lack_of_fit`, as ``fit`` judges a table)."""
+#: The lane engine's result: the one stacked record (:class:`~.stacked.StackedFit`).
+TexelFit = StackedFit
 
 
 class LaneData(NamedTuple):

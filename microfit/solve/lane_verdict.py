@@ -129,4 +129,5 @@ def _finish(model, state, dof, step_tol):
         identifiable &= jnp.all((v < MAX_COLOUR_SE) | held_c[n])
     if model.anisotropic:  # a near-isotropic texel leaves the rotation undetermined
         identifiable &= stderr["rotation"] < MAX_ROTATION_SE
-    return TexelFit(params, stderr, rss, dof, converged, identifiable, max_vif, state.steps)
+    return TexelFit(params=params, stderr=stderr, objective=rss, dof=dof, converged=converged,
+                    identifiable=identifiable, max_vif=max_vif, steps=state.steps)

@@ -48,7 +48,7 @@ from .constants import MAX_STEPS_CODES, SUCCESS, resolution
 
 __all__ = ["RANK_RTOL", "RANK_RTOL_F32", "ILL_CONDITION", "FLOAT32_STEP_TOL", "COMPONENT_MIN",
            "floor_weights", "effective_dof", "step_rule", "delta_covariance", "Verdict",
-           "judge", "step_tolerance", "keep_eig", "take"]
+           "judge", "step_tolerance", "keep_eig", "take", "max_vif"]
 
 #: Relative eigenvalue of the equilibrated ``J^T J`` below which a direction is not
 #: determined by the data (float64 solutions: rounding leaves ~1e-16).
@@ -241,3 +241,14 @@ def take(stack, rows):
         return x if x is None else np.asarray(x)[rows]
 
     return type(stack)(*(pick(x) for x in stack))
+
+
+def max_vif(v):
+    """(T,) the largest variance inflation factor of each :class:`Verdict`'s equilibrated
+    ``J^T J`` (``(C^-1)_ii = sum_k vec_ik^2 / lam_k``; 1 = orthogonal entries, infinite when a
+    direction is undetermined; an entry on a bound counts 1). Belsley, Kuh and Welsch (1980)."""
+    lam = np.asarray(v.lam, np.float64)
+    inv = np.where(lam > 0, 1.0 / np.where(lam > 0, lam, 1.0), np.inf)
+    vec2 = np.asarray(v.vec, np.float64) ** 2
+    vif = np.sum(np.where(vec2 > 0, vec2 * inv[:, None, :], 0.0), axis=-1)
+    return np.where(np.asarray(v.finite), np.max(vif, axis=-1), np.inf)

@@ -23,7 +23,7 @@ import numpy as np
 
 from ... import cache
 from ...solve.constants import MAX_STEPS_CODES, NONFINITE, SUCCESS
-from .._problem import BATCH_AXES
+from .._problem import BATCH_AXES, gather_lanes
 from .._residual import columns, normal_equations, normal_terms
 from ...choices import SOLVERS as SOLVERS  # the valid names (one home, import-free)
 
@@ -153,10 +153,7 @@ def stacked_terms_impl(z, lanes, problem, *, model, layout, loss):
     """:func:`chunk_terms_impl` of the tables ``lanes`` of a stacked problem
     (:func:`~.._problem.prepare_stacked`) at ``z`` (``(len(lanes), P)``), the tables gathered
     inside the program: the normal equations of a pool of :func:`microfit.fit_batch` lanes."""
-    sub = type(problem)(*(
-        a if axis is None else jax.tree_util.tree_map(lambda x: x[lanes], a)
-        for a, axis in zip(problem, BATCH_AXES)
-    ))
+    sub = gather_lanes(problem, lanes)
     one = partial(chunk_terms_impl, model=model, layout=layout, loss=loss)
     return jax.vmap(one, in_axes=(0, BATCH_AXES))(z, sub)
 
