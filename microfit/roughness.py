@@ -56,11 +56,12 @@ def roughness_to_alpha(roughness, convention="squared"):
     return r * r if convention == "squared" else r
 
 
-def alpha_to_roughness(alpha, convention="squared"):
-    """``alpha`` to perceptual roughness: ``sqrt(alpha)`` (``"squared"``) or ``alpha``."""
+def alpha_to_roughness(alpha, convention="squared", xp=jnp):
+    """``alpha`` to perceptual roughness: ``sqrt(alpha)`` (``"squared"``) or ``alpha``
+    (``xp``: the array namespace, ``jax.numpy`` or ``numpy``)."""
     _check_convention(convention)
-    a = jnp.asarray(alpha)
-    return jnp.sqrt(a) if convention == "squared" else a
+    a = xp.asarray(alpha)
+    return xp.sqrt(a) if convention == "squared" else a
 
 
 def gltf_to_alpha(roughness, strength, rotation=0.0):

@@ -124,8 +124,12 @@ def verdict_diagnostics(n_residuals, n_effective, n_free, dof, rank, condition, 
     )
 
 
+#: :func:`assess`'s ``lack`` default: the test computed from ``rows``.
+FROM_ROWS = "from rows"
+
+
 def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, fixed=None,
-           options=None, diagnostics=None, rows=None, verdict=None):
+           options=None, diagnostics=None, rows=None, verdict=None, lack=FROM_ROWS):
     """The :class:`Assessment` of solver output ``out`` on ``table``.
 
     ``step_tol`` is the largest remaining Gauss-Newton step (in standard errors) of a
@@ -140,7 +144,8 @@ def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, f
     :attr:`Assessment.diagnostics`. The rules are :func:`microfit.solve.judge`'s
     (the verdict of every entry point); this adds the messages. ``verdict``: this table's
     row of a :func:`~microfit.solve.judge` of many (a batch's, :func:`stacked_verdict`),
-    instead of judging it alone.
+    instead of judging it alone; ``lack``: this table's lack-of-fit record of a batched test
+    (:meth:`~microfit.solve.lackfit_batch.LackOfFit.record`), instead of testing ``rows``.
     """
     z = np.asarray(out.z)
     n_res = table.n_samples * table.n_channels
@@ -173,7 +178,8 @@ def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, f
             f"J^T J has rank {rank} < {n_keep} free parameters (condition "
             f"{condition:.3g}): the data do not determine " + "; ".join(undetermined))
 
-    lack = lack_of_fit(float(out.rss), n_res, dof, absolute, rows)
+    if isinstance(lack, str):  # (FROM_ROWS)
+        lack = lack_of_fit(float(out.rss), n_res, dof, absolute, rows)
     lack_fails = bool(lack is not None and lack["flag"] == FAIL)
     converged = bool(v.converged and not lack_fails)
     if not v.solver_ok:

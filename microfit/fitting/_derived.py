@@ -9,7 +9,6 @@ isotropic model (equal to ``alpha``) and the perceptual roughness of every alpha
 from __future__ import annotations
 
 
-import jax
 import numpy as np
 
 from ..roughness import alpha_to_roughness
@@ -39,9 +38,8 @@ def derived_values(model, name, source_values):
     _, conv = derived_source(model, name)
     if conv is None:
         return np.asarray(source_values, dtype=np.float64)
-    with jax.enable_x64(True):
-        return np.asarray(alpha_to_roughness(np.asarray(source_values, np.float64), conv),
-                          dtype=np.float64)
+    return np.asarray(alpha_to_roughness(np.asarray(source_values, np.float64), conv, xp=np),
+                      dtype=np.float64)
 
 
 def add_derived(model, params, stderr):

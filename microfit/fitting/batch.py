@@ -28,7 +28,8 @@ from ..solve import StackedFit, delta_covariance, wrap_rotation
 from ..solve.stacked import FIELDS as STACKED_FIELDS
 from ..solve.verdict import floor_weights, max_vif
 from ..solve.lackfit import FAIL, WARNING, lack_of_fit, lack_text
-from ._assess import assess, batch_row_terms, stacked_verdict, verdict_diagnostics
+from ..solve.lackfit_batch import lack_of_fit_batch
+from ._assess import FROM_ROWS, assess, batch_row_terms, stacked_verdict, verdict_diagnostics
 from ._init import grid_problem_stacked, grid_starts_stacked, stack_candidates
 from ._layout import as_fixed, layout_for
 from ._pool import pool_lm, pool_optx
@@ -169,9 +170,11 @@ def _fit_general(tables, model, loss, fix, *, solver, dtype, rtol, atol, max_ste
     rows = [batch_row_terms(solved.residuals[lane], table, loss, solved.eps[lane])
             for lane, table in enumerate(tables)]
     verdicts = stacked_verdict(final, tables, layout, step_tol, rows)  # one call for all
+    lack = _lack_of_fit_rows(tables, rows)  # (without sigma: every table's test at once)
     for lane, table in enumerate(tables):
         check = assess(final[lane], table, layout, step_tol, allow_max_steps=True,
-                       rows=rows[lane], verdict=take_rows(verdicts, lane))
+                       rows=rows[lane], verdict=take_rows(verdicts, lane),
+                       lack=FROM_ROWS if lack is None else lack.record(lane))
         cov = delta_covariance(check.cov_z, final[lane].dpdz)
         diag = FitDiagnostics(solver=solver, loss=loss, dtype=dtype, n_free=layout.size,
                               converged=check.converged, message=check.message,
@@ -197,6 +200,21 @@ def _fit_general(tables, model, loss, fix, *, solver, dtype, rtol, atol, max_ste
                          chunks=chunks, n_tables=n_tables),
         _items=items,
     )
+
+
+def _lack_of_fit_rows(tables, rows):
+    """The lack-of-fit test of every table without sigma from its :class:`RowTerms`, batched
+    (:func:`~microfit.solve.lackfit_batch.lack_of_fit_batch`: the rules of the one test,
+    tables of one geometry paired once); ``None`` with sigma (each table's chi-square)."""
+    if tables[0].sigma is not None:
+        return None
+    wi, wo = np.stack([r.wi for r in rows]), np.stack([r.wo for r in rows])
+    if np.array_equal(wi, np.broadcast_to(wi[:1], wi.shape)) and \
+            np.array_equal(wo, np.broadcast_to(wo[:1], wo.shape)):
+        wi, wo = wi[0], wo[0]  # one geometry: paired once
+    return lack_of_fit_batch(np.stack([r.residuals for r in rows]),
+                             np.stack([r.weights for r in rows]), wi, wo,
+                             np.stack([r.values for r in rows]))
 
 
 def _solve_general(tables, model, loss, fixed, layout, *, solver, dtype, rtol, atol,

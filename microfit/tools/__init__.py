@@ -4,9 +4,7 @@ They ship with the package because the ``microfit`` command delegates ``bench`` 
 ``stress`` to them (an installed user runs them without a checkout), but they are not part of
 the library: nothing in the core package imports ``microfit.tools`` and ``import microfit``
 stays without it (``tests/house/test_house.py`` checks both). What they use of the library is its
-public names, except the lines listed below, which wait for the public faces being built
-([guard-cli] issue 21: the CLI's ``Parser``; [guard-maps] issues 21/23: the executable cache's
-compile counter).
+public names (the house test's rule on private imports covers them).
 
 Public names
 ------------
