@@ -24,6 +24,7 @@ import math
 import time
 import warnings
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -319,28 +320,38 @@ def _starts(stage_table, model, fixed, layout, init, options, diagnostics, famil
     return grid, zs, objs, candidates
 
 
+class StartRun(NamedTuple):
+    """The solve from one start of a multi-start fit."""
+
+    objective: float
+    output: object
+    """The solver's :class:`~._solver.SolveOutput`."""
+    steps: int
+    abandoned: bool
+    """Stopped after its probe: still worse than the best start."""
+
+
 def _multi_start(solver, candidates, problem, stage_table, options):
-    """Solve from each candidate; returns the runs ``(objective, output, steps, abandoned)``,
-    best first."""
+    """Solve from each candidate; returns their :class:`StartRun`, best first."""
     runs = []
     for i, cand in enumerate(candidates):
         z0 = np.asarray(cand, options.dtype)
         if i == 0:
             out, n = solver.chunked(z0, problem, stage_table, options.max_steps)
-            runs.append((float(out.rss), out, n, False))
+            runs.append(StartRun(float(out.rss), out, n, False))
             continue
         # Further starts get a short probe first: one still worse than the best converged
         # start after it is abandoned (a start crawling along a bound towards a local
         # minimum would otherwise take hundreds of steps).
         out = solver.run(z0, problem, max_steps=min(PROBE_STEPS, options.max_steps))
         n = int(out.steps)
-        best_obj = min(obj for obj, *_ in runs)
+        best_obj = min(run.objective for run in runs)
         worse = not (float(out.rss) < best_obj)
         if int(out.code) != SUCCESS and not worse and n < options.max_steps:
             out, more = solver.chunked(out.z, problem, stage_table, options.max_steps - n)
             n += more
-        runs.append((float(out.rss), out, n, int(out.code) != SUCCESS and worse))
-    runs.sort(key=lambda item: item[0] if np.isfinite(item[0]) else np.inf)
+        runs.append(StartRun(float(out.rss), out, n, int(out.code) != SUCCESS and worse))
+    runs.sort(key=lambda run: run.objective if np.isfinite(run.objective) else np.inf)
     return runs
 
 
@@ -403,12 +414,13 @@ def _fit_impl(table, model, fixed, layout, init, options):
     diagnostics.init = {k: np.asarray(start[k], np.float64).tolist() for k in layout.names}
     solver = _Solver(model, layout, options, absolute=table.sigma is not None, family=family)
     runs = _multi_start(solver, candidates, problem, stage_table, options)
-    best = runs[0][1]
+    best = runs[0].output
     diagnostics.starts = [
-        {"objective": float(obj), "steps": int(n), "result": int(o.code), "abandoned": ab}
-        for obj, o, n, ab in runs
+        {"objective": float(run.objective), "steps": int(run.steps),
+         "result": int(run.output.code), "abandoned": run.abandoned}
+        for run in runs
     ]
-    steps = sum(int(n) for _, _, n, _ in runs)
+    steps = sum(int(run.steps) for run in runs)
     if use_coarse:
         t0 = time.perf_counter()
         best, n = _refine(solver, best, table, fixed, options)
