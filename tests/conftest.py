@@ -15,9 +15,12 @@ makes it, the workers inherit it) and by every CLI subprocess, and every test ru
 microfit's persistent cache on in that folder: a program compiled once in the run is loaded
 (milliseconds) by any later test, file, worker or process instead of compiled again (seconds).
 The tests that must see a cold path are marked ``@pytest.mark.cold_cache`` (or listed in
-:data:`COLD_CACHE`); they run with the persistent cache off. After each test the cache is off
-again, so no test depends on the order the tests run in beyond what it loads. Executables
-held in memory are released after each module (:func:`programs_released_after_module`).
+:data:`COLD_CACHE`); they run with the persistent cache off. Between tests the cache is on in
+that folder too (:func:`executable_cache_for_fixtures`): pytest sets up a module's or the
+session's fixtures before any test's own, and a fixture's fit must load and store programs as
+a test does (with the cache off there, module fixtures compiled programs other files had
+compiled, and stored none). Executables held in memory are released after each module
+(:func:`programs_released_after_module`).
 """
 
 import os
@@ -93,16 +96,30 @@ def programs_released_after_module():
     gc.collect()
 
 
+@pytest.fixture(autouse=True, scope="session")
+def executable_cache_for_fixtures():
+    """The run's persistent executable cache on from the session's start (set up before any
+    module's fixtures), off at its end."""
+    from microfit.cache import disable_persistent_cache, enable_persistent_cache
+
+    enable_persistent_cache(SESSION_CACHE_DIR)
+    yield
+    disable_persistent_cache()
+
+
 @pytest.fixture(autouse=True)
 def session_executable_cache(request):
     """The run's persistent executable cache on during the test (off for ``cold_cache``
-    tests), and off after it (an in-process CLI call may have pointed it elsewhere)."""
+    tests), and on in the run's folder again after it (an in-process CLI call may have
+    pointed it elsewhere, a test may have switched it off), for the next fixtures."""
     from microfit.cache import disable_persistent_cache, enable_persistent_cache
 
     if request.node.get_closest_marker("cold_cache") is None:
         enable_persistent_cache(SESSION_CACHE_DIR)
+    else:
+        disable_persistent_cache()
     yield
-    disable_persistent_cache()
+    enable_persistent_cache(SESSION_CACHE_DIR)
 
 
 def pytest_sessionfinish(session):
