@@ -17,11 +17,12 @@ This is the test of pbrt-v4 (``src/pbrt/bsdfs_test.cpp``) and Mitsuba 3
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import partial
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from scipy import stats
+from scipy.special import chdtrc  # = scipy.stats.chi2.sf(x, k) as chdtrc(k, x), a faster import
 
 from microfit.frames import spherical_to_vector, vector_to_spherical
 
@@ -31,18 +32,29 @@ def sidak(alpha, n_cases):
     return 1.0 - (1.0 - alpha) ** (1.0 / n_cases)
 
 
-def histogram(w, n_theta=40, n_phi=80):
-    """Counts of the unit directions ``w`` (shape ``(N, 3)``) per ``(theta, phi)`` cell."""
-    w = jnp.asarray(w)
-    if not bool(jnp.all(jnp.isfinite(w))):
-        raise AssertionError("the sampler returned non-finite directions")
+@partial(jax.jit, static_argnames=("n_theta", "n_phi"))
+def _finite_and_counts(w, n_theta, n_phi):
+    """``(all finite, cell counts)`` of ``w``: one program per shape (eagerly, one per
+    operation)."""
     theta, phi = vector_to_spherical(w)
     i = jnp.clip(jnp.floor(theta / jnp.pi * n_theta).astype(jnp.int32), 0, n_theta - 1)
     j = jnp.clip(
         jnp.floor((phi + jnp.pi) / (2 * jnp.pi) * n_phi).astype(jnp.int32), 0, n_phi - 1
     )
-    counts = jnp.bincount(i * n_phi + j, length=n_theta * n_phi)
+    return jnp.all(jnp.isfinite(w)), jnp.bincount(i * n_phi + j, length=n_theta * n_phi)
+
+
+def histogram(w, n_theta=40, n_phi=80):
+    """Counts of the unit directions ``w`` (shape ``(N, 3)``) per ``(theta, phi)`` cell."""
+    finite, counts = _finite_and_counts(jnp.asarray(w), n_theta, n_phi)
+    if not bool(finite):
+        raise AssertionError("the sampler returned non-finite directions")
     return np.asarray(counts, dtype=np.float64).reshape(n_theta, n_phi)
+
+
+#: :func:`microfit.frames.spherical_to_vector` as one program per shape (the quadrature's
+#: chunks share one shape).
+_to_vector = jax.jit(spherical_to_vector)
 
 
 #: Number of directions per call of the pdf during the quadrature.
@@ -72,7 +84,7 @@ def _integrate_rects(pdf, rects, sub):
     flat_p = np.concatenate([flat_p, np.zeros(pad)])
     values = np.concatenate(
         [
-            np.asarray(pdf(spherical_to_vector(jnp.asarray(t), jnp.asarray(p))))
+            np.asarray(pdf(_to_vector(t, p)))
             for t, p in zip(flat_t.reshape(-1, _CHUNK), flat_p.reshape(-1, _CHUNK))
         ]
     )
@@ -173,7 +185,7 @@ def chi2_test(observed, probabilities, n_samples, level, min_expected=5.0):
     obs_bins, exp_bins = np.asarray(obs_bins), np.asarray(exp_bins)
     stat = float(np.sum((obs_bins - exp_bins) ** 2 / exp_bins))
     dof = len(exp_bins) - 1
-    p_value = float(stats.chi2.sf(stat, dof))
+    p_value = float(chdtrc(dof, stat))
     return Chi2Result(stat, dof, p_value, level, float(probabilities.sum()), observed, expected)
 
 

@@ -73,6 +73,7 @@ def case_id(case):
     return f"{ndf}-{smp}-{'aniso' if aniso else 'iso'}-a{alpha}-th{theta:g}"
 
 
+@jax.jit  # one program (eagerly: one per operation)
 def view_direction(theta_deg, phi_deg=30.0):
     """The unit direction at polar angle ``theta_deg``, azimuth ``phi_deg`` (degrees)."""
     return spherical_to_vector(jnp.deg2rad(theta_deg), jnp.deg2rad(phi_deg))
@@ -142,6 +143,7 @@ def test_chi2_every_sampler(case):
 def pdf_missing_cos(wo, alpha):
     """NDF-sampling pdf without cos(theta_m): the classic mistake."""
 
+    @jax.jit  # one program per chunk shape, not one per operation
     def pdf(w):
         h = microfit.frames.half_vector(w, wo)
         m = h * jnp.where(h[..., 2] < 0, -1.0, 1.0)[..., None]
@@ -167,8 +169,8 @@ def test_chi2_through_model_api_with_rotation():
     u = jax.random.uniform(jax.random.key(7), (N_SAMPLES, 2))
     wi, pdf = model.sample(params, jnp.broadcast_to(wo, (N_SAMPLES, 3)), u)
     # Below-horizon samples (pdf = 0) are all put on the south pole: one extra bin.
-    pole = jnp.asarray([0.0, 0.0, -1.0])
-    observed = chi2.histogram(jnp.where((pdf > 0)[:, None], wi, pole))
+    pole = np.asarray([0.0, 0.0, -1.0])
+    observed = chi2.histogram(np.where((np.asarray(pdf) > 0)[:, None], wi, pole))
     probs = chi2.cell_probabilities(
         lambda w: model.pdf(params, w, jnp.broadcast_to(wo, w.shape))
     )
@@ -212,7 +214,7 @@ def test_upper_hemisphere_pdf_integrates_to_visible_fraction(smp):
     ).sum()
     n = 400_000
     _, pdf = model.sample(params, jnp.broadcast_to(wo, (n, 3)), jax.random.key(3), sampling=smp)
-    fraction = float(jnp.mean(pdf > 0))
+    fraction = float(np.mean(np.asarray(pdf) > 0))
     sigma = math.sqrt(fraction * (1 - fraction) / n)
     assert upper < 0.97  # rough and grazing: a good share of the samples leaves downwards
     assert abs(upper - fraction) < 5 * sigma + 5e-4, (upper, fraction)
@@ -248,7 +250,7 @@ def _stress_inputs(dtype):
     u = np.stack([u1, u2], axis=-1).reshape(-1, 2)
     u = jnp.asarray(np.minimum(u, 1.0 - np.finfo(dtype).eps), dtype)  # u in [0, 1)
     combos = list(itertools.product(STRESS_ALPHAS, STRESS_THETAS))
-    wo = jnp.stack([view_direction(theta, 37.0) for _, theta in combos]).astype(dtype)
+    wo = jnp.asarray(np.stack([view_direction(theta, 37.0) for _, theta in combos]), dtype)
     ax = jnp.asarray([alpha for alpha, _ in combos], dtype)
     return combos, wo, u, ax
 
@@ -285,8 +287,7 @@ def _below_horizon_results():
     """``{(ndf, smp): (wi, pdf, pdf again)}`` for wo at and below the horizon, every sampler in
     one compiled program."""
     u = uniforms(1, 64)
-    wo = jnp.stack([jnp.asarray([0.0, 0.0, -1.0]), jnp.asarray([1.0, 0.0, 0.0]),
-                    view_direction(120.0)])
+    wo = jnp.asarray(np.stack([[0.0, 0.0, -1.0], [1.0, 0.0, 0.0], view_direction(120.0)]))
 
     @jax.jit
     def run(wo, u):
@@ -309,8 +310,8 @@ def test_wo_below_horizon_gives_weight_zero(ndf, smp):
 def test_pdf_gradients_are_finite():
     """Model.pdf is differentiable in the roughness, also for grazing and invalid pairs."""
     model = microfit.Model(ndf="beckmann", anisotropic=True)
-    wo = jnp.stack([view_direction(t) for t in (0.0, 60.0, 89.99, 95.0)])
-    wi = jnp.stack([view_direction(t, 210.0) for t in (10.0, 60.0, 89.999, 100.0)])
+    wo = jnp.asarray(np.stack([view_direction(t) for t in (0.0, 60.0, 89.99, 95.0)]))
+    wi = jnp.asarray(np.stack([view_direction(t, 210.0) for t in (10.0, 60.0, 89.999, 100.0)]))
 
     def loss(ax, ay, rot):
         params = {"alpha_x": ax, "alpha_y": ay, "rotation": rot, "f0": jnp.ones(1)}
@@ -319,7 +320,7 @@ def test_pdf_gradients_are_finite():
     grad = jax.jit(jax.grad(loss, argnums=(0, 1, 2)))
     for ax, ay in [(1e-4, 1e-4), (0.05, 0.01), (1.0, 0.3)]:
         grads = grad(ax, ay, 0.3)
-        assert all(bool(jnp.isfinite(g)) for g in grads), (ax, ay, grads)
+        assert all(bool(np.isfinite(g)) for g in grads), (ax, ay, grads)
 
 
 def test_beckmann_vndf_sample_derivatives():
@@ -344,26 +345,24 @@ def test_beckmann_vndf_sample_derivatives():
         return (jax.vmap(jax.grad(loss), in_axes=(None, None, 0))(alpha, wo, u),
                 jax.vmap(value_and_derivative, in_axes=(None, None, 0))(alpha, wo, u))
 
-    def rev(alpha, wo, u):
-        return both_modes(alpha, wo, u)[0]
-
-    def fwd(alpha, wo, u):
-        return both_modes(alpha, wo, u)[1]
-
     one = float(np.nextafter(1.0, 0.0))
     vals = np.asarray([0.0, 1e-7, 0.25, 0.5, 0.95, 0.999, one])
     u = jnp.asarray(np.stack(np.meshgrid(vals, vals, indexing="ij"), axis=-1).reshape(-1, 2))
     for theta, alpha in itertools.product((0.0, 30.0, 80.0, 89.999, 90.0 - 1e-6), (1e-4, 0.3, 1.0)):
         wo = view_direction(theta)
-        assert bool(jnp.all(jnp.isfinite(rev(alpha, wo, u)))), (theta, alpha)
-        _, (d_wi, d_pdf) = fwd(alpha, wo, u)
-        assert bool(jnp.all(jnp.isfinite(d_wi)) and jnp.all(jnp.isfinite(d_pdf))), (theta, alpha)
+        g_rev, (_, (d_wi, d_pdf)) = jax.device_get(both_modes(alpha, wo, u))
+        assert np.all(np.isfinite(g_rev)), (theta, alpha)
+        assert np.all(np.isfinite(d_wi)) and np.all(np.isfinite(d_pdf)), (theta, alpha)
     grid = np.linspace(0.05, 0.95, vals.size)  # same shape as u: no recompilation
     inner = jnp.asarray(np.stack(np.meshgrid(grid, grid, indexing="ij"), axis=-1).reshape(-1, 2))
     wo = view_direction(60.0)
-    _, (d_wi, _) = fwd(0.4, wo, inner)
+
+    def fwd(alpha):  # ((wi, pdf), (d wi, d pdf)) on the host: numpy checks, no eager programs
+        return jax.device_get(both_modes(alpha, wo, inner)[1])
+
+    _, (d_wi, _) = fwd(0.4)
     h = 1e-6
-    fd = (fwd(0.4 + h, wo, inner)[0][0] - fwd(0.4 - h, wo, inner)[0][0]) / (2 * h)
+    fd = (fwd(0.4 + h)[0][0] - fwd(0.4 - h)[0][0]) / (2 * h)
     np.testing.assert_allclose(d_wi, fd, rtol=1e-5, atol=1e-7)
 
 
@@ -424,9 +423,10 @@ def test_model_rotation_matches_rotated_frame():
     p0 = model.params(alpha_x=0.4, alpha_y=0.1, rotation=0.0, f0=1.0)
     wo = view_direction(50.0, 75.0)
     u = uniforms(4, 100)
+    rotate_z = jax.jit(microfit.frames.rotate_z)  # one program per shape, not per operation
     wi_rot, pdf_rot = model.sample(p_rot, wo, u)
-    wi0, pdf0 = model.sample(p0, microfit.frames.rotate_z(wo, -rot), u)
-    np.testing.assert_allclose(wi_rot, microfit.frames.rotate_z(wi0, rot), atol=1e-12)
+    wi0, pdf0 = model.sample(p0, rotate_z(wo, -rot), u)
+    np.testing.assert_allclose(wi_rot, rotate_z(wi0, rot), atol=1e-12)
     np.testing.assert_allclose(pdf_rot, pdf0, rtol=1e-10)
 
 
@@ -448,6 +448,6 @@ def test_vndf_weight_is_g2_over_g1(ndf):
         )
         return ok, weight, expected
 
-    ok, weight, expected = weights(f, wi, pdf)
+    ok, weight, expected = jax.device_get(weights(f, wi, pdf))  # numpy indexing below
     np.testing.assert_allclose(weight[ok], expected[ok], rtol=1e-9)
     assert float(weight.max()) <= 1.0 + 1e-12
