@@ -25,8 +25,9 @@ NDFS = ("ggx", "beckmann")
 
 
 def _wo(mu):
-    mu = jnp.asarray(mu, dtype=float)
-    return jnp.stack([jnp.sqrt(1.0 - mu * mu), jnp.zeros_like(mu), mu], axis=-1)
+    """numpy (sqrt is correctly rounded in both): no eager programs."""
+    mu = np.asarray(mu, dtype=float)
+    return np.stack([np.sqrt(1.0 - mu * mu), np.zeros_like(mu), mu], axis=-1)
 
 
 # ----------------------------------------------------------------------------- the table
@@ -101,19 +102,31 @@ def test_interpolated_table_against_an_independent_quadrature(ndf):
 QUAD_BATCH = 6
 
 
+def _cos_weighted(model):
+    """``(params, wo, wi) -> f(wi, wo) max(cos(theta_i), 0)`` per channel, ONE program for
+    every case (eagerly: one per operation and shape)."""
+
+    @jax.jit
+    def cos_weighted(params, wo, wi):
+        f = model.eval(params, wi, jnp.broadcast_to(wo, wi.shape))
+        return f * jnp.maximum(wi[..., 2], 0.0)[..., None]
+
+    return cos_weighted
+
+
 def test_albedo_agrees_with_brute_force_hemisphere_integral():
     """E from the visible-normal quadrature equals an adaptive integral of Model.eval."""
     model = microfit.Model(ndf="ggx")
     cases = [(0.5, 1.0), (1.0, 1.0), (0.5, 0.25)]
     mus, alphas = (np.resize(v, QUAD_BATCH) for v in zip(*cases))
     quads = np.asarray(energy.albedo_quadrature(mus, alphas, ndf="ggx", n=256))
+    cos_weighted = _cos_weighted(model)
     for (mu, alpha), quad in zip(cases, quads):
         params = model.params(alpha=alpha, f0=1.0)
         wo = _wo(mu)
 
-        def integrand(wi):
-            f = model.eval(params, wi, jnp.broadcast_to(wo, wi.shape))[..., 0]
-            return f * jnp.maximum(wi[..., 2], 0.0)
+        def integrand(wi, params=params, wo=wo):
+            return np.asarray(cos_weighted(params, wo, wi))[..., 0]
 
         brute = chi2.cell_probabilities(integrand, n_theta=20, n_phi=40, tol=1e-9).sum()
         assert abs(brute - quad) < 2e-5, (mu, alpha, brute, quad)
@@ -151,14 +164,12 @@ def test_interpolation_gradients_match_finite_differences(ndf):
     h = 1e-6
     for mu, alpha in points:
         (g_mu, g_alpha), g_avg = grads(mu, alpha)
-        fd_mu = (energy.albedo(mu + h, alpha, ndf=ndf) - energy.albedo(mu - h, alpha, ndf=ndf)) / (2 * h)
+        e, e_avg = (lambda m, a: float(energy.albedo(m, a, ndf=ndf))), (  # noqa: E731
+            lambda a: float(energy.albedo_avg(a, ndf=ndf)))  # host floats: no eager programs
+        fd_mu = (e(mu + h, alpha) - e(mu - h, alpha)) / (2 * h)
         ha = h * alpha
-        fd_alpha = (
-            energy.albedo(mu, alpha + ha, ndf=ndf) - energy.albedo(mu, alpha - ha, ndf=ndf)
-        ) / (2 * ha)
-        fd_avg = (energy.albedo_avg(alpha + ha, ndf=ndf) - energy.albedo_avg(alpha - ha, ndf=ndf)) / (
-            2 * ha
-        )
+        fd_alpha = (e(mu, alpha + ha) - e(mu, alpha - ha)) / (2 * ha)
+        fd_avg = (e_avg(alpha + ha) - e_avg(alpha - ha)) / (2 * ha)
         np.testing.assert_allclose(g_mu, fd_mu, rtol=1e-5, atol=1e-7)
         np.testing.assert_allclose(g_alpha, fd_alpha, rtol=1e-5, atol=1e-6)
         np.testing.assert_allclose(g_avg, fd_avg, rtol=1e-5, atol=1e-6)
@@ -256,10 +267,10 @@ def test_directional_reflectance_matches_brute_force():
     params = model.params(alpha=0.6, f0=[1.0, 0.4], diffuse_albedo=0.3)
     mu = 0.45
     wo = _wo(mu)
+    cos_weighted = _cos_weighted(model)
     for ch in range(2):
         def integrand(wi, ch=ch):
-            f = model.eval(params, wi, jnp.broadcast_to(wo, wi.shape))[..., ch]
-            return f * jnp.maximum(wi[..., 2], 0.0)
+            return np.asarray(cos_weighted(params, wo, wi))[..., ch]
 
         brute = chi2.cell_probabilities(integrand, n_theta=20, n_phi=40, tol=1e-9).sum()
         quad = float(energy.directional_reflectance(model, params, mu)[ch])
@@ -275,7 +286,8 @@ def test_coloured_furnace_stays_below_one_and_above_single_scattering():
 def test_fresnel_averages():
     f0 = jnp.asarray([0.04, 0.5, 0.9])
     closed = energy.fresnel_avg_schlick(f0)
-    numeric = energy.fresnel_avg(lambda mu: microfit.fresnel.schlick(mu[:, None], f0))
+    numeric = jax.jit(  # one program (eagerly: one per operation)
+        lambda f0: energy.fresnel_avg(lambda mu: microfit.fresnel.schlick(mu[:, None], f0)))(f0)
     np.testing.assert_allclose(numeric, closed, rtol=1e-13)
     np.testing.assert_allclose(energy.fresnel_ms(1.0, jnp.asarray([0.3, 0.9])), 1.0, rtol=1e-15)
 
@@ -393,8 +405,9 @@ def _nan_free_results(dtype):
     models = [microfit.Model(multiscatter=True, **MS_CONFIGS[i]) for i in indices]
     thetas = np.array([0.0, 0.5, 1.2, 1.5, np.pi / 2 - 1e-7, np.pi / 2, 1.7])
     t_i, t_o, p = np.meshgrid(thetas, thetas, [0.0, 2.0], indexing="ij")
-    wi = spherical_to_vector(jnp.asarray(t_i.reshape(-1)), jnp.asarray(p.reshape(-1)))
-    wo = spherical_to_vector(jnp.asarray(t_o.reshape(-1)), 0.3)
+    to_vector = jax.jit(spherical_to_vector)  # one program per shape, not one per operation
+    wi = to_vector(t_i.reshape(-1), p.reshape(-1))
+    wo = to_vector(t_o.reshape(-1), np.full(t_o.size, 0.3))
     wi, wo = wi.astype(dtype), wo.astype(dtype)
     value_and_grads = [jax.value_and_grad(lambda prm, m=m: jnp.sum(m.eval(prm, wi, wo)))
                        for m in models]
@@ -512,8 +525,8 @@ def test_exr_round_trip(tmp_path):
 def test_albedo_never_leaves_unit_interval(ndf):
     """The interpolation overshot 1 by up to 3.4e-4 where E -> 1 (found by the full
     ``microfit stress`` grid at mu = 0.01 and alpha -> 0); an albedo is clamped to [0, 1]."""
-    mu = jnp.asarray(np.geomspace(1e-7, 1.0, 64))[:, None]
-    alpha = jnp.asarray(np.concatenate([[0.0], np.geomspace(1e-6, 1.0, 63)]))[None, :]
+    mu = jnp.asarray(np.geomspace(1e-7, 1.0, 64)[:, None])
+    alpha = jnp.asarray(np.concatenate([[0.0], np.geomspace(1e-6, 1.0, 63)])[None, :])
     e = np.asarray(energy.albedo(mu, alpha, ndf=ndf))
     e_avg = np.asarray(energy.albedo_avg(alpha[0], ndf=ndf))
     assert np.all((e >= 0) & (e <= 1)) and np.all((e_avg >= 0) & (e_avg <= 1))
