@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 
 from ._grid import (TINY, colour_grid, config_name, direction_grid, direction_pairs, jnp_dtype,
@@ -191,11 +193,33 @@ def stress_sampling(model, sampling, quick, counter, rel_report):
                        "worst_raw_at": at(raw_idx), "underflow_f32": n_tiny})
 
 
+@functools.lru_cache(maxsize=None)
+def _lut_program(ndf):
+    """``(mu, alpha) -> ((E, E_avg, f_ms), their gradients)``, vmapped and jitted: one object
+    per NDF, so a second run of the section (a test's) reuses its compiled programs."""
+    import jax
+
+    from microfit import energy
+
+    def fns(mu, alpha):
+        e = energy.albedo(mu, alpha, ndf=ndf)
+        e_avg = energy.albedo_avg(alpha, ndf=ndf)
+        fms = energy.f_ms(mu, 0.5 * (mu + 1.0), alpha, ndf=ndf)
+        return e, e_avg, fms
+
+    def grads(mu, alpha):
+        out = {}
+        for i, label in enumerate(("E", "E_avg", "f_ms")):
+            g = jax.grad(lambda x, y, i=i: fns(x, y)[i], argnums=(0, 1))(mu, alpha)
+            out[f"d{label}/dmu"], out[f"d{label}/dalpha"] = g
+        return out
+
+    return jax.jit(lambda mu, alpha: (jax.vmap(fns)(mu, alpha), jax.vmap(grads)(mu, alpha)))
+
+
 def stress_lut(quick, counter, rel_report):
     import jax
     import jax.numpy as jnp
-
-    from microfit import energy
 
     mus = np.concatenate([[0.0, 1e-7, 1e-4, 0.01, 0.1, 0.5, 0.999, 1.0],
                           np.random.default_rng(0).random(32 if quick else 200)])
@@ -203,21 +227,7 @@ def stress_lut(quick, counter, rel_report):
                              np.random.default_rng(1).random(16 if quick else 100)])
     m, a = (x.ravel() for x in np.meshgrid(mus, alphas, indexing="ij"))
     for ndf in ("ggx",) if quick else ("ggx", "beckmann"):
-
-        def fns(mu, alpha, ndf=ndf):
-            e = energy.albedo(mu, alpha, ndf=ndf)
-            e_avg = energy.albedo_avg(alpha, ndf=ndf)
-            fms = energy.f_ms(mu, 0.5 * (mu + 1.0), alpha, ndf=ndf)
-            return e, e_avg, fms
-
-        def grads(mu, alpha, ndf=ndf):
-            out = {}
-            for i, label in enumerate(("E", "E_avg", "f_ms")):
-                g = jax.grad(lambda x, y, i=i: fns(x, y)[i], argnums=(0, 1))(mu, alpha)
-                out[f"d{label}/dmu"], out[f"d{label}/dalpha"] = g
-            return out
-
-        run = jax.jit(lambda mu, alpha: (jax.vmap(fns)(mu, alpha), jax.vmap(grads)(mu, alpha)))
+        run = _lut_program(ndf)
         vals = {}
         for dtype in ("float32", "float64"):
             with jax.enable_x64(dtype == "float64"):
