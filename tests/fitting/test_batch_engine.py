@@ -13,6 +13,7 @@ import pytest
 
 import microfit
 from microfit import cache as _compile
+from fit_cases import session_cache
 from microfit.fitting.internals import (assess_one, assess_stacked, fit_texel_batch, layout_for,
                                         linearise_stacked, stack_tables, unsupported)
 
@@ -40,8 +41,9 @@ def _tables(seed, model=MODEL, n=N_TABLES):
 @pytest.fixture(scope="module")
 def fits():
     tables, truth = _tables(0)
-    auto = microfit.fit_batch(tables, MODEL)
-    general = microfit.fit_batch(tables, MODEL, engine="general")
+    with session_cache():
+        auto = microfit.fit_batch(tables, MODEL)
+        general = microfit.fit_batch(tables, MODEL, engine="general")
     return tables, truth, auto, general
 
 
