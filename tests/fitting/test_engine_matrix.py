@@ -90,9 +90,11 @@ def test_entry_points_agree(problem):
 def test_single_fit_and_fixed_parameter_agree_with_the_batch():
     """microfit.fit on each table equals fit_batch's general engine, also with a fixed
     parameter (the lane engine does not serve fixed parameters: it says why)."""
-    model = microfit.Model()
-    # (F0 = 0.5: the fixed value is right; 6 tables: the shapes of the iso ggx problem, whose
-    # fit_batch programs serve the unfixed batch here)
+    model = microfit.Model(diffuse=True)
+    # (F0 = 0.5: the fixed value is right; 6 tables: the shapes of the diffuse problem, whose
+    # fit_batch programs serve the unfixed batch here; the diffuse model with F0 fixed is the
+    # configuration of tests/fitting/test_fit.py::test_fixed_parameter, whose single-fit
+    # programs serve the fixed fits here)
     tables, *_ = _tables(model, 6, seed=7, f0=0.5)
     for fix in (None, {"f0": [0.5, 0.5, 0.5]}):
         ref = microfit.fit_batch(tables, model, fix=fix, engine="general")
