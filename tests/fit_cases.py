@@ -18,9 +18,7 @@ Sources
 from __future__ import annotations
 
 import math
-import os
 import warnings
-from contextlib import contextmanager
 from functools import lru_cache
 
 import numpy as np
@@ -58,30 +56,6 @@ RECOVERY_CASES = {
     # Copper's green channel: (eta, k) from data_synth.spectra.conductor_ior_rgb("Cu").
     "ggx-conductor": (None, dict(fresnel="conductor", alpha=0.1225, eta=0.976, k=2.621)),
 }
-
-
-@contextmanager
-def session_cache():
-    """The run's executable cache (``tests/conftest.py``'s ``MICROFIT_TEST_SESSION_CACHE``)
-    on inside a module-scoped fixture, off again after it if it was off before.
-
-    conftest turns the cache on per test (its function-scoped ``session_executable_cache``),
-    and pytest sets up a module's fixtures before the function-scoped ones: without this a
-    module fixture's fit compiled, with the cache off, programs that other files had
-    compiled already, and stored none for the files after it.
-    """
-    from microfit.cache import (disable_persistent_cache, enable_persistent_cache,
-                                persistent_cache_dir)
-
-    was_off = persistent_cache_dir() is None
-    folder = os.environ.get("MICROFIT_TEST_SESSION_CACHE")
-    if folder and was_off:
-        enable_persistent_cache(folder)
-    try:
-        yield
-    finally:
-        if folder and was_off:
-            disable_persistent_cache()
 
 
 def _freeze(params):

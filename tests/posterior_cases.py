@@ -16,7 +16,6 @@ import microfit
 from data_synth.generate import synthesize
 from microfit import MeasurementTable, Model
 from microfit.fitting import ConvergenceWarning, sample_posterior
-from fit_cases import session_cache
 
 MODEL = Model()
 SAMPLES = 400
@@ -43,6 +42,5 @@ def quiet_sample(*args, **kwargs):
 def copper():
     """A copper table (seed 11), its truth and its least-squares fit."""
     table, truth = synthetic(seed=11)
-    with session_cache():
-        result = microfit.fit(table, MODEL, coarse=None)
+    result = microfit.fit(table, MODEL, coarse=None)
     return table, truth, result

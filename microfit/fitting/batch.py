@@ -248,7 +248,7 @@ def _solve_general(tables, model, loss, fixed, layout, *, solver, dtype, rtol, a
                                            absolute=tables[0].sigma is not None,
                                            step_tol=float(step_tol))
         else:
-            static = dict(terms, solver=solver, max_steps=chunk_steps,
+            static = dict(terms, solver=solver, max_steps=None,
                           absolute=tables[0].sigma is not None, step_tol=float(step_tol),
                           bounded=layout.bounded)
             final, steps, chunks = pool_optx(limits, z, problem, static, width, n_tables,

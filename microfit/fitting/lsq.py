@@ -235,7 +235,7 @@ class _Solver:
 
         ``"lm"`` runs :func:`~._solver.solve_chunks` (its loop on the host, one compiled
         chunk program for every row count, step cap and damping); the optimistix solvers
-        run inside one program and take the step cap as a static argument.
+        run inside one program, the step cap as data (one program for every cap).
         """
         solver = solver or self.options.solver
         max_steps = self.options.max_steps if max_steps is None else int(max_steps)
@@ -247,7 +247,7 @@ class _Solver:
             # compiles only the chunk's normal equations, 15 s of compiling where the loop
             # inside a program (for one chunk) took 23 s; warm fits within ~20 ms of it.
             return solve_chunks(limits, z0, problem, family=self.family, **self.static)
-        static = dict(self.static, solver=solver, max_steps=None if solver == "lm" else max_steps)
+        static = dict(self.static, solver=solver, max_steps=None)  # the cap is limits' (data)
         out = cache.call(solve, static, limits, z0, problem)
         return jax.device_get(out)  # one host transfer; everything after it reads numpy
 

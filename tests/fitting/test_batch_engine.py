@@ -13,7 +13,6 @@ import pytest
 
 import microfit
 from microfit import cache as _compile
-from fit_cases import session_cache
 from microfit.fitting.internals import (assess_one, assess_stacked, fit_texel_batch, layout_for,
                                         linearise_stacked, stack_tables, unsupported)
 
@@ -41,9 +40,8 @@ def _tables(seed, model=MODEL, n=N_TABLES):
 @pytest.fixture(scope="module")
 def fits():
     tables, truth = _tables(0)
-    with session_cache():
-        auto = microfit.fit_batch(tables, MODEL)
-        general = microfit.fit_batch(tables, MODEL, engine="general")
+    auto = microfit.fit_batch(tables, MODEL)
+    general = microfit.fit_batch(tables, MODEL, engine="general")
     return tables, truth, auto, general
 
 

@@ -383,3 +383,7 @@ def test_every_solver_recovers_a_noise_free_table(solver, case):
     schema = json.loads((Path(microfit.__file__).parent / "io" / "fit.schema.json").read_text())
     doc = json.loads(fit_document_text(fit_to_dict(result)))
     jsonschema.Draft202012Validator(schema).validate(doc)
+    # The step cap is data for every solver (optimistix's too): another cap compiles nothing.
+    before = _compile.COMPILE_STATS["count"]
+    microfit.fit(table, model, solver=solver, max_steps=37)
+    assert _compile.COMPILE_STATS["count"] == before, solver

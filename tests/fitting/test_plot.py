@@ -14,7 +14,6 @@ import microfit
 from data_synth.generate import synthesize
 from microfit import ConvergenceWarning, MeasurementTable, Model, plot
 from microfit.fitting import posterior as P
-from fit_cases import session_cache
 
 MODEL = Model()
 
@@ -25,8 +24,8 @@ def fitted():
     tb = synthesize("copper", geometry="goniometer", samples=400, noise="lognormal:sigma=0.03",
                     seed=11)
     table = MeasurementTable.from_arrays(tb.wi, tb.wo, tb.values, sigma=tb.sigma)
-    with session_cache(), warnings.catch_warnings():
-        result = microfit.fit(table, MODEL, coarse=None)
+    result = microfit.fit(table, MODEL, coarse=None)
+    with warnings.catch_warnings():
         warnings.simplefilter("ignore", ConvergenceWarning)
         post = P.sample_posterior(table, MODEL, result, walkers=16, steps=400, progress=False)
     return table, result, post, tb.truth.params

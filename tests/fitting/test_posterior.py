@@ -24,7 +24,6 @@ from microfit import MeasurementTable
 from microfit.fitting import FitResult
 from microfit.fitting import posterior as P
 from microfit.fitting.lsq import ConvergenceWarning
-from fit_cases import session_cache
 from helpers import loaded_packages
 from posterior_cases import MODEL, copper, quiet_sample, synthetic  # noqa: F401 (a fixture)
 
@@ -32,9 +31,8 @@ from posterior_cases import MODEL, copper, quiet_sample, synthetic  # noqa: F401
 @pytest.fixture(scope="module")
 def copper_post(copper):
     table, _, result = copper
-    with session_cache():
-        return P.sample_posterior(table, MODEL, result, walkers=16, steps=3000, seed=1,
-                                  progress=False)
+    return P.sample_posterior(table, MODEL, result, walkers=16, steps=3000, seed=1,
+                              progress=False)
 
 
 # ---------------------------------------------------------------------- the wiring

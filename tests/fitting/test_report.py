@@ -18,7 +18,6 @@ import microfit
 from data_synth.generate import synthesize
 from microfit import MeasurementTable, Model
 from microfit.fitting.report import fit_statistics, report, report_dict
-from fit_cases import session_cache
 
 
 @pytest.fixture(scope="module")
@@ -27,8 +26,7 @@ def gold():
     tb = synthesize("gold", geometry="goniometer", samples=400, noise="lognormal:sigma=0.03",
                     seed=3)
     table = MeasurementTable.from_arrays(tb.wi, tb.wo, tb.values, sigma=tb.sigma)
-    with session_cache():
-        return table, microfit.fit(table, Model())
+    return table, microfit.fit(table, Model())
 
 
 @pytest.fixture(scope="module")
@@ -37,8 +35,7 @@ def brushed():
     tb = synthesize("brushed-aluminium", geometry="goniometer", samples=400,
                     noise="lognormal:sigma=0.02", seed=4)
     table = MeasurementTable.from_arrays(tb.wi, tb.wo, tb.values)
-    with session_cache():
-        return table, microfit.fit(table, Model(anisotropic=True), fix={"f0": 0.9})
+    return table, microfit.fit(table, Model(anisotropic=True), fix={"f0": 0.9})
 
 
 def _rows(text, section):

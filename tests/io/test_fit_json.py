@@ -16,7 +16,7 @@ import optimistix
 import pytest
 
 import microfit
-from fit_cases import fit_quiet, recovery_case, session_cache, synth
+from fit_cases import fit_quiet, recovery_case, synth
 from microfit.fitting import lsq
 from microfit.fitting.result import FitResult, fit_to_dict
 from microfit.io import fit_json
@@ -37,15 +37,14 @@ def csv_table(tmp_path_factory):
 def fits(csv_table):
     """Fits of every kind the export must handle (iso, aniso, diffuse, fixed, at a bound)."""
     table, truth, _ = csv_table
-    with session_cache():  # (the fits of tests/fitting/test_fit.py: programs it compiled)
-        out = {"iso": fit_quiet(table, truth.model)[0]}
-        t, tr = recovery_case("ggx-aniso-rotated", noise="lognormal:sigma=0.01", seed=3)
-        out["aniso"] = fit_quiet(t, tr.model)[0]
-        t, tr = recovery_case("ggx-iso-diffuse", noise="lognormal:sigma=0.01", seed=5)
-        out["diffuse"] = fit_quiet(t, tr.model)[0]
-        out["fixed"] = fit_quiet(t, tr.model, fix={"f0": 0.04})[0]
-        t, tr = synth("gold", noise="lognormal:sigma=0.01", seed=13)
-        out["bound"] = fit_quiet(t, tr.model)[0]
+    out = {"iso": fit_quiet(table, truth.model)[0]}
+    t, tr = recovery_case("ggx-aniso-rotated", noise="lognormal:sigma=0.01", seed=3)
+    out["aniso"] = fit_quiet(t, tr.model)[0]
+    t, tr = recovery_case("ggx-iso-diffuse", noise="lognormal:sigma=0.01", seed=5)
+    out["diffuse"] = fit_quiet(t, tr.model)[0]
+    out["fixed"] = fit_quiet(t, tr.model, fix={"f0": 0.04})[0]
+    t, tr = synth("gold", noise="lognormal:sigma=0.01", seed=13)
+    out["bound"] = fit_quiet(t, tr.model)[0]
     return out
 
 

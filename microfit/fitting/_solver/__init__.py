@@ -52,7 +52,8 @@ class Limits(NamedTuple):
     atol: object
     """Tolerance on the gradient ``J^T r``."""
     max_steps: object
-    """Step cap of ``"lm"`` (the optimistix solvers take theirs as a static argument)."""
+    """Step cap (for an optimistix solver too, unless :func:`solve_impl` is given a static
+    ``max_steps``: one program for every cap)."""
     damping: object
     """Initial damping of ``"lm"``."""
 
@@ -96,8 +97,8 @@ def solve_impl(limits, z0, problem, *, model, layout, loss, solver, step_tol=0.0
     :class:`SolveOutput`.
 
     ``solver="lm"`` is :func:`.lm.solve` (``step_tol`` and ``absolute`` configure its
-    statistical stopping rule); the others are optimistix's, with the static step cap
-    ``max_steps``.
+    statistical stopping rule); the others are optimistix's, their step cap
+    ``limits.max_steps`` (data), or a static ``max_steps`` when given.
     """
     if solver == "lm":
         from .lm import solve as lm_solve
@@ -107,9 +108,9 @@ def solve_impl(limits, z0, problem, *, model, layout, loss, solver, step_tol=0.0
     else:
         from . import optx
 
+        cap = limits.max_steps if max_steps is None else max_steps
         z, code, steps = optx.solve(limits.rtol, limits.atol, z0, problem, model=model,
-                                    layout=layout, loss=loss, solver=solver,
-                                    max_steps=max_steps)
+                                    layout=layout, loss=loss, solver=solver, max_steps=cap)
         out = SolveOutput(z, code, steps, *normal_terms(model, layout, loss, z, problem))
     return out._replace(values=layout.unpack(out.z, {}), dpdz=layout.jacobian_diag(out.z))
 
