@@ -1,10 +1,13 @@
 """``microfit serve``: a served command is the in-process command, faster.
 
 One server for the module (its own runtime folder, the suite's executable cache); every
-command runs as a user runs it, ``python -m microfit.cli`` in a subprocess, and is compared
-with the same command under ``MICROFIT_SERVER=off`` in a twin folder (same relative names, so
-the outputs must be the same bytes). Tables are small (240 rows, one row count: the programs
-compile once). A run the server answered is told apart by the server's request count.
+served command runs as a user runs it, ``python -m microfit.cli`` in a subprocess, and is
+compared with the same command run in-process (``microfit.cli.main(argv)`` in this test
+process, which never asks a server; each extra interpreter would cost a JAX import) in a twin
+folder (same relative names, so the outputs must be the same bytes). The one run that checks
+what a process says when it compiles compares with a ``MICROFIT_SERVER=off`` process instead.
+Tables are small (240 rows, one row count: the programs compile once). A run the server
+answered is told apart by the server's request count (asked in-process: ``serve --status``).
 """
 
 from __future__ import annotations
@@ -19,9 +22,12 @@ import stat
 import subprocess
 import sys
 import time
+from contextlib import chdir
 from pathlib import Path
+from unittest import mock
 
 import pytest
+from helpers import cli_in_process
 
 CMD = [sys.executable, "-m", "microfit.cli"]
 ROWS = 240
@@ -32,7 +38,10 @@ ROWS = 240
 TIME_LINE = re.compile(r"^\s*time\s+=.*$|^\d+\.\d+ s end to end.*$|\(\d+\.\d+ s end to end[^)]*\)"
                        r"|(?<=programs compiled in )\d+\.\d+ s", re.M)
 TIME_KEYS = {"compile_time_s", "wall_time_s", "load_time_s", "fit_time_s", "end_to_end_s",
-             "compiles", "executables_loaded", "wall_s_this_run"}
+             "compiles", "executables_loaded", "wall_s_this_run",
+             # what end_to_end_s counts from: a process's start, a call's "program start"
+             # (the served run's own is checked: test_fit_served_is_the_in_process_fit)
+             "end_to_end_from"}
 
 
 def _table(path, seed, preset="gold"):
@@ -56,10 +65,26 @@ def _run(args, env, cwd, **kwargs):
                           env=env, cwd=cwd, timeout=600, **kwargs)
 
 
-def _served_count(env):
-    out = _run(["serve", "--status"], env, "/")
+def _served_count(env, capsys):
+    """The requests the server of ``env``'s runtime folder has served (``serve --status``,
+    in-process), or None when none answers."""
+    capsys.readouterr()
+    with mock.patch.dict(os.environ, XDG_RUNTIME_DIR=env["XDG_RUNTIME_DIR"]):
+        out = cli_in_process(["serve", "--status"], capsys)
     match = re.search(r"(\d+) requests served", out.stdout)
     return int(match.group(1)) if match else None
+
+
+def _in_process(args, folder, capsys):
+    """``args`` run by ``microfit.cli.main`` in this process with ``folder`` as the working
+    folder (never served: a call from Python is not the process's own command line), under
+    numpy's default print options: ``import colour`` (data_synth's, in this process) sets
+    ``legacy="1.13"`` for the whole process, and ``view`` writes the fit's repr in its page."""
+    import numpy as np
+
+    capsys.readouterr()
+    with chdir(folder), np.printoptions(legacy=False):
+        return cli_in_process(args, capsys)
 
 
 @pytest.fixture(scope="module")
@@ -91,17 +116,19 @@ def _strip_times(value):
     return value
 
 
-def _both(args, server, twins, *, answered=True):
-    """``args`` with the server in A, then under ``MICROFIT_SERVER=off`` in B. ``answered``:
-    whether the server runs it (else the client answers it alone: --help, --version, a usage
-    error of a microfit subcommand, before any server is asked)."""
+def _both(args, server, twins, capsys, *, answered=True, process=False):
+    """``args`` with the server in A, then in-process in B (``process``: in a process of its
+    own under ``MICROFIT_SERVER=off``). ``answered``: whether the server runs it (else the
+    client answers it alone: --help, --version, a usage error of a microfit subcommand, before
+    any server is asked)."""
     a, b = twins
-    before = _served_count(server)
+    before = _served_count(server, capsys)
     served = _run(args, server, a)
-    assert _served_count(server) == before + answered, (
+    assert _served_count(server, capsys) == before + answered, (
         "the server did not answer" if answered else "the server answered")
-    local = _run(args, dict(server, MICROFIT_SERVER="off"), b)
-    return served, local
+    if process:
+        return served, _run(args, dict(server, MICROFIT_SERVER="off"), b)
+    return served, _in_process(args, b, capsys)
 
 
 def test_entry_point_imports_no_jax_or_numpy():
@@ -146,20 +173,21 @@ def _no_notices(text):
                    if not line.startswith("microfit: compiling"))
 
 
-def test_fit_served_is_the_in_process_fit(server, twins):
+def test_fit_served_is_the_in_process_fit(server, twins, capsys):
     """Same status, same stdout and stderr but for the wall times, same JSON but for them."""
-    served, local = _both(["fit", "t.csv", "-o", "fit.json"], server, twins)
+    served, local = _both(["fit", "t.csv", "-o", "fit.json"], server, twins, capsys)
     assert served.returncode == local.returncode == 0, (served.stderr, local.stderr)
     assert TIME_LINE.sub("", served.stdout) == TIME_LINE.sub("", local.stdout)
     assert _no_notices(served.stderr) == _no_notices(local.stderr)
     a, b = twins
-    assert (_strip_times(json.loads((a / "fit.json").read_text()))
-            == _strip_times(json.loads((b / "fit.json").read_text())))
+    doc = json.loads((a / "fit.json").read_text())
+    assert doc["fit"]["end_to_end_from"] == "process start"  # the client's, as a process's
+    assert _strip_times(doc) == _strip_times(json.loads((b / "fit.json").read_text()))
 
 
-def test_export_served_is_the_same_bytes(server, twins):
+def test_export_served_is_the_same_bytes(server, twins, capsys):
     args = ["export", "fit.json", "--to", "gltf", "-o", "m.gltf"]
-    served, local = _both(args, server, twins)
+    served, local = _both(args, server, twins, capsys)
     assert (served.returncode, served.stdout, _no_notices(served.stderr)) == \
         (local.returncode, local.stdout, _no_notices(local.stderr))
     a, b = twins
@@ -170,12 +198,12 @@ def test_export_served_is_the_same_bytes(server, twins):
             assert (a / name).read_bytes() == (b / name).read_bytes(), name
 
 
-def test_path_errors_are_the_same_line(server, twins):
+def test_path_errors_are_the_same_line(server, twins, capsys):
     """The path guard resolves relative paths against the client's folder: an existing
     output without --force gives the in-process line and status, and changes nothing."""
     a, _ = twins
     before = (a / "fit.json").read_bytes()
-    served, local = _both(["fit", "t.csv", "-o", "fit.json"], server, twins)
+    served, local = _both(["fit", "t.csv", "-o", "fit.json"], server, twins, capsys)
     assert served.returncode == local.returncode == 2
     assert (served.stdout, served.stderr) == (local.stdout, local.stderr)
     assert len(served.stderr.splitlines()) == 1 and "fit.json" in served.stderr
@@ -191,9 +219,11 @@ def inputs(server, twins):
     or in-process and prints the same count."""
     from data_synth.capture import write_capture
 
+    from microfit import cli
+
     a, b = twins
-    fitted = _run(["fit", "t.csv", "-o", "in.json", "-q"], dict(server, MICROFIT_SERVER="off"), a)
-    assert fitted.returncode == 0, fitted.stderr
+    with chdir(a):  # in this process: nothing printed (-q), nothing served (a call)
+        assert cli.main(["fit", "t.csv", "-o", "in.json", "-q"]) == 0
     shutil.copyfile(a / "in.json", b / "in.json")
     manifest = write_capture(a / "cap", 8, seed=1)
     doc = json.loads(manifest.read_text())
@@ -249,13 +279,14 @@ EVERY_SUBCOMMAND = [
 
 
 @pytest.mark.parametrize("args, answered, writes", EVERY_SUBCOMMAND)
-def test_every_subcommand_served_is_the_in_process_run(inputs, server, args, answered, writes):
+def test_every_subcommand_served_is_the_in_process_run(inputs, server, args, answered, writes,
+                                                       capsys):
     """Same exit status, stdout and stderr (but for wall times and compile notices), and the
     same files, byte for byte (JSON but for its wall times and compile counts)."""
     a, b = inputs
     before = _tree(a)
     assert before == _tree(b)
-    served, local = _both(args, server, inputs, answered=answered)
+    served, local = _both(args, server, inputs, capsys, answered=answered)
     assert served.returncode == local.returncode, (served.stderr, local.stderr)
     assert TIME_LINE.sub("", served.stdout) == TIME_LINE.sub("", local.stdout)
     assert _no_notices(served.stderr) == _no_notices(local.stderr)
@@ -270,13 +301,13 @@ def test_every_subcommand_served_is_the_in_process_run(inputs, server, args, ans
         assert served.returncode == 0 and (served.stdout or not answered), served.stderr
 
 
-def test_a_served_run_that_compiles_says_so(server, twins):
+def test_a_served_run_that_compiles_says_so(server, twins, capsys):
     """A configuration no other test here fits: the server compiles it and says so on
-    stderr, as a process that compiles does (the in-process run after it loads it from the
-    executable cache); each run says so if and only if it compiled."""
+    stderr, as a process that compiles does (the ``MICROFIT_SERVER=off`` process after it
+    loads it from the executable cache); each run says so if and only if it compiled."""
     args = ["fit", "t.csv", "--masking", "smith-separable", "--loss", "relative", "-o",
             "cold.json"]
-    served, local = _both(args, server, twins)
+    served, local = _both(args, server, twins, capsys, process=True)
     compiles = []
     for run, folder in zip((served, local), twins):
         assert run.returncode == 0, run.stderr
@@ -285,12 +316,12 @@ def test_a_served_run_that_compiles_says_so(server, twins):
     assert compiles[0] > 0
 
 
-def test_each_request_has_its_own_temporary_folder(server, inputs, tmp_path):
+def test_each_request_has_its_own_temporary_folder(server, inputs, tmp_path, capsys):
     """``TMPDIR`` is read for each request, as by each process (:mod:`tempfile` keeps the
     folder it chose once): ``view`` makes its glTF in a temporary folder under the TMPDIR of
     the request, which therefore changes that folder (its modification time, set to 0)."""
     fit = inputs[0] / "in.json"
-    before = _served_count(server)
+    before = _served_count(server, capsys)
     for name in ("one", "two"):
         folder = tmp_path / name
         folder.mkdir()
@@ -300,7 +331,7 @@ def test_each_request_has_its_own_temporary_folder(server, inputs, tmp_path):
         assert out.returncode == 0, out.stderr
         assert folder.stat().st_mtime_ns != 0, f"{name}: the temporary folder was elsewhere"
         assert list(folder.iterdir()) == []
-    assert _served_count(server) == before + 2
+    assert _served_count(server, capsys) == before + 2
 
 
 def test_what_a_request_imported_from_its_own_folders_is_forgotten(tmp_path):
@@ -319,38 +350,38 @@ def test_what_a_request_imported_from_its_own_folders_is_forgotten(tmp_path):
     assert "mf_serve_helper" not in sys.modules and "tabnanny" in sys.modules
 
 
-def test_two_concurrent_clients_in_their_own_folders(server, tmp_path):
+def test_two_concurrent_clients_in_their_own_folders(server, tmp_path, capsys):
     folders = [tmp_path / "one", tmp_path / "two"]
     for seed, folder in enumerate(folders):
         folder.mkdir()
         _table(folder / "t.csv", seed=10 + seed, preset="gold" if seed == 0 else "copper")
-    before = _served_count(server)
+    before = _served_count(server, capsys)
     procs = [subprocess.Popen(CMD + ["fit", "t.csv", "-o", "out.json", "-q"], cwd=folder,
                               env=server, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
              for folder in folders]
     for proc in procs:
         assert proc.wait(timeout=600) == 0, proc.stderr.read()
-    assert _served_count(server) == before + 2
+    assert _served_count(server, capsys) == before + 2
     f0 = [json.loads((f / "out.json").read_text())["parameters"]["f0"]["value"] for f in folders]
     assert f0[0] != f0[1]  # each fitted its own folder's table
     assert sorted(p.name for p in folders[0].iterdir()) == ["out.json", "t.csv", "t.truth.json"]
 
 
-def test_another_version_is_refused_and_runs_in_process(server, twins):
+def test_another_version_is_refused_and_runs_in_process(server, twins, capsys):
     code = ("import sys, microfit\nmicrofit.__version__ = '0.0.0-other'\n"
             "from microfit.cli import main\nsys.argv[1:] = ['fit', 'missing.csv', '-o', 'x.json']\n"
             "sys.exit(main())\n")
-    before = _served_count(server)
+    before = _served_count(server, capsys)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                          env=server, cwd=twins[0], timeout=600)
     lines = _no_notices(out.stderr).splitlines()
     assert len(lines) == 2, out.stderr
     assert "not this microfit" in lines[0] and "version 0.1" in lines[0], lines[0]
     assert lines[1].startswith("microfit: error:") and out.returncode == 2
-    assert _served_count(server) == before
+    assert _served_count(server, capsys) == before
 
 
-def test_a_stale_socket_or_a_public_folder_falls_back(tmp_path, twins):
+def test_a_stale_socket_or_a_public_folder_falls_back(tmp_path, twins, capsys):
     """A socket nobody listens on (a killed server's), and a folder others may enter: one
     line each, then the in-process run; with MICROFIT_SERVER=auto a new server answers."""
     runtime = tmp_path / "rt"
@@ -381,7 +412,7 @@ def test_a_stale_socket_or_a_public_folder_falls_back(tmp_path, twins):
     try:
         assert len(lines) == 2 and "did not answer" in lines[0] and "started" in lines[0], lines
         assert lines[1].startswith("microfit: error:") and auto.returncode == 2
-        assert _served_count(env) == 1
+        assert _served_count(env, capsys) == 1
     finally:
         assert "stopped" in _run(["serve", "--stop"], env, "/").stdout
 
@@ -395,7 +426,7 @@ INTERRUPTIBLE = [sys.executable, "-c",
                  "os.execv(sys.executable, [sys.executable, *sys.argv[1:]])"]
 
 
-def test_interrupted_client_leaves_only_whole_files(server, tmp_path):
+def test_interrupted_client_leaves_only_whole_files(server, tmp_path, capsys):
     """Ctrl-C in the client mid-run: status 130, the in-process message, every JSON written
     is whole, no temporary file; the server serves the next request."""
     n = 40
@@ -417,7 +448,7 @@ def test_interrupted_client_leaves_only_whole_files(server, tmp_path):
     for path in written:
         assert path.suffix == ".json", path
         json.loads(path.read_text())
-    assert _served_count(server) is not None
+    assert _served_count(server, capsys) is not None
     again = _run(["fit", "t00.csv", "-o", "again.json", "-q"], server, tmp_path)
     assert again.returncode == 0, again.stderr
 
