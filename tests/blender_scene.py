@@ -1,11 +1,18 @@
 """Blender (the ``bpy`` wheel in ``.tools/bpy``) for the render checks (not a test module): the
-``bpy_python`` fixture (skips loudly where bpy is missing), the Cycles driver :data:`SCENE`
-that runs an exported or built script and renders the shared scene (:mod:`render_scene`) to
-EXR (:func:`cycles_render`), and the head of a build script that imports a glTF
+``bpy_python`` fixture (skips loudly where bpy is missing), one Blender process for the whole
+test process that runs each script as a fresh ``bpy`` process would (:func:`run_in_bpy`: the
+factory settings read first, its own ``sys.argv``, its stdout and stderr in files of its own;
+each ``import bpy`` costs seconds), the Cycles driver :data:`SCENE` that runs an exported or
+built script and renders the shared scene (:mod:`render_scene`) to EXR
+(:func:`cycles_render`), and the head of a build script that imports a glTF
 (:data:`IMPORT_HEAD`)."""
 
 from __future__ import annotations
 
+import atexit
+import json
+import os
+import select
 import subprocess
 from pathlib import Path
 
@@ -78,14 +85,89 @@ def bpy_python():
     return BPY_PYTHON
 
 
+#: The Blender process's loop: one job (a JSON line on stdin: script, argv, stdout and stderr
+#: files) at a time, each after ``read_factory_settings`` (the state a fresh process starts
+#: in), its exit status answered as a JSON line on the fd given as ``sys.argv[1]``.
+WORKER = r'''
+import json, os, runpy, sys, traceback
+import bpy
+
+answers = os.fdopen(int(sys.argv[1]), "w")
+saved = os.dup(1), os.dup(2)
+for line in sys.stdin:
+    job = json.loads(line)
+    out, err = (os.open(job[k], os.O_WRONLY | os.O_CREAT | os.O_TRUNC) for k in ("stdout", "stderr"))
+    os.dup2(out, 1)
+    os.dup2(err, 2)
+    status = 0
+    try:
+        bpy.ops.wm.read_factory_settings()
+        sys.argv = [job["script"], *job["argv"]]
+        runpy.run_path(job["script"], run_name="__main__")
+    except SystemExit as exc:
+        status = exc.code if isinstance(exc.code, int) else (exc.code is not None)
+    except BaseException:
+        traceback.print_exc()
+        status = 1
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os.dup2(saved[0], 1)
+    os.dup2(saved[1], 2)
+    os.close(out)
+    os.close(err)
+    answers.write(json.dumps({"status": status}) + "\n")
+    answers.flush()
+'''
+
+#: The test process's Blender processes, by ``bpy`` interpreter (closed at exit).
+_WORKERS = {}
+
+
+def _close_workers():
+    for proc, answers in _WORKERS.values():
+        proc.stdin.close()
+        proc.wait(timeout=60)
+        answers.close()
+
+
+atexit.register(_close_workers)
+
+
+def run_in_bpy(bpy_python, script, argv, folder, timeout=600):
+    """``bpy_python script *argv`` run in the test process's one Blender process (as in a
+    fresh one: factory settings, ``sys.argv``), as a ``CompletedProcess`` (its stdout and
+    stderr from files in ``folder``)."""
+    key = str(bpy_python)
+    if key not in _WORKERS or _WORKERS[key][0].poll() is not None:
+        read, write = os.pipe()
+        proc = subprocess.Popen([key, "-c", WORKER, str(write)], pass_fds=(write,),
+                                stdin=subprocess.PIPE, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.DEVNULL, text=True)
+        os.close(write)
+        _WORKERS[key] = proc, os.fdopen(read)
+    proc, answers = _WORKERS[key]
+    folder = Path(folder)
+    names = {k: str(folder / f"{Path(script).stem}.{k}.txt") for k in ("stdout", "stderr")}
+    proc.stdin.write(json.dumps(dict(script=str(script), argv=[str(a) for a in argv],
+                                     **names)) + "\n")
+    proc.stdin.flush()
+    if not select.select([answers], [], [], timeout)[0]:
+        proc.kill()
+        raise AssertionError(f"{script} ran over {timeout} s in Blender")
+    line = answers.readline()
+    assert line, f"the Blender process ended (exit status {proc.wait(timeout=60)})"
+    text = {k: Path(v).read_text(errors="replace") for k, v in names.items()}
+    return subprocess.CompletedProcess([key, str(script), *argv], json.loads(line)["status"],
+                                       text["stdout"], text["stderr"])
+
+
 def cycles_render(bpy_python, script, out, size=rs.SIZE, samples=SAMPLES):
     """Run the exported ``script`` in Blender and render the shared scene to ``out`` (EXR)."""
     driver = Path(out).with_suffix(".scene.py")
     driver.write_text(SCENE)
     light = ",".join(f"{v:.17g}" for v in rs.LIGHT)
-    run = subprocess.run([str(bpy_python), str(driver), str(script), str(out), str(size),
-                          str(samples), light, str(rs.IRRADIANCE)],
-                         capture_output=True, text=True, timeout=600)
+    run = run_in_bpy(bpy_python, driver, [script, out, size, samples, light, rs.IRRADIANCE],
+                     driver.parent)
     assert run.returncode == 0, run.stderr[-2000:]
     import OpenEXR
 

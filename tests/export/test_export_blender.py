@@ -1,11 +1,11 @@
 """Blender export: the script runs in ``bpy`` (pip wheel in its own venv ``.tools/bpy``: bpy
-needs numpy < 2, microfit's venv has numpy 2) and the node inputs read back equal."""
+needs numpy < 2, microfit's venv has numpy 2; the test process's one Blender process,
+:func:`blender_scene.run_in_bpy`) and the node inputs read back equal."""
 
 from __future__ import annotations
 
 import json
 import math
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -14,6 +14,7 @@ import pytest
 import microfit
 from microfit import roughness
 from microfit.export import blender
+from blender_scene import run_in_bpy
 from export_cases import make_fit
 from testtools import tool
 
@@ -44,8 +45,9 @@ def bpy_python():
 def test_script_runs_in_bpy_and_reads_back(tmp_path, bpy_python, label):
     fit = make_fit(label)
     result = microfit.export(fit, "blender", tmp_path / "m.py")
-    run = subprocess.run([str(bpy_python), "-c", READBACK, str(result.files[0])],
-                         capture_output=True, text=True, timeout=120)
+    readback = tmp_path / "readback.py"
+    readback.write_text(READBACK)
+    run = run_in_bpy(bpy_python, readback, [result.files[0]], tmp_path, timeout=120)
     assert run.returncode == 0, run.stderr[-2000:]
     line = next(x for x in run.stdout.splitlines() if x.startswith("READBACK "))
     got = json.loads(line[len("READBACK "):])
