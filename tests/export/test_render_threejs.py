@@ -6,8 +6,9 @@ shared scene (:mod:`render_scene`), read back as linear float radiance from a
 ``WebGLRenderTarget`` and compared with microfit's render of the fit.
 
 The page is served from a local HTTP server on 127.0.0.1 (ES modules do not load from
-``file://``); Chromium prints the page's DOM after it ran (``--dump-dom``), where the page put
-the radiance (base64 float32) and any console error. No Python websocket package is needed.
+``file://``); Chromium (one per test process, :class:`threejs_scene.Chromium`) returns the
+page's DOM after it ran, where the page put the radiance (base64 float32) and any console
+error. No Python websocket package is needed (the DevTools protocol runs on a pipe).
 
 Bounds (log-RMS, lit pixels of the inner disc, 64 x 64 from 8 x 8 supersampling; measured,
 see benchmarks/results/render/README.md) per case in :data:`BOUND`."""
