@@ -248,10 +248,14 @@ def test_console_script_reports_errors_without_traceback(tmp_path):
     assert "alpha" in out.stderr
 
 
-def test_example_data_regenerates_byte_for_byte(tmp_path):
+def test_example_data_regenerates_byte_for_byte(tmp_path, capsys):
+    """The script's ``main`` in this process (a process of its own would add a JAX import;
+    the console script's exit path is checked above)."""
+    import runpy
+
     script = REPO / "examples" / "make_example_data.py"
-    subprocess.run([sys.executable, str(script), "--out", str(tmp_path)], check=True,
-                   capture_output=True)
+    runpy.run_path(str(script), run_name="make_example_data")["main"](["--out", str(tmp_path)])
+    assert capsys.readouterr().out.count(" rows, sha256 ") == 3
     shipped = sorted((REPO / "examples" / "data").glob("*"))
     made = sorted(tmp_path.glob("*"))
     assert [p.name for p in made] == [p.name for p in shipped]
