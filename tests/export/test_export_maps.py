@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import json
 import math
-import subprocess
 
 import numpy as np
 import pytest
@@ -291,17 +290,18 @@ print("READBACK " + json.dumps({"corners": corners, "images": images, "links": l
 """
 
 
-def test_blender_imports_the_textures_in_place(exported):
+def test_blender_imports_the_textures_in_place(exported, tmp_path):
     """Blender's own glTF importer (bpy, ``.tools/bpy``) wires every texture to its
     Principled BSDF input with the right colour space, and at each corner of the imported
     quad samples the texel of that corner of the maps."""
-    from blender_scene import BPY_PYTHON
+    from blender_scene import BPY_PYTHON, run_in_bpy
     from testtools import tool
 
     tool("bpy", BPY_PYTHON)
     path = exported["brushed"]["files"][0]
-    run = subprocess.run([str(BPY_PYTHON), "-c", BPY_IMPORT, str(path)], capture_output=True,
-                         text=True, timeout=120)
+    script = tmp_path / "bpy_import.py"
+    script.write_text(BPY_IMPORT)
+    run = run_in_bpy(BPY_PYTHON, script, [path], tmp_path, timeout=120)
     assert run.returncode == 0, run.stderr[-2000:]
     got = json.loads(next(x for x in run.stdout.splitlines()
                           if x.startswith("READBACK "))[len("READBACK "):])
