@@ -4,10 +4,10 @@ One server for the module (its own runtime folder, the suite's executable cache)
 served command runs as a user runs it, ``python -m microfit.cli`` in a subprocess, and is
 compared with the same command run in-process (``microfit.cli.main(argv)`` in this test
 process, which never asks a server; each extra interpreter would cost a JAX import) in a twin
-folder (same relative names, so the outputs must be the same bytes). The one run that checks
-what a process says when it compiles compares with a ``MICROFIT_SERVER=off`` process instead.
-Tables are small (240 rows, one row count: the programs compile once). A run the server
-answered is told apart by the server's request count (asked in-process: ``serve --status``).
+folder (same relative names, so the outputs must be the same bytes). What a process of its
+own says when it compiles is tests/cli/test_cli.py's (cold and warm fits). Tables are small
+(240 rows, one row count: the programs compile once). A run the server answered is told
+apart by the server's request count (asked in-process: ``serve --status``).
 """
 
 from __future__ import annotations
@@ -116,18 +116,15 @@ def _strip_times(value):
     return value
 
 
-def _both(args, server, twins, capsys, *, answered=True, process=False):
-    """``args`` with the server in A, then in-process in B (``process``: in a process of its
-    own under ``MICROFIT_SERVER=off``). ``answered``: whether the server runs it (else the
-    client answers it alone: --help, --version, a usage error of a microfit subcommand, before
-    any server is asked)."""
+def _both(args, server, twins, capsys, *, answered=True):
+    """``args`` with the server in A, then in-process in B. ``answered``: whether the server
+    runs it (else the client answers it alone: --help, --version, a usage error of a microfit
+    subcommand, before any server is asked)."""
     a, b = twins
     before = _served_count(server, capsys)
     served = _run(args, server, a)
     assert _served_count(server, capsys) == before + answered, (
         "the server did not answer" if answered else "the server answered")
-    if process:
-        return served, _run(args, dict(server, MICROFIT_SERVER="off"), b)
     return served, _in_process(args, b, capsys)
 
 
@@ -303,17 +300,17 @@ def test_every_subcommand_served_is_the_in_process_run(inputs, server, args, ans
 
 def test_a_served_run_that_compiles_says_so(server, twins, capsys):
     """A configuration no other test here fits: the server compiles it and says so on
-    stderr, as a process that compiles does (the ``MICROFIT_SERVER=off`` process after it
-    loads it from the executable cache); each run says so if and only if it compiled."""
+    stderr, as a process that compiles does (a process says so if and only if it compiled:
+    tests/cli/test_cli.py's cold and warm fits); the in-process twin, which loads it from the
+    executable cache, writes the same fit but for the times and counts."""
     args = ["fit", "t.csv", "--masking", "smith-separable", "--loss", "relative", "-o",
             "cold.json"]
-    served, local = _both(args, server, twins, capsys, process=True)
-    compiles = []
-    for run, folder in zip((served, local), twins):
-        assert run.returncode == 0, run.stderr
-        compiles.append(json.loads((folder / "cold.json").read_text())["fit"]["compiles"])
-        assert ("microfit: compiling" in run.stderr) == (compiles[-1] > 0), run.stderr
-    assert compiles[0] > 0
+    served, local = _both(args, server, twins, capsys)
+    assert served.returncode == local.returncode == 0, (served.stderr, local.stderr)
+    docs = [json.loads((folder / "cold.json").read_text()) for folder in twins]
+    assert docs[0]["fit"]["compiles"] > 0
+    assert "microfit: compiling" in served.stderr, served.stderr
+    assert _strip_times(docs[0]) == _strip_times(docs[1])
 
 
 def test_each_request_has_its_own_temporary_folder(server, inputs, tmp_path, capsys):
