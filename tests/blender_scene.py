@@ -96,7 +96,8 @@ answers = os.fdopen(int(sys.argv[1]), "w")
 saved = os.dup(1), os.dup(2)
 for line in sys.stdin:
     job = json.loads(line)
-    out, err = (os.open(job[k], os.O_WRONLY | os.O_CREAT | os.O_TRUNC) for k in ("stdout", "stderr"))
+    out, err = (os.open(job[k], os.O_WRONLY | os.O_CREAT | os.O_TRUNC)
+                for k in ("stdout", "stderr"))
     os.dup2(out, 1)
     os.dup2(err, 2)
     status = 0
