@@ -18,8 +18,9 @@ import render_scene as rs
 
 import microfit
 from microfit.export import mitsuba as mts
+from helpers import require_module
 
-mi = pytest.importorskip("mitsuba", reason="pip install mitsuba (README test setup)")
+mi = require_module("mitsuba", "pip install -e '.[dev]' (README install command)")
 
 #: Mitsuba against microfit's render of the same (target) model, per shape.
 BOUND_TARGET = {"sphere": 0.01, "obj": 0.04}

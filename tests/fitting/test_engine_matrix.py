@@ -15,6 +15,7 @@ import pytest
 import microfit
 from microfit.frames import uniform_hemisphere
 from microfit.maps import SolverConfig, fit_texels
+from microfit.solve import StackedFit
 
 ROWS, NOISE = 64, 0.05  # (64 rows: the row bucket of tests/fitting/test_batch_engine.py)
 
@@ -85,6 +86,14 @@ def test_entry_points_agree(problem):
         assert np.all(d < tol * se), (problem, p, np.max(d / se))
         np.testing.assert_allclose(tx.stderr[p], se, rtol=1e-2 if dtype == "float32" else 1e-3,
                                    err_msg=f"{problem}: fit_texels {p}")
+    # One stacked record from every engine, and one variance inflation factor: the verdict's
+    # of the re-linearised lane solutions is the lane engine's own; the general optimum's
+    # (within 0.05 SE of it) nearly so. (Anisotropic: the lane variables mix the model's.)
+    assert type(ref.fit) is type(lanes.fit) is type(tx) is StackedFit
+    if not model.anisotropic:
+        np.testing.assert_allclose(lanes.max_vif, tx.max_vif,
+                                   rtol=1e-3 if dtype == "float32" else 1e-6, err_msg=problem)
+        np.testing.assert_allclose(ref.max_vif, lanes.max_vif, rtol=2e-2, err_msg=problem)
 
 
 def test_single_fit_and_fixed_parameter_agree_with_the_batch():
