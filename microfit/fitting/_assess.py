@@ -259,8 +259,9 @@ def _n_effective(n_res, absolute, weights):
 
 def _judge_outputs(outs, layout, n_res, absolute, n_eff, step_tol, allow_max_steps):
     """:func:`microfit.solve.judge` of the solver outputs ``outs`` (tables of ``n_res``
-    residuals, ``n_eff`` of them carrying noise), one call for all."""
-    z = np.stack([np.asarray(o.z, np.float64) for o in outs])
+    residuals, ``n_eff`` of them carrying noise), one call for all (in the solutions' own
+    dtype, which decides judge's float32 tolerances)."""
+    z = np.stack([np.asarray(o.z) for o in outs])
     return judge(z, np.stack([np.asarray(o.jtj) for o in outs]),
                  np.stack([np.asarray(o.g) for o in outs]),
                  np.array([np.asarray(o.rss) for o in outs]),
