@@ -21,8 +21,8 @@ from ..model import geometry
 from ..solve.constants import LOG_FLOOR, floor_eps
 from .. import cache
 
-__all__ = ["LOG_FLOOR", "COARSE_SIZE", "BATCH_AXES", "gather_lanes", "CHUNK_ROWS", "Problem", "Chunks",
-           "prepare", "prepare_chunks", "prepare_stacked", "host_terms", "subsample",
+__all__ = ["LOG_FLOOR", "COARSE_SIZE", "BATCH_AXES", "gather_lanes", "CHUNK_ROWS", "Problem",
+           "Chunks", "prepare", "prepare_chunks", "prepare_stacked", "host_terms", "subsample",
            "subsample_rows", "to_device", "bucket_size", "MIN_BUCKET", "MIN_TABLES"]
 
 #: (``LOG_FLOOR``, the default log floor relative to each channel's largest value, is

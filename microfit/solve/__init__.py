@@ -7,7 +7,8 @@ effective degrees of freedom, covariance, the delta method; batched over a leadi
 the lack-of-fit test (:mod:`.lackfit`; batched over tables or texels, :mod:`.lackfit_batch`);
 the lane engine for many small tables (:mod:`.lanes`: its step loop; :mod:`.lane_records`,
 :mod:`.lane_model`, :mod:`.lane_start`, :mod:`.lane_verdict`; its algebra :mod:`.arrow`, its
-runner :func:`run_lanes`); the record of many fits at once (:mod:`.stacked`). ``fitting`` and ``maps`` import this package; it imports neither.
+runner :func:`run_lanes`); the record of many fits at once (:mod:`.stacked`). ``fitting``
+and ``maps`` import this package; it imports neither.
 """
 
 from . import constants as constants
@@ -26,5 +27,6 @@ from .verdict import delta_covariance as delta_covariance
 from .verdict import judge as judge
 
 __all__ = ["constants", "lackfit", "lackfit_batch", "verdict", "LOG_FLOOR", "floor_eps",
-           "wrap_rotation", "Verdict", "delta_covariance", "judge", "SolverConfig", "TexelFit", "StackedFit",
+           "wrap_rotation", "Verdict", "delta_covariance", "judge", "SolverConfig", "TexelFit",
+           "StackedFit",
            "run_lanes"]

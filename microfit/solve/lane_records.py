@@ -1,9 +1,10 @@
 """The shapes and records of the lane engine (:mod:`microfit.solve.lanes`).
 
 Its settings (:class:`SolverConfig`, one compiled program each), the names of its solver
-variables (:func:`free_names`), its result (:class:`TexelFit`, the stacked record :class:`~.stacked.StackedFit`), and the two records a lane
-carries through the step loop: its data (:class:`LaneData`) and its Levenberg-Marquardt state
-(:class:`LaneState`; Levenberg 1944, Marquardt 1963).
+variables (:func:`free_names`), its result (:class:`TexelFit`, the stacked record
+:class:`~.stacked.StackedFit`), and the two records a lane carries through the step loop: its
+data (:class:`LaneData`) and its Levenberg-Marquardt state (:class:`LaneState`; Levenberg
+1944, Marquardt 1963).
 """
 
 from __future__ import annotations
