@@ -124,8 +124,9 @@ def verdict_diagnostics(n_residuals, n_effective, n_free, dof, rank, condition, 
     )
 
 
-#: :func:`assess`'s ``lack`` default: the test computed from ``rows``.
-FROM_ROWS = "from rows"
+#: :func:`assess`'s ``lack`` default: the test computed from ``rows`` (a record of its own
+#: is a dict or ``None``).
+FROM_ROWS = object()
 
 
 def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, fixed=None,
@@ -178,7 +179,7 @@ def assess(out, table, layout, step_tol, allow_max_steps=False, *, model=None, f
             f"J^T J has rank {rank} < {n_keep} free parameters (condition "
             f"{condition:.3g}): the data do not determine " + "; ".join(undetermined))
 
-    if isinstance(lack, str):  # (FROM_ROWS)
+    if lack is FROM_ROWS:
         lack = lack_of_fit(float(out.rss), n_res, dof, absolute, rows)
     lack_fails = bool(lack is not None and lack["flag"] == FAIL)
     converged = bool(v.converged and not lack_fails)
