@@ -18,8 +18,8 @@ from typing import NamedTuple
 
 import jax.numpy as jnp
 
-__all__ = ["cholesky", "cho_solve", "inverse", "Normal", "solve_arrow", "inverse_diag",
-           "inverse_parts"]
+__all__ = ["cholesky", "cho_solve", "inverse", "Normal", "solve_arrow", "solve_damped",
+           "diagonal", "quadratic", "inverse_diag", "inverse_parts", "Newton", "newton"]
 
 
 def cholesky(a):
@@ -71,21 +71,49 @@ class Normal(NamedTuple):
     gc: list
 
 
+def diagonal(nrm):
+    """The diagonal of ``N``: the shared part (s) and each channel's colour part (k)."""
+    return ([nrm.A[i][i] for i in range(len(nrm.A))],
+            [[d[i][i] for i in range(len(d))] for d in nrm.D])
+
+
+def quadratic(nrm, step_s, step_c):
+    """``h^T N h + 2 h^T g`` for the step ``h = (step_s, step_c)``: minus the reduction of
+    ``r^T r`` the linear model predicts for it."""
+    s = len(nrm.A)
+    out = sum((step_s[i] * (nrm.A[i][j] * step_s[j]) for i in range(s) for j in range(s)), 0.0)
+    out = out + sum((2.0 * step_s[i] * nrm.gs[i] for i in range(s)), 0.0)
+    for b, d, g, hc in zip(nrm.B, nrm.D, nrm.gc, step_c):
+        k = len(d)
+        out = out + sum((2.0 * step_s[i] * b[i][m] * hc[m] for i in range(s) for m in range(k)),
+                        0.0)
+        out = out + sum((hc[i] * d[i][j] * hc[j] for i in range(k) for j in range(k)), 0.0)
+        out = out + sum((2.0 * hc[m] * g[m] for m in range(k)), 0.0)
+    return out
+
+
 def solve_arrow(nrm, lam):
     """Damped step ``-(N + lam diag N)^{-1} g`` by the Schur complement of the colour blocks."""
-    s = len(nrm.A)
-    damp = 1.0 + lam
+    ds, dc = diagonal(nrm)
+    return solve_damped(nrm, ([lam * v for v in ds], [[lam * v for v in vc] for vc in dc]))
 
-    def damped(m):
-        return [[m[i][j] * (damp if i == j else 1.0) for j in range(len(m))]
+
+def solve_damped(nrm, add):
+    """Damped step ``-(N + diag(add))^{-1} g`` by the Schur complement of the colour blocks
+    (``add``: the shared part and each channel's colour part of the added diagonal)."""
+    s = len(nrm.A)
+    add_s, add_c = add
+
+    def damped(m, extra):
+        return [[m[i][j] + extra[i] if i == j else m[i][j] for j in range(len(m))]
                 for i in range(len(m))]
 
-    a = damped(nrm.A)
+    a = damped(nrm.A, add_s)
     schur = [row[:] for row in a]
     rhs = list(nrm.gs)
     d_inv, dg = [], []
-    for b, d, gc in zip(nrm.B, nrm.D, nrm.gc):
-        di = inverse(damped(d))
+    for b, d, gc, extra in zip(nrm.B, nrm.D, nrm.gc, add_c):
+        di = inverse(damped(d, extra))
         k = len(d)
         dib = [[sum(di[i][m] * b[j][m] for m in range(k)) for j in range(s)] for i in range(k)]
         dig = [sum(di[i][m] * gc[m] for m in range(k)) for i in range(k)]
@@ -104,29 +132,57 @@ def solve_arrow(nrm, lam):
 
 def inverse_diag(nrm):
     """Diagonal of ``N^{-1}`` (shared part, per-channel colour parts) via the Schur complement."""
-    diag_s, diag_c, _ = inverse_parts(nrm)
-    return diag_s, diag_c
+    out = newton(nrm)
+    return out.var_s, out.var_c
 
 
 def inverse_parts(nrm):
     """:func:`inverse_diag` and the whole shared block of ``N^{-1}`` (nested lists)."""
+    out = newton(nrm)
+    return out.var_s, out.var_c, out.shared_inv
+
+
+class Newton(NamedTuple):
+    """The undamped Gauss-Newton step ``-N^{-1} g`` and the parts of ``N^{-1}`` a verdict
+    reads, from one elimination (:func:`newton`)."""
+
+    step_s: list
+    """The step's shared part (s)."""
+    step_c: list
+    """Its colour part, per channel (k each)."""
+    var_s: list
+    """The diagonal of ``N^{-1}``, shared part."""
+    var_c: list
+    """... and per channel."""
+    shared_inv: list
+    """The shared block of ``N^{-1}`` (s x s)."""
+
+
+def newton(nrm):
+    """:class:`Newton`: the Gauss-Newton step and the diagonal and shared block of ``N^{-1}``
+    through one Schur complement of the colour blocks (``S = A - sum_c B_c D_c^-1 B_c^T``)."""
     s = len(nrm.A)
     schur = [row[:] for row in nrm.A]
+    rhs = list(nrm.gs)
     parts = []
-    for b, d in zip(nrm.B, nrm.D):
+    for b, d, gc in zip(nrm.B, nrm.D, nrm.gc):
         di = inverse(d)
         k = len(d)
         dib = [[sum(di[i][m] * b[j][m] for m in range(k)) for j in range(s)] for i in range(k)]
+        dig = [sum(di[i][m] * gc[m] for m in range(k)) for i in range(k)]
         for i in range(s):
+            rhs[i] = rhs[i] - sum(b[i][m] * dig[m] for m in range(k))
             for j in range(s):
                 schur[i][j] = schur[i][j] - sum(b[i][m] * dib[m][j] for m in range(k))
-        parts.append((di, dib))
+        parts.append((di, dib, dig))
     s_inv = inverse(schur)
+    xs = [sum(s_inv[i][j] * rhs[j] for j in range(s)) for i in range(s)]
     diag_s = [s_inv[i][i] for i in range(s)]
-    diag_c = []
-    for di, dib in parts:
+    diag_c, step_c = [], []
+    for di, dib, dig in parts:
         k = len(di)
         # (D^-1 + D^-1 B^T S^-1 B D^-1)_ii
         diag_c.append([di[i][i] + sum(dib[i][p] * s_inv[p][q] * dib[i][q]
                                       for p in range(s) for q in range(s)) for i in range(k)])
-    return diag_s, diag_c, s_inv
+        step_c.append([-(dig[i] - sum(dib[i][j] * xs[j] for j in range(s))) for i in range(k)])
+    return Newton([-x for x in xs], step_c, diag_s, diag_c, s_inv)

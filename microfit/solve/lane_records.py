@@ -104,15 +104,16 @@ class LaneData(NamedTuple):
 
 
 class LaneState(NamedTuple):
-    """Levenberg-Marquardt state of one lane: the accepted point (``shared``, ``colour``,
-    its ``rss`` and normal equations ``nrm``), the pending candidate, the damping, ``done``."""
+    """Levenberg-Marquardt state of one lane between two passes (the one rule's,
+    :mod:`microfit.solve.lm`): the accepted point (``shared``, ``colour``), its ``rss`` and
+    normal equations ``nrm``, the damping ``mu`` and its growth factor ``nu``, ``done``, and
+    the passes so far (the first only evaluates the start)."""
 
     shared: jax.Array
     colour: dict
     rss: jax.Array
     nrm: Normal
-    cand_shared: jax.Array
-    cand_colour: dict
-    lam: jax.Array
+    mu: jax.Array
+    nu: jax.Array
     done: jax.Array
     steps: jax.Array

@@ -14,6 +14,7 @@ from .arrow import Normal
 from .constants import LANE_ALPHAS, floor_eps
 from .lane_model import basis
 from .lane_records import LaneData, LaneState, free_names
+from .lm import DAMPING, FIXED_FACTORS
 
 __all__ = ["ISOTROPIC_START", "grid_candidates", "start_lane"]
 
@@ -135,6 +136,7 @@ def start_lane(y, weight, geo, cands, *, config):
     colour0, _ = _colour_start(model, shared0, lane, ypos, n_ch)
     zeros = jax.tree_util.tree_map(jnp.zeros_like,
                                    _normal_terms_shape(shared0, n_ch, len(names), dtype))
-    state = LaneState(shared0, colour0, jnp.asarray(jnp.inf, dtype), zeros, shared0, colour0,
-                   jnp.asarray(1e-3, dtype), jnp.asarray(False), jnp.asarray(0, jnp.int32))
+    state = LaneState(shared0, colour0, jnp.asarray(jnp.inf, dtype), zeros,
+                      jnp.asarray(DAMPING, dtype), jnp.asarray(FIXED_FACTORS.grow, dtype),
+                      jnp.asarray(False), jnp.asarray(0, jnp.int32))
     return state, (lane.y, lane.weight, lane.eps), _dof(model, lane, ypos)

@@ -12,14 +12,14 @@ from __future__ import annotations
 
 import jax.numpy as jnp
 
-from .arrow import Normal, inverse_parts, solve_arrow
+from .arrow import Normal, newton
 from .constants import wrap_rotation
 from .lane_model import polar, residuals, to_params
 from .lane_records import LaneData, TexelFit, free_names
 from .verdict import step_rule, step_tolerance
 
 __all__ = ["MAX_VIF", "MAX_LOG_ALPHA_SE", "MAX_COLOUR_SE", "MAX_ROTATION_SE", "held_on_bound",
-           "hold", "lane_result"]
+           "hold", "gn_small", "lane_result"]
 
 #: A texel is identifiable when every variance inflation factor of its equilibrated
 #: ``J^T J`` is below this, every log-roughness variable has a standard error below
@@ -64,14 +64,12 @@ def hold(nrm, held):
     return Normal(nrm.A, B, D, nrm.gs, gc)
 
 
-def _gn_small(nrm, var, s2, tol):
+def gn_small(gn, s2, tol):
     """The convergence rule of every entry point (:func:`microfit.solve.verdict.step_rule`)
-    on the undamped Gauss-Newton step (``var``: the diagonal of ``N^{-1}``,
-    :func:`~.arrow.inverse_parts`; float32 lanes at :func:`~.verdict.step_tolerance`)."""
-    st_s, st_c = solve_arrow(nrm, jnp.zeros_like(s2))
-    var_s, var_c = var
-    step = jnp.stack(list(st_s) + [d for dc in st_c for d in dc])
-    sd = jnp.sqrt(jnp.maximum(s2 * jnp.stack(list(var_s) + [v for vc in var_c for v in vc]),
+    on the undamped Gauss-Newton step (``gn``: :func:`~.arrow.newton` of the held normal
+    equations; float32 lanes at :func:`~.verdict.step_tolerance`)."""
+    step = jnp.stack(list(gn.step_s) + [d for dc in gn.step_c for d in dc])
+    sd = jnp.sqrt(jnp.maximum(s2 * jnp.stack(list(gn.var_s) + [v for vc in gn.var_c for v in vc]),
                               0.0))
     ok, _, _ = step_rule(step, sd, jnp.zeros_like(step), jnp.zeros(step.shape, bool),
                          step_tolerance(tol, s2.dtype), s2.dtype, xp=jnp)
@@ -93,8 +91,9 @@ def _finish(model, state, dof, step_tol):
     nrm, rss = hold(state.nrm, held), state.rss
     n_ch = len(nrm.D)
     s2 = rss / dof
-    var_s, var_c, shared_inv = inverse_parts(nrm)
-    converged = _gn_small(nrm, (var_s, var_c), s2, step_tol) & jnp.isfinite(rss)
+    gn = newton(nrm)
+    var_s, var_c, shared_inv = gn.var_s, gn.var_c, gn.shared_inv
+    converged = gn_small(gn, s2, step_tol) & jnp.isfinite(rss)
     # Variance inflation factors of the equilibrated matrix E N E (E = diag N^-1/2):
     # (E N E)^-1_ii = N_ii (N^-1)_ii.
     vifs = jnp.stack([v * nrm.A[i][i] for i, v in enumerate(var_s)]

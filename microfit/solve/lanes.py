@@ -15,9 +15,13 @@ LAPACK call per step is slow on small matrices (jax#1139). Here, for each lane:
    the best candidate per lane, refined by a parabola along log alpha, starts the solve
    (:mod:`.lane_start`).
 3. **Levenberg-Marquardt steps in a** ``lax.while_loop`` **with a per-lane** ``done``
-   **mask**, one linearisation each, until the lane converges or reaches its step cap; a
-   step that raised the objective is taken back and the damping raised. A lane is done once
-   its proposed step is below ``step_tol`` standard errors. A colour on its bound (0 or 1,
+   **mask**, one linearisation each, until the lane converges or reaches its step cap, by
+   the one Levenberg-Marquardt rule of every entry point (:mod:`microfit.solve.lm`: the
+   floored Marquardt damping, the gain ratio, the stopping tests, with Marquardt's fixed
+   damping factors, :data:`~microfit.solve.lm.FIXED_FACTORS`; the dense normal equations of
+   :func:`microfit.fit` use the same functions with Nielsen's update). A lane stops
+   once its Gauss-Newton step is below ``step_tol`` standard errors (the verdict's test,
+   so a stopped lane is a converged one). A colour on its bound (0 or 1,
    the gradient pointing out) is held there, as the general engine holds an entry on its
    bound: the step and covariance are conditional on it
    (:func:`~.lane_verdict.held_on_bound`). This module: the step loop and its two passes.
@@ -67,7 +71,7 @@ import jax
 import jax.numpy as jnp
 
 from ..model import geometry
-from .arrow import solve_arrow
+from .arrow import diagonal, newton, quadratic, solve_damped
 from .constants import LANE_ALPHA_MIN
 from .constants import LOG_FLOOR as LOG_FLOOR
 from .lane_model import basis as basis
@@ -85,7 +89,8 @@ from .lane_verdict import MAX_COLOUR_SE as MAX_COLOUR_SE
 from .lane_verdict import MAX_LOG_ALPHA_SE as MAX_LOG_ALPHA_SE
 from .lane_verdict import MAX_ROTATION_SE as MAX_ROTATION_SE
 from .lane_verdict import MAX_VIF as MAX_VIF
-from .lane_verdict import held_on_bound, hold, lane_result
+from .lane_verdict import gn_small, held_on_bound, hold, lane_result
+from .lm import ATOL, FIXED_FACTORS, RTOL, damping_scale, gain_update, stopped
 
 __all__ = ["SolverConfig", "TexelFit", "free_names", "to_params", "basis", "linearise",
            "fit_lanes", "fit_lanes_impl", "LOG_FLOOR", "LANE_CHUNK"]
@@ -93,39 +98,21 @@ __all__ = ["SolverConfig", "TexelFit", "free_names", "to_params", "basis", "line
 #: Lanes vmapped together inside the solver program (a chunk's intermediates stay in cache).
 LANE_CHUNK = 128
 
-#: Largest damping of a step that may count as converged (a Gauss-Newton step within ~10 %).
-NEAR_GN_DAMPING = 0.1
-
-#: Steps of the first pass, in which every lane takes part (:func:`fit_lanes_impl`): the step
-#: counts that finish ~99 % of GGX lanes on bench_maps' tables (the fixed counts of before).
-FIRST_PASS_STEPS = {("ggx", False): 7, ("ggx", True): 8, ("beckmann", False): 14,
+#: Steps of the first pass, in which every lane takes part (:func:`fit_lanes_impl`). On
+#: bench_maps' 4,096 GGX texels (float64) the one rule stops 85.6 % of the isotropic lanes
+#: within 6 steps (96.3 % within 7) and 99.85 % of the anisotropic within 8; a chunk runs as
+#: long as its slowest lane, so a short first pass and a larger second one cost less.
+FIRST_PASS_STEPS = {("ggx", False): 6, ("ggx", True): 8, ("beckmann", False): 14,
                     ("beckmann", True): 20}
 
 #: Share of the lanes the second pass takes (the lanes not done after the first).
-STRAGGLER_SHARE = 1.0 / 8.0
+STRAGGLER_SHARE = 1.0 / 6.0
 
 #: Largest change of a shared variable in one step (log alpha: a factor e; rotation: rad).
 MAX_STEP = 0.5
 
 #: Bounds of the solver variables (log alpha; colours in [0, 1]).
 LOG_ALPHA_BOUNDS = (math.log(LANE_ALPHA_MIN), 0.0)
-
-
-def _step_small(st_s, st_c, nrm, s2, tol):
-    """In-loop test: the step just taken, in units of each variable's conditional standard
-    error ``s / sqrt(N_ii)`` (smaller than its marginal one, so the test is the stricter)."""
-    ok = jnp.asarray(True)
-    for i, d in enumerate(st_s):
-        ok &= d * d * nrm.A[i][i] <= tol**2 * s2
-    for dc, dd in zip(st_c, nrm.D):
-        for i, d in enumerate(dc):
-            ok &= d * d * dd[i][i] <= tol**2 * s2
-    return ok
-
-
-def _flat(sh_step, col_step, names):
-    return sh_step, {n: jnp.stack([col_step[c][m] for c in range(len(col_step))])
-                     for m, n in enumerate(names)}
 
 
 def _take_step(model, shared, colour, d_sh, d_col):
@@ -146,35 +133,66 @@ def _take_step(model, shared, colour, d_sh, d_col):
                     for n in colour}
 
 
+def _held(state, names):
+    """The normal equations of the lane's accepted point with its colours on their bounds
+    held (:func:`~.lane_verdict.held_on_bound`)."""
+    return hold(state.nrm, held_on_bound(state.colour, state.nrm, names))
+
+
+def _trial(model, state, names):
+    """The trial point of the next pass: the damped step of the one rule
+    (:func:`~microfit.solve.lm.damping_scale`) through the arrow structure, projected onto
+    the bounds (:func:`_take_step`), and the step taken ``(shared (s,), colour {name: (C,)})``;
+    the start itself on the first pass."""
+    held = _held(state, names)
+    ds, dc = diagonal(held)
+    n_s = len(ds)
+    scale = damping_scale(jnp.stack(ds + [v for vc in dc for v in vc]), jnp) * state.mu
+    k = len(names)
+    add = ([scale[i] for i in range(n_s)],
+           [[scale[n_s + c * k + m] for m in range(k)] for c in range(len(dc))])
+    st_s, st_c = solve_damped(held, add)
+    first = state.steps == 0
+    d_sh = jnp.where(first, 0.0, jnp.stack(st_s))
+    d_col = {n: jnp.where(first, 0.0, jnp.stack([st_c[c][m] for c in range(len(st_c))]))
+             for m, n in enumerate(names)}
+    shared, colour = _take_step(model, state.shared, state.colour, d_sh, d_col)
+    return shared, colour, (shared - state.shared,
+                            {n: colour[n] - state.colour[n] for n in names})
+
+
 def _iterate(state, data, geo, dof_raw, cap, *, config):
-    """Levenberg-Marquardt from ``state`` until the lane is done or has taken ``cap`` steps,
-    one linearisation each: a step evaluates the pending candidate, keeps it if the
-    objective did not rise (else takes it back and raises the damping), and proposes the
-    next one. A lane whose proposed step from an accepted point is nearly undamped and below
-    step_tol standard errors is done (a heavily damped step is short away from the optimum).
-    Vmapped, a finished lane is frozen while the others go on."""
+    """Levenberg-Marquardt from ``state`` by the one rule (:mod:`microfit.solve.lm`) until
+    the lane stops or has taken ``cap`` steps, one linearisation each: a pass evaluates the
+    trial point (:func:`_trial`), accepts it by its gain ratio, updates the damping, and
+    stops when the remaining Gauss-Newton step is below ``step_tol`` standard errors (the
+    verdict's test, :func:`~.lane_verdict.gn_small`) or the rule's other stopping tests hold.
+    Vmapped, a stopped lane is frozen while the others go on."""
     model = config.model
     names = free_names(model).colour
     lane = LaneData(geo, *data)
     dof = jnp.maximum(dof_raw, 1.0)
 
     def step(st):
-        rss_new, nrm_new = normal_terms(model, st.cand_shared, st.cand_colour, lane)
-        first = ~jnp.isfinite(st.rss)
-        better = (rss_new <= st.rss) & jnp.isfinite(rss_new) & ~st.done
+        shared_t, colour_t, (h_sh, h_col) = _trial(model, st, names)
+        rss_new, nrm_new = normal_terms(model, shared_t, colour_t, lane)
+        first = st.steps == 0
+        h_c = [[h_col[n][c] for n in names] for c in range(len(st.nrm.D))]
+        predicted = -quadratic(st.nrm, list(h_sh), h_c)
+        gain = gain_update(first, st.rss, rss_new, predicted, st.mu, st.nu, jnp, FIXED_FACTORS)
         pick = lambda new, old: jax.tree_util.tree_map(  # noqa: E731
-            lambda a, b: jnp.where(better, a, b), new, old)
-        shared, colour, nrm = pick((st.cand_shared, st.cand_colour, nrm_new),
-                                   (st.shared, st.colour, st.nrm))
-        rss = jnp.where(better, rss_new, st.rss)
-        lam = jnp.where(st.done | first, st.lam, jnp.where(better, st.lam * 0.3, st.lam * 8.0))
-        held = hold(nrm, held_on_bound(colour, nrm, names))
-        st_s, st_c = solve_arrow(held, lam)
-        small = _step_small(st_s, st_c, held, rss / dof, config.step_tol)
-        done = st.done | (better & small & (lam <= NEAR_GN_DAMPING)) | (lam > 1e8)
-        d_sh, d_col = _flat(jnp.stack(st_s), st_c, names)
-        cand_sh, cand_col = _take_step(model, shared, colour, d_sh, d_col)
-        return LaneState(shared, colour, rss, nrm, cand_sh, cand_col, lam, done, st.steps + 1)
+            lambda a, b: jnp.where(gain.accept, a, b), new, old)
+        shared, colour, nrm, rss = pick((shared_t, colour_t, nrm_new, rss_new),
+                                        (st.shared, st.colour, st.nrm, st.rss))
+        held = _held(st._replace(colour=colour, nrm=nrm), names)
+        ok = gn_small(newton(held), rss / dof, config.step_tol) & jnp.isfinite(rss)
+        z = jnp.concatenate([shared] + [colour[n] for n in names])
+        h = jnp.concatenate([h_sh] + [h_col[n] for n in names])
+        g = jnp.stack(list(nrm.gs) + [v for vc in nrm.gc for v in vc])
+        done = stopped(first, gain, ok, predicted, rss, step=jnp.max(jnp.abs(h)),
+                       size=1.0 + jnp.max(jnp.abs(z)), gradient=jnp.max(jnp.abs(g)),
+                       rtol=RTOL, atol=ATOL, xp=jnp)
+        return LaneState(shared, colour, rss, nrm, gain.mu, gain.nu, done, st.steps + 1)
 
     # (the first pass only evaluates the start: cap + 1 passes)
     return jax.lax.while_loop(lambda st: ~st.done & (st.steps <= cap), step, state)

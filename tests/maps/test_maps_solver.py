@@ -93,6 +93,22 @@ def test_arrow_solve_matches_dense(s, k):
         var_s, var_c = arrow.inverse_diag(nrm)
         diag = np.array([float(v) for v in var_s] + [float(v) for vc in var_c for v in vc])
         np.testing.assert_allclose(diag, np.diag(np.linalg.inv(dense)), rtol=1e-10)
+        # the one rule's pieces: an added diagonal, the Gauss-Newton step, the linear model
+        add = rng.uniform(0.1, 1.0, dense.shape[0])
+        st_s, st_c = arrow.solve_damped(nrm, ([jnp.asarray(a) for a in add[:s]],
+                                               [[jnp.asarray(a) for a in add[s + ch * k:][:k]]
+                                                for ch in range(3)]))
+        step = np.array([float(v) for v in st_s] + [float(v) for vc in st_c for v in vc])
+        np.testing.assert_allclose(step, -np.linalg.solve(dense + np.diag(add), g), rtol=1e-10)
+        gn = arrow.newton(nrm)
+        step = np.array([float(v) for v in gn.step_s] + [float(v) for vc in gn.step_c for v in vc])
+        np.testing.assert_allclose(step, -np.linalg.solve(dense, g), rtol=1e-10)
+        np.testing.assert_allclose(np.array(gn.shared_inv, float), np.linalg.inv(dense)[:s, :s],
+                                   rtol=1e-10)
+        h = rng.normal(size=dense.shape[0])
+        q = arrow.quadratic(nrm, [jnp.asarray(v) for v in h[:s]],
+                            [[jnp.asarray(v) for v in h[s + ch * k:][:k]] for ch in range(3)])
+        np.testing.assert_allclose(float(q), h @ dense @ h + 2 * h @ g, rtol=1e-10)
 
 
 def test_channel_structure_of_the_jacobian():

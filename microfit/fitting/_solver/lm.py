@@ -1,7 +1,9 @@
 """microfit's Levenberg-Marquardt on the normal equations: one pass over the data per step.
 
-One step rule (:class:`LMState`, :func:`trial_step`, :func:`advance`, written once over any
-leading lane axis, ``xp`` ``numpy`` or ``jax.numpy``), one loop: :func:`solve_pool` runs it on
+The dense half of the one rule (:mod:`microfit.solve.lm`: the damping, the gain ratio, the
+stopping rules, shared with the lane engine of :mod:`microfit.solve.lanes`):
+:class:`LMState`, :func:`trial_step`, :func:`advance`, written once over any leading lane
+axis, ``xp`` ``numpy`` or ``jax.numpy``; one loop: :func:`solve_pool` runs it on
 the host for a pool of independent problems, each pass one call of the caller's program for
 every lane's normal equations, a lane refilled with the next problem when its own stops.
 :func:`microfit.fit` is one lane (:func:`solve_host`, the normal equations summed over a
@@ -25,20 +27,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ...solve.lm import ATOL, DAMPING, DAMPING_FLOOR, RTOL, damping_scale, gain_update, stopped
 from .._residual import normal_terms
 from . import MAX_STEPS_CODES, NONFINITE, SolveOutput
 from .check import equilibrated_inv, gauss_newton_check
 
 __all__ = ["solve", "solve_host", "solve_pool", "LMState", "trial_step", "advance", "DAMPING",
-           "DAMPING_FLOOR"]
+           "DAMPING_FLOOR", "RTOL", "ATOL"]
 
-#: Initial damping ``mu`` of a solve from a start that is not known to be close.
-DAMPING = 1e-3
-
-#: Floor of Marquardt's diagonal scaling, relative to the largest diagonal entry of
-#: ``J^T J``: near a bound the transform's derivative vanishes, and without a floor that
-#: entry is undamped (the measurement behind the value: benchmarks/results/fit_solver_notes.md).
-DAMPING_FLOOR = 1e-2
+# DAMPING, DAMPING_FLOOR, RTOL, ATOL: the one rule's (:mod:`microfit.solve.lm`).
 
 
 class LMState(NamedTuple):
@@ -80,12 +77,9 @@ def start(z0, damping, xp=jnp):
 
 def trial_step(s, xp=jnp):
     """The damped step ``h`` solving ``(J^T J + mu diag(J^T J)) h = -J^T r`` (Marquardt's
-    scaling, floored at :data:`DAMPING_FLOOR`); zero on the first pass."""
+    scaling, floored: :func:`~microfit.solve.lm.damping_scale`); zero on the first pass."""
     dtype = s.z.dtype
-    tiny = xp.asarray(xp.finfo(dtype).tiny, dtype)
-    diag = xp.diagonal(s.jtj, axis1=-2, axis2=-1)
-    scale = xp.maximum(diag, DAMPING_FLOOR * xp.max(diag, axis=-1, initial=0.0)[..., None]
-                       + tiny)
+    scale = damping_scale(xp.diagonal(s.jtj, axis1=-2, axis2=-1), xp)
     damped = s.jtj + xp.eye(s.z.shape[-1], dtype=dtype) * (s.mu[..., None] * scale)[..., None, :]
     h = -xp.einsum("...ij,...j->...i", equilibrated_inv(damped, xp), s.g)
     return xp.where(_lanes(s.k == 0, h), xp.zeros_like(h), h).astype(dtype)
@@ -97,30 +91,21 @@ def advance(s, h, trial, limits, check, xp=jnp):
     stopping rules (``check``: the statistical rule, :func:`~.check.gauss_newton_check`).
     Every lane (leading axis) on its own."""
     dtype = s.z.dtype
-    tiny = xp.asarray(xp.finfo(dtype).tiny, dtype)
     p = s.z.shape[-1]
     jtj_n, g_n, rss_n = trial
     first = s.k == 0
-    z_new = s.z + h
     predicted = -(2.0 * xp.sum(h * s.g, axis=-1) + xp.einsum("...i,...ij,...j->...", h, s.jtj, h))
-    actual = s.rss - rss_n
-    gain = actual / xp.maximum(predicted, tiny)
-    accept = first | (xp.isfinite(rss_n) & (gain > 0))
-    mu_acc = xp.where(first, s.mu, s.mu * xp.maximum(1.0 / 3.0, 1.0 - (2.0 * gain - 1.0) ** 3))
-    pick = lambda new, old: xp.where(_lanes(accept, new), new, old)  # noqa: E731
-    z, jtj, g, rss = pick(z_new, s.z), pick(jtj_n, s.jtj), pick(g_n, s.g), pick(rss_n, s.rss)
+    gain = gain_update(first, s.rss, rss_n, predicted, s.mu, s.nu, xp)
+    pick = lambda new, old: xp.where(_lanes(gain.accept, new), new, old)  # noqa: E731
+    z, jtj, g, rss = pick(s.z + h, s.z), pick(jtj_n, s.jtj), pick(g_n, s.g), pick(rss_n, s.rss)
     ok, _ = check(z, jtj, g, rss)
-    step = xp.max(xp.abs(h), axis=-1, initial=0.0)
-    size = 1.0 + xp.max(xp.abs(z), axis=-1, initial=0.0)
-    small = (xp.abs(actual) <= limits.rtol * rss) & (predicted <= limits.rtol * rss) & (
-        step <= limits.rtol * size)
-    stalled = step <= 1e-15 * size
-    gradient_small = xp.max(xp.abs(g), axis=-1, initial=0.0) <= limits.atol
-    done = xp.where(first, ok | gradient_small | (p == 0),
-                    (accept & (ok | small)) | gradient_small | stalled)
+    done = stopped(first, gain, ok | (p == 0), predicted, rss,
+                   step=xp.max(xp.abs(h), axis=-1, initial=0.0),
+                   size=1.0 + xp.max(xp.abs(z), axis=-1, initial=0.0),
+                   gradient=xp.max(xp.abs(g), axis=-1, initial=0.0), rtol=limits.rtol,
+                   atol=limits.atol, xp=xp)
     return LMState(z=z.astype(dtype), jtj=jtj.astype(dtype), g=g.astype(dtype),
-                   rss=xp.asarray(rss, dtype), mu=xp.where(accept, mu_acc, s.mu * s.nu).astype(dtype),
-                   nu=xp.where(accept, 2.0, 2.0 * s.nu).astype(dtype), k=s.k + 1, done=done)
+                   rss=xp.asarray(rss, dtype), mu=gain.mu, nu=gain.nu, k=s.k + 1, done=done)
 
 
 def _output(s, xp):
