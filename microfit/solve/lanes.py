@@ -20,10 +20,10 @@ LAPACK call per step is slow on small matrices (jax#1139). Here, for each lane:
    floored Marquardt damping, the gain ratio, the stopping tests, with Marquardt's fixed
    damping factors, :data:`~microfit.solve.lm.FIXED_FACTORS`; the dense normal equations of
    :func:`microfit.fit` use the same functions with Nielsen's update). A lane stops
-   once its Gauss-Newton step is below ``step_tol`` standard errors (the verdict's test,
-   so a stopped lane is a converged one). A colour on its bound (0 or 1,
-   the gradient pointing out) is held there, as the general engine holds an entry on its
-   bound: the step and covariance are conditional on it
+   once its Gauss-Newton step is below ``step_tol`` standard errors (the verdict's test:
+   a lane stopped by it is a converged one) or by the rule's other stopping tests. A colour
+   on its bound (0 or 1, the gradient pointing out) is held there, as the general engine
+   holds an entry on its bound: the step and covariance are conditional on it
    (:func:`~.lane_verdict.held_on_bound`). This module: the step loop and its two passes.
    Anisotropic roughness is solved for in ``(ln alpha, d cos 2 phi, d sin 2 phi)``
    (:func:`~.lane_records.free_names`), which has no singularity at isotropy, from a

@@ -7,8 +7,9 @@ host loop over row chunks or over a pool of tables), :func:`microfit.maps.fit_te
 lanes). The two differ only in their linear algebra (how ``J^T J`` is stored and solved) and
 in where the loop runs; each step is damped (:func:`damping_scale`), accepted and its
 damping updated (:func:`gain_update`, by one of two measured :class:`Schedule` s), and
-stopped (:func:`stopped`) by the functions below, written once over any leading lane axis (``xp``: ``numpy`` or ``jax.numpy``). The
-statistical test that ends a solve is the verdict's (:func:`.verdict.step_rule`).
+stopped (:func:`stopped`) by the functions below, written once over any leading lane axis
+(``xp``: ``numpy`` or ``jax.numpy``). The statistical test that ends a solve is the
+verdict's (:func:`.verdict.step_rule`).
 
 References
 ----------
