@@ -8,8 +8,8 @@ buckets (:data:`~._problem.MIN_TABLES`), so batches of similar sizes share their
 That is the general engine (``engine="general"``). Batches the per-texel engine of
 :mod:`microfit.maps` serves (the log loss, Schlick Fresnel, no fixed parameters, sigma or
 weights; :func:`._texel_batch.unsupported`) run on it instead (``engine="auto"``, the default):
-texels in lanes, a fixed number of steps, every table assessed as the general engine assesses
-it, and the tables it leaves unconverged solved again by the general engine.
+texels in lanes, each until it converges or reaches its step cap by the same rule, every table
+assessed as the general engine assesses it, and the tables it leaves unconverged solved again by the general engine.
 """
 
 from __future__ import annotations
@@ -94,7 +94,8 @@ def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float6
     per table: batches are meant for many small tables).
 
     ``engine="texels"`` fits the batch with the per-texel engine of :mod:`microfit.maps`
-    (tables in vmapped lanes, a fixed number of Levenberg-Marquardt steps, the normal
+    (tables in vmapped lanes, Levenberg-Marquardt by the rule of every solve,
+    :mod:`microfit.solve.lm`, each lane until it converges or reaches its step cap, the normal
     equations solved through their structure; :mod:`._texel_batch`), and assesses every
     table as the general engine does (covariance, convergence rule). It serves the log loss
     with the default floor, Schlick Fresnel, no fixed parameters, no sigma or weights,
