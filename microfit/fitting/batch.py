@@ -9,7 +9,8 @@ That is the general engine (``engine="general"``). Batches the per-texel engine 
 :mod:`microfit.maps` serves (the log loss, Schlick Fresnel, no fixed parameters, sigma or
 weights; :func:`._texel_batch.unsupported`) run on it instead (``engine="auto"``, the
 default): texels in lanes, each until it converges or reaches its step cap by the same rule,
-every table assessed as the general engine assesses it, and the tables it leaves unconverged solved again by the general engine.
+every table assessed as the general engine assesses it, and the tables it leaves unconverged
+solved again by the general engine.
 """
 
 from __future__ import annotations
