@@ -36,7 +36,7 @@ from ._layout import as_fixed, layout_for
 from ._pool import pool_lm, pool_optx
 from ._problem import MIN_TABLES, bucket_size, prepare_stacked
 from ._solver import POOL, Limits, stacked_terms_at
-from ._solver.lm import DAMPING
+from ._solver.lm import ATOL, DAMPING, RTOL
 from ._texel_batch import (COMPILE_SECONDS, ENGINES, TEXEL_ALPHA_MIN, assess_one,
                            assess_stacked, canonical_axes, fit_texel_batch,
                            linearise_stacked, stack_tables, take_rows, unsupported)
@@ -86,8 +86,8 @@ class BatchFitResult:
         return len(self.fit.converged)
 
 
-def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float64", rtol=1e-8,
-              atol=1e-10, max_steps=256, chunk_steps=8, pool=POOL, step_tol=0.01,
+def fit_batch(tables, model, loss="log", fix=None, *, solver="lm", dtype="float64", rtol=RTOL,
+              atol=ATOL, max_steps=256, chunk_steps=8, pool=POOL, step_tol=0.01,
               log_floor=None, engine="auto"):
     """Fit ``model`` to each of ``tables`` (equal sizes and channels), all at once.
 

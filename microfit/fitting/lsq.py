@@ -43,7 +43,7 @@ from ._layout import Layout, as_fixed, layout_for, pack_jit
 from ._problem import COARSE_SIZE, LOG_FLOOR, Chunks, prepare, prepare_chunks, subsample
 from ._residual import objective_jit
 from ._solver import MAX_STEPS_CODES, SOLVERS, SUCCESS, Limits, solve, solve_chunks
-from ._solver.lm import DAMPING
+from ._solver.lm import ATOL, DAMPING, RTOL
 from .losses import LOSSES, downweighted, robust_start
 from .result import FitResult
 
@@ -113,8 +113,8 @@ def fit(
     starts=3,
     coarse=COARSE_SIZE,
     dtype="float64",
-    rtol=1e-8,
-    atol=1e-10,
+    rtol=RTOL,
+    atol=ATOL,
     max_steps=256,
     log_floor=None,
     robust_scale=None,
