@@ -98,20 +98,23 @@ def solve_arrow(nrm, lam):
     return solve_damped(nrm, ([lam * v for v in ds], [[lam * v for v in vc] for vc in dc]))
 
 
-def solve_damped(nrm, add):
-    """Damped step ``-(N + diag(add))^{-1} g`` by the Schur complement of the colour blocks
-    (``add``: the shared part and each channel's colour part of the added diagonal)."""
+def _eliminate(nrm, add=None):
+    """The Schur complement ``S = A - sum_c B_c D_c^-1 B_c^T`` of the colour blocks, the
+    reduced right-hand side ``gs - sum_c B_c D_c^-1 gc`` and each channel's ``(D_c^-1,
+    D_c^-1 B_c^T, D_c^-1 gc)``; ``add`` (optional): a diagonal added to ``N`` first (its
+    shared part and each channel's colour part)."""
     s = len(nrm.A)
-    add_s, add_c = add
 
     def damped(m, extra):
+        if extra is None:
+            return m
         return [[m[i][j] + extra[i] if i == j else m[i][j] for j in range(len(m))]
                 for i in range(len(m))]
 
-    a = damped(nrm.A, add_s)
-    schur = [row[:] for row in a]
+    add_s, add_c = add if add is not None else (None, [None] * len(nrm.D))
+    schur = [row[:] for row in damped(nrm.A, add_s)]
     rhs = list(nrm.gs)
-    d_inv, dg = [], []
+    parts = []
     for b, d, gc, extra in zip(nrm.B, nrm.D, nrm.gc, add_c):
         di = inverse(damped(d, extra))
         k = len(d)
@@ -121,13 +124,22 @@ def solve_damped(nrm, add):
             rhs[i] = rhs[i] - sum(b[i][m] * dig[m] for m in range(k))
             for j in range(s):
                 schur[i][j] = schur[i][j] - sum(b[i][m] * dib[m][j] for m in range(k))
-        d_inv.append(di)
-        dg.append((dib, dig))
-    step_s = cho_solve(cholesky(schur), rhs)
-    step_c = [[dig[i] - sum(dib[i][j] * step_s[j] for j in range(s)) for i in range(len(dig))]
-              for dib, dig in dg]
-    neg = lambda v: [-x for x in v]  # noqa: E731
-    return neg(step_s), [neg(v) for v in step_c]
+        parts.append((di, dib, dig))
+    return schur, rhs, parts
+
+
+def _colour_steps(parts, xs):
+    """Each channel's colour step ``-(D^-1 gc - D^-1 B^T xs)`` given the shared ``xs``."""
+    return [[-(dig[i] - sum(dib[i][j] * xs[j] for j in range(len(xs))))
+             for i in range(len(dig))] for _, dib, dig in parts]
+
+
+def solve_damped(nrm, add):
+    """Damped step ``-(N + diag(add))^{-1} g`` by the Schur complement of the colour blocks
+    (``add``: the shared part and each channel's colour part of the added diagonal)."""
+    schur, rhs, parts = _eliminate(nrm, add)
+    xs = cho_solve(cholesky(schur), rhs)
+    return [-x for x in xs], _colour_steps(parts, xs)
 
 
 def inverse_diag(nrm):
@@ -160,29 +172,14 @@ class Newton(NamedTuple):
 
 def newton(nrm):
     """:class:`Newton`: the Gauss-Newton step and the diagonal and shared block of ``N^{-1}``
-    through one Schur complement of the colour blocks (``S = A - sum_c B_c D_c^-1 B_c^T``)."""
-    s = len(nrm.A)
-    schur = [row[:] for row in nrm.A]
-    rhs = list(nrm.gs)
-    parts = []
-    for b, d, gc in zip(nrm.B, nrm.D, nrm.gc):
-        di = inverse(d)
-        k = len(d)
-        dib = [[sum(di[i][m] * b[j][m] for m in range(k)) for j in range(s)] for i in range(k)]
-        dig = [sum(di[i][m] * gc[m] for m in range(k)) for i in range(k)]
-        for i in range(s):
-            rhs[i] = rhs[i] - sum(b[i][m] * dig[m] for m in range(k))
-            for j in range(s):
-                schur[i][j] = schur[i][j] - sum(b[i][m] * dib[m][j] for m in range(k))
-        parts.append((di, dib, dig))
+    through one Schur complement of the colour blocks (:func:`_eliminate`)."""
+    schur, rhs, parts = _eliminate(nrm)
+    s = len(schur)
     s_inv = inverse(schur)
     xs = [sum(s_inv[i][j] * rhs[j] for j in range(s)) for i in range(s)]
     diag_s = [s_inv[i][i] for i in range(s)]
-    diag_c, step_c = [], []
-    for di, dib, dig in parts:
-        k = len(di)
-        # (D^-1 + D^-1 B^T S^-1 B D^-1)_ii
-        diag_c.append([di[i][i] + sum(dib[i][p] * s_inv[p][q] * dib[i][q]
-                                      for p in range(s) for q in range(s)) for i in range(k)])
-        step_c.append([-(dig[i] - sum(dib[i][j] * xs[j] for j in range(s))) for i in range(k)])
-    return Newton([-x for x in xs], step_c, diag_s, diag_c, s_inv)
+    # (D^-1 + D^-1 B^T S^-1 B D^-1)_ii
+    diag_c = [[di[i][i] + sum(dib[i][p] * s_inv[p][q] * dib[i][q]
+                              for p in range(s) for q in range(s)) for i in range(len(di))]
+              for di, dib, _ in parts]
+    return Newton([-x for x in xs], _colour_steps(parts, xs), diag_s, diag_c, s_inv)
