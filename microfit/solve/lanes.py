@@ -100,8 +100,10 @@ LANE_CHUNK = 128
 
 #: Steps of the first pass, in which every lane takes part (:func:`fit_lanes_impl`). On
 #: bench_maps' 4,096 GGX texels (float64) the one rule stops 85.6 % of the isotropic lanes
-#: within 6 steps (96.3 % within 7) and 99.85 % of the anisotropic within 8; a chunk runs as
-#: long as its slowest lane, so a short first pass and a larger second one cost less.
+#: within 6 steps (96.3 % within 7) and 99.8 % of the anisotropic within 8; a chunk runs as
+#: long as its slowest lane, so a shorter first pass and a larger second one (6 and 1/6
+#: against 7 and 1/8) took 0.212 against 0.245 s for the isotropic float32 texels (one
+#: run each, quiet machine; 2026-12-24).
 FIRST_PASS_STEPS = {("ggx", False): 6, ("ggx", True): 8, ("beckmann", False): 14,
                     ("beckmann", True): 20}
 

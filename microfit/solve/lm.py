@@ -67,7 +67,7 @@ NIELSEN = Schedule(adaptive=True, shrink=1.0 / 3.0, grow=2.0, grow_rate=2.0)
 #: ill-conditioned (roughness against F0), so the damping must fall fast once steps are
 #: accepted: on bench_maps' 4,096 isotropic texels 96.3 % of the lanes stop within 7 passes
 #: with these factors, 86.8 % with Nielsen's (which keeps ``mu`` at gain ratios of 0.3-0.7),
-#: 98.0 % against 96.3 % within 6 anisotropic. The dense solves keep Nielsen's: the fixed
+#: 98.0 % against 96.2 % within 6 anisotropic. The dense solves keep Nielsen's: the fixed
 #: factors moved the bundled gold fit by 5.6e-3 of its standard errors (within its
 #: convergence test, but not the same fit; benchmarks/results/engines.md, session 12).
 FIXED_FACTORS = Schedule(adaptive=False, shrink=0.3, grow=8.0, grow_rate=1.0)
